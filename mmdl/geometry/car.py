@@ -1,0 +1,64 @@
+"""Plate-carree (CAR) geometries: full sky (pixell ``fejer1`` variant), patches, and map checks."""
+
+from __future__ import annotations
+
+import numpy as np
+from pixell import enmap, utils
+
+
+def fullsky_geometry(res_arcmin: float = 0.5):
+    """(shape, wcs) of the full-sky CAR geometry at ``res_arcmin`` [arcmin], pixell ``fejer1`` variant.
+
+    Pixel centres are offset half a pixel from both poles; 0.5 arcmin gives (21600, 43200).
+    """
+    if not res_arcmin > 0:
+        raise ValueError(f"resolution must be positive [arcmin]; got {res_arcmin!r}")
+    n = 180 * 60 / res_arcmin
+    if abs(n - round(n)) > 1e-6:
+        raise ValueError(f"180 degrees must be a whole number of {res_arcmin}' pixels")
+    shape, wcs = enmap.fullsky_geometry(res=res_arcmin * utils.arcmin, variant="fejer1")
+    return tuple(int(s) for s in shape[-2:]), wcs
+
+
+def patch_geometry(box_deg, res_arcmin: float = 0.5):
+    """(shape, wcs) of the CAR patch ``box_deg`` = [[dec0, ra0], [dec1, ra1]] [degrees] on the full-sky grid.
+
+    The patch pixels coincide with pixels of :func:`fullsky_geometry` at the same resolution.
+    """
+    box = np.asarray(box_deg, dtype=float)
+    if box.shape != (2, 2):
+        raise ValueError(f"box must be [[dec0, ra0], [dec1, ra1]] in degrees; got shape {box.shape}")
+    if np.any(np.abs(box[:, 0]) > 90):
+        raise ValueError(f"declinations must lie in [-90, 90] degrees; got {box[:, 0].tolist()}")
+    shape, wcs = fullsky_geometry(res_arcmin)
+    pshape, pwcs = enmap.subgeo(shape, wcs, box=box * utils.degree)
+    return tuple(int(s) for s in pshape[-2:]), pwcs
+
+
+def is_fullsky(shape, wcs) -> bool:
+    """True if the geometry wraps the whole 360 degrees of right ascension."""
+    return bool(abs(shape[-1] * abs(wcs.wcs.cdelt[0]) - 360.0) < 1e-6)
+
+
+def row_stretch(shape, wcs, cap: float | None = None) -> np.ndarray:
+    """Per CAR row, the x-step [pixels] between samples of a square-pixel tile: |dDec| / (|dRA| cos dec).
+
+    Equals 1/cos(dec) for the full-sky grid. ``cap`` bounds it (near the poles a tile row would
+    otherwise wrap the ring many times).
+    """
+    ny = shape[-2]
+    dec = enmap.pix2sky(shape, wcs, [np.arange(ny), np.zeros(ny)])[0]
+    cosdec = np.maximum(np.cos(dec), 1e-12)
+    s = abs(wcs.wcs.cdelt[1]) / (abs(wcs.wcs.cdelt[0]) * cosdec)
+    return np.minimum(s, cap) if cap is not None else s
+
+
+def check_map(m, shape, name: str = "map") -> np.ndarray:
+    """Return ``m`` as an array after checking its last two axes equal ``shape`` and it is all finite."""
+    m = np.asarray(m)
+    if m.ndim < 2 or tuple(m.shape[-2:]) != tuple(shape[-2:]):
+        raise ValueError(f"{name} has shape {m.shape}, but its geometry needs (..., {shape[-2]}, {shape[-1]})")
+    if not np.isfinite(m).all():
+        bad = int(np.size(m) - np.count_nonzero(np.isfinite(m)))
+        raise ValueError(f"{name} holds {bad} NaN or infinite pixel(s)")
+    return m

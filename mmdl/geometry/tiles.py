@@ -1,0 +1,113 @@
+"""The tile grid: square tiles of ``tile`` pixels overlapping by ``overlap``, origins every ``stride``."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mmdl.geometry.car import is_fullsky, row_stretch
+
+
+def tile_grid(shape, tile: int = 128, overlap: int = 20) -> tuple[int, int]:
+    """(rows, cols) of the tile grid covering a CAR map of ``shape``: ceil((n - overlap) / stride).
+
+    0.5 arcmin full sky (21600, 43200) with 128-pixel tiles and 20-pixel overlap: (200, 400).
+    """
+    ny, nx = (int(n) for n in shape[-2:])
+    if not (isinstance(tile, int | np.integer) and isinstance(overlap, int | np.integer)):
+        raise ValueError(f"tile and overlap must be integers; got {tile!r}, {overlap!r}")
+    if tile <= 0 or overlap < 0 or 2 * overlap >= tile:
+        raise ValueError(f"need 0 <= overlap < tile / 2; got tile={tile}, overlap={overlap}")
+    if tile > ny or tile > nx:
+        raise ValueError(f"a {tile}-pixel tile does not fit a map of shape ({ny}, {nx})")
+    stride = tile - overlap
+    return math.ceil((ny - overlap) / stride), math.ceil((nx - overlap) / stride)
+
+
+def taper_profile(tile: int, width: int) -> np.ndarray:
+    """1-D cosine taper (tile,): 0.5 (1 - cos(pi (i + 1/2) / width)) over ``width`` pixels at each edge.
+
+    Sampled at pixel centres, so it has no zeros, and two tiles overlapping by ``width`` sum to 1.
+    """
+    w = np.ones(tile)
+    if width > 0:
+        ramp = 0.5 * (1 - np.cos(np.pi * (np.arange(width) + 0.5) / width))
+        w[:width] = ramp
+        w[tile - width:] = ramp[::-1]
+    return w
+
+
+def row_targets(s: float, tile: int) -> tuple[np.ndarray, np.ndarray]:
+    """CAR pixels spanned by a tile row of stretch ``s`` in tile column 0, and their position u
+    in tile pixels (0..tile-1). Column c's pixels are shifted by ``stride * c``."""
+    p0 = (tile - 1) / 2 * (1 - s)  # x of sample 0 of tile column 0
+    m0 = int(np.ceil(p0 - 1e-9))
+    m1 = int(np.floor(p0 + (tile - 1) * s + 1e-9))
+    targets = np.arange(m0, m1 + 1)
+    return targets, np.clip((targets - p0) / s, 0, tile - 1)
+
+
+@dataclass(frozen=True)
+class Tiling:
+    """Tile layout on one CAR geometry.
+
+    shape: (ny, nx) of the map; rows, cols: grid size; stride = tile - overlap; periodic: the map wraps
+    in RA (full sky); stretch: (ny,) x-step between tile samples on each CAR row [pixels].
+    Tile (r, c), row j, column k samples CAR row ``stride*r + j`` at x = ``centre(c) + (k - (tile-1)/2) * stretch``.
+    """
+
+    shape: tuple[int, int]
+    tile: int
+    overlap: int
+    rows: int
+    cols: int
+    periodic: bool
+    stretch: np.ndarray
+
+    @property
+    def stride(self) -> int:
+        return self.tile - self.overlap
+
+    @property
+    def n_tiles(self) -> int:
+        return self.rows * self.cols
+
+    def band_rows(self, band: int) -> np.ndarray:
+        """CAR row indices covered by ``band`` (may run past the map edge on the last band)."""
+        self.check_band(band)
+        return self.stride * band + np.arange(self.tile)
+
+    def band_stretch(self, band: int) -> np.ndarray:
+        """(tile,) stretch of each row of ``band``; rows past the map edge mirror the edge rows."""
+        rows = self.band_rows(band)
+        ny = self.shape[0]
+        rows = np.where(rows >= ny, 2 * ny - 1 - rows, rows)
+        return self.stretch[rows]
+
+    def centres(self) -> np.ndarray:
+        """(cols,) x of each tile column's centre [pixels]."""
+        return self.stride * np.arange(self.cols) + (self.tile - 1) / 2
+
+    def check_band(self, band: int) -> None:
+        if not 0 <= band < self.rows:
+            raise ValueError(f"band {band} outside the tile grid (0..{self.rows - 1})")
+
+    def taper(self) -> np.ndarray:
+        return taper_profile(self.tile, self.overlap)
+
+
+def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20) -> Tiling:
+    """The :class:`Tiling` of a CAR geometry; full-sky geometries wrap in RA.
+
+    The stretch is capped where a tile row would span more than the whole ring (the last few
+    arcminutes around each pole at 0.5').
+    """
+    rows, cols = tile_grid(shape, tile, overlap)
+    ny, nx = (int(n) for n in shape[-2:])
+    periodic = is_fullsky(shape, wcs)
+    if periodic and nx % 2:
+        raise ValueError(f"a full-sky map needs an even number of columns; got {nx}")
+    stretch = row_stretch(shape, wcs, cap=nx / tile)
+    return Tiling((ny, nx), int(tile), int(overlap), rows, cols, periodic, stretch)

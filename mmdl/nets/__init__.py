@@ -1,0 +1,21 @@
+"""The MillimeterDL networks (torch): building blocks, the three generators, the critic, reference
+checkpoint loading, our self-describing checkpoints, and the tile-inference runner.
+
+Defaults with no arguments are the paper's networks; widths, depth and tile size are arguments.
+"""
+
+from mmdl.nets.blocks import LinearChannel, ScaledArcTanh, ScaledTanh, count_parameters
+from mmdl.nets.checkpoint import UnsafeCheckpointError, load, read_metadata, save
+from mmdl.nets.cosmikyu import KINDS, cosmikyu_layout, from_cosmikyu_state_dict, to_cosmikyu_state_dict
+from mmdl.nets.critic import Critic
+from mmdl.nets.dcgan import DCGANGenerator
+from mmdl.nets.inference import TileInference, cached_runner
+from mmdl.nets.unet import UNetGenerator
+from mmdl.nets.vaegan import VAEGANGenerator
+
+__all__ = [
+    "LinearChannel", "ScaledArcTanh", "ScaledTanh", "count_parameters",
+    "UnsafeCheckpointError", "load", "read_metadata", "save",
+    "KINDS", "cosmikyu_layout", "from_cosmikyu_state_dict", "to_cosmikyu_state_dict",
+    "Critic", "DCGANGenerator", "TileInference", "cached_runner", "UNetGenerator", "VAEGANGenerator",
+]

@@ -1,0 +1,120 @@
+"""Named building blocks of the MillimeterDL networks.
+
+Shapes are (N, C, H, W). Every convolution is 4x4, stride 2, padding 1 (halves or doubles H and W).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+TANH_SCALE = 15.0
+"""a of Scaled Tanh a tanh(b x): the output range in normalised units is (-a, a)."""
+TANH_SLOPE = 2.0 / 15.0
+"""b of Scaled Tanh; a * b = 2 is the slope at the origin."""
+LEAKY_SLOPE = 0.2
+
+
+class LinearChannel(nn.Module):
+    """Per-channel gain and offset, y_c = w_c x_c + b_c (the paper's "Linear Channel").
+
+    A broadcast multiply-add; w ~ N(1, 0.02), b ~ N(0, 0.02) at initialisation.
+    """
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(channels))
+        self.bias = nn.Parameter(torch.empty(channels))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        with torch.no_grad():
+            self.weight.normal_(1.0, 0.02)
+            self.bias.normal_(0.0, 0.02)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addcmul(self.bias[:, None, None], x, self.weight[:, None, None])
+
+
+class ScaledTanh(nn.Module):
+    """y = a tanh(b x), range (-a, a)."""
+
+    def __init__(self, a: float = TANH_SCALE, b: float = TANH_SLOPE):
+        super().__init__()
+        self.a, self.b = float(a), float(b)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.a * torch.tanh(self.b * x)
+
+    def extra_repr(self) -> str:
+        return f"a={self.a}, b={self.b:.6g}"
+
+
+class ScaledArcTanh(nn.Module):
+    """Inverse of :class:`ScaledTanh`: y = atanh(x / a) / b, for |x| < a (infinite at |x| = a)."""
+
+    def __init__(self, a: float = TANH_SCALE, b: float = TANH_SLOPE):
+        super().__init__()
+        self.a, self.b = float(a), float(b)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.atanh(x / self.a) / self.b
+
+    def extra_repr(self) -> str:
+        return f"a={self.a}, b={self.b:.6g}"
+
+
+def _activation(name: str) -> nn.Module:
+    return {"leaky": nn.LeakyReLU(LEAKY_SLOPE), "relu": nn.ReLU(), "none": nn.Identity()}[name]
+
+
+class Down(nn.Module):
+    """Conv2d(4, stride 2, pad 1) -> [BatchNorm2d] -> activation ('leaky', 'relu' or 'none')."""
+
+    def __init__(self, cin: int, cout: int, norm: bool = True, act: str = "leaky"):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, 4, 2, 1)
+        self.norm = nn.BatchNorm2d(cout) if norm else nn.Identity()
+        self.act = _activation(act)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.norm(self.conv(x)))
+
+
+class Up(nn.Module):
+    """ConvTranspose2d(4, stride 2, pad 1) -> [BatchNorm2d] -> activation; doubles H and W."""
+
+    def __init__(self, cin: int, cout: int, norm: bool = True, act: str = "relu"):
+        super().__init__()
+        self.conv = nn.ConvTranspose2d(cin, cout, 4, 2, 1)
+        self.norm = nn.BatchNorm2d(cout) if norm else nn.Identity()
+        self.act = _activation(act)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.norm(self.conv(x)))
+
+
+def init_weights(module: nn.Module) -> None:
+    """Reference initialisation: conv weights ~ N(0, 0.02); BatchNorm weight ~ N(1, 0.02), bias 0.
+
+    Linear layers keep PyTorch's defaults; Linear Channel keeps its own.
+    """
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d | nn.ConvTranspose2d):
+            nn.init.normal_(m.weight, 0.0, 0.02)
+        elif isinstance(m, nn.BatchNorm2d):
+            nn.init.normal_(m.weight, 1.0, 0.02)
+            nn.init.zeros_(m.bias)
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in module.parameters())
+
+
+def check_tile_batch(x: torch.Tensor, channels: int, tile: int, name: str) -> None:
+    """Raise ValueError unless x is (N, channels, tile, tile) and finite."""
+    if x.ndim != 4 or x.shape[1] != channels or x.shape[2] != tile or x.shape[3] != tile:
+        raise ValueError(f"{name} expects input (N, {channels}, {tile}, {tile}); got {tuple(x.shape)}")
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name} input holds NaN or infinite values")

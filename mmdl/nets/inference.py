@@ -1,0 +1,109 @@
+"""Tile inference: normalised kappa tiles -> physical [kappa, ksz, tsz, cib, radio] tiles.
+
+PIXGAN maps kappa to the four foregrounds; VAEGAN then corrects [kappa, foregrounds] jointly
+(skip it for already non-Gaussian input kappa). Runs batched in ``torch.inference_mode`` on CUDA
+when available (optionally in bf16/fp16 there), else on the CPU with an explicit thread count.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+from torch import nn
+
+from mmdl.products import NETWORK_CHANNELS
+from mmdl.sky.normalization import unnormalize
+
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+SOURCE_CHANNELS = ("cib", "radio")
+
+
+class TileInference:
+    """Batched PIXGAN (+ VAEGAN) runner.
+
+    ``__call__(kappa)`` takes normalised kappa tiles (N, 1, T, T) or (N, T, T) and returns physical
+    tiles (N, 5, T, T) float32 in channel order ``NETWORK_CHANNELS`` (kappa dimensionless, the rest
+    uK_CMB), negative point-source values clipped to 0. ``threads`` sets torch's CPU thread count
+    (give each dask worker its share of the cores).
+    """
+
+    def __init__(self, pixgan: nn.Module, vaegan: nn.Module | None = None, *, batch_size: int = 32,
+                 device: str | torch.device | None = None, precision: str = "fp32",
+                 threads: int | None = None, normalization=None, clip_sources: bool = True):
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}")
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        if precision != "fp32" and self.device.type != "cuda":
+            raise ValueError(f"precision {precision!r} is for CUDA devices; use 'fp32' on {self.device}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be positive; got {batch_size}")
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        cfg = pixgan.config
+        if cfg["in_channels"] != 1 or cfg["out_channels"] != len(NETWORK_CHANNELS) - 1:
+            raise ValueError(f"PIXGAN must map 1 channel to {len(NETWORK_CHANNELS) - 1}; got {cfg}")
+        if vaegan is not None and (vaegan.config["channels"] != len(NETWORK_CHANNELS) or vaegan.config["tile"] != cfg["tile"]):
+            raise ValueError(f"VAEGAN must map {len(NETWORK_CHANNELS)} channels on {cfg['tile']}-pixel tiles; got {vaegan.config}")
+        self.tile = cfg["tile"]
+        self.pixgan = pixgan.to(self.device).eval()
+        self.vaegan = vaegan.to(self.device).eval() if vaegan is not None else None
+        self.batch_size = int(batch_size)
+        self.precision = precision
+        self.normalization = normalization
+        self.clip_sources = clip_sources
+
+    def check(self, kappa: np.ndarray) -> np.ndarray:
+        """Validate and return kappa tiles as (N, 1, T, T) float32."""
+        kappa = np.asarray(kappa)
+        if kappa.ndim == 3:
+            kappa = kappa[:, None]
+        t = self.tile
+        if kappa.ndim != 4 or kappa.shape[1:] != (1, t, t):
+            raise ValueError(f"kappa tiles must be (N, 1, {t}, {t}) or (N, {t}, {t}); got {kappa.shape}")
+        if not np.isfinite(kappa).all():
+            raise ValueError("kappa tiles hold NaN or infinite values")
+        if np.abs(kappa).max(initial=0) >= 15:
+            raise ValueError("normalised kappa tiles reach |kappa| >= 15, outside the networks' range (-15, 15)")
+        return np.ascontiguousarray(kappa, dtype=np.float32)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Raw network pass on a normalised batch (N, 1, T, T) -> normalised (N, 5, T, T)."""
+        out = torch.cat([x, self.pixgan(x)], dim=1)
+        return self.vaegan(out) if self.vaegan is not None else out
+
+    def normalized(self, kappa: np.ndarray) -> np.ndarray:
+        """Normalised 5-channel output (N, 5, T, T) float32 for normalised kappa tiles."""
+        kappa = self.check(kappa)
+        out = np.empty((kappa.shape[0], len(NETWORK_CHANNELS), self.tile, self.tile), np.float32)
+        dtype = PRECISIONS[self.precision]
+        with torch.inference_mode():
+            for i in range(0, kappa.shape[0], self.batch_size):
+                x = torch.from_numpy(kappa[i:i + self.batch_size]).to(self.device, non_blocking=True)
+                if dtype is None:
+                    y = self.forward(x)
+                else:
+                    with torch.autocast(self.device.type, dtype=dtype):
+                        y = self.forward(x)
+                out[i:i + len(x)] = y.float().cpu().numpy()
+        return out
+
+    def __call__(self, kappa: np.ndarray) -> np.ndarray:
+        out = self.normalized(kappa)
+        for c, name in enumerate(NETWORK_CHANNELS):
+            out[:, c] = unnormalize(out[:, c], name, self.normalization)
+            if self.clip_sources and name in SOURCE_CHANNELS:
+                np.maximum(out[:, c], 0, out=out[:, c])
+        return out
+
+
+@functools.lru_cache(maxsize=2)
+def cached_runner(pixgan_path: str, vaegan_path: str | None, device: str | None = None,
+                  precision: str = "fp32", threads: int | None = None, batch_size: int = 32) -> TileInference:
+    """One runner per process and model files: loaded on first use, reused by later tasks."""
+    from mmdl.nets.checkpoint import load
+
+    vaegan = load(vaegan_path, kind="vaegan") if vaegan_path else None
+    return TileInference(load(pixgan_path, kind="pixgan"), vaegan, device=device, precision=precision,
+                         threads=threads, batch_size=batch_size)

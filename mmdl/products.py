@@ -1,0 +1,125 @@
+"""The 29 products of a realization, read from the declarative spec ``data/products.toml``.
+
+``PRODUCTS`` is the tuple of product records; ``COMPONENTS`` maps a component name to its spec;
+``FREQUENCIES_GHZ`` are the six frequencies; ``NETWORK_CHANNELS`` is the channel order inside the
+networks. Nothing else in mmdl hard-codes these lists.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+
+_SPEC = tomllib.loads(resources.files("mmdl.data").joinpath("products.toml").read_text())
+
+FREQUENCIES_GHZ: tuple[int, ...] = tuple(_SPEC["frequencies_ghz"])
+REFERENCE_FREQUENCY_GHZ: int = _SPEC["reference_frequency_ghz"]
+
+
+@dataclass(frozen=True)
+class Component:
+    """One component of the spec (see the field notes in ``data/products.toml``)."""
+
+    name: str
+    description: str
+    units: str
+    frequency_axis: bool
+    stokes: tuple[str, ...]
+    scaling: str
+    conversion: str
+    lmax_reference: int
+    network_channel: int
+    reference_file: str
+    extract: str | None = None
+    stitch: str | None = None
+    sum_of: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Product:
+    """One map of a realization: a component at one frequency (GHz) and stokes, or neither."""
+
+    component: str
+    frequency: int | None
+    stokes: str | None
+    units: str
+
+    @property
+    def spec(self) -> Component:
+        return COMPONENTS[self.component]
+
+    @property
+    def key(self) -> str:
+        """Short unique name, e.g. ``tsz_090``, ``cmb_Q``, ``kappa``."""
+        if self.frequency is not None:
+            return f"{self.component}_{self.frequency:03d}"
+        if self.stokes is not None:
+            return f"{self.component}_{self.stokes}"
+        return self.component
+
+    def reference_filename(self, seed: int) -> str:
+        """File name of this map in the reference-code release layout (inside ``{seed:05d}/``)."""
+        return self.spec.reference_file.format(seed=seed, freq=self.frequency or 0, stokes=self.stokes)
+
+
+COMPONENTS: dict[str, Component] = {
+    name: Component(
+        name=name,
+        description=c["description"],
+        units=c["units"],
+        frequency_axis=c["frequency_axis"],
+        stokes=tuple(c["stokes"]),
+        scaling=c["scaling"],
+        conversion=c["conversion"],
+        lmax_reference=c["lmax_reference"],
+        network_channel=c["network_channel"],
+        reference_file=c["reference_file"],
+        extract=c.get("extract"),
+        stitch=c.get("stitch"),
+        sum_of=tuple(c.get("sum_of", ())),
+    )
+    for name, c in _SPEC["component"].items()
+}
+
+
+def _expand(comp: Component) -> list[Product]:
+    if comp.frequency_axis:
+        return [Product(comp.name, nu, None, comp.units) for nu in FREQUENCIES_GHZ]
+    if comp.stokes:
+        return [Product(comp.name, None, s, comp.units) for s in comp.stokes]
+    return [Product(comp.name, None, None, comp.units)]
+
+
+PRODUCTS: tuple[Product, ...] = tuple(p for c in COMPONENTS.values() for p in _expand(c))
+
+NETWORK_CHANNELS: tuple[str, ...] = tuple(
+    c.name for c in sorted(COMPONENTS.values(), key=lambda c: c.network_channel) if c.network_channel >= 0
+)
+
+
+def component(name: str) -> Component:
+    """The spec of component ``name``; unknown names raise ``ValueError`` listing the valid ones."""
+    try:
+        return COMPONENTS[name]
+    except KeyError:
+        raise ValueError(f"unknown component {name!r}; valid components: {', '.join(COMPONENTS)}") from None
+
+
+def product(name: str, frequency: int | None = None, stokes: str | None = None) -> Product:
+    """Look up one product; missing or invalid frequency/stokes raise ``ValueError`` naming the valid values."""
+    comp = component(name)
+    if comp.frequency_axis:
+        if frequency is None or int(frequency) not in FREQUENCIES_GHZ:
+            raise ValueError(
+                f"component {name!r} needs a frequency in GHz, one of {list(FREQUENCIES_GHZ)}; got {frequency!r}"
+            )
+        frequency = int(frequency)
+    elif frequency is not None:
+        raise ValueError(f"component {name!r} has no frequency axis; got frequency={frequency!r}")
+    if comp.stokes:
+        if stokes not in comp.stokes:
+            raise ValueError(f"component {name!r} needs stokes in {list(comp.stokes)}; got {stokes!r}")
+    elif stokes is not None:
+        raise ValueError(f"component {name!r} has no stokes axis; got stokes={stokes!r}")
+    return Product(name, frequency, stokes, comp.units)

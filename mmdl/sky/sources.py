@@ -1,0 +1,34 @@
+"""Post-processing of network point sources at 148 GHz, on fluxes in mJy per pixel (paper section 3.5).
+
+The network over-produces bright CIB sources and mis-shapes the radio counts; these empirical maps fix
+the counts, and the flux cut removes the bright sources a survey would mask.
+"""
+
+import numpy as np
+
+CIB_GAIN = 1.1
+CIB_KNEE_MJY = 1.0
+CIB_POWER = 0.63
+RADIO_BOXCOX_LAMBDA = 1.25
+FLUX_CUT_MJY = 7.0
+
+
+def cib_flux_correction(flux_mjy, gain=CIB_GAIN, knee_mjy=CIB_KNEE_MJY, power=CIB_POWER):
+    """CIB: S -> gain * S, then S -> S**power where S > knee_mjy [mJy]. Returns a new float array."""
+    s = np.asarray(flux_mjy, dtype=np.float64) * gain
+    bright = s > knee_mjy
+    s[bright] = s[bright] ** power
+    return s
+
+
+def radio_flux_correction(flux_mjy, lam=RADIO_BOXCOX_LAMBDA):
+    """Radio: Box-Cox of (S + 1), S -> ((S + 1)**lam - 1) / lam [mJy]; maps 0 to 0."""
+    s = np.asarray(flux_mjy, dtype=np.float64)
+    return ((s + 1.0) ** lam - 1.0) / lam
+
+
+def apply_flux_cut(flux_mjy, cut_mjy=FLUX_CUT_MJY):
+    """Zero every pixel brighter than ``cut_mjy`` [mJy] (the survey's bright-source mask). New array."""
+    s = np.array(flux_mjy, dtype=np.float64, copy=True)
+    s[s > cut_mjy] = 0.0
+    return s

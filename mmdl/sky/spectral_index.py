@@ -1,0 +1,76 @@
+"""Spectral indices of CIB and radio sources and the scaling of 148 GHz fluxes to other frequencies.
+
+Each source gets a correlated index vector alpha = (alpha_30, alpha_90, alpha_219, alpha_277, alpha_350)
+drawn from the tabulated multivariate normal; its flux at nu is S_148 (nu / 148)^alpha_nu. The
+reference code instead drew one standard-normal field per pixel, reused it at every frequency and used
+only the diagonal of the covariance; here the full covariance is honoured, per source.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+
+import numpy as np
+
+from mmdl.products import REFERENCE_FREQUENCY_GHZ
+from mmdl.sky.units import jysr_to_uk, uk_to_jysr
+
+_TABLE = json.loads(resources.files("mmdl.data").joinpath("spectral_indices.json").read_text())
+SPECTRAL_INDEX_FREQUENCIES_GHZ: tuple[int, ...] = tuple(_TABLE["frequencies_ghz"])
+SOURCE_COMPONENTS = ("cib", "radio")
+
+
+def spectral_index_table(component: str) -> tuple[np.ndarray, np.ndarray]:
+    """(mean (5,), covariance (5, 5)) of the spectral index of ``component`` ('cib' or 'radio')."""
+    if component not in SOURCE_COMPONENTS:
+        raise ValueError(f"no spectral-index table for {component!r}; valid: {', '.join(SOURCE_COMPONENTS)}")
+    t = _TABLE[component]
+    return np.array(t["mean"], dtype=float), np.array(t["cov"], dtype=float)
+
+
+def read_cosmikyu_spectral_index(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a reference-code table (``cib_spectra_indexv3.npz``, ``radio_spectra_indexv2.npz``): (mean, cov)."""
+    with np.load(path, allow_pickle=False) as f:
+        mean, cov = np.asarray(f["mean"], float), np.asarray(f["cov"], float)
+    if mean.shape != (5,) or cov.shape != (5, 5):
+        raise ValueError(f"{path}: expected mean (5,) and cov (5, 5), got {mean.shape} and {cov.shape}")
+    return mean, cov
+
+
+def draw_spectral_indices(n_sources: int, component: str, rng: np.random.Generator,
+                          mean=None, cov=None) -> np.ndarray:
+    """Draw (n_sources, 5) correlated index vectors, columns in ``SPECTRAL_INDEX_FREQUENCIES_GHZ`` order."""
+    if mean is None or cov is None:
+        mean, cov = spectral_index_table(component)
+    chol = np.linalg.cholesky(np.asarray(cov, float))
+    z = rng.standard_normal((int(n_sources), len(mean)))
+    return np.asarray(mean, float) + z @ chol.T
+
+
+def index_column(nu_ghz: float) -> int:
+    """Column of ``nu_ghz`` in an index vector; ``ValueError`` for frequencies without a table entry."""
+    try:
+        return SPECTRAL_INDEX_FREQUENCIES_GHZ.index(int(nu_ghz))
+    except ValueError:
+        raise ValueError(
+            f"no spectral index for {nu_ghz} GHz; tabulated: {list(SPECTRAL_INDEX_FREQUENCIES_GHZ)}"
+        ) from None
+
+
+def scale_source_flux(flux_148, nu_ghz: float, alphas: np.ndarray):
+    """Flux at ``nu_ghz`` of sources with ``flux_148`` (any flux unit) and index vectors ``alphas`` (n, 5).
+
+    At the reference frequency (148 GHz) the flux is returned unchanged.
+    """
+    flux = np.asarray(flux_148, dtype=float)
+    if int(nu_ghz) == REFERENCE_FREQUENCY_GHZ:
+        return flux.copy()
+    alpha = np.asarray(alphas)[..., index_column(nu_ghz)]
+    return flux * (nu_ghz / REFERENCE_FREQUENCY_GHZ) ** alpha
+
+
+def scale_source_temperature(temp_148_uk, nu_ghz: float, alphas: np.ndarray):
+    """Source pixel values in uK_CMB at 148 GHz -> uK_CMB at ``nu_ghz`` via Jy/sr and (nu/148)^alpha."""
+    jysr = np.asarray(temp_148_uk, dtype=float) * uk_to_jysr(REFERENCE_FREQUENCY_GHZ)
+    return scale_source_flux(jysr, nu_ghz, alphas) * jysr_to_uk(nu_ghz)
