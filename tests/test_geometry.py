@@ -1,0 +1,188 @@
+import numpy as np
+import pytest
+from pixell import curvedsky, enmap, utils
+from scipy.interpolate import CubicSpline
+
+from mmdl import geometry
+from mmdl.geometry import extract as extract_mod
+
+RES = 4.0  # arcmin: a (2700, 5400) full sky, 25 x 50 tiles of 128 px
+
+
+@pytest.fixture(scope="module")
+def sky4():
+    shape, wcs = geometry.fullsky_geometry(RES)
+    return shape, wcs, geometry.tiling_for(shape, wcs)
+
+
+def _gaussian_map(shape, wcs, cl, seed):
+    lmax = len(cl) - 1
+    return np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed), enmap.zeros(shape, wcs)))
+
+
+def _roundtrip(m, tiling, extract, stitch):
+    bands = ((b, geometry.extract_band(m, tiling, b, method=extract)[:, None]) for b in range(tiling.rows))
+    return geometry.stitch_map(bands, tiling, stitch)[0]
+
+
+def _dec_deg(shape, wcs):
+    return enmap.pix2sky(shape, wcs, [np.arange(shape[0]), np.zeros(shape[0])])[0] / utils.degree
+
+
+def test_fullsky_geometry_and_paper_tile_grid():
+    shape, wcs = geometry.fullsky_geometry(0.5)
+    assert shape == (21600, 43200)
+    dec = _dec_deg(shape, wcs)
+    assert dec[0] == pytest.approx(-90 + 0.25 / 60) and dec[-1] == pytest.approx(90 - 0.25 / 60)
+    assert geometry.tile_grid(shape) == (200, 400)
+    assert geometry.tile_grid(shape)[0] * geometry.tile_grid(shape)[1] == 80_000
+    assert geometry.tile_grid((2700, 5400), tile=64, overlap=10) == (50, 100)
+
+
+def test_stretch_is_inverse_cosine_of_declination():
+    shape, wcs = geometry.fullsky_geometry(0.5)
+    s = geometry.row_stretch(shape, wcs)
+    dec = _dec_deg(shape, wcs)
+    np.testing.assert_allclose(s[5000:16000], 1 / np.cos(np.radians(dec[5000:16000])), rtol=1e-10)
+
+
+def test_patch_geometry_pixels_coincide_with_fullsky():
+    shape, wcs = geometry.fullsky_geometry(RES)
+    pshape, pwcs = geometry.patch_geometry([[-10, 20], [10, 40]], RES)
+    assert pshape == (300, 300)
+    pos = enmap.posmap(pshape, pwcs)
+    pix = enmap.sky2pix(shape, wcs, pos[:, 0, 0])
+    np.testing.assert_allclose(pix, np.round(pix), atol=1e-6)
+    assert not geometry.is_fullsky(pshape, pwcs) and geometry.is_fullsky(shape, wcs)
+
+
+def test_bad_input_errors(sky4):
+    shape, wcs, tiling = sky4
+    with pytest.raises(ValueError, match=r"shape \(10, 10\), but its geometry needs \(\.\.\., 2700, 5400\)"):
+        geometry.extract_band(np.zeros((10, 10)), tiling, 0)
+    bad = np.zeros(shape)
+    bad[5, 5] = np.nan
+    with pytest.raises(ValueError, match="1 NaN or infinite"):
+        geometry.extract_band(bad, tiling, 3)
+    with pytest.raises(ValueError, match="overlap < tile / 2"):
+        geometry.tile_grid(shape, tile=32, overlap=20)
+    with pytest.raises(ValueError, match="does not fit a map"):
+        geometry.tile_grid((100, 400), tile=128)
+    with pytest.raises(ValueError, match="band 25 outside the tile grid"):
+        geometry.extract_band(np.zeros(shape), tiling, 25)
+    with pytest.raises(ValueError, match="unknown extraction method 'spline'"):
+        geometry.extract_band(np.zeros(shape), tiling, 1, method="spline")
+    tiles = np.zeros((tiling.cols, 1, 128, 128))
+    with pytest.raises(ValueError, match="need one method per channel"):
+        geometry.stitch_band(tiles, tiling, 1, "bilinear")
+    with pytest.raises(ValueError, match=r"band tiles must have shape \(50, C, 128, 128\)"):
+        geometry.stitch_band(tiles[:3], tiling, 1, "linear")
+    with pytest.raises(ValueError, match="resolution must be positive"):
+        geometry.fullsky_geometry(0)
+
+
+def test_taper_is_a_partition_of_unity():
+    w = geometry.taper_profile(128, 20)
+    assert w.min() > 0 and w.max() == 1
+    np.testing.assert_allclose(w[108:] + w[:20], 1.0, rtol=1e-14)
+
+
+def test_cubic_extraction_equals_periodic_cubic_spline(sky4):
+    shape, wcs, tiling = sky4
+    rng = np.random.default_rng(3)
+    m = rng.normal(size=shape)
+    band = 7
+    tiles = geometry.extract_band(m, tiling, band, dtype=np.float64)
+    x = extract_mod.sample_positions(tiling, band)
+    for j in (0, 60, 127):
+        row = m[tiling.band_rows(band)[j]]
+        spline = CubicSpline(np.arange(shape[1] + 1), np.append(row, row[0]), bc_type="periodic")
+        expected = spline(np.mod(x[j], shape[1]))
+        np.testing.assert_allclose(tiles[:, j, :], expected, atol=1e-9)
+
+
+def test_constant_map_roundtrips_exactly_everywhere(sky4):
+    shape, wcs, tiling = sky4
+    m = np.full(shape, 3.25)
+    for ext, st in (("cubic", "linear"), ("area", "nearest"), ("cubic", "cubic")):
+        out = _roundtrip(m, tiling, ext, st)
+        np.testing.assert_allclose(out, 3.25, rtol=2e-6)
+
+
+def test_gaussian_roundtrip_below_one_percent_away_from_poles(sky4):
+    shape, wcs, tiling = sky4
+    lmax = int(180 * 60 / RES / 4)  # a quarter of the pixel Nyquist multipole
+    ell = np.arange(lmax + 1.0)
+    dec = np.abs(_dec_deg(shape, wcs))
+    away = dec < 80  # the first and last bands (8.5 deg here, 1.07 deg at 0.5') hold mirrored input
+    # a red (CMB/kappa-like) spectrum with the reference's linear stitching
+    cl_red = np.zeros(lmax + 1)
+    cl_red[2:] = ell[2:] ** -2.0
+    m = _gaussian_map(shape, wcs, cl_red, 1)
+    out = _roundtrip(m, tiling, "cubic", "linear")
+    rel = np.sqrt(np.mean((out[away] - m[away]) ** 2) / np.mean(m[away] ** 2))
+    assert rel < 1e-2  # measured 0.64%
+    # a white spectrum up to the band limit: linear stitching reaches ~1.9%, cubic stitching 0.19%
+    cl_flat = np.where(ell >= 2, 1.0, 0.0)
+    m = _gaussian_map(shape, wcs, cl_flat, 2)
+    out = _roundtrip(m, tiling, "cubic", "cubic")
+    rel = np.sqrt(np.mean((out[away] - m[away]) ** 2) / np.mean(m[away] ** 2))
+    assert rel < 3e-3
+    out = _roundtrip(m, tiling, "cubic", "linear")
+    rel_lin = np.sqrt(np.mean((out[away] - m[away]) ** 2) / np.mean(m[away] ** 2))
+    assert 5e-3 < rel_lin < 3e-2
+
+
+def test_point_sources_keep_flux_and_pixels(sky4):
+    shape, wcs, tiling = sky4
+    rng = np.random.default_rng(5)
+    n = 3000
+    m = np.zeros(shape)
+    ys, xs = rng.integers(0, shape[0], n), rng.integers(0, shape[1], n)
+    m[ys, xs] = rng.uniform(1, 10, n)
+    out = _roundtrip(m, tiling, "area", "nearest")
+    area = np.asarray(enmap.pixsizemap(shape, wcs))
+    dec = np.abs(_dec_deg(shape, wcs))
+    # within |dec| < 7 deg a tile drifts by less than half a pixel: exact pixels and flux
+    eq = dec < 7
+    np.testing.assert_allclose(out[eq], m[eq], rtol=1e-6, atol=1e-6)
+    # up to |dec| < 70 deg the flux (uK x sr) is kept to 1e-3
+    for lo, hi in ((7, 30), (30, 50), (50, 70)):
+        sel = (dec >= lo) & (dec < hi)
+        f_in, f_out = (m * area)[sel].sum(), (out * area)[sel].sum()
+        assert abs(f_out / f_in - 1) < 1e-3, (lo, hi, f_out / f_in - 1)
+
+
+def test_streamed_stitching_holds_two_bands(sky4):
+    shape, wcs, tiling = sky4
+    m = np.random.default_rng(0).normal(size=shape)
+    bands = [(b, geometry.extract_band(m, tiling, b)[:, None]) for b in range(tiling.rows)]
+    pieces = list(geometry.stitch_bands(iter(bands), tiling, "linear"))
+    assert pieces[0][0] == 0 and sum(p[1].shape[1] for p in pieces) == shape[0]
+    assert max(p[1].shape[1] for p in pieces) <= tiling.tile
+    full = geometry.stitch_map(iter(bands), tiling, "linear")
+    np.testing.assert_array_equal(np.concatenate([p[1] for p in pieces], axis=1), full)
+    with pytest.raises(ValueError, match="bands must arrive in order"):
+        list(geometry.stitch_bands(iter(bands[1:]), tiling, "linear"))
+
+
+def test_pole_fix_mirrors_neighbour_band(sky4):
+    shape, wcs, tiling = sky4
+    m = np.random.default_rng(1).normal(size=shape)
+    t0 = geometry.extract_band(m, tiling, 0)
+    t1 = geometry.extract_band(m, tiling, 1)
+    np.testing.assert_array_equal(t0, t1[:, ::-1, :])
+    last = geometry.extract_band(m, tiling, tiling.rows - 1)
+    np.testing.assert_array_equal(last, geometry.extract_band(m, tiling, tiling.rows - 2)[:, ::-1, :])
+    raw = geometry.extract_band(m, tiling, 0, polefix=False)
+    assert not np.array_equal(raw, t0)
+
+
+def test_patch_tiling_is_not_periodic():
+    pshape, pwcs = geometry.patch_geometry([[-5, 10], [5, 30]], 1.0)
+    tiling = geometry.tiling_for(pshape, pwcs)
+    m = np.random.default_rng(2).normal(size=pshape)
+    tiles = geometry.extract_band(m, tiling, 1)
+    assert tiles.shape == (tiling.cols, 128, 128)
+    out = _roundtrip(np.full(pshape, 2.0), tiling, "cubic", "linear")
+    np.testing.assert_allclose(out, 2.0, rtol=1e-6)
