@@ -61,8 +61,8 @@ def test_bad_input_errors(sky4):
     with pytest.raises(ValueError, match=r"shape \(10, 10\), but its geometry needs \(\.\.\., 2700, 5400\)"):
         geometry.extract_band(np.zeros((10, 10)), tiling, 0)
     bad = np.zeros(shape)
-    bad[5, 5] = np.nan
-    with pytest.raises(ValueError, match="1 NaN or infinite"):
+    bad[400, 5] = np.nan  # a row of band 3
+    with pytest.raises(ValueError, match="band 3 holds 1 NaN or infinite"):
         geometry.extract_band(bad, tiling, 3)
     with pytest.raises(ValueError, match="overlap < tile / 2"):
         geometry.tile_grid(shape, tile=32, overlap=20)

@@ -38,22 +38,31 @@ def sample_positions(tiling: Tiling, band: int) -> np.ndarray:
     return tiling.centres()[None, :, None] + k[None, None, :] * s[:, None, None]
 
 
-def _sample_rows(rows: np.ndarray, x: np.ndarray, tiling: Tiling, method: str) -> np.ndarray:
-    """Sample rows (C, T, nx) at x (T, M) -> (C, T, M)."""
-    nx = tiling.shape[1]
+def _sample_band(rows: np.ndarray, tiling: Tiling, band: int, method: str) -> np.ndarray:
+    """Sample band rows (C, T, nx) at the tile positions -> (C, T, cols * T).
+
+    Tile columns are shifted by whole strides, so the sub-pixel phase (and the spline weights)
+    depend only on (row, tile pixel) and are computed once per band.
+    """
+    t, cols, nx = tiling.tile, tiling.cols, tiling.shape[1]
+    k = np.arange(t) - (t - 1) / 2
+    base = (t - 1) / 2 + k[None, :] * tiling.band_stretch(band)[:, None]  # (T rows, T pixels), column 0
+    shift = (tiling.stride * np.arange(cols))[None, :, None]
+    flat = np.arange(t)[:, None, None] * nx
     if method == "nearest":
-        idx = _wrap(np.rint(x).astype(np.int64), nx, tiling.periodic)
-        return np.take_along_axis(rows, idx[None], axis=-1)
+        idx = flat + _wrap(np.rint(base).astype(np.int64)[:, None, :] + shift, nx, tiling.periodic)
+        return rows.reshape(rows.shape[0], -1)[:, idx.reshape(t, cols * t)]
     mode = "grid-wrap" if tiling.periodic else "mirror"
     coef = ndimage.spline_filter1d(rows.astype(np.float64), order=3, axis=-1, mode=mode)
-    i0 = np.floor(x).astype(np.int64)
-    t = x - i0
-    weights = ((1 - t) ** 3 / 6, (3 * t**3 - 6 * t**2 + 4) / 6, (-3 * t**3 + 3 * t**2 + 3 * t + 1) / 6, t**3 / 6)
-    out = np.zeros(rows.shape[:-1] + x.shape[-1:], dtype=np.float64)
+    coef = coef.reshape(rows.shape[0], -1)
+    i0 = np.floor(base).astype(np.int64)
+    f = (base - i0)[:, None, :]
+    weights = ((1 - f) ** 3 / 6, (3 * f**3 - 6 * f**2 + 4) / 6, (-3 * f**3 + 3 * f**2 + 3 * f + 1) / 6, f**3 / 6)
+    out = np.zeros((rows.shape[0], t, cols, t), np.float64)
     for offset, w in zip((-1, 0, 1, 2), weights):
-        idx = _wrap(i0 + offset, nx, tiling.periodic)
-        out += w[None] * np.take_along_axis(coef, idx[None], axis=-1)
-    return out
+        idx = flat + _wrap(i0[:, None, :] + offset + shift, nx, tiling.periodic)
+        out += w[None] * coef[:, idx]
+    return out.reshape(rows.shape[0], t, cols * t)
 
 
 def _area_rows(rows: np.ndarray, tiling: Tiling, band: int) -> np.ndarray:
@@ -62,7 +71,7 @@ def _area_rows(rows: np.ndarray, tiling: Tiling, band: int) -> np.ndarray:
     t, cols, nx = tiling.tile, tiling.cols, tiling.shape[1]
     offsets = tiling.stride * np.arange(cols)
     out = np.empty(rows.shape[:2] + (cols * t,))
-    nearest = _sample_rows(rows, sample_positions(tiling, band).reshape(t, cols * t), tiling, "nearest")
+    nearest = _sample_band(rows, tiling, band, "nearest")
     for j, s in enumerate(tiling.band_stretch(band)):
         targets, u = row_targets(s, t)
         cell = np.clip(np.rint(u).astype(np.int64), 0, t - 1)
@@ -79,27 +88,30 @@ def extract_band(m, tiling: Tiling, band: int, method: str = "cubic", polefix: b
                  dtype=np.float32) -> np.ndarray:
     """Cut the tiles of one band out of a CAR map.
 
-    m: (ny, nx) or (C, ny, nx) map on ``tiling``'s geometry. Returns (cols, tile, tile) or
-    (cols, C, tile, tile). ``method``: 'cubic' (periodic cubic spline along each row, for smooth
-    fields) 'nearest' (value of the nearest pixel) or 'area' (mean of the pixels each tile pixel stands
-    for: with 'nearest' stitching it conserves flux, for point sources). ``polefix`` (default: on
+    m: (ny, nx) or (C, ny, nx) map on ``tiling``'s geometry; only this band's rows are read (and
+    checked for NaN/inf). Returns (cols, tile, tile) or (cols, C, tile, tile).
+    ``method``: 'cubic' (periodic cubic spline along each row, for smooth fields), 'nearest' (value
+    of the nearest pixel) or 'area' (mean of the pixels each tile pixel stands for; with 'nearest'
+    stitching it conserves flux: for point sources). ``polefix`` (default: on
     for full-sky tilings) replaces the first and last bands by mirrored copies of their neighbours.
     """
     if method not in EXTRACT_METHODS:
         raise ValueError(f"unknown extraction method {method!r}; valid: {', '.join(EXTRACT_METHODS)}")
-    m = check_map(m, tiling.shape)
+    m = np.asarray(m)
+    if m.ndim not in (2, 3) or tuple(m.shape[-2:]) != tiling.shape:
+        raise ValueError(f"map has shape {m.shape}, but its geometry needs (..., {tiling.shape[0]}, {tiling.shape[1]})")
     tiling.check_band(band)
     polefix = tiling.periodic if polefix is None else polefix
     if polefix and tiling.rows >= 3 and band in (0, tiling.rows - 1):
         neighbour = 1 if band == 0 else tiling.rows - 2
         return extract_band(m, tiling, neighbour, method, polefix=False, dtype=dtype)[..., ::-1, :].copy()
     squeeze = m.ndim == 2
-    rows = band_map_rows(m.reshape((-1,) + tiling.shape), tiling, band)
-    x = sample_positions(tiling, band)
     t, cols = tiling.tile, tiling.cols
+    rows = check_map(band_map_rows(m.reshape((-1,) + tiling.shape), tiling, band), (t, tiling.shape[1]),
+                     name=f"map rows of band {band}")
     if method == "area":
         vals = _area_rows(rows, tiling, band)
     else:
-        vals = _sample_rows(rows, x.reshape(t, cols * t), tiling, method)
+        vals = _sample_band(rows, tiling, band, method)
     tiles = vals.reshape(-1, t, cols, t).transpose(2, 0, 1, 3).astype(dtype)
     return tiles[:, 0] if squeeze else tiles

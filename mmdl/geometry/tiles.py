@@ -101,13 +101,17 @@ class Tiling:
 def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20) -> Tiling:
     """The :class:`Tiling` of a CAR geometry; full-sky geometries wrap in RA.
 
-    The stretch is capped where a tile row would span more than the whole ring (the last few
-    arcminutes around each pole at 0.5').
+    The stretch 1/cos(dec) is held at its value ``tile`` pixels from the pole, i.e. constant within
+    the first and last bands of a full sky (1.07 degrees at 0.5'; their input is mirrored from the
+    neighbour bands anyway). Unbounded, a tile row there would wrap the ring up to ~100 times and
+    cost ~50 times an equatorial band to stitch.
     """
     rows, cols = tile_grid(shape, tile, overlap)
     ny, nx = (int(n) for n in shape[-2:])
     periodic = is_fullsky(shape, wcs)
     if periodic and nx % 2:
         raise ValueError(f"a full-sky map needs an even number of columns; got {nx}")
-    stretch = row_stretch(shape, wcs, cap=nx / tile)
+    dy, dx = abs(wcs.wcs.cdelt[1]), abs(wcs.wcs.cdelt[0])
+    cap = min(nx / tile, dy / (dx * np.sin(np.radians((tile + 0.5) * dy))))
+    stretch = row_stretch(shape, wcs, cap=cap)
     return Tiling((ny, nx), int(tile), int(overlap), rows, cols, periodic, stretch)
