@@ -1,8 +1,23 @@
 """mmdl: deep-learning simulations of the millimetre-wave sky (after Han, Sehgal & Villaescusa-Navarro 2021).
 
-Importing mmdl is light: it does not import torch. Submodules: ``products`` (the 29-product spec),
-``sky`` (units, frequency scaling, normalisation, spectra), ``geometry`` (CAR geometry and the tile
-engine), ``nets`` (the networks; imports torch).
+``mmdl.open_catalog(root)`` and ``mmdl.open_product(seed, component, ...)`` look up and lazily load
+stored realizations; ``mmdl.cutout`` cuts a lazy product. Importing mmdl is light and never imports
+torch: submodules load on first use. Modules: ``products`` (the 29-product spec), ``sky`` (units,
+frequency scaling, normalisation, spectra), ``geometry`` (CAR geometry, tile engine), ``nets`` (the
+networks; torch), ``store``, ``catalog``, ``convert``, ``cutouts``.
 """
 
 __version__ = "0.1.0"
+
+_LAZY = {"open_catalog": "mmdl.catalog", "open_product": "mmdl.catalog", "cutout": "mmdl.cutouts"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'mmdl' has no attribute {name!r}")
+
+
+__all__ = ["open_catalog", "open_product", "cutout", "__version__"]

@@ -60,6 +60,74 @@ def _cmd_roundtrip(args) -> int:
     return 0
 
 
+def _seeds(text: str) -> list[int]:
+    """'0-4,7' -> [0, 1, 2, 3, 4, 7]."""
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        try:
+            lo, hi = int(a), int(b or a)
+        except ValueError:
+            raise ValueError(f"seeds must look like 0-499 or 1,5,7; got {text!r}") from None
+        if hi < lo or lo < 0:
+            raise ValueError(f"bad seed range {part!r}")
+        out.extend(range(lo, hi + 1))
+    return out
+
+
+def _cmd_ls(args) -> int:
+    from mmdl.catalog import open_catalog
+
+    cat = open_catalog(args.root)
+    facets = {k: v for k, v in (("release", args.release), ("component", args.component),
+                                ("frequency", args.frequency), ("pixelization", args.pixelization)) if v is not None}
+    if args.seeds is not None:
+        facets["seed"] = _seeds(args.seeds)
+    if not len(cat):
+        print(f"no products under {cat.root}")
+        return 0
+    df = cat.search(**facets)
+    if args.products:
+        print(df[["release", "seed", "component", "frequency", "stokes", "pixelization", "units"]].to_string(index=False))
+    else:
+        groups = df.groupby(["release", "pixelization"])["seed"].unique()
+        from mmdl.catalog import _ranges
+
+        for (release, pix), seeds in groups.items():
+            print(f"{release:<12} {pix:<8} {len(seeds):>5} seeds: {_ranges(seeds)}")
+    print(f"{len(df)} product maps")
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from mmdl.interchange import export_seed
+
+    for seed in _seeds(args.seeds):
+        files = export_seed(args.root, seed, args.out, pixelization=args.pixelization, release=args.release,
+                            overwrite=args.force)
+        print(f"seed {seed}: {len(files)} files in {files[0].parent}")
+    return 0
+
+
+def _cmd_ingest(args) -> int:
+    from mmdl.interchange import ingest_tree
+
+    for rec in ingest_tree(args.directory, root=args.root, release=args.release, copy=args.copy, force=args.force):
+        how = "copied into Zarr" if rec["copied"] else "registered by reference"
+        print(f"{rec['release']} seed {rec['seed']} {rec['pixelization']}: {rec['products']} products {how}")
+    return 0
+
+
+def _cmd_convert(args) -> int:
+    from mmdl.convert import persist
+
+    for seed in _seeds(args.seeds):
+        t0 = time.perf_counter()
+        path = persist(args.root, args.release, seed, args.to, force=args.force)
+        print(f"seed {seed}: {path} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mmdl", description="Deep-learning simulations of the millimetre-wave sky.")
     ap.add_argument("--version", action="version", version=f"mmdl {__import__('mmdl').__version__}")
@@ -74,6 +142,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlap", type=int, default=20, help="tile overlap and taper width [pixels]")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_roundtrip)
+
+    def rooted(p):
+        p.add_argument("--root", default=None, help="directory holding store/ and catalog/ (default: .)")
+        return p
+
+    p = rooted(sub.add_parser("ls", help="list committed realizations (or --products)"))
+    p.add_argument("--release")
+    p.add_argument("--seeds", help="e.g. 0-9,12")
+    p.add_argument("--component")
+    p.add_argument("--frequency", type=int)
+    p.add_argument("--pixelization", choices=("car", "healpix"))
+    p.add_argument("--products", action="store_true", help="one line per product map")
+    p.set_defaults(func=_cmd_ls)
+
+    p = rooted(sub.add_parser("export", help="write realizations as FITS in the reference layout"))
+    p.add_argument("--seeds", required=True)
+    p.add_argument("--out", required=True, help="output directory (gets {seed:05d}/ folders)")
+    p.add_argument("--pixelization", default="car", choices=("car", "healpix"))
+    p.add_argument("--release", default=None)
+    p.add_argument("--force", action="store_true", help="overwrite existing files")
+    p.set_defaults(func=_cmd_export)
+
+    p = rooted(sub.add_parser("ingest", help="register a reference-layout FITS tree"))
+    p.add_argument("directory")
+    p.add_argument("--release", default="ingested")
+    p.add_argument("--copy", action="store_true", help="copy into Zarr instead of reading the FITS files in place")
+    p.add_argument("--force", action="store_true", help="replace already committed products")
+    p.set_defaults(func=_cmd_ingest)
+
+    p = rooted(sub.add_parser("convert", help="persist a HEALPix (or CAR) copy of stored realizations"))
+    p.add_argument("--seeds", required=True)
+    p.add_argument("--to", required=True, choices=("car", "healpix"))
+    p.add_argument("--release", default="mmdl")
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=_cmd_convert)
     return ap
 
 
@@ -81,7 +184,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as err:
+    except (ValueError, FileExistsError, FileNotFoundError) as err:
         print(f"mmdl: error: {err}", file=sys.stderr)
         return 2
     except BrokenPipeError:

@@ -91,8 +91,9 @@ def main() -> None:
     sub = np.zeros_like(tiles)
     sub[:nb] = tiles[:nb]
     ours_num, ours_den = geometry.stitch_band(sub, tiling, eq, "linear")
-    # weights of ours include every tile of the band: compare them where only the first nb tiles reach
-    only = slice(0, tiling.stride * (nb - 1))
+    # our weights include every tile of the band (the last one wraps onto columns < overlap):
+    # compare them where only the first nb tiles reach
+    only = slice(tiling.overlap, tiling.stride * (nb - 1))
     ok = np.allclose(ours_num[0], bnum, atol=1e-4) and np.allclose(ours_den[0][:, only], bden[:, only], atol=1e-5)
 
     n_band = tiling.cols

@@ -1,0 +1,341 @@
+"""Lazy HEALPix <-> CAR conversion of stored products.
+
+Two routes, chosen per component by the product spec (``conversion``):
+
+- harmonic (kappa, ksz, tsz, cmb): the source map's alm, computed once per product and cached in
+  the store (``store/<release>/<seed>/alm/``), then synthesised block by block on the target
+  rings (HEALPix RING pixel blocks or CAR row bands) with ducc0, so the target map is never held in
+  memory whole. The band limit is the spec's ``lmax_reference`` scaled to the source resolution.
+- pixel (cib, radio): flux-conserving assignment: every source pixel's flux (value x solid angle)
+  goes to the target pixel holding its centre; values are flux / target pixel area. No ringing,
+  total flux kept to float precision. ``method="harmonic"`` (the paper's lmax = 25000 route at
+  0.5') remains available.
+- total: the sum of its converted parts.
+
+Geometry rules: CAR at res r arcmin <-> HEALPix nside = 8192 * 0.5 / r (a power of two).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import dask
+import dask.array as dsa
+import numpy as np
+
+from mmdl import products
+from mmdl.store import DEFAULT_RELEASE, GroupWriter, MapGeometry, component_axis, group_path, root_dir
+
+REFERENCE_RES_ARCMIN = 0.5
+REFERENCE_NSIDE = 8192
+
+
+def threads() -> int:
+    """Threads for ducc0 inside one task (DUCC0_NUM_THREADS, else all cores)."""
+    return int(os.environ.get("DUCC0_NUM_THREADS", 0)) or (os.cpu_count() or 1)
+
+
+def nside_for_res(res_arcmin: float) -> int:
+    nside = REFERENCE_NSIDE * REFERENCE_RES_ARCMIN / res_arcmin
+    n = 2 ** round(math.log2(nside))
+    if abs(n - nside) > 1e-6 * nside:
+        raise ValueError(f"no HEALPix nside matches CAR resolution {res_arcmin}' (8192 * 0.5 / res = {nside:g})")
+    return n
+
+
+def res_for_nside(nside: int) -> float:
+    return REFERENCE_RES_ARCMIN * REFERENCE_NSIDE / nside
+
+
+def lmax_for(component: str, geometry: MapGeometry) -> int:
+    """The spec's band limit at reference resolution (0.5') scaled to ``geometry``'s resolution."""
+    res = geometry.resolution_arcmin() if geometry.pixelization == "car" else res_for_nside(geometry.nside)
+    return int(round(products.component(component).lmax_reference * REFERENCE_RES_ARCMIN / res))
+
+
+def target_geometry(source: MapGeometry, target: str) -> MapGeometry:
+    if target == "healpix":
+        return MapGeometry.healpix(nside_for_res(source.resolution_arcmin()))
+    from mmdl.geometry import fullsky_geometry
+
+    shape, wcs = fullsky_geometry(res_for_nside(source.nside))
+    return MapGeometry.car(shape, wcs)
+
+
+# ----------------------------------------------------------------------------- harmonic route
+
+def map2alm(m: np.ndarray, geometry: MapGeometry, lmax: int, spin: int = 0) -> np.ndarray:
+    """alm (ncomp, nalm) complex128 of a full-sky map (spin 0: (npix,) or (ny, nx); spin 2: Q, U)."""
+    if geometry.pixelization == "car":
+        from pixell import curvedsky, enmap
+
+        emap = enmap.ndmap(np.asarray(m, dtype=np.float64), geometry.wcs)
+        alm = curvedsky.map2alm(emap, lmax=lmax, spin=spin)
+        return np.atleast_2d(alm)
+    import healpy as hp
+
+    if spin == 0:
+        return np.atleast_2d(hp.map2alm(np.asarray(m, np.float64), lmax=lmax, iter=3, use_pixel_weights=False))
+    qu = np.asarray(m, np.float64)
+    teb = hp.map2alm([np.zeros_like(qu[0]), qu[0], qu[1]], lmax=lmax, iter=3, pol=True)
+    return np.asarray(teb[1:])
+
+
+def _healpix_rings(nside: int):
+    import ducc0
+
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    return info["theta"], info["nphi"], info["phi0"], info["ringstart"]
+
+
+def synthesize_healpix_block(alm: np.ndarray, lmax: int, nside: int, p0: int, p1: int, spin: int = 0) -> np.ndarray:
+    """Pixels [p0, p1) of the RING-ordered HEALPix map of ``alm``: (ncomp, p1 - p0) float64."""
+    import ducc0
+
+    theta, nphi, phi0, start = _healpix_rings(nside)
+    r0 = int(np.searchsorted(start, p0, side="right") - 1)
+    r1 = int(np.searchsorted(start, p1 - 1, side="right"))
+    sub = slice(r0, r1)
+    rs = start[sub] - start[r0]
+    out = ducc0.sht.synthesis(alm=np.ascontiguousarray(alm), theta=theta[sub], lmax=lmax, mmax=lmax,
+                              nphi=nphi[sub], phi0=phi0[sub], ringstart=rs.astype(np.uint64), spin=spin,
+                              nthreads=threads())
+    off = p0 - int(start[r0])
+    return out[:, off:off + (p1 - p0)]
+
+
+def synthesize_car_rows(alm: np.ndarray, lmax: int, geometry: MapGeometry, y0: int, y1: int, spin: int = 0) -> np.ndarray:
+    """Rows [y0, y1) of the CAR map of ``alm``: (ncomp, y1 - y0, nx) float64."""
+    from pixell import curvedsky, enmap
+
+    bshape, bwcs = enmap.slice_geometry(geometry.shape, geometry.wcs, (slice(y0, y1), slice(None)))
+    band = enmap.zeros((alm.shape[0],) + tuple(bshape[-2:]), bwcs, dtype=np.float64)
+    curvedsky.alm2map(alm if spin else alm[0], band if spin else band[0], spin=spin, method="cyl")
+    return np.asarray(band)
+
+
+# ----------------------------------------------------------------------------- pixel route
+
+def _car_pixel_area(geometry: MapGeometry, rows=None) -> np.ndarray:
+    """(ny,) solid angle [sr] of the CAR pixels of each row."""
+    from pixell import enmap
+
+    ny = geometry.shape[0]
+    rows = np.arange(ny) if rows is None else rows
+    dec = enmap.pix2sky(geometry.shape, geometry.wcs, [rows, np.zeros(len(rows))])[0]
+    h = geometry.wcs_header
+    dra, ddec = np.radians(abs(h["CDELT1"])), np.radians(abs(h["CDELT2"]))
+    return dra * (np.sin(np.minimum(dec + ddec / 2, np.pi / 2)) - np.sin(np.maximum(dec - ddec / 2, -np.pi / 2)))
+
+
+def car_to_healpix_pixels(read_rows, source: MapGeometry, nside: int, p0: int, p1: int) -> np.ndarray:
+    """Flux-conserving assignment of CAR pixels into HEALPix RING pixels [p0, p1).
+
+    read_rows(y0, y1) -> the CAR rows (y1 - y0, nx). Each CAR pixel's flux goes to the HEALPix pixel
+    containing its centre; returns value = flux / HEALPix pixel area, float64 (p1 - p0,).
+    """
+    import healpy as hp
+    from pixell import enmap
+
+    theta, _, _, start = _healpix_rings(nside)
+    r0 = int(np.searchsorted(start, p0, side="right") - 1)
+    r1 = int(np.searchsorted(start, p1 - 1, side="right"))
+    dec_hi = np.pi / 2 - theta[r0] + 2 * np.pi / (4 * nside)
+    dec_lo = np.pi / 2 - theta[r1 - 1] - 2 * np.pi / (4 * nside)
+    ny, nx = source.shape
+    ys = enmap.sky2pix(source.shape, source.wcs, [np.array([dec_lo, dec_hi]), np.zeros(2)])[0]
+    y0, y1 = max(int(np.floor(ys.min())) - 1, 0), min(int(np.ceil(ys.max())) + 2, ny)
+    rows = np.arange(y0, y1)
+    vals = np.asarray(read_rows(y0, y1), dtype=np.float64)
+    dec, _ = enmap.pix2sky(source.shape, source.wcs, [rows, np.zeros(len(rows))])
+    _, ra = enmap.pix2sky(source.shape, source.wcs, [np.zeros(nx), np.arange(nx)])
+    ipix = hp.ang2pix(nside, (np.pi / 2 - dec)[:, None] * np.ones((1, nx)), np.mod(ra, 2 * np.pi)[None, :] * np.ones((len(rows), 1)))
+    flux = vals * _car_pixel_area(source, rows)[:, None]
+    keep = (ipix >= p0) & (ipix < p1)
+    out = np.bincount(ipix[keep] - p0, flux[keep], minlength=p1 - p0)
+    return out / hp.nside2pixarea(nside)
+
+
+def healpix_to_car_pixels(read_pixels, nside: int, target: MapGeometry, y0: int, y1: int) -> np.ndarray:
+    """Flux-conserving assignment of HEALPix RING pixels into CAR rows [y0, y1): (y1 - y0, nx).
+
+    read_pixels(p0, p1) -> the HEALPix values of pixels [p0, p1).
+    """
+    import healpy as hp
+    from pixell import enmap
+
+    ny, nx = target.shape
+    dec_edges = enmap.pix2sky(target.shape, target.wcs, [np.array([y0 - 0.5, y1 - 0.5]), np.zeros(2)])[0]
+    th_lo = np.pi / 2 - dec_edges.max() - 2 * np.pi / (4 * nside)
+    th_hi = np.pi / 2 - dec_edges.min() + 2 * np.pi / (4 * nside)
+    theta, _, _, start = _healpix_rings(nside)
+    r0 = max(int(np.searchsorted(theta, th_lo)) - 1, 0)
+    r1 = min(int(np.searchsorted(theta, th_hi)) + 1, len(theta))
+    p0 = int(start[r0])
+    p1 = int(start[r1]) if r1 < len(start) else 12 * nside * nside
+    vals = np.asarray(read_pixels(p0, p1), dtype=np.float64)
+    th, ph = hp.pix2ang(nside, np.arange(p0, p1))
+    y, x = enmap.sky2pix(target.shape, target.wcs, [np.pi / 2 - th, ph])
+    yi = np.rint(y).astype(np.int64)
+    xi = np.mod(np.rint(x).astype(np.int64), nx)
+    keep = (yi >= y0) & (yi < y1)
+    flux = vals[keep] * hp.nside2pixarea(nside)
+    out = np.bincount((yi[keep] - y0) * nx + xi[keep], flux, minlength=(y1 - y0) * nx).reshape(y1 - y0, nx)
+    return out / _car_pixel_area(target, np.arange(y0, y1))[:, None]
+
+
+# ----------------------------------------------------------------------------- lazy products
+
+def _alm_cache(root: Path, release: str, seed: int, source: str, key: str) -> Path:
+    return group_path(root, release, seed, source).parent / "alm" / f"{source}-{key}.zarr"
+
+
+def cached_alm(root, release: str, seed: int, component: str, source: str, stokes=None, frequency=None) -> tuple[np.ndarray, int, int]:
+    """(alm, lmax, spin) of a stored product, computed on first use and cached in the store."""
+    import zarr
+
+    from mmdl.catalog import open_product
+
+    root = root_dir(root)
+    spin = 2 if component == "cmb" and stokes in ("Q", "U") else 0
+    key = products.product(component, frequency, stokes).key if spin == 0 else "cmb_QU"
+    path = _alm_cache(root, release, seed, source, key)
+    if (path / "zarr.json").is_file():
+        arr = zarr.open_array(str(path), mode="r")
+        return np.asarray(arr[:]).astype(np.complex128), int(arr.attrs["lmax"]), spin
+    if spin:
+        maps = [open_product(seed, "cmb", stokes=s, pixelization=source, root=root, release=release) for s in "QU"]
+        geometry = MapGeometry.from_attrs(maps[0].attrs["geometry"])
+        m = np.stack([np.asarray(x.values) for x in maps])
+    else:
+        da = open_product(seed, component, frequency, pixelization=source, stokes=stokes, root=root, release=release)
+        geometry = MapGeometry.from_attrs(da.attrs["geometry"])
+        m = np.asarray(da.values)
+    lmax = lmax_for(component, geometry)
+    alm = map2alm(m, geometry, lmax, spin)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    arr = zarr.create_array(str(tmp), shape=alm.shape, dtype="complex128", chunks=alm.shape)
+    arr[:] = alm
+    arr.attrs.update({"lmax": lmax, "spin": spin, "component": component, "source": source,
+                      "layout": "healpy triangular (m-major), float64 complex"})
+    try:
+        os.replace(tmp, path)
+    except OSError:  # another process cached it first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return alm, lmax, spin
+
+
+def _lazy(shape, chunk_axis0: int, block, *shared, dtype=np.float32):
+    """A dask array of ``shape`` split along axis 0 every ``chunk_axis0``; block(a, b, *shared)
+    computes rows [a:b]. ``shared`` delayed values are computed once per graph."""
+    n = shape[0]
+    parts = []
+    for a in range(0, n, chunk_axis0):
+        b = min(a + chunk_axis0, n)
+        node = dask.delayed(block, pure=True)(a, b, *shared)
+        parts.append(dsa.from_delayed(node, shape=(b - a,) + tuple(shape[1:]), dtype=dtype))
+    return dsa.concatenate(parts, axis=0)
+
+
+def converted_product(root, release: str, seed: int, component: str, frequency=None, stokes=None,
+                      source: str = "car", target: str = "healpix", method: str | None = None):
+    """Lazy ``xarray.DataArray`` of a stored product converted from ``source`` to ``target``."""
+    import xarray as xr
+
+    from mmdl.catalog import open_product
+
+    if source == target:
+        raise ValueError(f"product is already stored as {target}")
+    spec = products.component(component)
+    method = method or spec.conversion
+    if method not in ("harmonic", "pixel", "sum"):
+        raise ValueError(f"unknown conversion method {method!r}; valid: harmonic, pixel")
+    if method == "sum":
+        parts = []
+        for comp in spec.sum_of:
+            axis, _ = component_axis(comp)
+            parts.append(converted_product(root, release, seed, comp, frequency if axis == "freq" else None,
+                                           "T" if axis == "stokes" else None, source, target))
+        total = parts[0].drop_vars([c for c in parts[0].coords if c in ("stokes", "freq")])
+        for p in parts[1:]:
+            total = total + p.drop_vars([c for c in p.coords if c in ("stokes", "freq")])
+        total.attrs = dict(parts[0].attrs, units=spec.units, long_name=spec.description, component=component)
+        return total.rename(component)
+    src = open_product(seed, component, frequency, pixelization=source, stokes=stokes, root=root, release=release)
+    sgeom = MapGeometry.from_attrs(src.attrs["geometry"])
+    tgeom = target_geometry(sgeom, target)
+    shared = ()
+    if method == "harmonic":
+        shared = (dask.delayed(cached_alm, pure=True)(str(root_dir(root)), release, int(seed), component, source,
+                                                       stokes, frequency),)
+        comp_index = {"Q": 0, "U": 1}.get(stokes, 0) if component == "cmb" else 0
+        if target == "healpix":
+            def block(a, b, alm_info):
+                alm, lmax, spin = alm_info
+                return synthesize_healpix_block(alm, lmax, tgeom.nside, a, b, spin)[comp_index].astype(np.float32)
+        else:
+            def block(a, b, alm_info):
+                alm, lmax, spin = alm_info
+                return synthesize_car_rows(alm, lmax, tgeom, a, b, spin)[comp_index].astype(np.float32)
+    else:
+        if target == "healpix":
+            def block(a, b):
+                return car_to_healpix_pixels(lambda y0, y1: src[y0:y1].values, sgeom, tgeom.nside, a, b).astype(np.float32)
+        else:
+            def block(a, b):
+                return healpix_to_car_pixels(lambda p0, p1: src[p0:p1].values, sgeom.nside, tgeom, a, b).astype(np.float32)
+    chunk = tgeom.chunks()[0]
+    data = _lazy(tgeom.shape, chunk, block, *shared)
+    if target == "car":
+        data = data.rechunk(tgeom.chunks())
+    coords = {k: v for k, v in src.coords.items() if k in ("freq", "stokes")}
+    if target == "car":
+        from pixell import enmap
+
+        ny, nx = tgeom.shape
+        coords["dec"] = ("dec", np.degrees(enmap.pix2sky(tgeom.shape, tgeom.wcs, [np.arange(ny), np.zeros(ny)])[0]))
+        coords["ra"] = ("ra", np.degrees(enmap.pix2sky(tgeom.shape, tgeom.wcs, [np.zeros(nx), np.arange(nx)])[1]))
+    attrs = dict(src.attrs, geometry=tgeom.attrs(), converted_from=source, conversion=method)
+    return xr.DataArray(data, dims=tgeom.dims, coords=coords, attrs=attrs, name=component)
+
+
+def persist(root, release: str, seed: int, target: str, source: str | None = None, force: bool = False) -> Path:
+    """Convert every product of a seed into ``target`` and commit it to the store and catalogue."""
+    from mmdl.catalog import commit, open_catalog
+
+    release = release or DEFAULT_RELEASE
+    view = open_catalog(root)
+    rows = view.df[(view.df.release == release) & (view.df.seed == int(seed))]
+    have = sorted(set(rows.pixelization))
+    if not have:
+        raise ValueError(f"seed {seed} of release {release!r} is not in the catalogue")
+    source = source or next(p for p in have if p != target)
+    comps = list(dict.fromkeys(rows[rows.pixelization == source].component))
+    first = converted_product(root, release, seed, comps[0], *_first_labels(comps[0]), source=source, target=target)
+    geom = MapGeometry.from_attrs(first.attrs["geometry"])
+    writer = GroupWriter(root, release, seed, geom, attrs={"converted_from": source}, components=comps, overwrite=force)
+    try:
+        for comp in comps:
+            axis, labels = component_axis(comp)
+            for i, label in enumerate(labels or [None]):
+                freq = label if axis == "freq" else None
+                stokes = label if axis == "stokes" else None
+                da = converted_product(root, release, seed, comp, freq, stokes, source=source, target=target)
+                for sl in geom.shard_slices():
+                    writer.write(comp, np.asarray(da[sl[0]].values), index=i if axis else None, rows=sl[0])
+        path = writer.commit()
+    except BaseException:
+        writer.abort()
+        raise
+    commit(root, release, seed, target, components=comps, provenance={"converted_from": source})
+    return path
+
+
+def _first_labels(component):
+    axis, labels = component_axis(component)
+    return (labels[0] if axis == "freq" else None, labels[0] if axis == "stokes" else None)

@@ -1,0 +1,55 @@
+"""Small realizations written through the real store, for the store/catalogue/conversion tests."""
+
+import numpy as np
+from pixell import curvedsky, enmap
+
+from mmdl import geometry, products
+from mmdl.catalog import commit
+from mmdl.store import GroupWriter, MapGeometry, component_axis
+
+RES = 16.0  # arcmin: (675, 1350) full sky
+LMAX = 300  # band limit of the smooth test maps (below the 16' CAR and nside-256 limits)
+
+
+def smooth_map(shape, wcs, seed, lmax=LMAX):
+    ell = np.arange(lmax + 1.0)
+    cl = np.zeros(lmax + 1)
+    cl[2:] = ell[2:] ** -2.0
+    return np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed), enmap.zeros(shape, wcs)))
+
+
+def source_map(shape, seed, density=1e-3):
+    rng = np.random.default_rng(seed)
+    return (rng.random(shape) < density) * rng.uniform(1, 50, shape)
+
+
+def realization_maps(seed, res=RES):
+    """{product key: (ny, nx) float32} for all 29 products; total = sum of its parts."""
+    shape, wcs = geometry.fullsky_geometry(res)
+    maps = {}
+    for i, p in enumerate(products.PRODUCTS):
+        if p.component in ("cib", "radio"):
+            maps[p.key] = source_map(shape, 1000 * seed + i).astype(np.float32)
+        elif p.component != "total":
+            maps[p.key] = smooth_map(shape, wcs, 1000 * seed + i).astype(np.float32)
+    for nu in products.FREQUENCIES_GHZ:
+        maps[f"total_{nu:03d}"] = (maps["cmb_T"] + maps["ksz"] + maps[f"tsz_{nu:03d}"]
+                                   + maps[f"cib_{nu:03d}"] + maps[f"radio_{nu:03d}"])
+    return maps, shape, wcs
+
+
+def write_maps(root, seed, maps, geom, release="mmdl", pixelization="car"):
+    writer = GroupWriter(root, release, seed, geom, attrs={"model": "test sky"})
+    for comp in products.COMPONENTS:
+        axis, labels = component_axis(comp)
+        for i, label in enumerate(labels or [None]):
+            key = products.product(comp, label if axis == "freq" else None, label if axis == "stokes" else None).key
+            writer.write(comp, maps[key], index=i if axis else None)
+    writer.commit()
+    commit(root, release, seed, pixelization)
+
+
+def write_realization(root, seed, release="mmdl", res=RES):
+    maps, shape, wcs = realization_maps(seed, res)
+    write_maps(root, seed, maps, MapGeometry.car(shape, wcs), release)
+    return maps, shape, wcs
