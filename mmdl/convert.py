@@ -68,14 +68,9 @@ def target_geometry(source: MapGeometry, target: str) -> MapGeometry:
 
 # ----------------------------------------------------------------------------- harmonic route
 
-def map2alm(m: np.ndarray, geometry: MapGeometry, lmax: int, spin: int = 0) -> np.ndarray:
-    """alm (ncomp, nalm) complex128 of a full-sky map (spin 0: (npix,) or (ny, nx); spin 2: Q, U)."""
-    if geometry.pixelization == "car":
-        from pixell import curvedsky, enmap
-
-        emap = enmap.ndmap(np.asarray(m, dtype=np.float64), geometry.wcs)
-        alm = curvedsky.map2alm(emap, lmax=lmax, spin=spin)
-        return np.atleast_2d(alm)
+def healpix_map2alm(m: np.ndarray, lmax: int, spin: int = 0) -> np.ndarray:
+    """alm (ncomp, nalm) complex128 of a RING HEALPix map (spin 0: (npix,); spin 2: (2, npix) Q, U),
+    by healpy with 3 Jacobi iterations."""
     import healpy as hp
 
     if spin == 0:
@@ -83,6 +78,34 @@ def map2alm(m: np.ndarray, geometry: MapGeometry, lmax: int, spin: int = 0) -> n
     qu = np.asarray(m, np.float64)
     teb = hp.map2alm([np.zeros_like(qu[0]), qu[0], qu[1]], lmax=lmax, iter=3, pol=True)
     return np.asarray(teb[1:])
+
+
+def car_map2alm_bands(read_rows, geometry: MapGeometry, lmax: int, spin: int = 0, band: int = 1080) -> np.ndarray:
+    """alm (ncomp, nalm) complex128 of a full-sky Fejer1 CAR map read band by band.
+
+    read_rows(y0, y1) -> (ncomp, y1 - y0, nx). The alm is the sum over row bands of the adjoint
+    synthesis weighted by the Fejer1 quadrature weights (equal to pixell's ``map2alm`` to 1e-14),
+    so memory holds one band and the alm, never the whole map.
+    """
+    import ducc0
+    from pixell import enmap
+
+    ny, nx = geometry.shape
+    weights = ducc0.sht.experimental.get_gridweights("F1", ny) / nx
+    dec = enmap.pix2sky(geometry.shape, geometry.wcs, [np.arange(ny), np.zeros(ny)])[0]
+    ra = enmap.pix2sky(geometry.shape, geometry.wcs, [np.zeros(nx), np.arange(nx)])[1]
+    step = -1 if ra[-1] < ra[0] else 1  # pixell's full-sky RA decreases with column
+    phi0 = np.mod(ra[-1] if step < 0 else ra[0], 2 * np.pi)
+    alm = None
+    for y0 in range(0, ny, band):
+        y1 = min(y0 + band, ny)
+        rows = np.asarray(read_rows(y0, y1), dtype=np.float64)[..., ::step] * weights[y0:y1, None]
+        part = ducc0.sht.adjoint_synthesis(
+            map=rows.reshape(rows.shape[0], -1), theta=np.pi / 2 - dec[y0:y1], lmax=lmax, mmax=lmax,
+            nphi=np.full(y1 - y0, nx, dtype=np.uint64), phi0=np.full(y1 - y0, phi0),
+            ringstart=(np.arange(y1 - y0) * nx).astype(np.uint64), spin=spin, nthreads=threads())
+        alm = part if alm is None else alm + part
+    return alm
 
 
 def _healpix_rings(nside: int):
@@ -209,14 +232,15 @@ def cached_alm(root, release: str, seed: int, component: str, source: str, stoke
         return np.asarray(arr[:]).astype(np.complex128), int(arr.attrs["lmax"]), spin
     if spin:
         maps = [open_product(seed, "cmb", stokes=s, pixelization=source, root=root, release=release) for s in "QU"]
-        geometry = MapGeometry.from_attrs(maps[0].attrs["geometry"])
-        m = np.stack([np.asarray(x.values) for x in maps])
     else:
-        da = open_product(seed, component, frequency, pixelization=source, stokes=stokes, root=root, release=release)
-        geometry = MapGeometry.from_attrs(da.attrs["geometry"])
-        m = np.asarray(da.values)
+        maps = [open_product(seed, component, frequency, pixelization=source, stokes=stokes, root=root, release=release)]
+    geometry = MapGeometry.from_attrs(maps[0].attrs["geometry"])
     lmax = lmax_for(component, geometry)
-    alm = map2alm(m, geometry, lmax, spin)
+    if geometry.pixelization == "car":
+        alm = car_map2alm_bands(lambda y0, y1: np.stack([m[y0:y1].values for m in maps]), geometry, lmax, spin)
+    else:
+        m = np.stack([np.asarray(x.values) for x in maps])
+        alm = healpix_map2alm(m if spin else m[0], lmax, spin)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
     tmp.parent.mkdir(parents=True, exist_ok=True)
     arr = zarr.create_array(str(tmp), shape=alm.shape, dtype="complex128", chunks=alm.shape)
@@ -243,14 +267,20 @@ def _lazy(shape, chunk_axis0: int, block, *shared, dtype=np.float32):
 
 
 def converted_product(root, release: str, seed: int, component: str, frequency=None, stokes=None,
-                      source: str = "car", target: str = "healpix", method: str | None = None):
-    """Lazy ``xarray.DataArray`` of a stored product converted from ``source`` to ``target``."""
+                      source: str = "car", target: str = "healpix", method: str | None = None,
+                      block: int | None = None):
+    """Lazy ``xarray.DataArray`` of a stored product converted from ``source`` to ``target``.
+
+    ``block``: pixels (HEALPix) or rows (CAR) computed per task; default the target's chunk size
+    (the cutout read unit). Persisting uses whole shards, which repeats fewer boundary rings.
+    """
     import xarray as xr
 
     from mmdl.catalog import open_product
 
     if source == target:
         raise ValueError(f"product is already stored as {target}")
+    block_size = block
     spec = products.component(component)
     method = method or spec.conversion
     if method not in ("harmonic", "pixel", "sum"):
@@ -260,7 +290,7 @@ def converted_product(root, release: str, seed: int, component: str, frequency=N
         for comp in spec.sum_of:
             axis, _ = component_axis(comp)
             parts.append(converted_product(root, release, seed, comp, frequency if axis == "freq" else None,
-                                           "T" if axis == "stokes" else None, source, target))
+                                           "T" if axis == "stokes" else None, source, target, block=block))
         total = parts[0].drop_vars([c for c in parts[0].coords if c in ("stokes", "freq")])
         for p in parts[1:]:
             total = total + p.drop_vars([c for c in p.coords if c in ("stokes", "freq")])
@@ -275,22 +305,21 @@ def converted_product(root, release: str, seed: int, component: str, frequency=N
                                                        stokes, frequency),)
         comp_index = {"Q": 0, "U": 1}.get(stokes, 0) if component == "cmb" else 0
         if target == "healpix":
-            def block(a, b, alm_info):
+            def compute_block(a, b, alm_info):
                 alm, lmax, spin = alm_info
                 return synthesize_healpix_block(alm, lmax, tgeom.nside, a, b, spin)[comp_index].astype(np.float32)
         else:
-            def block(a, b, alm_info):
+            def compute_block(a, b, alm_info):
                 alm, lmax, spin = alm_info
                 return synthesize_car_rows(alm, lmax, tgeom, a, b, spin)[comp_index].astype(np.float32)
     else:
         if target == "healpix":
-            def block(a, b):
+            def compute_block(a, b):
                 return car_to_healpix_pixels(lambda y0, y1: src[y0:y1].values, sgeom, tgeom.nside, a, b).astype(np.float32)
         else:
-            def block(a, b):
+            def compute_block(a, b):
                 return healpix_to_car_pixels(lambda p0, p1: src[p0:p1].values, sgeom.nside, tgeom, a, b).astype(np.float32)
-    chunk = tgeom.chunks()[0]
-    data = _lazy(tgeom.shape, chunk, block, *shared)
+    data = _lazy(tgeom.shape, block_size or tgeom.chunks()[0], compute_block, *shared)
     if target == "car":
         data = data.rechunk(tgeom.chunks())
     coords = {k: v for k, v in src.coords.items() if k in ("freq", "stokes")}
@@ -325,9 +354,11 @@ def persist(root, release: str, seed: int, target: str, source: str | None = Non
             for i, label in enumerate(labels or [None]):
                 freq = label if axis == "freq" else None
                 stokes = label if axis == "stokes" else None
-                da = converted_product(root, release, seed, comp, freq, stokes, source=source, target=target)
-                for sl in geom.shard_slices():
-                    writer.write(comp, np.asarray(da[sl[0]].values), index=i if axis else None, rows=sl[0])
+                da = converted_product(root, release, seed, comp, freq, stokes, source=source, target=target,
+                                       block=geom.shards()[0])
+                with dask.config.set(scheduler="synchronous"):  # ducc0 threads use the cores
+                    for sl in geom.shard_slices():
+                        writer.write(comp, np.asarray(da[sl[0]].values), index=i if axis else None, rows=sl[0])
         path = writer.commit()
     except BaseException:
         writer.abort()

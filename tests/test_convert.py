@@ -90,7 +90,7 @@ def test_persist_writes_store_and_catalogue(sky):
     stored = mmdl.open_product(4, "ksz", pixelization="healpix", root=root)
     assert "conversion" not in stored.attrs
     lazy = converted_product(root, "mmdl", 4, "ksz", source="car", target="healpix")
-    np.testing.assert_array_equal(stored.values, lazy.values.astype(np.float32))
+    np.testing.assert_allclose(stored.values, lazy.values, rtol=1e-5, atol=1e-6 * float(np.abs(lazy.values).max()))
 
 
 def test_pixel_assignment_into_car_conserves_flux():
