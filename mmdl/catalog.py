@@ -320,7 +320,7 @@ def _open_stored(root: Path, store: str, component: str, frequency, stokes):
         da = da.sel(freq=int(frequency))
     elif axis == "stokes":
         da = da.isel(stokes=labels.index(stokes)).assign_coords(stokes=stokes)
-    da.attrs.pop("shard_sha256", None)
+    da.attrs.pop("shard_crc32", None)
     da.attrs.pop("stokes", None)
     da.attrs.update({"geometry": ds.attrs["geometry"], "seed": ds.attrs["seed"], "release": ds.attrs["release"]})
     for key in ("model", "seed_layout", "preset", "mmdl_version", "frame"):

@@ -69,7 +69,7 @@ def target_geometry(source: MapGeometry, target: str) -> MapGeometry:
 # ----------------------------------------------------------------------------- harmonic route
 
 def healpix_map2alm(m: np.ndarray, lmax: int, spin: int = 0) -> np.ndarray:
-    """alm (ncomp, nalm) complex128 of a RING HEALPix map (spin 0: (npix,); spin 2: (2, npix) Q, U),
+    """alm (ncomp, nalm) of a RING HEALPix map (spin 0: (npix,); spin 2: (2, npix) Q, U),
     by healpy with 3 Jacobi iterations."""
     import healpy as hp
 
@@ -80,12 +80,29 @@ def healpix_map2alm(m: np.ndarray, lmax: int, spin: int = 0) -> np.ndarray:
     return np.asarray(teb[1:])
 
 
-def car_map2alm_bands(read_rows, geometry: MapGeometry, lmax: int, spin: int = 0, band: int = 1080) -> np.ndarray:
-    """alm (ncomp, nalm) complex128 of a full-sky Fejer1 CAR map read band by band.
+def symmetric_row_bands(ny: int, band: int) -> list[np.ndarray]:
+    """Row sets that pair each band of the southern half with its mirror in the northern half, so
+    ducc0 transforms every ring pair (theta, pi - theta) together (half the Legendre work)."""
+    half = ny // 2
+    out = []
+    for a in range(0, half, band):
+        b = min(a + band, half)
+        rows = [np.arange(a, b), np.arange(ny - b, ny - a)]
+        if ny % 2 and b == half:
+            rows.append(np.array([half]))
+        out.append(np.concatenate(rows))
+    if not out:
+        out.append(np.arange(ny))
+    return out
+
+
+def car_map2alm_bands(read_rows, geometry: MapGeometry, lmax: int, spin: int = 0, band: int = 540) -> np.ndarray:
+    """alm (ncomp, nalm) complex64 of a full-sky Fejer1 CAR map read band by band (single precision,
+    as the float32 products; like pixell's ``map2alm`` of a float32 map).
 
     read_rows(y0, y1) -> (ncomp, y1 - y0, nx). The alm is the sum over row bands of the adjoint
-    synthesis weighted by the Fejer1 quadrature weights (equal to pixell's ``map2alm`` to 1e-14),
-    so memory holds one band and the alm, never the whole map.
+    synthesis weighted by the Fejer1 quadrature weights (equal to pixell's ``map2alm`` to 1e-14);
+    mirrored bands are transformed together. Memory holds two bands and the alm, never the map.
     """
     import ducc0
     from pixell import enmap
@@ -97,14 +114,20 @@ def car_map2alm_bands(read_rows, geometry: MapGeometry, lmax: int, spin: int = 0
     step = -1 if ra[-1] < ra[0] else 1  # pixell's full-sky RA decreases with column
     phi0 = np.mod(ra[-1] if step < 0 else ra[0], 2 * np.pi)
     alm = None
-    for y0 in range(0, ny, band):
-        y1 = min(y0 + band, ny)
-        rows = np.asarray(read_rows(y0, y1), dtype=np.float64)[..., ::step] * weights[y0:y1, None]
+    for rows in symmetric_row_bands(ny, band):
+        parts = []
+        for run in np.split(rows, np.flatnonzero(np.diff(rows) != 1) + 1):
+            parts.append(np.asarray(read_rows(int(run[0]), int(run[-1]) + 1), dtype=np.float32))
+        data = np.concatenate(parts, axis=1)[..., ::step] * weights[rows][:, None].astype(np.float32)
+        n = len(rows)
         part = ducc0.sht.adjoint_synthesis(
-            map=rows.reshape(rows.shape[0], -1), theta=np.pi / 2 - dec[y0:y1], lmax=lmax, mmax=lmax,
-            nphi=np.full(y1 - y0, nx, dtype=np.uint64), phi0=np.full(y1 - y0, phi0),
-            ringstart=(np.arange(y1 - y0) * nx).astype(np.uint64), spin=spin, nthreads=threads())
-        alm = part if alm is None else alm + part
+            map=data.reshape(data.shape[0], -1), theta=np.pi / 2 - dec[rows], lmax=lmax, mmax=lmax,
+            nphi=np.full(n, nx, dtype=np.uint64), phi0=np.full(n, phi0),
+            ringstart=(np.arange(n) * nx).astype(np.uint64), spin=spin, nthreads=threads())
+        if alm is None:
+            alm = part
+        else:
+            alm += part
     return alm
 
 
@@ -115,20 +138,34 @@ def _healpix_rings(nside: int):
     return info["theta"], info["nphi"], info["phi0"], info["ringstart"]
 
 
-def synthesize_healpix_block(alm: np.ndarray, lmax: int, nside: int, p0: int, p1: int, spin: int = 0) -> np.ndarray:
-    """Pixels [p0, p1) of the RING-ordered HEALPix map of ``alm``: (ncomp, p1 - p0) float64."""
+def synthesize_healpix_ranges(alm: np.ndarray, lmax: int, nside: int, ranges, spin: int = 0) -> list[np.ndarray]:
+    """RING HEALPix pixels of several ranges [(p0, p1), ...] of the map of ``alm`` in one ducc0
+    call over the union of their rings: [(ncomp, p1 - p0) float64, ...]. Passing a range with its
+    mirror (npix - p1, npix - p0) lets ducc0 pair the rings."""
     import ducc0
 
     theta, nphi, phi0, start = _healpix_rings(nside)
-    r0 = int(np.searchsorted(start, p0, side="right") - 1)
-    r1 = int(np.searchsorted(start, p1 - 1, side="right"))
-    sub = slice(r0, r1)
-    rs = start[sub] - start[r0]
-    out = ducc0.sht.synthesis(alm=np.ascontiguousarray(alm), theta=theta[sub], lmax=lmax, mmax=lmax,
-                              nphi=nphi[sub], phi0=phi0[sub], ringstart=rs.astype(np.uint64), spin=spin,
-                              nthreads=threads())
-    off = p0 - int(start[r0])
-    return out[:, off:off + (p1 - p0)]
+    rings = set()
+    for p0, p1 in ranges:
+        r0 = int(np.searchsorted(start, p0, side="right") - 1)
+        r1 = int(np.searchsorted(start, p1 - 1, side="right"))
+        rings.update(range(r0, r1))
+    rings = np.array(sorted(rings))
+    rs = np.concatenate([[0], np.cumsum(nphi[rings])[:-1]]).astype(np.uint64)
+    out = ducc0.sht.synthesis(alm=np.ascontiguousarray(alm), theta=theta[rings], lmax=lmax, mmax=lmax,
+                              nphi=nphi[rings], phi0=phi0[rings], ringstart=rs, spin=spin, nthreads=threads())
+    pos = {int(r): int(o) for r, o in zip(rings, rs)}
+    result = []
+    for p0, p1 in ranges:
+        r0 = int(np.searchsorted(start, p0, side="right") - 1)
+        off = pos[r0] + (p0 - int(start[r0]))
+        result.append(out[:, off:off + (p1 - p0)])
+    return result
+
+
+def synthesize_healpix_block(alm: np.ndarray, lmax: int, nside: int, p0: int, p1: int, spin: int = 0) -> np.ndarray:
+    """Pixels [p0, p1) of the RING-ordered HEALPix map of ``alm``: (ncomp, p1 - p0) float64."""
+    return synthesize_healpix_ranges(alm, lmax, nside, [(p0, p1)], spin)[0]
 
 
 def synthesize_car_rows(alm: np.ndarray, lmax: int, geometry: MapGeometry, y0: int, y1: int, spin: int = 0) -> np.ndarray:
@@ -229,7 +266,7 @@ def cached_alm(root, release: str, seed: int, component: str, source: str, stoke
     path = _alm_cache(root, release, seed, source, key)
     if (path / "zarr.json").is_file():
         arr = zarr.open_array(str(path), mode="r")
-        return np.asarray(arr[:]).astype(np.complex128), int(arr.attrs["lmax"]), spin
+        return np.asarray(arr[:]), int(arr.attrs["lmax"]), spin
     if spin:
         maps = [open_product(seed, "cmb", stokes=s, pixelization=source, root=root, release=release) for s in "QU"]
     else:
@@ -243,10 +280,11 @@ def cached_alm(root, release: str, seed: int, component: str, source: str, stoke
         alm = healpix_map2alm(m if spin else m[0], lmax, spin)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
     tmp.parent.mkdir(parents=True, exist_ok=True)
-    arr = zarr.create_array(str(tmp), shape=alm.shape, dtype="complex128", chunks=alm.shape)
+    alm = alm.astype(np.complex64)
+    arr = zarr.create_array(str(tmp), shape=alm.shape, dtype="complex64", chunks=alm.shape)
     arr[:] = alm
     arr.attrs.update({"lmax": lmax, "spin": spin, "component": component, "source": source,
-                      "layout": "healpy triangular (m-major), float64 complex"})
+                      "layout": "healpy triangular (m-major), complex64"})
     try:
         os.replace(tmp, path)
     except OSError:  # another process cached it first
@@ -354,17 +392,36 @@ def persist(root, release: str, seed: int, target: str, source: str | None = Non
             for i, label in enumerate(labels or [None]):
                 freq = label if axis == "freq" else None
                 stokes = label if axis == "stokes" else None
+                index = i if axis else None
+                method = products.component(comp).conversion
+                if method == "harmonic" and target == "healpix":
+                    _write_healpix_harmonic(writer, root, release, seed, comp, freq, stokes, index, source)
+                    continue
                 da = converted_product(root, release, seed, comp, freq, stokes, source=source, target=target,
                                        block=geom.shards()[0])
                 with dask.config.set(scheduler="synchronous"):  # ducc0 threads use the cores
                     for sl in geom.shard_slices():
-                        writer.write(comp, np.asarray(da[sl[0]].values), index=i if axis else None, rows=sl[0])
+                        writer.write(comp, np.asarray(da[sl[0]].values), index=index, rows=sl[0])
         path = writer.commit()
     except BaseException:
         writer.abort()
         raise
     commit(root, release, seed, target, components=comps, provenance={"converted_from": source})
     return path
+
+
+def _write_healpix_harmonic(writer, root, release, seed, comp, freq, stokes, index, source) -> None:
+    """Synthesise a harmonic product shard by shard, each shard with its mirror in one call."""
+    alm, lmax, spin = cached_alm(root, release, seed, comp, source, stokes, freq)
+    row = {"Q": 0, "U": 1}.get(stokes, 0) if comp == "cmb" else 0
+    geom = writer.geometry
+    slices = [sl[0] for sl in geom.shard_slices()]
+    n = len(slices)
+    for i in range((n + 1) // 2):
+        pair = [slices[i]] if i == n - 1 - i else [slices[i], slices[n - 1 - i]]
+        maps = synthesize_healpix_ranges(alm, lmax, geom.nside, [(s.start, s.stop) for s in pair], spin)
+        for sl, m in zip(pair, maps):
+            writer.write(comp, m[row].astype(np.float32), index=index, rows=sl)
 
 
 def _first_labels(component):

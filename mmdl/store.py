@@ -9,19 +9,19 @@ Layout (``root`` holds ``store/`` and ``catalog/``)::
 
 A CAR array is (..., dec, ra) with square chunks (1080 px = 9 deg at 0.5') and shards of one chunk
 row across the full RA range; a HEALPix (RING) array is (..., pix) with 4^9-pixel chunks and
-64-chunk shards. So a full-sky 0.5' group is ~20 shard files per map. Arrays are float32 with NaN
-fill and every chunk written, so a missing chunk reads as NaN and is caught by verification.
+64-chunk shards. So a full-sky 0.5' group is ~20 shard files per map. Arrays are float32 (blosc-lz4 with byte shuffle:
+fast, and point-source maps, mostly zeros, shrink many-fold) with NaN fill and every chunk written, so a missing chunk reads as NaN and is caught by verification.
 Writes go shard by shard into a staging group; ``commit`` checks every shard against the checksum
 taken when it was written, consolidates the metadata and renames the group into place.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import uuid
 import warnings
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -148,8 +148,9 @@ def component_axis(component: str) -> tuple[str | None, list]:
 
 
 def shard_checksum(block: np.ndarray) -> str:
-    """sha256 of a shard's float32 bytes (C order)."""
-    return hashlib.sha256(np.ascontiguousarray(block, dtype=np.float32).tobytes()).hexdigest()
+    """CRC-32 (hex) of a shard's float32 bytes in C order: detects damaged or swapped shard data."""
+    data = np.ascontiguousarray(block, dtype=np.float32)
+    return f"{zlib.crc32(memoryview(data).cast('B')):08x}"
 
 
 def _shard_key(index: int | None, rows: slice) -> str:
@@ -212,7 +213,7 @@ class GroupWriter:
             component, shape=lead + g.shape, chunks=(1,) * len(lead) + g.chunks(),
             shards=(1,) * len(lead) + g.shards(), dtype="float32", fill_value=np.nan,
             dimension_names=((axis,) if axis else ()) + g.dims, config={"write_empty_chunks": True},
-            compressors=zarr.codecs.ZstdCodec(level=1),
+            compressors=zarr.codecs.BloscCodec(cname="lz4", clevel=1, shuffle="shuffle"),
         )
         arr.attrs.update({"units": spec.units, "long_name": spec.description, "component": component,
                           "stokes": labels if axis == "stokes" else None})
@@ -251,7 +252,7 @@ class GroupWriter:
     def commit(self) -> Path:
         """Verify every shard, consolidate the metadata, move the group into place."""
         for comp in self.components:
-            self.group[comp].attrs["shard_sha256"] = self.checksums[comp]
+            self.group[comp].attrs["shard_crc32"] = self.checksums[comp]
         verify_group(self.path, self.components)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -277,7 +278,7 @@ def verify_group(path, components=None) -> None:
     geom = MapGeometry.from_attrs(group.attrs["geometry"])
     for comp in components or [k for k in group.array_keys() if k in products.COMPONENTS]:
         arr = group[comp]
-        sums = arr.attrs.get("shard_sha256", {})
+        sums = arr.attrs.get("shard_crc32", {})
         axis, labels = component_axis(comp)
         for index in (range(len(labels)) if axis else [None]):
             for sl in geom.shard_slices():

@@ -1,0 +1,48 @@
+"""Presets: small TOML files of the values that define a realization; recorded in every product."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass
+from importlib import resources
+from pathlib import Path
+
+PRESETS = ("demo", "paper")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """res_arcmin [arcmin], tile/overlap [pixels], lmax (kappa, ksz, tsz band limit), lmax_cmb,
+    batch_size [tiles], flux_cut_mjy [mJy at 148 GHz], model (name or path of the model directory)."""
+
+    name: str
+    description: str
+    res_arcmin: float
+    tile: int
+    overlap: int
+    lmax: int
+    lmax_cmb: int
+    batch_size: int
+    flux_cut_mjy: float
+    flux_cut_all_frequencies: bool
+    stitch_smooth: str
+    model: str
+
+    def record(self) -> dict:
+        return asdict(self)
+
+
+def load_preset(name_or_path) -> Preset:
+    """A shipped preset by name (``PRESETS``) or a TOML file; unknown keys or names raise ``ValueError``."""
+    path = Path(str(name_or_path))
+    if path.suffix == ".toml" and path.is_file():
+        raw = tomllib.loads(path.read_text())
+    elif str(name_or_path) in PRESETS:
+        raw = tomllib.loads(resources.files("mmdl.data").joinpath(f"presets/{name_or_path}.toml").read_text())
+    else:
+        raise ValueError(f"unknown preset {name_or_path!r}; shipped presets: {', '.join(PRESETS)} (or a .toml file)")
+    fields = set(Preset.__dataclass_fields__)
+    unknown, missing = set(raw) - fields, fields - set(raw)
+    if unknown or missing:
+        raise ValueError(f"preset {name_or_path}: unknown keys {sorted(unknown)}, missing keys {sorted(missing)}")
+    return Preset(**raw)
