@@ -128,6 +128,17 @@ def _cmd_convert(args) -> int:
     return 0
 
 
+def _cmd_generate(args) -> int:
+    from mmdl.pipeline.run import generate
+
+    seeds = _seeds(args.seeds if args.seeds is not None else str(args.seed))
+    for seed in seeds:
+        summary = generate(seed, preset=args.preset, root=args.root, model=args.model, kappa=args.kappa,
+                           patch=args.patch, skip_vaegan=args.skip_vaegan, force=args.force, threads=args.threads)
+        print(summary.table())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mmdl", description="Deep-learning simulations of the millimetre-wave sky.")
     ap.add_argument("--version", action="version", version=f"mmdl {__import__('mmdl').__version__}")
@@ -146,6 +157,19 @@ def build_parser() -> argparse.ArgumentParser:
     def rooted(p):
         p.add_argument("--root", default=None, help="directory holding store/ and catalog/ (default: .)")
         return p
+
+    p = rooted(sub.add_parser("generate", help="generate realizations into the store and catalogue"))
+    p.add_argument("--preset", default="demo", help="demo, paper, or a preset .toml file")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", help="several seeds, e.g. 0-9 (overrides --seed)")
+    p.add_argument("--model", help="model directory (default: the preset's model)")
+    p.add_argument("--kappa", help="input kappa map (FITS, CAR on the preset grid or HEALPix) instead of a Gaussian draw")
+    p.add_argument("--skip-vaegan", action="store_true", help="PIXGAN only (for already non-Gaussian input kappa)")
+    p.add_argument("--patch", nargs=4, type=float, metavar=("RA0", "RA1", "DEC0", "DEC1"),
+                   help="only this RA/Dec box [degrees]")
+    p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+    p.add_argument("--force", action="store_true", help="regenerate committed seeds")
+    p.set_defaults(func=_cmd_generate)
 
     p = rooted(sub.add_parser("ls", help="list committed realizations (or --products)"))
     p.add_argument("--release")

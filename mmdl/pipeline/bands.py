@@ -1,0 +1,82 @@
+"""Tile inference and stitching by bands of the tile grid.
+
+``infer_band`` runs one band (extract kappa tiles, normalise, PIXGAN + VAEGAN, stitch the band's
+rows) and saves, for its rows: the final *core* rows no other band touches, and the numerator and
+weight of the overlap rows it shares with its neighbours. ``assemble`` then writes the stitched
+5-channel map row block by row block, adding the overlaps of neighbouring bands. Both stream:
+memory holds one band.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mmdl import products
+from mmdl.geometry import Tiling, extract_band, stitch_band
+from mmdl.sky.normalization import normalize
+
+
+def stitch_methods(smooth: str) -> list[str]:
+    return [smooth if products.component(c).stitch == "linear" else products.component(c).stitch
+            for c in products.NETWORK_CHANNELS]
+
+
+def band_file(work: Path, band: int) -> Path:
+    return work / "bands" / f"band_{band:05d}.npz"
+
+
+def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner, smooth: str = "linear",
+               cols=None) -> dict:
+    """Run and save one band; returns a small record. ``cols`` restricts the tile columns (patches)."""
+    path = band_file(work, band)
+    if path.is_file():
+        return {"band": band, "skipped": True}
+    tiles_k = extract_band(kappa, tiling, band, method=products.component("kappa").extract)
+    z = normalize(tiles_k, "kappa")
+    out = np.zeros((tiling.cols, len(products.NETWORK_CHANNELS), tiling.tile, tiling.tile), np.float32)
+    sel = np.arange(tiling.cols) if cols is None else np.asarray(cols)
+    out[sel] = runner(z[sel])  # tiles outside ``cols`` stay 0: a patch run is exact one tile inside its margin
+    num, den = stitch_band(out, tiling, band, stitch_methods(smooth))
+    ov, t = tiling.overlap, tiling.tile
+    core = np.zeros_like(num[:, ov:t - ov])
+    np.divide(num[:, ov:t - ov], den[:, ov:t - ov], out=core, where=den[:, ov:t - ov] > 0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, core=core, head_num=num[:, :ov], head_den=den[:, :ov], tail_num=num[:, t - ov:],
+             tail_den=den[:, t - ov:])
+    os.replace(tmp, path)
+    return {"band": band, "skipped": False, "tiles": int(len(sel))}
+
+
+def assemble(work: Path, tiling: Tiling, bands, out: np.ndarray) -> None:
+    """Write the stitched map (C, ny, nx) into ``out`` (e.g. a memmap) from saved consecutive bands."""
+    ny = tiling.shape[0]
+    ov, t, s = tiling.overlap, tiling.tile, tiling.stride
+    prev = None
+    for b in bands:
+        with np.load(band_file(work, b)) as f:
+            cur = {k: f[k] for k in f.files}
+        r0 = s * b
+        head_num, head_den = cur["head_num"], cur["head_den"]
+        if prev is not None and prev[0] == b - 1:
+            head_num = head_num + prev[1]["tail_num"]
+            head_den = head_den + prev[1]["tail_den"]
+        head = np.zeros_like(head_num)
+        np.divide(head_num, head_den, out=head, where=head_den > 0)
+        _put(out, r0, head, ny)
+        _put(out, r0 + ov, cur["core"], ny)
+        last = b == bands[-1]
+        if last:
+            tail = np.zeros_like(cur["tail_num"])
+            np.divide(cur["tail_num"], cur["tail_den"], out=tail, where=cur["tail_den"] > 0)
+            _put(out, r0 + t - ov, tail, ny)
+        prev = (b, cur)
+
+
+def _put(out, r0, rows, ny):
+    n = min(rows.shape[1], ny - r0)
+    if n > 0:
+        out[:, r0:r0 + n] = rows[:, :n]

@@ -1,0 +1,63 @@
+"""The input kappa: a Gaussian draw from C_L^kk, or a user map (CAR or HEALPix, array or FITS)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mmdl.geometry import check_map
+from mmdl.pipeline.seeds import rng_for
+
+
+def gaussian_kappa(seed: int, shape, wcs, lmax: int) -> np.ndarray:
+    """Gaussian kappa (ny, nx) float32 on a CAR geometry from the shipped C_L^kk, band-limited at lmax."""
+    from pixell import curvedsky, enmap
+
+    from mmdl.sky import theory_spectra
+
+    cl = theory_spectra(lmax)["kk"]
+    rng = rng_for(seed, "kappa")
+    nalm = (lmax + 1) * (lmax + 2) // 2
+    white = (rng.standard_normal(nalm) + 1j * rng.standard_normal(nalm)) / np.sqrt(2)
+    # m = 0 coefficients are real with unit variance
+    white[: lmax + 1] = rng.standard_normal(lmax + 1)
+    alm = curvedsky.almxfl(white.astype(np.complex128), np.sqrt(cl))
+    out = enmap.zeros(shape, wcs, dtype=np.float32)
+    return np.asarray(curvedsky.alm2map(alm.astype(np.complex64), out))
+
+
+def read_kappa(source, shape, wcs, lmax: int) -> np.ndarray:
+    """A user kappa on the preset's CAR geometry: a CAR map (array or FITS, same geometry) or a
+    HEALPix map (array or FITS, any nside; reprojected through alm at ``lmax``). Refuses NaN/inf
+    and mismatched shapes before any work."""
+    import healpy as hp
+
+    if isinstance(source, str | Path):
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(f"kappa file not found: {path}")
+        from astropy.io import fits
+
+        with fits.open(path) as hdul:
+            healpix = any(h.header.get("PIXTYPE") == "HEALPIX" for h in hdul)
+        if healpix:
+            data = hp.read_map(str(path), nest=False, dtype=np.float64)
+        else:
+            from pixell import enmap
+
+            data = np.asarray(enmap.read_map(str(path)), dtype=np.float64)
+    else:
+        data = np.asarray(source, dtype=np.float64)
+    if data.ndim == 1:
+        npix = data.size
+        nside = hp.npix2nside(npix) if hp.isnpixok(npix) else None
+        if nside is None:
+            raise ValueError(f"a 1-D kappa must be a full HEALPix map; {npix} pixels is not 12 nside^2")
+        if not np.isfinite(data).all():
+            raise ValueError("kappa map holds NaN or infinite values")
+        from pixell import curvedsky, enmap
+
+        alm = hp.map2alm(data, lmax=min(lmax, 3 * nside - 1), iter=3)
+        return np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs, dtype=np.float32)))
+    return check_map(data, shape, name="kappa map").astype(np.float32)

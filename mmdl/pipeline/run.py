@@ -1,0 +1,326 @@
+"""Generate one realization: stages written to a work directory, resumable, then committed.
+
+Stages (each recorded in ``work/state.json`` when complete; a rerun resumes at the first
+incomplete one, and inside ``bands`` at the first missing band):
+
+1. ``kappa``: Gaussian kappa from C_L^kk (or the user's map) on the preset's full-sky CAR grid;
+2. ``bands``: one task per tile-row band (dask): tiles -> PIXGAN -> VAEGAN -> stitched rows;
+3. ``stitch``: overlap-add of neighbouring bands into the raw 5-channel map;
+4. ``corrections``: transfer functions (kappa, ksz, tsz), source corrections and the flux cut;
+5. ``cmb``: unlensed T/E/B from the shipped spectra lensed by the network kappa;
+6. ``products``: the six frequencies and the total maps, written shard by shard into the store
+   (staged, verified, renamed) and recorded in the catalogue.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmdl import __version__, products
+from mmdl.geometry import fullsky_geometry, tiling_for
+from mmdl.pipeline import bands as bandlib
+from mmdl.pipeline.cmb import lensed_cmb
+from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d, correct_sources
+from mmdl.pipeline.frequencies import block_indices, sources_at, tsz_at
+from mmdl.pipeline.kappa import gaussian_kappa, read_kappa
+from mmdl.pipeline.model import SMOOTH, load_model
+from mmdl.pipeline.presets import load_preset
+from mmdl.pipeline.seeds import layout_record
+from mmdl.store import DEFAULT_RELEASE, STAGING, GroupWriter, MapGeometry, component_axis, group_path, root_dir
+
+STAGES = ("kappa", "bands", "stitch", "corrections", "cmb", "products")
+NET = products.NETWORK_CHANNELS
+
+
+def peak_rss_gb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2**20
+    return float("nan")
+
+
+@dataclass
+class Summary:
+    seed: int
+    stages: dict = field(default_factory=dict)  # stage -> {"seconds", "peak_rss_gb", "skipped"}
+    path: str | None = None
+    skipped: bool = False
+
+    def table(self) -> str:
+        lines = [f"seed {self.seed}: {'already committed' if self.skipped else self.path}"]
+        for stage, rec in self.stages.items():
+            tag = " (resumed: done before)" if rec.get("skipped") else ""
+            lines.append(f"  {stage:<12} {rec['seconds']:8.1f} s   peak RSS {rec['peak_rss_gb']:.2f} GB{tag}")
+        return "\n".join(lines)
+
+
+@functools.lru_cache(maxsize=2)
+def _runner(model_path: str, threads: int | None, batch_size: int, skip_vaegan: bool):
+    model = load_model(model_path)
+    run = model.runner(threads=threads, batch_size=batch_size)
+    if skip_vaegan:
+        run.vaegan = None
+    return run
+
+
+def _patch_selection(tiling, shape, wcs, patch):
+    """(bands, cols, (y0, y1, xs)) covering an RA/Dec box plus one band/tile of margin."""
+    from pixell import enmap
+
+    ra0, ra1, dec0, dec1 = patch
+    if not (-90 <= dec0 < dec1 <= 90):
+        raise ValueError(f"patch declinations must satisfy -90 <= dec0 < dec1 <= 90; got {dec0}, {dec1}")
+    ny, nx = shape
+    ys = enmap.sky2pix(shape, wcs, np.radians([[dec0, dec1], [ra0, ra0]]))[0]
+    y0, y1 = int(np.clip(np.ceil(min(ys) - 0.5), 0, ny - 1)), int(np.clip(np.floor(max(ys) + 0.5), 0, ny - 1)) + 1
+    xa = enmap.sky2pix(shape, wcs, np.radians([[0.0, 0.0], [ra0, ra1]]))[1]
+    width = int(round(np.mod(ra1 - ra0, 360.0) / abs(wcs.wcs.cdelt[0])))
+    x_start = int(np.round(xa[1] if wcs.wcs.cdelt[0] < 0 else xa[0]))  # columns in the map's own order
+    xs = np.mod(x_start + np.arange(width + 1), nx)
+    s = tiling.stride
+    b_lo = max((y0 - tiling.tile) // s, 0)
+    b_hi = min(y1 // s + 1, tiling.rows - 1)
+    bands = list(range(b_lo, b_hi + 1))
+    smax = tiling.stretch[max(y0 - tiling.tile, 0):min(y1 + tiling.tile, ny)].max()
+    reach = (tiling.tile - 1) / 2 * smax + tiling.tile * smax
+    centres = tiling.centres()
+    d = np.abs(np.mod(centres[:, None] - xs[None, :] + nx / 2, nx) - nx / 2).min(axis=1)
+    cols = np.flatnonzero(d <= reach)
+    return bands, cols, (y0, y1, xs, x_start)
+
+
+class Realization:
+    """One seed's run: preset, model, geometry, work directory and its state."""
+
+    def __init__(self, seed: int, preset="demo", root=None, model=None, kappa=None, patch=None,
+                 skip_vaegan: bool = False, release: str = DEFAULT_RELEASE, threads: int | None = None):
+        self.seed = int(seed)
+        if self.seed < 0:
+            raise ValueError(f"seeds are non-negative integers; got {seed}")
+        self.preset = load_preset(preset)
+        self.model = load_model(model or self.preset.model)
+        self.root, self.release = root_dir(root), release
+        self.shape, self.wcs = fullsky_geometry(self.preset.res_arcmin)
+        self.tiling = tiling_for(self.shape, self.wcs, self.preset.tile, self.preset.overlap)
+        self.kappa_source = kappa
+        self.kappa_input = None if kappa is None else read_kappa(kappa, self.shape, self.wcs, self.preset.lmax)
+        self.patch = tuple(float(v) for v in patch) if patch is not None else None
+        self.skip_vaegan = bool(skip_vaegan)
+        self.threads = threads
+        if self.patch:
+            self.bands, self.cols, self.cut = _patch_selection(self.tiling, self.shape, self.wcs, self.patch)
+        else:
+            self.bands, self.cols, self.cut = list(range(self.tiling.rows)), None, None
+        self.work = self.root / "store" / STAGING / f"work-{release}-{self.seed:05d}"
+        self.identity = {"preset": self.preset.record(), "model": self.model.record(), "patch": self.patch,
+                         "kappa": "gaussian" if kappa is None else str(kappa if isinstance(kappa, str | Path) else "array"),
+                         "skip_vaegan": self.skip_vaegan, "mmdl_version": __version__}
+
+    # -- state
+    def _state(self) -> dict:
+        path = self.work / "state.json"
+        if path.is_file():
+            state = json.loads(path.read_text())
+            if state.get("identity") == self.identity:
+                return state
+            shutil.rmtree(self.work)  # work of another configuration: start afresh
+        self.work.mkdir(parents=True, exist_ok=True)
+        state = {"identity": self.identity, "done": []}
+        self._save(state)
+        return state
+
+    def _save(self, state):
+        tmp = self.work / ".state.json.tmp"
+        tmp.write_text(json.dumps(state, indent=1))
+        os.replace(tmp, self.work / "state.json")
+
+    def _array(self, name, shape, mode):
+        return np.lib.format.open_memmap(self.work / f"{name}.npy", mode=mode, dtype=np.float32, shape=shape)
+
+    # -- stages
+    def stage_kappa(self):
+        if self.kappa_input is not None:
+            k = self.kappa_input
+        else:
+            k = gaussian_kappa(self.seed, self.shape, self.wcs, self.preset.lmax)
+        out = self._array("kappa", self.shape, "w+")
+        out[:] = k
+        out.flush()
+
+    def stage_bands(self, client=None, progress=None):
+        kappa = np.load(self.work / "kappa.npy", mmap_mode="r")
+        args = (str(self.model.path), self.threads, self.preset.batch_size, self.skip_vaegan)
+        todo = [b for b in self.bands if not bandlib.band_file(self.work, b).is_file()]
+
+        def task(b):
+            return bandlib.infer_band(self.work, kappa, self.tiling, b, _runner(*args),
+                                      self.preset.stitch_smooth, self.cols)
+
+        if client is None:
+            for b in todo:
+                task(b)
+                if progress:
+                    progress(1)
+        else:
+            from dask.distributed import as_completed
+
+            futures = client.map(task, todo, pure=False, retries=2)
+            for _ in as_completed(futures):
+                if progress:
+                    progress(1)
+
+    def stage_stitch(self):
+        raw = self._array("raw", (len(NET),) + self.shape, "w+")
+        raw[:] = 0
+        bandlib.assemble(self.work, self.tiling, self.bands, raw)
+        if self.patch:  # outside the patch keep the input kappa, so lensing sees a full-sky field
+            kappa = np.load(self.work / "kappa.npy", mmap_mode="r")
+            inside = np.zeros(self.shape, bool)
+            y0, y1, xs, _ = self.cut
+            inside[y0:y1][:, xs] = True
+            raw[0] = np.where(inside, raw[0], kappa)
+        raw.flush()
+
+    def stage_corrections(self):
+        raw = np.load(self.work / "raw.npy", mmap_mode="r")
+        out = self._array("corrected", raw.shape, "w+")
+        geom = MapGeometry.car(self.shape, self.wcs)
+        cal = self.model.calibration
+        for c, name in enumerate(NET):
+            m = np.asarray(raw[c])
+            if name in SMOOTH:
+                if f"tf2d_{name}_py" in cal:
+                    m = apply_transfer_2d(m, cal[f"tf2d_{name}_py"], cal[f"tf2d_{name}_px"])
+                if f"tf1d_{name}" in cal:
+                    m = apply_transfer_1d(m, geom, cal[f"tf1d_{name}"], self.preset.lmax)
+            out[c] = m
+        from pixell import enmap
+
+        area = np.asarray(enmap.pixsizemap(self.shape, self.wcs))[:, :1]
+        ic, ir = NET.index("cib"), NET.index("radio")
+        out[ic], out[ir] = correct_sources(np.asarray(raw[ic]), np.asarray(raw[ir]), area, self.preset.flux_cut_mjy)
+        out.flush()
+
+    def stage_cmb(self):
+        from mmdl.convert import car_map2alm_bands
+
+        corrected = np.load(self.work / "corrected.npy", mmap_mode="r")
+        geom = MapGeometry.car(self.shape, self.wcs)
+        lmax = self.preset.lmax_cmb
+        kalm = car_map2alm_bands(lambda a, b: corrected[0:1, a:b], geom, lmax)[0]
+        cmb = lensed_cmb(self.seed, kalm, self.shape, self.wcs, lmax)
+        out = self._array("cmb", (3,) + self.shape, "w+")
+        out[:] = cmb
+        out.flush()
+
+    def stage_products(self, force=False) -> Path:
+        from pixell import enmap
+
+        from mmdl.catalog import commit
+
+        corrected = np.load(self.work / "corrected.npy", mmap_mode="r")
+        cmb = np.load(self.work / "cmb.npy", mmap_mode="r")
+        if self.patch:
+            y0, y1, xs, x_start = self.cut
+            shape = (y1 - y0, len(xs))
+            wcs = self.wcs.deepcopy()
+            wcs.wcs.crpix[1] -= y0
+            wcs.wcs.crpix[0] -= x_start
+            view = lambda a, r0, r1: np.asarray(a[..., y0 + r0:y0 + r1, :][..., xs])  # noqa: E731
+        else:
+            shape, wcs = self.shape, self.wcs
+            view = lambda a, r0, r1: np.asarray(a[..., r0:r1, :])  # noqa: E731
+        geom = MapGeometry.car(shape, wcs)
+        attrs = {"preset": self.preset.record(), "model": self.model.record(), "seed_layout": layout_record(),
+                 "patch": self.patch, "kappa_input": self.identity["kappa"], "skip_vaegan": self.skip_vaegan}
+        writer = GroupWriter(self.root, self.release, self.seed, geom, attrs=attrs, overwrite=force)
+        full_area = np.asarray(enmap.pixsizemap(self.shape, self.wcs))[:, :1]
+        row0 = self.cut[0] if self.patch else 0
+        try:
+            for block, sl in enumerate(geom.shard_slices()):
+                r0, r1 = sl[0].start, sl[0].stop
+                k = view(corrected[NET.index("kappa")], r0, r1)
+                ksz = view(corrected[NET.index("ksz")], r0, r1)
+                tsz148 = view(corrected[NET.index("tsz")], r0, r1)
+                t = view(cmb, r0, r1)
+                area = full_area[row0 + r0:row0 + r1]
+                writer.write("kappa", k, rows=sl[0])
+                writer.write("ksz", ksz, rows=sl[0])
+                for i in range(3):
+                    writer.write("cmb", t[i], index=i, rows=sl[0])
+                src = {}
+                for comp in ("cib", "radio"):
+                    s148 = view(corrected[NET.index(comp)], r0, r1)
+                    alphas = block_indices(self.seed, comp, block, int(np.count_nonzero(s148)))
+                    src[comp] = (s148, alphas)
+                cut = self.preset.flux_cut_mjy if self.preset.flux_cut_all_frequencies else None
+                for i, nu in enumerate(products.FREQUENCIES_GHZ):
+                    tsz = tsz_at(tsz148, nu)
+                    cib = sources_at(src["cib"][0], nu, src["cib"][1], area, cut)
+                    radio = sources_at(src["radio"][0], nu, src["radio"][1], area, cut)
+                    writer.write("tsz", tsz, index=i, rows=sl[0])
+                    writer.write("cib", cib, index=i, rows=sl[0])
+                    writer.write("radio", radio, index=i, rows=sl[0])
+                    total = t[0] + ksz + tsz + cib + radio
+                    writer.write("total", total, index=i, rows=sl[0])
+            path = writer.commit()
+        except BaseException:
+            writer.abort()
+            raise
+        commit(self.root, self.release, self.seed, "car",
+               provenance={"preset": self.preset.name, "model": self.model.name})
+        return path
+
+    def run(self, client=None, force=False, stop_after=None, progress=True) -> Summary:
+        summary = Summary(self.seed)
+        final = group_path(self.root, self.release, self.seed, "car")
+        if final.exists() and not force:
+            summary.skipped, summary.path = True, str(final)
+            return summary
+        state = self._state()
+        bar = None
+        for stage in STAGES:
+            t0 = time.perf_counter()
+            skipped = stage in state["done"]
+            if not skipped:
+                if progress:
+                    from tqdm import tqdm
+
+                    total = len(self.bands) if stage == "bands" else 1
+                    bar = tqdm(total=total, desc=f"seed {self.seed} {stage}", unit="band" if stage == "bands" else "stage",
+                               leave=False)
+                if stage == "bands":
+                    self.stage_bands(client, bar.update if bar else None)
+                elif stage == "products":
+                    summary.path = str(self.stage_products(force))
+                else:
+                    getattr(self, f"stage_{stage}")()
+                if bar is not None:
+                    bar.update(bar.total - bar.n)
+                    bar.close()
+                state["done"].append(stage)
+                self._save(state)
+            summary.stages[stage] = {"seconds": time.perf_counter() - t0, "peak_rss_gb": peak_rss_gb(),
+                                     "skipped": skipped}
+            if stop_after == stage:
+                return summary
+        shutil.rmtree(self.work, ignore_errors=True)
+        return summary
+
+
+def generate(seed: int, preset="demo", root=None, model=None, kappa=None, patch=None, skip_vaegan=False,
+             release: str = DEFAULT_RELEASE, client=None, force=False, threads=None, stop_after=None,
+             progress=True) -> Summary:
+    """Generate, store and catalogue one realization; see :class:`Realization` and the module doc."""
+    real = Realization(seed, preset, root, model, kappa, patch, skip_vaegan, release, threads)
+    return real.run(client=client, force=force, stop_after=stop_after, progress=progress)
+
