@@ -39,11 +39,15 @@ def median_time(fn, repeat, warmup=1):
 
 
 def reference_linear_channel(x, weight, bias):
-    """The reference formulation: a diagonal matrix rebuilt per call, then a batched matmul."""
-    n, c, h, w = x.shape
-    diag = torch.eye(c, dtype=x.dtype, device=x.device) * weight
-    y = torch.matmul(diag, x.reshape(n, c, h * w))
-    return y.reshape(n, c, h, w) + bias[None, :, None, None]
+    """The reference code's formulation, paraphrased: an identity tensor of the input's full shape
+    (N, C, H, W) with ones on the (H, W) diagonal, scaled per channel, then a batched (H x W) @ (W x W)
+    matmul, plus a bias tensor of the input's full shape; all rebuilt on every call."""
+    eye = torch.zeros(x.shape, dtype=x.dtype)
+    idx = torch.arange(x.shape[-1])
+    eye[..., idx, idx] = 1.0
+    mat_weight = weight[:, None, None] * eye
+    mat_bias = bias[:, None, None] * torch.ones(x.shape, dtype=x.dtype)
+    return torch.matmul(x, mat_weight) + mat_bias
 
 
 def bench_linear_channel(repeat):
@@ -76,8 +80,14 @@ def bench_device(device, batches, repeat, precision="fp32"):
                         y = vae(torch.cat([x, pix(x)], 1))
                 return y.float().cpu()
 
-        t_raw = median_time(raw, repeat)
-        t_run = median_time(lambda: runner(kappa), repeat)
+        # alternate the two so drifts of the machine hit both alike; medians
+        raw()
+        runner(kappa)
+        t_raw, t_run = [], []
+        for _ in range(repeat):
+            t_raw.append(median_time(raw, 1, warmup=0))
+            t_run.append(median_time(lambda: runner(kappa), 1, warmup=0))
+        t_raw, t_run = statistics.median(t_raw), statistics.median(t_run)
         rows.append((b, b / t_run, t_raw, t_run, 100 * (t_run / t_raw - 1), FULL_SKY_TILES / (b / t_run)))
     return rows
 
@@ -87,6 +97,7 @@ def main() -> None:
     ap.add_argument("--batches", type=int, nargs="+", default=[8, 32, 128])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--linear-channel-only", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -97,6 +108,8 @@ def main() -> None:
     print(f"| reference formulation (identity matrix + batched matmul) | {ref * 1e3:.2f} ms |")
     print(f"| speed-up | {ref / ours:.1f}x |")
     print()
+    if args.linear_channel_only:
+        return
 
     devices = [(torch.device("cpu"), "fp32")]
     if torch.cuda.is_available():

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from mmdl.products import NETWORK_CHANNELS
-from mmdl.sky.normalization import unnormalize
+from mmdl.sky.normalization import NORMALIZATION
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 SOURCE_CHANNELS = ("cib", "radio")
@@ -73,8 +73,20 @@ class TileInference:
         out = torch.cat([x, self.pixgan(x)], dim=1)
         return self.vaegan(out) if self.vaegan is not None else out
 
-    def normalized(self, kappa: np.ndarray) -> np.ndarray:
-        """Normalised 5-channel output (N, 5, T, T) float32 for normalised kappa tiles."""
+    def _unnormalize(self, y: torch.Tensor) -> torch.Tensor:
+        """In-place un-normalisation of a normalised batch (N, 5, T, T), the inverse of
+        ``mmdl.sky.normalize`` per channel, with negative sources clipped."""
+        table = self.normalization if self.normalization is not None else NORMALIZATION
+        for c, name in enumerate(NETWORK_CHANNELS):
+            p = table[name]
+            v = y[:, c].mul_(p.std).add_(p.mean)
+            if p.log_scale is not None:
+                v.copy_(torch.sign(v) * p.log_scale * torch.expm1(v.abs()))
+            if self.clip_sources and name in SOURCE_CHANNELS:
+                v.clamp_(min=0)
+        return y
+
+    def _run(self, kappa: np.ndarray, physical: bool) -> np.ndarray:
         kappa = self.check(kappa)
         out = np.empty((kappa.shape[0], len(NETWORK_CHANNELS), self.tile, self.tile), np.float32)
         dtype = PRECISIONS[self.precision]
@@ -86,16 +98,18 @@ class TileInference:
                 else:
                     with torch.autocast(self.device.type, dtype=dtype):
                         y = self.forward(x)
-                out[i:i + len(x)] = y.float().cpu().numpy()
+                y = y.float()
+                if physical:
+                    y = self._unnormalize(y)
+                out[i:i + len(x)] = y.cpu().numpy()
         return out
 
+    def normalized(self, kappa: np.ndarray) -> np.ndarray:
+        """Normalised 5-channel output (N, 5, T, T) float32 for normalised kappa tiles."""
+        return self._run(kappa, physical=False)
+
     def __call__(self, kappa: np.ndarray) -> np.ndarray:
-        out = self.normalized(kappa)
-        for c, name in enumerate(NETWORK_CHANNELS):
-            out[:, c] = unnormalize(out[:, c], name, self.normalization)
-            if self.clip_sources and name in SOURCE_CHANNELS:
-                np.maximum(out[:, c], 0, out=out[:, c])
-        return out
+        return self._run(kappa, physical=True)
 
 
 @functools.lru_cache(maxsize=2)

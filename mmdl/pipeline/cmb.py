@@ -36,17 +36,31 @@ def unlensed_teb(seed: int, lmax: int) -> np.ndarray:
     return np.array([t, e, b])
 
 
-def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int) -> np.ndarray:
-    """Lensed T, Q, U (3, ny, nx) float32 [uK_CMB] on a CAR geometry; kappa_alm up to lmax."""
-    from pixell import curvedsky, lensing
+def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None, rows=None,
+               band_rows: int | None = None) -> np.ndarray:
+    """Lensed T, Q, U [uK_CMB] float32 on a CAR geometry from kappa_alm (up to lmax).
+
+    ``rows`` (y0, y1) restricts the output to those rows (a patch); the rows are lensed in bands of
+    ``band_rows`` (default: all at once), each a separate ``pixell.lensing.lens_map_curved`` call on
+    the band's geometry, so memory holds one band. ``out`` (3, y1 - y0, nx) receives the maps.
+    """
+    from pixell import curvedsky, enmap, lensing
 
     ell = np.arange(lmax + 1.0)
     to_phi = np.zeros(lmax + 1)
     to_phi[1:] = 2.0 / (ell[1:] * (ell[1:] + 1))
     phi = curvedsky.almxfl(np.asarray(kappa_alm, np.complex128), to_phi)
     teb = unlensed_teb(seed, lmax)
-    with warnings.catch_warnings():  # pixell announces a future switch of its default backend
-        warnings.simplefilter("ignore", UserWarning)
-        out = lensing.lens_map_curved((3,) + tuple(shape[-2:]), wcs, phi, teb, dtype=np.float64, output="l",
-                                      method="pixell")
-    return np.asarray(out[0] if isinstance(out, tuple) else out, dtype=np.float32)
+    y0, y1 = rows if rows is not None else (0, shape[-2])
+    if out is None:
+        out = np.zeros((3, y1 - y0, shape[-1]), np.float32)
+    step = band_rows or (y1 - y0)
+    for a in range(y0, y1, step):
+        b = min(a + step, y1)
+        bshape, bwcs = enmap.slice_geometry(tuple(shape[-2:]), wcs, (slice(a, b), slice(None)))
+        with warnings.catch_warnings():  # pixell announces a future switch of its default backend
+            warnings.simplefilter("ignore", UserWarning)
+            lensed = lensing.lens_map_curved((3,) + tuple(bshape[-2:]), bwcs, phi, teb, dtype=np.float32,
+                                             output="l", method="pixell")
+        out[:, a - y0:b - y0] = np.asarray(lensed[0] if isinstance(lensed, tuple) else lensed)
+    return out

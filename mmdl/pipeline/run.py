@@ -179,8 +179,7 @@ class Realization:
                     progress(1)
 
     def stage_stitch(self):
-        raw = self._array("raw", (len(NET),) + self.shape, "w+")
-        raw[:] = 0
+        raw = self._array("raw", (len(NET),) + self.shape, "w+")  # a new memmap reads as zeros
         bandlib.assemble(self.work, self.tiling, self.bands, raw)
         if self.patch:  # outside the patch keep the input kappa, so lensing sees a full-sky field
             kappa = np.load(self.work / "kappa.npy", mmap_mode="r")
@@ -211,15 +210,17 @@ class Realization:
         out.flush()
 
     def stage_cmb(self):
+        """Lensed CMB on the output rows (the patch's, or the full sky in bands of <= 2 GB)."""
         from mmdl.convert import car_map2alm_bands
 
         corrected = np.load(self.work / "corrected.npy", mmap_mode="r")
         geom = MapGeometry.car(self.shape, self.wcs)
         lmax = self.preset.lmax_cmb
         kalm = car_map2alm_bands(lambda a, b: corrected[0:1, a:b], geom, lmax)[0]
-        cmb = lensed_cmb(self.seed, kalm, self.shape, self.wcs, lmax)
-        out = self._array("cmb", (3,) + self.shape, "w+")
-        out[:] = cmb
+        rows = (self.cut[0], self.cut[1]) if self.patch else (0, self.shape[0])
+        out = self._array("cmb", (3, rows[1] - rows[0], self.shape[1]), "w+")
+        band_rows = max(1, int(2e9 // (3 * 8 * 4 * self.shape[1])))  # ~2 GB of float64 work per band
+        lensed_cmb(self.seed, kalm, self.shape, self.wcs, lmax, out=out, rows=rows, band_rows=band_rows)
         out.flush()
 
     def stage_products(self, force=False) -> Path:
@@ -235,31 +236,35 @@ class Realization:
             wcs = self.wcs.deepcopy()
             wcs.wcs.crpix[1] -= y0
             wcs.wcs.crpix[0] -= x_start
-            view = lambda a, r0, r1: np.asarray(a[..., y0 + r0:y0 + r1, :][..., xs])  # noqa: E731
         else:
+            y0, xs = 0, None
             shape, wcs = self.shape, self.wcs
-            view = lambda a, r0, r1: np.asarray(a[..., r0:r1, :])  # noqa: E731
+
+        def rows_of(arr, r0, r1, offset=y0):
+            """Output rows r0:r1 of a full-sky-shaped array (``offset``: its first row in the output)."""
+            out = np.asarray(arr[..., offset + r0:offset + r1, :])
+            return out if xs is None else out[..., xs]
+
         geom = MapGeometry.car(shape, wcs)
         attrs = {"preset": self.preset.record(), "model": self.model.record(), "seed_layout": layout_record(),
                  "patch": self.patch, "kappa_input": self.identity["kappa"], "skip_vaegan": self.skip_vaegan}
         writer = GroupWriter(self.root, self.release, self.seed, geom, attrs=attrs, overwrite=force)
         full_area = np.asarray(enmap.pixsizemap(self.shape, self.wcs))[:, :1]
-        row0 = self.cut[0] if self.patch else 0
         try:
             for block, sl in enumerate(geom.shard_slices()):
                 r0, r1 = sl[0].start, sl[0].stop
-                k = view(corrected[NET.index("kappa")], r0, r1)
-                ksz = view(corrected[NET.index("ksz")], r0, r1)
-                tsz148 = view(corrected[NET.index("tsz")], r0, r1)
-                t = view(cmb, r0, r1)
-                area = full_area[row0 + r0:row0 + r1]
+                k = rows_of(corrected[NET.index("kappa")], r0, r1)
+                ksz = rows_of(corrected[NET.index("ksz")], r0, r1)
+                tsz148 = rows_of(corrected[NET.index("tsz")], r0, r1)
+                t = rows_of(cmb, r0, r1, offset=0)  # the cmb array holds the output rows only
+                area = full_area[y0 + r0:y0 + r1]
                 writer.write("kappa", k, rows=sl[0])
                 writer.write("ksz", ksz, rows=sl[0])
                 for i in range(3):
                     writer.write("cmb", t[i], index=i, rows=sl[0])
                 src = {}
                 for comp in ("cib", "radio"):
-                    s148 = view(corrected[NET.index(comp)], r0, r1)
+                    s148 = rows_of(corrected[NET.index(comp)], r0, r1)
                     alphas = block_indices(self.seed, comp, block, int(np.count_nonzero(s148)))
                     src[comp] = (s148, alphas)
                 cut = self.preset.flux_cut_mjy if self.preset.flux_cut_all_frequencies else None
