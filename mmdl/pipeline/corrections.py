@@ -25,16 +25,17 @@ def apply_transfer_2d(m: np.ndarray, py: np.ndarray, px: np.ndarray) -> np.ndarr
     return np.fft.irfft2(f, s=m.shape).astype(np.float32)
 
 
-def apply_transfer_1d(m: np.ndarray, geometry, fl: np.ndarray, lmax: int) -> np.ndarray:
-    """Filter a full-sky CAR map by the harmonic transfer function fl (ell = 0..) up to lmax, band by band."""
+def apply_transfer_1d(m, geometry, fl: np.ndarray, lmax: int, out=None) -> np.ndarray:
+    """Filter a full-sky CAR map (array or memmap) by the harmonic transfer function fl (ell = 0..)
+    up to lmax; analysis and synthesis go band by band, writing into ``out`` (default: new array)."""
     from pixell import curvedsky
 
     from mmdl.convert import car_map2alm_bands, synthesize_car_rows
 
     lmax = min(lmax, len(fl) - 1)
-    alm = car_map2alm_bands(lambda a, b: m[None, a:b], geometry, lmax)
+    alm = car_map2alm_bands(lambda a, b: np.asarray(m[a:b])[None], geometry, lmax)
     alm = curvedsky.almxfl(alm[0], fl[: lmax + 1])[None]
-    out = np.empty(m.shape, np.float32)
+    out = np.empty(m.shape, np.float32) if out is None else out
     band = 540
     for y0 in range(0, m.shape[0], band):
         y1 = min(y0 + band, m.shape[0])

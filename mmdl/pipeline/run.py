@@ -98,6 +98,15 @@ def _patch_selection(tiling, shape, wcs, patch):
     return bands, cols, (y0, y1, xs, x_start)
 
 
+def _kappa_identity(source, data) -> str:
+    if source is None:
+        return "gaussian"
+    import zlib
+
+    crc = zlib.crc32(memoryview(np.ascontiguousarray(data, np.float32)).cast("B"))
+    return f"{source if isinstance(source, str | Path) else 'array'} (crc32 {crc:08x})"
+
+
 class Realization:
     """One seed's run: preset, model, geometry, work directory and its state."""
 
@@ -111,7 +120,6 @@ class Realization:
         self.root, self.release = root_dir(root), release
         self.shape, self.wcs = fullsky_geometry(self.preset.res_arcmin)
         self.tiling = tiling_for(self.shape, self.wcs, self.preset.tile, self.preset.overlap)
-        self.kappa_source = kappa
         self.kappa_input = None if kappa is None else read_kappa(kappa, self.shape, self.wcs, self.preset.lmax)
         self.patch = tuple(float(v) for v in patch) if patch is not None else None
         self.skip_vaegan = bool(skip_vaegan)
@@ -122,7 +130,7 @@ class Realization:
             self.bands, self.cols, self.cut = list(range(self.tiling.rows)), None, None
         self.work = self.root / "store" / STAGING / f"work-{release}-{self.seed:05d}"
         self.identity = {"preset": self.preset.record(), "model": self.model.record(), "patch": self.patch,
-                         "kappa": "gaussian" if kappa is None else str(kappa if isinstance(kappa, str | Path) else "array"),
+                         "kappa": _kappa_identity(kappa, self.kappa_input),
                          "skip_vaegan": self.skip_vaegan, "mmdl_version": __version__}
 
     # -- state
@@ -157,13 +165,13 @@ class Realization:
         out.flush()
 
     def stage_bands(self, client=None, progress=None):
-        kappa = np.load(self.work / "kappa.npy", mmap_mode="r")
         args = (str(self.model.path), self.threads, self.preset.batch_size, self.skip_vaegan)
         todo = [b for b in self.bands if not bandlib.band_file(self.work, b).is_file()]
+        work, tiling, smooth, cols = self.work, self.tiling, self.preset.stitch_smooth, self.cols
 
-        def task(b):
-            return bandlib.infer_band(self.work, kappa, self.tiling, b, _runner(*args),
-                                      self.preset.stitch_smooth, self.cols)
+        def task(b):  # ships paths and the tiling, never the maps; each process loads the model once
+            kappa = np.load(work / "kappa.npy", mmap_mode="r")
+            return bandlib.infer_band(work, kappa, tiling, b, _runner(*args), smooth, cols)
 
         if client is None:
             for b in todo:
@@ -190,23 +198,32 @@ class Realization:
         raw.flush()
 
     def stage_corrections(self):
+        """Transfer functions and source corrections, streaming through memory-mapped maps; only the
+        2-D Fourier filter (when the model has one) holds one full map and its FFT."""
+        from pixell import enmap
+
         raw = np.load(self.work / "raw.npy", mmap_mode="r")
         out = self._array("corrected", raw.shape, "w+")
         geom = MapGeometry.car(self.shape, self.wcs)
         cal = self.model.calibration
+        block = 1080
         for c, name in enumerate(NET):
-            m = np.asarray(raw[c])
-            if name in SMOOTH:
-                if f"tf2d_{name}_py" in cal:
-                    m = apply_transfer_2d(m, cal[f"tf2d_{name}_py"], cal[f"tf2d_{name}_px"])
-                if f"tf1d_{name}" in cal:
-                    m = apply_transfer_1d(m, geom, cal[f"tf1d_{name}"], self.preset.lmax)
-            out[c] = m
-        from pixell import enmap
-
-        area = np.asarray(enmap.pixsizemap(self.shape, self.wcs))[:, :1]
+            if name not in SMOOTH:
+                continue
+            has2d, has1d = f"tf2d_{name}_py" in cal, f"tf1d_{name}" in cal
+            if has2d:
+                out[c] = apply_transfer_2d(np.asarray(raw[c]), cal[f"tf2d_{name}_py"], cal[f"tf2d_{name}_px"])
+            if has1d:  # the analysis completes before the synthesis writes, so in place is safe
+                apply_transfer_1d(out[c] if has2d else raw[c], geom, cal[f"tf1d_{name}"], self.preset.lmax, out=out[c])
+            if not (has1d or has2d):
+                for y0 in range(0, self.shape[0], block):
+                    out[c, y0:y0 + block] = raw[c, y0:y0 + block]
         ic, ir = NET.index("cib"), NET.index("radio")
-        out[ic], out[ir] = correct_sources(np.asarray(raw[ic]), np.asarray(raw[ir]), area, self.preset.flux_cut_mjy)
+        for y0 in range(0, self.shape[0], block):
+            y1 = min(y0 + block, self.shape[0])
+            area = np.asarray(enmap.pixsizemap((y1 - y0, self.shape[1]), self.wcs[y0:y1, :]))[:, :1]
+            out[ic, y0:y1], out[ir, y0:y1] = correct_sources(np.asarray(raw[ic, y0:y1]), np.asarray(raw[ir, y0:y1]),
+                                                             area, self.preset.flux_cut_mjy)
         out.flush()
 
     def stage_cmb(self):

@@ -1,0 +1,48 @@
+import numpy as np
+import pytest
+from pixell import curvedsky, enmap
+
+from mmdl.geometry import fullsky_geometry
+from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d, correct_sources
+from mmdl.sky import mjy_to_uk
+from mmdl.store import MapGeometry
+
+
+def _band_limited(shape, wcs, lmax=200, seed=0):
+    cl = np.zeros(lmax + 1)
+    cl[2:] = np.arange(2, lmax + 1.0) ** -2
+    return np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed), enmap.zeros(shape, wcs)))
+
+
+def test_harmonic_transfer_function_scales_each_multipole():
+    shape, wcs = fullsky_geometry(16.0)
+    m = _band_limited(shape, wcs).astype(np.float32)
+    fl = np.where(np.arange(301) < 100, 1.0, 0.5)
+    out = apply_transfer_1d(m, MapGeometry.car(shape, wcs), fl, 300)
+    a_in = curvedsky.map2alm(enmap.ndmap(m.astype(float), wcs), lmax=200)
+    a_out = curvedsky.map2alm(enmap.ndmap(out.astype(float), wcs), lmax=200)
+    ratio = curvedsky.alm2cl(a_out) / curvedsky.alm2cl(a_in)
+    np.testing.assert_allclose(ratio[10:100], 1.0, rtol=1e-4)
+    np.testing.assert_allclose(ratio[100:200], 0.25, rtol=1e-4)
+
+
+def test_fourier_transfer_function_is_a_separable_filter():
+    m = np.random.default_rng(0).standard_normal((60, 80)).astype(np.float32)
+    np.testing.assert_allclose(apply_transfer_2d(m, np.full(60, 2.0), np.full(80, 1.5)), 3.0 * m, rtol=1e-5, atol=1e-5)
+    py = np.zeros(60)
+    py[0] = 1.0
+    px = np.zeros(80)
+    px[0] = 1.0  # keep only the mean
+    np.testing.assert_allclose(apply_transfer_2d(m, py, px), np.full_like(m, m.mean()), atol=1e-5)
+    with pytest.raises(ValueError, match="does not fit"):
+        apply_transfer_2d(m, np.ones(61), np.ones(80))
+
+
+def test_source_corrections_in_mjy():
+    area = np.full((1, 1), 2e-8)
+    flux = np.array([[0.5, 5.0, 30.0]])
+    cib, radio = correct_sources(mjy_to_uk(flux, 148, area), mjy_to_uk(flux, 148, area), area, 7.0)
+    expected_cib = np.array([[0.55, 5.5**0.63, 0.0]])  # 30 mJy -> 33^0.63 = 9.1 > 7: cut
+    expected_radio = np.array([[(1.5**1.25 - 1) / 1.25, (6**1.25 - 1) / 1.25, 0.0]])
+    np.testing.assert_allclose(cib, mjy_to_uk(expected_cib, 148, area), rtol=1e-5)
+    np.testing.assert_allclose(radio, mjy_to_uk(expected_radio, 148, area), rtol=1e-5)
