@@ -4,7 +4,8 @@
 2. the paper preset (0.5', paper-size networks with random weights) on a dec band of the sky
    (patch mode, |dec| < ``--band-deg``), projected to the full 0.5' sky: the band-parallel stages
    (bands, products) scale with the number of tile rows, the full-sky stages (kappa, stitch,
-   corrections) are measured as they are, and the lensing stage is projected from the rows lensed.
+   corrections) are measured as they are, and the lensing stage is projected from the number of
+   lensing calls a full sky needs (each costs about one full-sky transform).
 
 Each run is a fresh process (peak RSS = VmHWM). Usage:
 ``python scripts/bench_pipeline.py [--skip-paper] [--band-deg 1.0] [--workdir DIR]``.
@@ -34,6 +35,7 @@ real = Realization(0, cfg["preset"], cfg["work"] + "/root", str(model), patch=cf
 t0 = time.perf_counter()
 s = real.run(progress=False)
 print(json.dumps({"stages": s.stages, "total": time.perf_counter() - t0, "bands": len(real.bands),
+                  "lens_calls": -(-real.shape[0] // real.lens_band_rows()),
                   "rows": real.tiling.rows, "tiles": len(real.bands) * (len(real.cols) if real.cols is not None else real.tiling.cols),
                   "cut_rows": (real.cut[1] - real.cut[0]) if real.cut else real.shape[0], "ny": real.shape[0]}))
 """
@@ -83,8 +85,10 @@ def main() -> None:
             def project(stage, sec):
                 if stage == "bands":
                     return sec * scale_bands
-                if stage in ("products", "cmb"):
+                if stage == "products":
                     return sec * scale_rows
+                if stage == "cmb":  # the patch is lensed in one call; the full sky takes lens_calls
+                    return sec * paper["lens_calls"]
                 return sec
 
             table(paper, f"paper preset on |dec| < {d} deg of the 0.5' sky ({paper['bands']} of {paper['rows']} bands, "

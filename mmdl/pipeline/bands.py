@@ -51,8 +51,9 @@ def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner,
     return {"band": band, "skipped": False, "tiles": int(len(sel))}
 
 
-def assemble(work: Path, tiling: Tiling, bands, out: np.ndarray) -> None:
-    """Write the stitched map (C, ny, nx) into ``out`` (e.g. a memmap) from saved consecutive bands."""
+def assemble(work: Path, tiling: Tiling, bands, out) -> None:
+    """Write the stitched maps from saved consecutive bands into ``out``: one (ny, nx) array-like
+    per channel (numpy, memmap or zarr), filled by row slices."""
     ny = tiling.shape[0]
     ov, t, s = tiling.overlap, tiling.tile, tiling.stride
     prev = None
@@ -79,4 +80,5 @@ def assemble(work: Path, tiling: Tiling, bands, out: np.ndarray) -> None:
 def _put(out, r0, rows, ny):
     n = min(rows.shape[1], ny - r0)
     if n > 0:
-        out[:, r0:r0 + n] = rows[:, :n]
+        for c, arr in enumerate(out):
+            arr[r0:r0 + n] = rows[c, :n]

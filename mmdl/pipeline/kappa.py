@@ -10,8 +10,9 @@ from mmdl.geometry import check_map
 from mmdl.pipeline.seeds import rng_for
 
 
-def gaussian_kappa(seed: int, shape, wcs, lmax: int) -> np.ndarray:
-    """Gaussian kappa (ny, nx) float32 on a CAR geometry from the shipped C_L^kk, band-limited at lmax."""
+def gaussian_kappa(seed: int, shape, wcs, lmax: int, out=None) -> np.ndarray:
+    """Gaussian kappa (ny, nx) float32 on a CAR geometry from the shipped C_L^kk, band-limited at
+    lmax; synthesised into ``out`` (e.g. a memory map) when given."""
     from pixell import curvedsky, enmap
 
     from mmdl.sky import theory_spectra
@@ -23,8 +24,9 @@ def gaussian_kappa(seed: int, shape, wcs, lmax: int) -> np.ndarray:
     # m = 0 coefficients are real with unit variance
     white[: lmax + 1] = rng.standard_normal(lmax + 1)
     alm = curvedsky.almxfl(white.astype(np.complex128), np.sqrt(cl))
-    out = enmap.zeros(shape, wcs, dtype=np.float32)
-    return np.asarray(curvedsky.alm2map(alm.astype(np.complex64), out))
+    del white
+    target = enmap.zeros(shape, wcs, dtype=np.float32) if out is None else enmap.ndmap(out, wcs)
+    return np.asarray(curvedsky.alm2map(alm.astype(np.complex64), target))
 
 
 def read_kappa(source, shape, wcs, lmax: int) -> np.ndarray:

@@ -151,17 +151,31 @@ class Realization:
         tmp.write_text(json.dumps(state, indent=1))
         os.replace(tmp, self.work / "state.json")
 
-    def _array(self, name, shape, mode):
-        return np.lib.format.open_memmap(self.work / f"{name}.npy", mode=mode, dtype=np.float32, shape=shape)
+    def _array(self, name, shape=None):
+        """A work array: zarr, uncompressed, in 1080-row chunks (``shape`` given: created anew, zeros).
+
+        Zarr rather than memory maps, so the maps pass through the page cache without being counted
+        in (or pinned by) this process's resident memory."""
+        import zarr
+
+        path = str(self.work / f"{name}.zarr")
+        if shape is None:
+            return zarr.open_array(path, mode="r")
+        chunks = tuple(1 for _ in shape[:-2]) + (min(1080, shape[-2]), shape[-1])
+        return zarr.create_array(path, shape=shape, chunks=chunks, dtype="float32", compressors=None,
+                                 fill_value=0.0, overwrite=True)
+
+    def _channels(self, prefix, shape=None):
+        return [self._array(f"{prefix}_{name}", shape) for name in NET]
 
     # -- stages
     def stage_kappa(self):
+        # a memory map: band tasks read only their rows of it
+        out = np.lib.format.open_memmap(self.work / "kappa.npy", mode="w+", dtype=np.float32, shape=self.shape)
         if self.kappa_input is not None:
-            k = self.kappa_input
+            out[:] = self.kappa_input
         else:
-            k = gaussian_kappa(self.seed, self.shape, self.wcs, self.preset.lmax)
-        out = self._array("kappa", self.shape, "w+")
-        out[:] = k
+            gaussian_kappa(self.seed, self.shape, self.wcs, self.preset.lmax, out=out)
         out.flush()
 
     def stage_bands(self, client=None, progress=None):
@@ -187,23 +201,26 @@ class Realization:
                     progress(1)
 
     def stage_stitch(self):
-        raw = self._array("raw", (len(NET),) + self.shape, "w+")  # a new memmap reads as zeros
+        raw = self._channels("raw", self.shape)
         bandlib.assemble(self.work, self.tiling, self.bands, raw)
         if self.patch:  # outside the patch keep the input kappa, so lensing sees a full-sky field
             kappa = np.load(self.work / "kappa.npy", mmap_mode="r")
-            inside = np.zeros(self.shape, bool)
             y0, y1, xs, _ = self.cut
-            inside[y0:y1][:, xs] = True
-            raw[0] = np.where(inside, raw[0], kappa)
-        raw.flush()
+            inside = np.zeros(self.shape[1], bool)
+            inside[xs] = True
+            for a in range(0, self.shape[0], 1080):
+                b = min(a + 1080, self.shape[0])
+                rows = np.arange(a, b)
+                keep = ((rows >= y0) & (rows < y1))[:, None] & inside[None, :]
+                raw[0][a:b] = np.where(keep, raw[0][a:b], kappa[a:b])
 
     def stage_corrections(self):
         """Transfer functions and source corrections, streaming through memory-mapped maps; only the
         2-D Fourier filter (when the model has one) holds one full map and its FFT."""
         from pixell import enmap
 
-        raw = np.load(self.work / "raw.npy", mmap_mode="r")
-        out = self._array("corrected", raw.shape, "w+")
+        raw = self._channels("raw")
+        out = self._channels("corrected", self.shape)
         geom = MapGeometry.car(self.shape, self.wcs)
         cal = self.model.calibration
         block = 1080
@@ -212,41 +229,43 @@ class Realization:
                 continue
             has2d, has1d = f"tf2d_{name}_py" in cal, f"tf1d_{name}" in cal
             if has2d:
-                out[c] = apply_transfer_2d(np.asarray(raw[c]), cal[f"tf2d_{name}_py"], cal[f"tf2d_{name}_px"])
+                out[c][:] = apply_transfer_2d(np.asarray(raw[c][:]), cal[f"tf2d_{name}_py"], cal[f"tf2d_{name}_px"])
             if has1d:  # the analysis completes before the synthesis writes, so in place is safe
                 apply_transfer_1d(out[c] if has2d else raw[c], geom, cal[f"tf1d_{name}"], self.preset.lmax, out=out[c])
             if not (has1d or has2d):
                 for y0 in range(0, self.shape[0], block):
-                    out[c, y0:y0 + block] = raw[c, y0:y0 + block]
+                    out[c][y0:y0 + block] = raw[c][y0:y0 + block]
         ic, ir = NET.index("cib"), NET.index("radio")
         for y0 in range(0, self.shape[0], block):
             y1 = min(y0 + block, self.shape[0])
             area = np.asarray(enmap.pixsizemap((y1 - y0, self.shape[1]), self.wcs[y0:y1, :]))[:, :1]
-            out[ic, y0:y1], out[ir, y0:y1] = correct_sources(np.asarray(raw[ic, y0:y1]), np.asarray(raw[ir, y0:y1]),
-                                                             area, self.preset.flux_cut_mjy)
-        out.flush()
+            out[ic][y0:y1], out[ir][y0:y1] = correct_sources(raw[ic][y0:y1], raw[ir][y0:y1], area,
+                                                             self.preset.flux_cut_mjy)
 
     def stage_cmb(self):
         """Lensed CMB on the output rows (the patch's, or the full sky in bands of <= 2 GB)."""
         from mmdl.convert import car_map2alm_bands
 
-        corrected = np.load(self.work / "corrected.npy", mmap_mode="r")
+        kappa = self._array("corrected_kappa")
         geom = MapGeometry.car(self.shape, self.wcs)
         lmax = self.preset.lmax_cmb
-        kalm = car_map2alm_bands(lambda a, b: corrected[0:1, a:b], geom, lmax)[0]
+        kalm = car_map2alm_bands(lambda a, b: kappa[a:b][None], geom, lmax)[0]
         rows = (self.cut[0], self.cut[1]) if self.patch else (0, self.shape[0])
-        out = self._array("cmb", (3, rows[1] - rows[0], self.shape[1]), "w+")
-        band_rows = max(1, int(2e9 // (3 * 8 * 4 * self.shape[1])))  # ~2 GB of float64 work per band
-        lensed_cmb(self.seed, kalm, self.shape, self.wcs, lmax, out=out, rows=rows, band_rows=band_rows)
-        out.flush()
+        out = self._array("cmb", (3, rows[1] - rows[0], self.shape[1]))
+        lensed_cmb(self.seed, kalm, self.shape, self.wcs, lmax, out=out, rows=rows, band_rows=self.lens_band_rows())
+
+    def lens_band_rows(self, budget_bytes: float = 6e9) -> int:
+        """Rows lensed per call: ~56 bytes of float64 work per pixel within ``budget_bytes``. Each call
+        costs about one full-sky transform at lmax, so fewer, larger bands are faster."""
+        return max(1, int(budget_bytes // (56 * self.shape[1])))
 
     def stage_products(self, force=False) -> Path:
         from pixell import enmap
 
         from mmdl.catalog import commit
 
-        corrected = np.load(self.work / "corrected.npy", mmap_mode="r")
-        cmb = np.load(self.work / "cmb.npy", mmap_mode="r")
+        corrected = self._channels("corrected")
+        cmb = self._array("cmb")
         if self.patch:
             y0, y1, xs, x_start = self.cut
             shape = (y1 - y0, len(xs))
