@@ -36,7 +36,7 @@ def _unused_upconv(prefix: str, cin: int, cout: int) -> list[tuple[str, tuple[in
 def _prefix_map(kind: str, module: nn.Module) -> list[tuple[str, str | list]]:
     """Reference order of (reference prefix, our prefix) or (None, [(key, shape), ...]) for unused modules."""
     cfg = module.config
-    if kind == "pixgan":
+    if kind in ("pixgan", "vaegan"):
         d = cfg["depth"]
         pairs = []
         for i in range(d):
@@ -44,19 +44,12 @@ def _prefix_map(kind: str, module: nn.Module) -> list[tuple[str, str | list]]:
         for i in range(d - 1):
             pairs += [(f"model_dict.up{i}.model.0", f"up.{i}.conv"), (f"model_dict.up{i}.model.1", f"up.{i}.norm")]
         pairs.append((f"model_dict.up{d - 1}.model.0", "output.conv"))
-        pairs.append((None, _unused_upconv(f"model_dict.up{d}", cfg["base"], cfg["base"] // 4)))
-        pairs.append(("model_dict.final.0", "head"))
-        return pairs
-    if kind == "vaegan":
-        d = cfg["depth"]
-        pairs = []
-        for i in range(d):
-            pairs += [(f"model_dict.down{i}.model.0", f"down.{i}.conv"), (f"model_dict.down{i}.model.1", f"down.{i}.norm")]
-        for i in range(d - 1):
-            pairs += [(f"model_dict.up{i}.model.0", f"up.{i}.conv"), (f"model_dict.up{i}.model.1", f"up.{i}.norm")]
-        pairs.append((f"model_dict.up{d - 1}.model.0", "output.conv"))
-        pairs.append((None, _unused_upconv(f"model_dict.up{d}", cfg["base"] // 2, cfg["base"] // 4)))
-        pairs.append(("model_dict.LF", "head"))
+        if kind == "pixgan":
+            pairs.append((None, _unused_upconv(f"model_dict.up{d}", cfg["base"], cfg["base"] // 4)))
+            pairs.append(("model_dict.final.0", "head"))
+        else:
+            pairs.append((None, _unused_upconv(f"model_dict.up{d}", cfg["base"] // 2, cfg["base"] // 4)))
+            pairs.append(("model_dict.LF", "head"))
         return pairs
     if kind == "dcgan":
         d = cfg["depth"]

@@ -53,7 +53,8 @@ def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner,
 
 def assemble(work: Path, tiling: Tiling, bands, out) -> None:
     """Write the stitched maps from saved consecutive bands into ``out``: one (ny, nx) array-like
-    per channel (numpy, memmap or zarr), filled by row slices."""
+    per channel (numpy, memmap or zarr), filled one stride of rows per band (chunk-aligned when the
+    arrays are chunked by ``tiling.stride`` rows)."""
     ny = tiling.shape[0]
     ov, t, s = tiling.overlap, tiling.tile, tiling.stride
     prev = None
@@ -67,10 +68,8 @@ def assemble(work: Path, tiling: Tiling, bands, out) -> None:
             head_den = head_den + prev[1]["tail_den"]
         head = np.zeros_like(head_num)
         np.divide(head_num, head_den, out=head, where=head_den > 0)
-        _put(out, r0, head, ny)
-        _put(out, r0 + ov, cur["core"], ny)
-        last = b == bands[-1]
-        if last:
+        _put(out, r0, np.concatenate([head, cur["core"]], axis=1), ny)  # rows [s b, s b + s): one write
+        if b == bands[-1]:
             tail = np.zeros_like(cur["tail_num"])
             np.divide(cur["tail_num"], cur["tail_den"], out=tail, where=cur["tail_den"] > 0)
             _put(out, r0 + t - ov, tail, ny)

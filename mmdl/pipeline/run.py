@@ -151,7 +151,7 @@ class Realization:
         tmp.write_text(json.dumps(state, indent=1))
         os.replace(tmp, self.work / "state.json")
 
-    def _array(self, name, shape=None):
+    def _array(self, name, shape=None, chunk_rows: int = 1080):
         """A work array: zarr, uncompressed, in 1080-row chunks (``shape`` given: created anew, zeros).
 
         Zarr rather than memory maps, so the maps pass through the page cache without being counted
@@ -161,12 +161,12 @@ class Realization:
         path = str(self.work / f"{name}.zarr")
         if shape is None:
             return zarr.open_array(path, mode="r")
-        chunks = tuple(1 for _ in shape[:-2]) + (min(1080, shape[-2]), shape[-1])
+        chunks = tuple(1 for _ in shape[:-2]) + (min(chunk_rows, shape[-2]), shape[-1])
         return zarr.create_array(path, shape=shape, chunks=chunks, dtype="float32", compressors=None,
                                  fill_value=0.0, overwrite=True)
 
-    def _channels(self, prefix, shape=None):
-        return [self._array(f"{prefix}_{name}", shape) for name in NET]
+    def _channels(self, prefix, shape=None, chunk_rows: int = 1080):
+        return [self._array(f"{prefix}_{name}", shape, chunk_rows) for name in NET]
 
     # -- stages
     def stage_kappa(self):
@@ -201,7 +201,7 @@ class Realization:
                     progress(1)
 
     def stage_stitch(self):
-        raw = self._channels("raw", self.shape)
+        raw = self._channels("raw", self.shape, chunk_rows=self.tiling.stride)  # one chunk per band
         bandlib.assemble(self.work, self.tiling, self.bands, raw)
         if self.patch:  # outside the patch keep the input kappa, so lensing sees a full-sky field
             kappa = np.load(self.work / "kappa.npy", mmap_mode="r")
