@@ -179,7 +179,10 @@ class Realization:
         out.flush()
 
     def stage_bands(self, client=None, progress=None):
-        args = (str(self.model.path), self.threads, self.preset.batch_size, self.skip_vaegan)
+        threads = self.threads
+        if client is not None and threads is None:  # torch threads x worker threads <= cores
+            threads = max(1, (os.cpu_count() or 1) // max(1, sum(client.nthreads().values())))
+        args = (str(self.model.path), threads, self.preset.batch_size, self.skip_vaegan)
         todo = [b for b in self.bands if not bandlib.band_file(self.work, b).is_file()]
         work, tiling, smooth, cols = self.work, self.tiling, self.preset.stitch_smooth, self.cols
 
@@ -254,10 +257,11 @@ class Realization:
         out = self._array("cmb", (3, rows[1] - rows[0], self.shape[1]))
         lensed_cmb(self.seed, kalm, self.shape, self.wcs, lmax, out=out, rows=rows, band_rows=self.lens_band_rows())
 
-    def lens_band_rows(self, budget_bytes: float = 6e9) -> int:
-        """Rows lensed per call: ~56 bytes of float64 work per pixel within ``budget_bytes``. Each call
-        costs about one full-sky transform at lmax, so fewer, larger bands are faster."""
-        return max(1, int(budget_bytes // (56 * self.shape[1])))
+    def lens_band_rows(self, budget_bytes: float = 8e9) -> int:
+        """Rows lensed per call: pixell's lensing holds ~150 bytes per output pixel (measured: 17.0 GB
+        peak for 2480 rows at 0.5'), kept within ``budget_bytes``. Each call also costs about one
+        full-sky transform at lmax, so fewer, larger bands are faster."""
+        return max(1, int(budget_bytes // (150 * self.shape[1])))
 
     def stage_products(self, force=False) -> Path:
         from pixell import enmap
