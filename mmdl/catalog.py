@@ -167,7 +167,7 @@ def write_intake_catalog(root=None) -> Path:
         seed_up = SimpleUserParameter(dtype=int, default=int(seeds[0]),
                                       description=f"realization seed; committed: {_ranges(seeds)}")
         arrays = sorted(sub["array"].unique())
-        for (comp, freq, stokes), rows in sub.groupby(["component", "frequency", "stokes"], sort=False):
+        for (comp, freq, stokes), _ in sub.groupby(["component", "frequency", "stokes"], sort=False):
             key = products.product(comp, None if freq == NONE else int(freq),
                                    None if stokes == NONE else stokes).key
             name = f"{key}_{pix}" if release == DEFAULT_RELEASE else f"{release}_{key}_{pix}"

@@ -10,7 +10,6 @@ committed product without ``force``.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from pathlib import Path

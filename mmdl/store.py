@@ -9,8 +9,9 @@ Layout (``root`` holds ``store/`` and ``catalog/``)::
 
 A CAR array is (..., dec, ra) with square chunks (1080 px = 9 deg at 0.5') and shards of one chunk
 row across the full RA range; a HEALPix (RING) array is (..., pix) with 4^9-pixel chunks and
-64-chunk shards. So a full-sky 0.5' group is ~20 shard files per map. Arrays are float32 (blosc-lz4 with byte shuffle:
-fast, and point-source maps, mostly zeros, shrink many-fold) with NaN fill and every chunk written, so a missing chunk reads as NaN and is caught by verification.
+64-chunk shards. So a full-sky 0.5' group is ~20 shard files per map. Arrays are float32,
+blosc-lz4 with byte shuffle (fast; point-source maps, mostly zeros, shrink many-fold), with NaN
+fill and every chunk written, so a missing chunk reads as NaN and is caught by verification.
 Writes go shard by shard into a staging group; ``commit`` checks every shard against the checksum
 taken when it was written, consolidates the metadata and renames the group into place.
 """
@@ -163,7 +164,7 @@ class GroupWriter:
     """Write one (release, seed, pixelization) group through staging.
 
     ``write(component, data, index=None, rows=None)`` takes whole shards (``rows`` a slice of the
-    first map axis aligned to the shard shape, default the full map) and records their checksums;
+    first map axis aligned to the shard shape, default the full map) and records their CRC-32;
     ``commit()`` verifies every shard, consolidates, renames into place and returns the final path.
     """
 
@@ -218,8 +219,8 @@ class GroupWriter:
         arr.attrs.update({"units": spec.units, "long_name": spec.description, "component": component,
                           "stokes": labels if axis == "stokes" else None})
 
-    def write(self, component: str, data, index: int | None = None, rows: slice | None = None) -> str:
-        """Write whole shards of one map; returns the checksum recorded for them."""
+    def write(self, component: str, data, index: int | None = None, rows: slice | None = None) -> None:
+        """Write whole shards of one map (``index`` along its freq/stokes axis) and record their checksums."""
         if component not in self.checksums:
             raise ValueError(f"component {component!r} is not part of this group ({', '.join(self.components)})")
         g = self.geometry
@@ -243,11 +244,6 @@ class GroupWriter:
             block = data[r0 - rows.start:r1 - rows.start]
             arr[sel[:-1] + (slice(r0, r1),)] = block
             self.checksums[component][_shard_key(index, slice(r0, r1))] = shard_checksum(block)
-        return self.checksums[component][_shard_key(index, slice(rows.start, min(rows.start + sh, g.shape[0])))]
-
-    def record(self, component: str, index: int | None, rows: slice, checksum: str) -> None:
-        """Record a shard written by another process (e.g. a dask task) into this staging group."""
-        self.checksums[component][_shard_key(index, rows)] = checksum
 
     def commit(self) -> Path:
         """Verify every shard, consolidate the metadata, move the group into place."""

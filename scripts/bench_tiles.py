@@ -18,7 +18,6 @@ from scipy.interpolate import interp1d
 
 from mmdl import geometry
 from mmdl.geometry.extract import sample_positions
-from mmdl.geometry.tiles import row_targets
 
 
 def timed(fn, repeat):

@@ -4,7 +4,7 @@ from astropy import units as u
 from scipy import optimize
 
 from mmdl import sky
-from mmdl.sky import normalization, sources, spectral_index, spectra, units
+from mmdl.sky import normalization, spectral_index, spectra, units
 
 
 @pytest.mark.parametrize("nu", [30, 90, 148, 219, 277, 350, 545])

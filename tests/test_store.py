@@ -13,7 +13,7 @@ from mmdl import products
 from mmdl.catalog import commit, open_catalog, open_product, records
 from mmdl.store import GroupWriter, MapGeometry, clean_staging, group_path, verify_group
 
-from skies import realization_maps, write_maps, write_realization
+from skies import realization_maps, write_realization
 
 HERE = os.path.dirname(__file__)
 

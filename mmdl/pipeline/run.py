@@ -34,7 +34,7 @@ from mmdl.pipeline.kappa import gaussian_kappa, read_kappa
 from mmdl.pipeline.model import SMOOTH, load_model
 from mmdl.pipeline.presets import load_preset
 from mmdl.pipeline.seeds import layout_record
-from mmdl.store import DEFAULT_RELEASE, STAGING, GroupWriter, MapGeometry, component_axis, group_path, root_dir
+from mmdl.store import DEFAULT_RELEASE, STAGING, GroupWriter, MapGeometry, group_path, root_dir
 
 STAGES = ("kappa", "bands", "stitch", "corrections", "cmb", "products")
 NET = products.NETWORK_CHANNELS
