@@ -297,13 +297,7 @@ def _open_fits(rows, component: str, frequency, stokes):
     geom_attrs = json.loads(row["geometry"])
     geom = MapGeometry.from_attrs(geom_attrs)
     data = dsa.from_array(FitsMapArray(row["file"], geom.pixelization, geom.shape), chunks=geom.chunks())
-    coords = {}
-    if geom.pixelization == "car":
-        from pixell import enmap
-
-        ny, nx = geom.shape
-        coords["dec"] = ("dec", np.degrees(enmap.pix2sky(geom.shape, geom.wcs, [np.arange(ny), np.zeros(ny)])[0]))
-        coords["ra"] = ("ra", np.degrees(enmap.pix2sky(geom.shape, geom.wcs, [np.zeros(nx), np.arange(nx)])[1]))
+    coords = geom.coords()
     spec = products.component(component)
     attrs = {"units": spec.units, "long_name": spec.description, "component": component, "geometry": geom_attrs,
              "seed": int(row["seed"]), "release": row["release"], "file": row["file"]}

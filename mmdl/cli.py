@@ -21,7 +21,7 @@ def _cmd_products(args) -> int:
 def _cmd_roundtrip(args) -> int:
     """Cut a band-limited Gaussian sky and a point-source sky into tiles, stitch them back."""
     import numpy as np
-    from pixell import curvedsky, enmap, utils
+    from pixell import curvedsky, enmap
 
     from mmdl import geometry, products
     from mmdl.sky import theory_spectra
@@ -37,7 +37,7 @@ def _cmd_roundtrip(args) -> int:
     sources = np.zeros(shape)
     n = tiling.n_tiles * 2
     sources[rng.integers(0, shape[0], n), rng.integers(0, shape[1], n)] = rng.pareto(1.5, n) + 1
-    dec = np.abs(enmap.pix2sky(shape, wcs, [np.arange(shape[0]), np.zeros(shape[0])])[0] / utils.degree)
+    dec = np.abs(np.degrees(geometry.row_dec(shape, wcs)))
     area = np.asarray(enmap.pixsizemap(shape, wcs))
     kappa_spec, radio_spec = products.component("kappa"), products.component("radio")
     cases = (("kappa (C_L^kk, l < lmax/4)", kappa, "kappa", kappa_spec.extract, kappa_spec.stitch),

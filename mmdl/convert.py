@@ -28,6 +28,7 @@ import dask.array as dsa
 import numpy as np
 
 from mmdl import products
+from mmdl.geometry import col_ra, row_dec
 from mmdl.store import DEFAULT_RELEASE, GroupWriter, MapGeometry, component_axis, group_path, root_dir
 
 REFERENCE_RES_ARCMIN = 0.5
@@ -105,12 +106,10 @@ def car_map2alm_bands(read_rows, geometry: MapGeometry, lmax: int, spin: int = 0
     mirrored bands are transformed together. Memory holds two bands and the alm, never the map.
     """
     import ducc0
-    from pixell import enmap
 
     ny, nx = geometry.shape
     weights = ducc0.sht.experimental.get_gridweights("F1", ny) / nx
-    dec = enmap.pix2sky(geometry.shape, geometry.wcs, [np.arange(ny), np.zeros(ny)])[0]
-    ra = enmap.pix2sky(geometry.shape, geometry.wcs, [np.zeros(nx), np.arange(nx)])[1]
+    dec, ra = row_dec(geometry.shape, geometry.wcs), col_ra(geometry.shape, geometry.wcs)
     step = -1 if ra[-1] < ra[0] else 1  # pixell's full-sky RA decreases with column
     phi0 = np.mod(ra[-1] if step < 0 else ra[0], 2 * np.pi)
     alm = None
@@ -182,11 +181,8 @@ def synthesize_car_rows(alm: np.ndarray, lmax: int, geometry: MapGeometry, y0: i
 
 def _car_pixel_area(geometry: MapGeometry, rows=None) -> np.ndarray:
     """(ny,) solid angle [sr] of the CAR pixels of each row."""
-    from pixell import enmap
 
-    ny = geometry.shape[0]
-    rows = np.arange(ny) if rows is None else rows
-    dec = enmap.pix2sky(geometry.shape, geometry.wcs, [rows, np.zeros(len(rows))])[0]
+    dec = row_dec(geometry.shape, geometry.wcs, rows)
     h = geometry.wcs_header
     dra, ddec = np.radians(abs(h["CDELT1"])), np.radians(abs(h["CDELT2"]))
     return dra * (np.sin(np.minimum(dec + ddec / 2, np.pi / 2)) - np.sin(np.maximum(dec - ddec / 2, -np.pi / 2)))
@@ -211,8 +207,7 @@ def car_to_healpix_pixels(read_rows, source: MapGeometry, nside: int, p0: int, p
     y0, y1 = max(int(np.floor(ys.min())) - 1, 0), min(int(np.ceil(ys.max())) + 2, ny)
     rows = np.arange(y0, y1)
     vals = np.asarray(read_rows(y0, y1), dtype=np.float64)
-    dec, _ = enmap.pix2sky(source.shape, source.wcs, [rows, np.zeros(len(rows))])
-    _, ra = enmap.pix2sky(source.shape, source.wcs, [np.zeros(nx), np.arange(nx)])
+    dec, ra = row_dec(source.shape, source.wcs, rows), col_ra(source.shape, source.wcs)
     ipix = hp.ang2pix(nside, (np.pi / 2 - dec)[:, None] * np.ones((1, nx)), np.mod(ra, 2 * np.pi)[None, :] * np.ones((len(rows), 1)))
     flux = vals * _car_pixel_area(source, rows)[:, None]
     keep = (ipix >= p0) & (ipix < p1)
@@ -360,13 +355,7 @@ def converted_product(root, release: str, seed: int, component: str, frequency=N
     data = _lazy(tgeom.shape, block_size or tgeom.chunks()[0], compute_block, *shared)
     if target == "car":
         data = data.rechunk(tgeom.chunks())
-    coords = {k: v for k, v in src.coords.items() if k in ("freq", "stokes")}
-    if target == "car":
-        from pixell import enmap
-
-        ny, nx = tgeom.shape
-        coords["dec"] = ("dec", np.degrees(enmap.pix2sky(tgeom.shape, tgeom.wcs, [np.arange(ny), np.zeros(ny)])[0]))
-        coords["ra"] = ("ra", np.degrees(enmap.pix2sky(tgeom.shape, tgeom.wcs, [np.zeros(nx), np.arange(nx)])[1]))
+    coords = {k: v for k, v in src.coords.items() if k in ("freq", "stokes")} | tgeom.coords()
     attrs = dict(src.attrs, geometry=tgeom.attrs(), converted_from=source, conversion=method)
     return xr.DataArray(data, dims=tgeom.dims, coords=coords, attrs=attrs, name=component)
 

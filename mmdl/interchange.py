@@ -199,8 +199,8 @@ def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = Fa
         plans.append((seed, pix, files, first))
     out = []
     for seed, pix, files, geom in plans:
-        comps = sorted({products.product(*_key_parts(k)).component for k in files}, key=list(products.COMPONENTS).index)
-        complete = {products.product(*_key_parts(k)).key for k in files}
+        comps = sorted({products.by_key(k).component for k in files}, key=list(products.COMPONENTS).index)
+        complete = set(files)
         for comp in comps:
             axis, labels = component_axis(comp)
             need = {products.product(comp, lab if axis == "freq" else None, lab if axis == "stokes" else None).key
@@ -212,7 +212,8 @@ def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = Fa
                                  components=comps, overwrite=force)
             try:
                 for key, (path, _) in files.items():
-                    comp, freq, stokes = _key_parts(key)
+                    p = products.by_key(key)
+                    comp, freq, stokes = p.component, p.frequency, p.stokes
                     axis, labels = component_axis(comp)
                     index = labels.index(freq if axis == "freq" else stokes) if axis else None
                     data = read_fits_map(path, pix)
@@ -227,10 +228,3 @@ def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = Fa
             commit_reference(root, release, seed, pix, geom, {k: str(p) for k, (p, _) in files.items()})
         out.append({"release": release, "seed": seed, "pixelization": pix, "products": len(files), "copied": copy})
     return out
-
-
-def _key_parts(key: str):
-    for p in products.PRODUCTS:
-        if p.key == key:
-            return p.component, p.frequency, p.stokes
-    raise ValueError(f"unknown product key {key!r}")

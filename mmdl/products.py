@@ -106,6 +106,14 @@ def component(name: str) -> Component:
         raise ValueError(f"unknown component {name!r}; valid components: {', '.join(COMPONENTS)}") from None
 
 
+def by_key(key: str) -> Product:
+    """The product named ``key`` (e.g. ``tsz_090``, ``cmb_Q``); ``ValueError`` for unknown keys."""
+    for p in PRODUCTS:
+        if p.key == key:
+            return p
+    raise ValueError(f"unknown product key {key!r}; valid: {', '.join(p.key for p in PRODUCTS)}")
+
+
 def product(name: str, frequency: int | None = None, stokes: str | None = None) -> Product:
     """Look up one product; missing or invalid frequency/stokes raise ``ValueError`` naming the valid values."""
     comp = component(name)

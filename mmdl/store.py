@@ -90,6 +90,15 @@ class MapGeometry:
     def dims(self) -> tuple[str, ...]:
         return ("dec", "ra") if self.pixelization == "car" else ("pix",)
 
+    def coords(self) -> dict:
+        """xarray coordinates of the map axes: CAR ``dec``, ``ra`` [deg]; none for HEALPix."""
+        if self.pixelization != "car":
+            return {}
+        from mmdl.geometry import col_ra, row_dec
+
+        return {"dec": ("dec", np.degrees(row_dec(self.shape, self.wcs))),
+                "ra": ("ra", np.degrees(col_ra(self.shape, self.wcs)))}
+
     def resolution_arcmin(self) -> float:
         if self.pixelization == "car":
             return abs(float(self.wcs_header["CDELT2"])) * 60
@@ -189,17 +198,10 @@ class GroupWriter:
             self._create(comp)
 
     def _coordinates(self) -> None:
-        g = self.geometry
-        if g.pixelization == "car":
-            from pixell import enmap
-
-            ny, nx = g.shape
-            dec, ra = enmap.pix2sky(g.shape, g.wcs, [np.arange(ny), np.zeros(ny)])
-            dec2, ra2 = enmap.pix2sky(g.shape, g.wcs, [np.zeros(nx), np.arange(nx)])
-            for name, values in (("dec", np.degrees(dec)), ("ra", np.degrees(ra2))):
-                a = self.group.create_array(name, shape=values.shape, dtype="float64", dimension_names=(name,))
-                a[:] = values
-                a.attrs["units"] = "deg"
+        for name, (_, values) in self.geometry.coords().items():
+            a = self.group.create_array(name, shape=values.shape, dtype="float64", dimension_names=(name,))
+            a[:] = values
+            a.attrs["units"] = "deg"
         f = self.group.create_array("freq", shape=(len(products.FREQUENCIES_GHZ),), dtype="int32",
                                     dimension_names=("freq",))
         f[:] = products.FREQUENCIES_GHZ

@@ -40,15 +40,25 @@ def is_fullsky(shape, wcs) -> bool:
     return bool(abs(shape[-1] * abs(wcs.wcs.cdelt[0]) - 360.0) < 1e-6)
 
 
+def row_dec(shape, wcs, rows=None) -> np.ndarray:
+    """Declination [rad] of the pixel centres of CAR rows ``rows`` (default: all rows)."""
+    rows = np.arange(shape[-2]) if rows is None else np.asarray(rows)
+    return enmap.pix2sky(tuple(shape[-2:]), wcs, [rows, np.zeros(len(rows))])[0]
+
+
+def col_ra(shape, wcs) -> np.ndarray:
+    """Right ascension [rad] of the pixel centres of every CAR column (pixell's full sky: decreasing)."""
+    nx = shape[-1]
+    return enmap.pix2sky(tuple(shape[-2:]), wcs, [np.zeros(nx), np.arange(nx)])[1]
+
+
 def row_stretch(shape, wcs, cap: float | None = None) -> np.ndarray:
     """Per CAR row, the x-step [pixels] between samples of a square-pixel tile: |dDec| / (|dRA| cos dec).
 
     Equals 1/cos(dec) for the full-sky grid. ``cap`` bounds it (near the poles a tile row would
     otherwise wrap the ring many times).
     """
-    ny = shape[-2]
-    dec = enmap.pix2sky(shape, wcs, [np.arange(ny), np.zeros(ny)])[0]
-    cosdec = np.maximum(np.cos(dec), 1e-12)
+    cosdec = np.maximum(np.cos(row_dec(shape, wcs)), 1e-12)
     s = abs(wcs.wcs.cdelt[1]) / (abs(wcs.wcs.cdelt[0]) * cosdec)
     return np.minimum(s, cap) if cap is not None else s
 
