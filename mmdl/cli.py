@@ -38,7 +38,7 @@ def _cmd_roundtrip(args) -> int:
     n = tiling.n_tiles * 2
     sources[rng.integers(0, shape[0], n), rng.integers(0, shape[1], n)] = rng.pareto(1.5, n) + 1
     dec = np.abs(np.degrees(geometry.row_dec(shape, wcs)))
-    area = np.asarray(enmap.pixsizemap(shape, wcs))
+    area = geometry.row_pixel_area(shape, wcs)[:, None]
     kappa_spec, radio_spec = products.component("kappa"), products.component("radio")
     cases = (("kappa (C_L^kk, l < lmax/4)", kappa, "kappa", kappa_spec.extract, kappa_spec.stitch),
              ("kappa (C_L^kk, l < lmax/4)", kappa, "kappa", kappa_spec.extract, "cubic"),

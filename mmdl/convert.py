@@ -28,7 +28,7 @@ import dask.array as dsa
 import numpy as np
 
 from mmdl import products
-from mmdl.geometry import col_ra, row_dec
+from mmdl.geometry import col_ra, row_dec, row_pixel_area
 from mmdl.store import DEFAULT_RELEASE, GroupWriter, MapGeometry, component_axis, group_path, root_dir
 
 REFERENCE_RES_ARCMIN = 0.5
@@ -179,15 +179,6 @@ def synthesize_car_rows(alm: np.ndarray, lmax: int, geometry: MapGeometry, y0: i
 
 # ----------------------------------------------------------------------------- pixel route
 
-def _car_pixel_area(geometry: MapGeometry, rows=None) -> np.ndarray:
-    """(ny,) solid angle [sr] of the CAR pixels of each row."""
-
-    dec = row_dec(geometry.shape, geometry.wcs, rows)
-    h = geometry.wcs_header
-    dra, ddec = np.radians(abs(h["CDELT1"])), np.radians(abs(h["CDELT2"]))
-    return dra * (np.sin(np.minimum(dec + ddec / 2, np.pi / 2)) - np.sin(np.maximum(dec - ddec / 2, -np.pi / 2)))
-
-
 def car_to_healpix_pixels(read_rows, source: MapGeometry, nside: int, p0: int, p1: int) -> np.ndarray:
     """Flux-conserving assignment of CAR pixels into HEALPix RING pixels [p0, p1).
 
@@ -209,7 +200,7 @@ def car_to_healpix_pixels(read_rows, source: MapGeometry, nside: int, p0: int, p
     vals = np.asarray(read_rows(y0, y1), dtype=np.float64)
     dec, ra = row_dec(source.shape, source.wcs, rows), col_ra(source.shape, source.wcs)
     ipix = hp.ang2pix(nside, (np.pi / 2 - dec)[:, None] * np.ones((1, nx)), np.mod(ra, 2 * np.pi)[None, :] * np.ones((len(rows), 1)))
-    flux = vals * _car_pixel_area(source, rows)[:, None]
+    flux = vals * row_pixel_area(source.shape, source.wcs, rows)[:, None]
     keep = (ipix >= p0) & (ipix < p1)
     out = np.bincount(ipix[keep] - p0, flux[keep], minlength=p1 - p0)
     return out / hp.nside2pixarea(nside)
@@ -240,7 +231,7 @@ def healpix_to_car_pixels(read_pixels, nside: int, target: MapGeometry, y0: int,
     keep = (yi >= y0) & (yi < y1)
     flux = vals[keep] * hp.nside2pixarea(nside)
     out = np.bincount((yi[keep] - y0) * nx + xi[keep], flux, minlength=(y1 - y0) * nx).reshape(y1 - y0, nx)
-    return out / _car_pixel_area(target, np.arange(y0, y1))[:, None]
+    return out / row_pixel_area(target.shape, target.wcs, np.arange(y0, y1))[:, None]
 
 
 # ----------------------------------------------------------------------------- lazy products

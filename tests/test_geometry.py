@@ -186,3 +186,10 @@ def test_patch_tiling_is_not_periodic():
     assert tiles.shape == (tiling.cols, 128, 128)
     out = _roundtrip(np.full(pshape, 2.0), tiling, "cubic", "linear")
     np.testing.assert_allclose(out, 2.0, rtol=1e-6)
+
+
+def test_row_pixel_area_sums_to_the_sphere_and_matches_pixell():
+    shape, wcs = geometry.fullsky_geometry(RES)
+    area = geometry.row_pixel_area(shape, wcs)
+    assert area.sum() * shape[1] == pytest.approx(4 * np.pi, rel=1e-12)
+    np.testing.assert_allclose(area, np.asarray(enmap.pixsizemap(shape, wcs))[:, 0], rtol=1e-10)

@@ -52,6 +52,13 @@ def col_ra(shape, wcs) -> np.ndarray:
     return enmap.pix2sky(tuple(shape[-2:]), wcs, [np.zeros(nx), np.arange(nx)])[1]
 
 
+def row_pixel_area(shape, wcs, rows=None) -> np.ndarray:
+    """Solid angle [sr] of one pixel in each CAR row ``rows`` (default: all): |dRA| (sin dec_hi - sin dec_lo)."""
+    dec = row_dec(shape, wcs, rows)
+    dra, ddec = np.radians(abs(wcs.wcs.cdelt[0])), np.radians(abs(wcs.wcs.cdelt[1]))
+    return dra * (np.sin(np.minimum(dec + ddec / 2, np.pi / 2)) - np.sin(np.maximum(dec - ddec / 2, -np.pi / 2)))
+
+
 def row_stretch(shape, wcs, cap: float | None = None) -> np.ndarray:
     """Per CAR row, the x-step [pixels] between samples of a square-pixel tile: |dDec| / (|dRA| cos dec).
 

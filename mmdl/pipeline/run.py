@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from mmdl import __version__, products
-from mmdl.geometry import fullsky_geometry, tiling_for
+from mmdl.geometry import fullsky_geometry, row_pixel_area, tiling_for
 from mmdl.pipeline import bands as bandlib
 from mmdl.pipeline.cmb import lensed_cmb
 from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d, correct_sources
@@ -220,7 +220,6 @@ class Realization:
     def stage_corrections(self):
         """Transfer functions and source corrections, streaming through memory-mapped maps; only the
         2-D Fourier filter (when the model has one) holds one full map and its FFT."""
-        from pixell import enmap
 
         raw = self._channels("raw")
         out = self._channels("corrected", self.shape)
@@ -241,7 +240,7 @@ class Realization:
         ic, ir = NET.index("cib"), NET.index("radio")
         for y0 in range(0, self.shape[0], block):
             y1 = min(y0 + block, self.shape[0])
-            area = np.asarray(enmap.pixsizemap((y1 - y0, self.shape[1]), self.wcs[y0:y1, :]))[:, :1]
+            area = row_pixel_area(self.shape, self.wcs, np.arange(y0, y1))[:, None]
             out[ic][y0:y1], out[ir][y0:y1] = correct_sources(raw[ic][y0:y1], raw[ir][y0:y1], area,
                                                              self.preset.flux_cut_mjy)
 
@@ -264,7 +263,6 @@ class Realization:
         return max(1, int(budget_bytes // (150 * self.shape[1])))
 
     def stage_products(self, force=False) -> Path:
-        from pixell import enmap
 
         from mmdl.catalog import commit
 
@@ -289,7 +287,7 @@ class Realization:
         attrs = {"preset": self.preset.record(), "model": self.model.record(), "seed_layout": layout_record(),
                  "patch": self.patch, "kappa_input": self.identity["kappa"], "skip_vaegan": self.skip_vaegan}
         writer = GroupWriter(self.root, self.release, self.seed, geom, attrs=attrs, overwrite=force)
-        full_area = np.asarray(enmap.pixsizemap(self.shape, self.wcs))[:, :1]
+        full_area = row_pixel_area(self.shape, self.wcs)[:, None]
         try:
             for block, sl in enumerate(geom.shard_slices()):
                 r0, r1 = sl[0].start, sl[0].stop
