@@ -1,0 +1,53 @@
+"""Validation statistics of the paper (section 4, appendix E), computed the same way for any product.
+
+Inputs are numpy arrays with a geometry: an ``xarray.DataArray`` from :func:`mmdl.open_product` (or
+a cutout of one), a pixell ndmap, a HEALPix RING array, or a plain 2-D patch with ``pixel_size``
+[arcmin]. Modules: ``spectra`` (auto/cross C_ell, binning, r_ell), ``pdf`` (one-point PDFs),
+``minkowski`` (F, U, chi), ``counts`` (dN/dS), ``bispectrum`` (binned and squeezed), ``lensing``
+(TT quadratic estimator and foreground bias), ``scatter`` (realization scatter vs Knox).
+No torch. See docs/statistics.md.
+"""
+
+from mmdl.stats._maps import SkyMap, as_map, default_lmax
+from mmdl.stats.counts import pixel_fluxes, source_counts
+from mmdl.stats.minkowski import (
+    gaussian_minkowski,
+    minkowski_distance,
+    minkowski_functionals,
+    minkowski_tiles,
+)
+from mmdl.stats.pdf import one_point_pdf, pdf_distances
+from mmdl.stats.spectra import (
+    alm2cl,
+    bin_spectrum,
+    binned_spectrum,
+    cross_correlation,
+    flat_power_spectrum,
+    log_edges,
+    map2alm,
+    power_spectrum,
+    spectra,
+)
+
+__all__ = [
+    "SkyMap",
+    "alm2cl",
+    "as_map",
+    "bin_spectrum",
+    "binned_spectrum",
+    "cross_correlation",
+    "default_lmax",
+    "flat_power_spectrum",
+    "gaussian_minkowski",
+    "log_edges",
+    "map2alm",
+    "minkowski_distance",
+    "minkowski_functionals",
+    "minkowski_tiles",
+    "one_point_pdf",
+    "pdf_distances",
+    "pixel_fluxes",
+    "power_spectrum",
+    "source_counts",
+    "spectra",
+]
