@@ -192,3 +192,100 @@ def test_source_counts_recover_a_power_law(car):
     assert n.sum() == len(flux)
     slope = np.polyfit(np.log(s[ok]), np.log(dnds[ok]), 1)[0]
     assert abs(slope + alpha) < 0.05
+
+
+# ----------------------------------------------------------------------------- bispectrum
+
+def _legendre_sums(edges, lmax, weights, mu):
+    """sum_{l in b} w_l (2l+1) P_l(mu) per bin, by scipy (independent of mmdl's recurrence)."""
+    from scipy.special import eval_legendre
+
+    out = []
+    for lo, hi in itertools.pairwise(edges):
+        ells = np.arange(lo, hi)
+        out.append(sum(weights[ell] * (2 * ell + 1) * eval_legendre(ell, mu) for ell in ells))
+    return np.array(out)
+
+
+def test_curved_bispectrum_gaussian_zero_and_local_type_amplitude():
+    """Gaussian x: B consistent with zero (chi^2 with the Gaussian variance g sum h^2 C C C / N^2).
+    Local type y = x + f (x^2 - <x^2>): B = 2 f (C1 C2 + C2 C3 + C1 C3), h^2-averaged over each bin
+    triplet (leading order; f sigma = 0.05 keeps the f^3 term near 1%)."""
+    shape, wcs = geometry.fullsky_geometry(8.0)
+    lmax = 300
+    ell = np.arange(lmax + 1.0)
+    cl = np.zeros(lmax + 1)
+    cl[2:] = (ell[2:] / 50.0) ** -2
+    x = curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=7), enmap.zeros(shape, wcs))
+    area = np.broadcast_to(geometry.row_pixel_area(shape, wcs)[:, None], shape)
+    var = np.average(x**2, weights=area)
+    f = 0.05 / np.sqrt(var)
+    edges = np.array([10, 30, 50, 75, 100, 130, 160, 200, 250, 301])
+    mu, wq = np.polynomial.legendre.leggauss(500)
+    s0 = _legendre_sums(edges, lmax, np.ones(lmax + 1), mu)
+    s1 = _legendre_sums(edges, lmax, cl, mu)
+    rg = S.bispectrum(x, edges, lmax=lmax)
+    rl = S.bispectrum(x + f * (x**2 - var), edges, lmax=lmax)
+    tpl, v = [], []
+    for a, b, c in rg["bins"]:
+        n = np.sum(wq * s0[a] * s0[b] * s0[c]) / (8 * np.pi)
+        g = 6 if a == b == c else (2 if a == b or b == c else 1)
+        v.append(g * np.sum(wq * s1[a] * s1[b] * s1[c]) / (8 * np.pi) / n**2)
+        tpl.append(2 * f * np.sum(wq * (s1[a] * s1[b] * s0[c] + s1[a] * s0[b] * s1[c] + s0[a] * s1[b] * s1[c]))
+                   / (8 * np.pi) / n)
+    tpl, v = np.array(tpl), np.array(v)
+    np.testing.assert_allclose(rg["N"], [np.sum(wq * s0[a] * s0[b] * s0[c]) / (8 * np.pi) for a, b, c in rg["bins"]],
+                               rtol=1e-6)
+    chi2 = np.mean(rg["B"] ** 2 / v)
+    assert 0.6 < chi2 < 1.5, chi2
+    amp = np.sum(rl["B"] * tpl / v) / np.sum(tpl**2 / v)
+    err = 1 / np.sqrt(np.sum(tpl**2 / v))
+    assert err < 0.05 and abs(amp - 1) < 3 * err, (amp, err)
+    # the paper's 1-D view and the squeezed configuration run on the same map
+    lc, bl = S.bin_by_l(rl, np.linspace(0, 520, 6))
+    assert len(lc) == len(bl) > 3
+    sq = S.squeezed_bispectrum(x + f * (x**2 - var), l1_bin=(30, 41), edges=edges[3:], lmax=lmax)
+    assert sq["B"].shape == (len(edges) - 4,) and np.all(sq["N"] > 0)
+    # squeezed local-type expectation (2 f C_l1 C_l dominates): positive and within 3 sigma of it
+    s_short = _legendre_sums(np.array([30, 41]), lmax, np.ones(lmax + 1), mu)[0]
+    c_short = _legendre_sums(np.array([30, 41]), lmax, cl, mu)[0]
+    for i, (lo, hi) in enumerate(itertools.pairwise(edges[3:])):
+        s0b = _legendre_sums(np.array([lo, hi]), lmax, np.ones(lmax + 1), mu)[0]
+        s1b = _legendre_sums(np.array([lo, hi]), lmax, cl, mu)[0]
+        n = np.sum(wq * s_short * s0b * s0b) / (8 * np.pi)
+        want = 2 * f * np.sum(wq * (2 * c_short * s1b * s0b + s_short * s1b * s1b)) / (8 * np.pi) / n
+        sig = np.sqrt(2 * np.sum(wq * c_short * s1b * s1b) / (8 * np.pi)) / n
+        assert abs(sq["B"][i] - want) < 3 * sig + 0.1 * abs(want), (i, sq["B"][i], want, sig)
+
+
+def test_flat_bispectrum_gaussian_zero_and_local_type_amplitude():
+    n, ps = 512, 2.0
+    d = ps * np.pi / 180 / 60
+    k = 2 * np.pi * np.fft.fftfreq(n, d)
+    kk = np.hypot(*np.meshgrid(k, k, indexing="ij"))
+    p = np.where(kk > 0, (np.maximum(kk, 50) / 1000.0) ** -2, 0) * np.exp(-((kk / 4000) ** 2)) * 1e-3
+    edges = np.array([200, 600, 1000, 1500, 2000, 2600, 3200])
+    rng = np.random.default_rng(0)
+    # analytic triangle sums by direct FFT of the band indicators and of P (the input spectrum)
+    unit = [np.fft.ifft2(((kk >= lo) & (kk < hi)) * 1.0).real for lo, hi in itertools.pairwise(edges)]
+    wp = [np.fft.ifft2(((kk >= lo) & (kk < hi)) * p).real for lo, hi in itertools.pairwise(edges)]
+    area = (n * d) ** 2
+    bg, bl = [], []
+    for _ in range(2):
+        x = np.fft.ifft2(np.fft.fft2(rng.standard_normal((n, n))) * np.sqrt(p) / d).real  # P(k) [sr]
+        f = 0.05 / x.std()
+        bg.append(S.flat_bispectrum(x, edges, pixel_size=ps))
+        bl.append(S.flat_bispectrum(x + f * (x**2 - x.var()), edges, pixel_size=ps)["B"])
+    tpl, v = [], []
+    for a, b, c in bg[0]["bins"]:
+        ntri = np.sum(unit[a] * unit[b] * unit[c])
+        g = 6 if a == b == c else (2 if a == b or b == c else 1)
+        v.append(g * area * np.sum(wp[a] * wp[b] * wp[c]) / (n**4 * ntri**2))
+        tpl.append(2 * f * np.sum(wp[a] * wp[b] * unit[c] + wp[a] * unit[b] * wp[c] + unit[a] * wp[b] * wp[c]) / ntri)
+    tpl, v = np.array(tpl), np.array(v) / 2  # two realizations averaged
+    chi2 = np.mean(np.mean([r["B"] for r in bg], 0) ** 2 / v)
+    assert 0.5 < chi2 < 1.7, chi2
+    b = np.mean(bl, 0)
+    amp = np.sum(b * tpl / v) / np.sum(tpl**2 / v)
+    err = 1 / np.sqrt(np.sum(tpl**2 / v))
+    assert err < 0.05 and abs(amp - 1) < 3 * err, (amp, err)

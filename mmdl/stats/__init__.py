@@ -9,6 +9,14 @@ No torch. See docs/statistics.md.
 """
 
 from mmdl.stats._maps import SkyMap, as_map, default_lmax
+from mmdl.stats.bispectrum import (
+    bin_by_l,
+    bispectrum,
+    bispectrum_distance,
+    flat_bispectrum,
+    squeezed_bispectrum,
+    triangle_counts,
+)
 from mmdl.stats.counts import pixel_fluxes, source_counts
 from mmdl.stats.minkowski import (
     gaussian_minkowski,
@@ -33,10 +41,14 @@ __all__ = [
     "SkyMap",
     "alm2cl",
     "as_map",
+    "bin_by_l",
     "bin_spectrum",
     "binned_spectrum",
+    "bispectrum",
+    "bispectrum_distance",
     "cross_correlation",
     "default_lmax",
+    "flat_bispectrum",
     "flat_power_spectrum",
     "gaussian_minkowski",
     "log_edges",
@@ -50,4 +62,6 @@ __all__ = [
     "power_spectrum",
     "source_counts",
     "spectra",
+    "squeezed_bispectrum",
+    "triangle_counts",
 ]
