@@ -129,14 +129,59 @@ def _cmd_convert(args) -> int:
 
 
 def _cmd_generate(args) -> int:
-    from mmdl.pipeline.run import generate
+    bulk = (args.seeds is not None or args.workers is not None or args.scheduler or args.slurm
+            or args.dry_run or args.slurm_config)
+    if not bulk:  # one seed, in this process, no cluster (as before the job runner)
+        from mmdl.pipeline.run import generate
 
-    seeds = _seeds(args.seeds if args.seeds is not None else str(args.seed))
-    for seed in seeds:
-        summary = generate(seed, preset=args.preset, root=args.root, model=args.model, kappa=args.kappa,
+        summary = generate(args.seed, preset=args.preset, root=args.root, model=args.model, kappa=args.kappa,
                            patch=args.patch, skip_vaegan=args.skip_vaegan, force=args.force, threads=args.threads)
         print(summary.table())
-    return 0
+        return 0
+    return _generate_job(args)
+
+
+def _generate_job(args) -> int:
+    """``mmdl generate`` over many seeds on a dask cluster (local, existing scheduler, or SLURM)."""
+    from mmdl.pipeline import cluster
+    from mmdl.pipeline.jobs import run_job
+    from mmdl.pipeline.run import Realization
+
+    seeds = _seeds(args.seeds if args.seeds is not None else str(args.seed))
+    slurm = None
+    if args.slurm or args.slurm_config:
+        slurm = cluster.SlurmOptions.from_sources(
+            args.slurm_config, account=args.account, partition=args.partition, walltime=args.walltime,
+            cores=args.cores, memory=args.memory, gpus=args.gpus, processes=args.processes, jobs=args.jobs)
+    try:
+        if slurm is not None and args.dry_run:
+            print(cluster.slurm_job_script(slurm))
+            return 0
+        # build (and so check) the configuration before any cluster starts
+        template = Realization(seeds[0], args.preset, args.root, args.model, args.kappa, args.patch,
+                               args.skip_vaegan, threads=args.threads)
+        seed_memory = args.seed_memory * 1e9 if args.seed_memory else template.memory_estimate()
+        plan = None
+        if not args.scheduler and slurm is None:
+            plan = cluster.local_plan(args.workers, args.threads_per_worker, seed_memory=seed_memory)
+        if args.dry_run:
+            print(plan.describe() if plan else f"scheduler {args.scheduler}")
+            print(f"{len(seeds)} seeds, one seed's heaviest task ~{seed_memory / 1e9:.1f} GB")
+            return 0
+        dashboard = None if args.dashboard in ("none", "") else args.dashboard
+        with cluster.open_client(args.scheduler, slurm, plan, dashboard_address=dashboard,
+                                 timeout=args.connect_timeout) as (client, desc):
+            print(desc, file=sys.stderr)
+            summary = run_job(seeds, args.preset, args.root, args.model, client, kappa=args.kappa,
+                              patch=args.patch, skip_vaegan=args.skip_vaegan, threads=args.threads,
+                              force=args.force, retries=args.retries, seed_memory=seed_memory,
+                              max_in_flight=args.max_seeds, lease_timeout=args.lease_timeout,
+                              log=args.log or True, progress=not args.no_progress, cluster=desc)
+    except cluster.ClusterError as err:
+        print(f"mmdl: error: {err}", file=sys.stderr)
+        return 2
+    print(summary.table())
+    return 1 if summary.failed else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,8 +212,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-vaegan", action="store_true", help="PIXGAN only (for already non-Gaussian input kappa)")
     p.add_argument("--patch", nargs=4, type=float, metavar=("RA0", "RA1", "DEC0", "DEC1"),
                    help="only this RA/Dec box [degrees]")
-    p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+    p.add_argument("--threads", type=int, help="torch/ducc0 threads per worker (default: its share of the cores)")
     p.add_argument("--force", action="store_true", help="regenerate committed seeds")
+    g = p.add_argument_group("bulk jobs (--seeds, or any option below: a dask cluster; docs/hpc.md)")
+    g.add_argument("--workers", type=int, help="LocalCluster worker processes (default: sized to cores and memory)")
+    g.add_argument("--threads-per-worker", type=int, help="dask threads per LocalCluster worker (default 1)")
+    g.add_argument("--scheduler", metavar="ADDRESS", help="join a dask scheduler: tcp://host:port or a scheduler file")
+    g.add_argument("--connect-timeout", type=float, default=5.0, help="seconds to wait for --scheduler (default 5)")
+    g.add_argument("--dashboard", default=":8787", help="LocalCluster dashboard address, or 'none' (default :8787)")
+    g.add_argument("--retries", type=int, default=2, help="retries of a failed task (default 2)")
+    g.add_argument("--max-seeds", type=int, help="seeds in flight at most (default: worker threads and memory)")
+    g.add_argument("--seed-memory", type=float, help="GB of one seed's heaviest task (default: estimated from the preset)")
+    g.add_argument("--lease-timeout", type=float, default=120.0,
+                   help="seconds without heartbeat after which another job's seed lease is stale (default 120)")
+    g.add_argument("--log", help="job log, JSON lines (default: <root>/logs/generate-<time>-<host>-<pid>.jsonl)")
+    g.add_argument("--no-progress", action="store_true", help="no live progress display")
+    g.add_argument("--dry-run", action="store_true", help="print the SLURM job script (with --slurm) or the plan")
+    g = p.add_argument_group("SLURM (dask-jobqueue: pip install 'mmdl[hpc]')")
+    g.add_argument("--slurm", action="store_true", help="run on SLURM jobs built with dask-jobqueue")
+    g.add_argument("--slurm-config", metavar="TOML", help="SLURM options from a file ([slurm] table; flags override)")
+    g.add_argument("--account")
+    g.add_argument("--partition")
+    g.add_argument("--walltime", help="per job, HH:MM:SS (workers retire before it)")
+    g.add_argument("--cores", type=int, help="cores per job")
+    g.add_argument("--memory", help="memory per job, e.g. 64GB")
+    g.add_argument("--gpus", type=int, help="GPUs per job")
+    g.add_argument("--processes", type=int, help="dask worker processes per job")
+    g.add_argument("--jobs", type=int, help="SLURM jobs kept running")
     p.set_defaults(func=_cmd_generate)
 
     p = rooted(sub.add_parser("ls", help="list committed realizations (or --products)"))

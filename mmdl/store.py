@@ -303,3 +303,18 @@ def clean_staging(root=None) -> list[Path]:
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
             removed.append(p)
     return removed
+
+
+def clean_seed_staging(root, release: str, seed: int, pixelization: str = "car") -> list[Path]:
+    """Remove the staging groups of one (release, seed, pixelization) left by writers that died,
+    and interrupted replacements (``trash-*``). Safe beside other writers of *other* seeds; call it
+    while holding the seed's lease (``mmdl.pipeline.lease``)."""
+    staging = root_dir(root) / "store" / STAGING
+    removed = []
+    if staging.is_dir():
+        prefix = f"{release}-{int(seed):05d}-{pixelization}-"
+        for p in staging.iterdir():
+            if (p.name.startswith(prefix) and p.name.endswith(".zarr")) or p.name.startswith("trash-"):
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(p)
+    return removed

@@ -32,7 +32,7 @@ from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d, corr
 from mmdl.pipeline.frequencies import block_indices, sources_at, tsz_at
 from mmdl.pipeline.kappa import gaussian_kappa, read_kappa
 from mmdl.pipeline.model import SMOOTH, load_model
-from mmdl.pipeline.presets import load_preset
+from mmdl.pipeline.presets import Preset, load_preset
 from mmdl.pipeline.seeds import layout_record
 from mmdl.store import DEFAULT_RELEASE, STAGING, GroupWriter, MapGeometry, group_path, root_dir
 
@@ -46,6 +46,45 @@ def peak_rss_gb() -> float:
             if line.startswith("VmHWM:"):
                 return int(line.split()[1]) / 2**20
     return float("nan")
+
+
+def reset_peak_rss() -> None:
+    """Restart this process's peak-RSS count (Linux ``clear_refs``), so a task measures its own peak."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass
+
+
+@functools.lru_cache(maxsize=1)
+def tune_allocator() -> bool:
+    """Undo, once per process, dask's ``MALLOC_TRIM_THRESHOLD_=65536`` for its workers: setting it
+    turns off glibc's adaptive mmap threshold, so every buffer above 128 kB is a fresh mmap and
+    page-faulted again; band inference ran 1.6x slower for it (measured). Buffers below 32 MB come
+    from the heap again, and the heap keeps up to 256 MB of free memory."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(libc.mallopt(m_mmap_threshold, 32 * 2**20) and libc.mallopt(m_trim_threshold, 256 * 2**20))
+
+
+def set_threads(n: int | None) -> None:
+    """Threads for torch, ducc0 and pixell (OpenMP) in this process: a dask worker's share of its
+    host's cores, so that worker threads x library threads never exceed the cores."""
+    if not n:
+        return
+    n = max(1, int(n))
+    for var in ("OMP_NUM_THREADS", "DUCC0_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(n)
+    import torch
+
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
 
 
 @dataclass
@@ -115,8 +154,9 @@ class Realization:
         self.seed = int(seed)
         if self.seed < 0:
             raise ValueError(f"seeds are non-negative integers; got {seed}")
-        self.preset = load_preset(preset)
+        self.preset = preset if isinstance(preset, Preset) else load_preset(preset)
         self.model = load_model(model or self.preset.model)
+        self._kappa_source = str(Path(kappa).resolve()) if isinstance(kappa, str | Path) else None
         self.root, self.release = root_dir(root), release
         self.shape, self.wcs = fullsky_geometry(self.preset.res_arcmin)
         self.tiling = tiling_for(self.shape, self.wcs, self.preset.tile, self.preset.overlap)
@@ -132,6 +172,64 @@ class Realization:
         self.identity = {"preset": self.preset.record(), "model": self.model.record(), "patch": self.patch,
                          "kappa": _kappa_identity(kappa, self.kappa_input),
                          "skip_vaegan": self.skip_vaegan, "mmdl_version": __version__}
+
+    def for_seed(self, seed: int) -> Realization:
+        """The same configuration for another seed (no files read again)."""
+        import copy
+
+        other = copy.copy(self)
+        other.seed = int(seed)
+        if other.seed < 0:
+            raise ValueError(f"seeds are non-negative integers; got {seed}")
+        other.work = self.root / "store" / STAGING / f"work-{self.release}-{other.seed:05d}"
+        return other
+
+    def spec(self) -> str:
+        """This realization as a small JSON text (preset values, absolute paths), from which
+        :func:`from_spec` rebuilds it in another process: what dask tasks ship instead of maps."""
+        if self.kappa_input is not None and self._kappa_source is None:
+            raise ValueError("a kappa given as an array cannot be shipped to dask workers; pass a file")
+        return json.dumps({"seed": self.seed, "preset": self.preset.record(), "root": str(self.root),
+                           "model": str(self.model.path), "kappa": self._kappa_source, "patch": self.patch,
+                           "skip_vaegan": self.skip_vaegan, "release": self.release, "threads": self.threads},
+                          sort_keys=True)
+
+    def memory_estimate(self) -> float:
+        """Peak memory of one seed's heaviest task [bytes], from the measured figures
+        (docs/performance.md): ~0.4 GB of interpreter, torch and model, plus the lensing band
+        (~100 B per output pixel) and pixell's full-sky lensing grid (~11 B per pixel). Demo: 2.0 GB
+        (1.8 measured); paper: 16 GB (14.2 measured)."""
+        ny, nx = self.shape
+        return 0.4e9 + min(self.lens_band_rows(), ny) * nx * 100.0 + 11.0 * ny * nx
+
+    def pending(self) -> list[str]:
+        """Stages not yet recorded as done in the work directory (all of them when there is none)."""
+        path = self.work / "state.json"
+        if path.is_file():
+            state = json.loads(path.read_text())
+            if state.get("identity") == self.identity:
+                return [s for s in STAGES if s not in state["done"]]
+        return list(STAGES)
+
+    def mark_done(self, stage: str) -> None:
+        state = self._state()
+        if stage not in state["done"]:
+            state["done"].append(stage)
+            self._save(state)
+
+    def clean_partial(self) -> list[Path]:
+        """Remove files half-written by a killed process in the work directory (temporary band and
+        state files, zarr ``.partial`` chunks); call only while holding the seed's lease."""
+        removed = []
+        if self.work.is_dir():
+            for p in self.work.rglob("*"):
+                if p.is_file() and (p.name.endswith(".partial") or ".tmp" in p.name):
+                    p.unlink(missing_ok=True)
+                    removed.append(p)
+        return removed
+
+    def finish(self) -> None:
+        shutil.rmtree(self.work, ignore_errors=True)
 
     # -- state
     def _state(self) -> dict:
@@ -178,30 +276,35 @@ class Realization:
             gaussian_kappa(self.seed, self.shape, self.wcs, self.preset.lmax, out=out)
         out.flush()
 
+    def todo_bands(self) -> list[int]:
+        return [b for b in self.bands if not bandlib.band_file(self.work, b).is_file()]
+
+    def run_band(self, band: int, threads: int | None = None) -> dict:
+        """Infer, stitch and save one band (a no-op when saved before); returns a small record."""
+        threads = threads or self.threads
+        kappa = np.load(self.work / "kappa.npy", mmap_mode="r")  # the band's rows only are read
+        run = _runner(str(self.model.path), threads, self.preset.batch_size, self.skip_vaegan)
+        return bandlib.infer_band(self.work, kappa, self.tiling, band, run, self.preset.stitch_smooth, self.cols)
+
     def stage_bands(self, client=None, progress=None):
-        threads = self.threads
-        if client is not None and threads is None:  # torch threads x worker threads <= cores
-            threads = max(1, (os.cpu_count() or 1) // max(1, sum(client.nthreads().values())))
-        args = (str(self.model.path), threads, self.preset.batch_size, self.skip_vaegan)
-        todo = [b for b in self.bands if not bandlib.band_file(self.work, b).is_file()]
-        work, tiling, smooth, cols = self.work, self.tiling, self.preset.stitch_smooth, self.cols
-
-        def task(b):  # ships paths and the tiling, never the maps; each process loads the model once
-            kappa = np.load(work / "kappa.npy", mmap_mode="r")
-            return bandlib.infer_band(work, kappa, tiling, b, _runner(*args), smooth, cols)
-
+        todo = self.todo_bands()
         if client is None:
             for b in todo:
-                task(b)
+                self.run_band(b)
                 if progress:
                     progress(1)
-        else:
+        else:  # each task rebuilds this realization from its spec (paths only) and runs one band
             from dask.distributed import as_completed
 
-            futures = client.map(task, todo, pure=False, retries=2)
+            from mmdl.pipeline.cluster import worker_threads
+
+            threads = {} if self.threads else worker_threads(client)
+            spec = self.spec()
+            futures = [client.submit(stage_task, spec, "band", b, threads, pure=False, retries=2) for b in todo]
             for _ in as_completed(futures):
                 if progress:
                     progress(1)
+            client.gather(futures)
 
     def stage_stitch(self):
         raw = self._channels("raw", self.shape, chunk_rows=self.tiling.stride)  # one chunk per band
@@ -262,8 +365,9 @@ class Realization:
         full-sky transform at lmax, so fewer, larger bands are faster."""
         return max(1, int(budget_bytes // (150 * self.shape[1])))
 
-    def stage_products(self, force=False) -> Path:
-
+    def stage_products(self, force=False, before_commit=None) -> Path:
+        """Write the products shard by shard, verify, commit (``before_commit()`` is called first:
+        the job runner checks its lease there) and record them in the catalogue."""
         from mmdl.catalog import commit
 
         corrected = self._channels("corrected")
@@ -315,6 +419,8 @@ class Realization:
                     writer.write("radio", radio, index=i, rows=sl[0])
                     total = t[0] + ksz + tsz + cib + radio
                     writer.write("total", total, index=i, rows=sl[0])
+            if before_commit is not None:
+                before_commit()
             path = writer.commit()
         except BaseException:
             writer.abort()
@@ -358,6 +464,64 @@ class Realization:
                 return summary
         shutil.rmtree(self.work, ignore_errors=True)
         return summary
+
+
+@functools.lru_cache(maxsize=8)
+def from_spec(spec: str) -> Realization:
+    """Rebuild a realization from :meth:`Realization.spec` (cached per process)."""
+    d = json.loads(spec)
+    return Realization(d["seed"], Preset(**d["preset"]), d["root"], d["model"], d["kappa"], d["patch"],
+                       d["skip_vaegan"], d["release"], d["threads"])
+
+
+def stage_task(spec: str, stage: str, band: int | None = None, threads=None, force: bool = False,
+               lease=None) -> dict:
+    """One stage (or, for ``stage="band"``, one band) of one seed, as a dask task.
+
+    ``threads``: {worker address: library threads} (see ``mmdl.pipeline.cluster.worker_threads``);
+    ``lease``: (path, token) of the seed's lease, checked before the products are committed. Writes
+    into the work directory and the store; returns a small record (seconds, peak RSS of the task,
+    tiles, worker)."""
+    worker = None
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        pass
+    n = None
+    if isinstance(threads, dict) and worker is not None:
+        n = threads.get(worker.address)
+        if n is None:  # a worker that joined after the plan was made
+            n = max(1, (os.cpu_count() or 1) // max(1, worker.state.nthreads))
+    elif isinstance(threads, int):
+        n = threads
+    real = from_spec(spec)
+    tune_allocator()
+    set_threads(real.threads or n)
+    reset_peak_rss()
+    t0 = time.perf_counter()
+    rec = {"seed": real.seed, "stage": stage, "band": band, "tiles": 0}
+    if stage == "band":
+        out = real.run_band(band, real.threads or n)
+        rec["tiles"] = 0 if out.get("skipped") else out.get("tiles", 0)
+    elif stage == "products":
+        check = None
+        if lease is not None:
+            from mmdl.pipeline.lease import LeaseLost, read_holder
+
+            def check():
+                holder = read_holder(Path(lease[0]))
+                if not holder or holder.get("token") != lease[1]:
+                    raise LeaseLost(f"seed {real.seed}: the lease was taken over by another job; not committing")
+        rec["path"] = str(real.stage_products(force, before_commit=check))
+    elif stage in STAGES and stage != "bands":
+        getattr(real, f"stage_{stage}")()
+    else:
+        raise ValueError(f"unknown stage {stage!r}; valid: band, {', '.join(s for s in STAGES if s != 'bands')}")
+    rec.update(seconds=time.perf_counter() - t0, peak_rss_gb=peak_rss_gb(),
+               worker=worker.address if worker is not None else None, pid=os.getpid())
+    return rec
 
 
 def generate(seed: int, preset="demo", root=None, model=None, kappa=None, patch=None, skip_vaegan=False,
