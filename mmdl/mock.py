@@ -1,0 +1,394 @@
+"""A mock "S10-like" sky: the stand-in training sky of the demo model, and test data.
+
+Not a simulation of the Universe: a seeded, cheap sky with the statistical traits the networks
+must learn, on any CAR geometry (full sky or patch):
+
+- kappa: a lognormal field, kappa = lam (exp(g - var_g / 2) - 1), whose C_L equals the shipped
+  C_L^kk (the Gaussian g has the spectrum that the lognormal transform maps onto it);
+- haloes: Poisson draws in a few mass bins, dN/dM ~ M^-slope, tracing exp(b(M) g) with a bias that
+  grows with mass;
+- tsz: a Gaussian profile per halo, FWHM theta(M) ~ M^(1/3), integrated Compton Y ~ M^(5/3), so
+  negative at 148 GHz and steeply rising with mass;
+- ksz: a Gaussian field correlated with kappa plus a random-sign term per halo (tau v ~ M);
+- cib / radio: point sources with power-law counts dN/dS ~ S^-gamma at 148 GHz, CIB many, faint and
+  clustered (bias on g), radio rarer, brighter, weakly clustered; per-source spectral indices from the
+  tabulated means and covariances give the fluxes at all six frequencies.
+
+Maps are at 148 GHz in uK_CMB (kappa dimensionless); source maps are catalogue fluxes binned into
+the pixel holding each source. ``write_s10`` writes the sky in the S10 file layout (HEALPix Jy/sr
+maps, catalogue text files) that ``mmdl.train.s10`` reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmdl import products
+from mmdl.geometry import is_fullsky, row_dec, row_pixel_area
+from mmdl.sky import draw_spectral_indices, mjy_to_uk, theory_spectra, tsz_spectral_function
+from mmdl.sky.spectral_index import SPECTRAL_INDEX_FREQUENCIES_GHZ
+from mmdl.sky.units import T_CMB_K
+
+FREQUENCIES = products.FREQUENCIES_GHZ  # catalogue flux columns, GHz
+I148 = FREQUENCIES.index(148)
+ARCMIN = np.pi / 180 / 60
+DEG2_PER_SR = (180 / np.pi) ** 2
+SEED_CODES = {"kappa": 11, "haloes": 12, "ksz": 13, "cib": 14, "radio": 15, "cib_index": 16, "radio_index": 17}
+
+
+@dataclass(frozen=True)
+class SourceModel:
+    """Power-law counts dN/dS ~ S^-gamma for s_min <= S_148 <= s_max [mJy], density [deg^-2], bias on g."""
+
+    density_deg2: float
+    s_min_mjy: float
+    s_max_mjy: float
+    gamma: float
+    bias: float
+
+
+@dataclass(frozen=True)
+class MockConfig:
+    """Parameters of the mock sky (defaults tuned to S10-like pixel statistics at 0.5'-4')."""
+
+    kappa_shift: float = 0.35  # lognormal shift lam: kappa >= -lam
+    halo_density_deg2: float = 3.0  # haloes with m_min <= M <= m_max, per deg^2
+    m_min: float = 3e13  # M_sun
+    m_max: float = 2e15
+    mass_slope: float = 2.0  # dN/dM ~ M^-slope
+    mass_bins: int = 4
+    halo_bias_1e14: float = 6.0  # bias on g at 1e14 M_sun, scaling as (M / 1e14)^0.3
+    theta_1e14_arcmin: float = 2.0  # tsz/ksz profile FWHM at 1e14 M_sun, ~ M^(1/3)
+    y_1e14_arcmin2: float = 3e-5  # integrated Compton Y at 1e14 M_sun [arcmin^2], ~ M^(5/3)
+    ksz_cluster_ratio: float = 0.25  # cluster |kSZ| / |tSZ_148| at 1e14 M_sun, ~ M^(-2/3)
+    ksz_d3000_uk2: float = 1.5  # Gaussian kSZ D_l at l = 3000 [uK^2], D_l ~ (l / 3000)^0.3
+    ksz_kappa_corr: float = 0.3  # correlation coefficient of Gaussian kSZ with g, per l
+    cib: SourceModel = field(default_factory=lambda: SourceModel(300.0, 0.05, 300.0, 2.5, 1.5))
+    radio: SourceModel = field(default_factory=lambda: SourceModel(20.0, 0.1, 3000.0, 2.0, 0.3))
+
+    def record(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Catalog:
+    """Point sources: ra, dec [deg] (n,), flux [mJy] (n, 6) at ``FREQUENCIES``, indices (n, 5)."""
+
+    ra: np.ndarray
+    dec: np.ndarray
+    flux: np.ndarray
+    alpha: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.ra)
+
+
+@dataclass
+class MockSky:
+    """Maps (ny, nx) at 148 GHz [uK_CMB; kappa dimensionless] on ``shape, wcs``; catalogues; haloes."""
+
+    seed: int
+    shape: tuple
+    wcs: object
+    lmax: int
+    maps: dict
+    catalogs: dict
+    haloes: dict  # ra, dec [deg], mass [M_sun]
+    config: MockConfig
+
+    def source_map(self, component: str, nu_ghz: int = 148, flux_cut_mjy: float | None = None) -> np.ndarray:
+        """``component`` ('cib'|'radio') at ``nu_ghz`` [uK_CMB]; pixels whose summed 148 GHz flux exceeds
+        ``flux_cut_mjy`` are zeroed at every frequency (the survey mask of the paper)."""
+        cat = self.catalogs[component]
+        nu = FREQUENCIES.index(int(nu_ghz))
+        mjy = bin_sources(cat.ra, cat.dec, cat.flux[:, nu], self.shape, self.wcs)
+        if flux_cut_mjy is not None:
+            s148 = mjy if nu == I148 else bin_sources(cat.ra, cat.dec, cat.flux[:, I148], self.shape, self.wcs)
+            mjy[s148 > flux_cut_mjy] = 0.0
+        area = row_pixel_area(self.shape, self.wcs)[:, None]
+        return mjy_to_uk(mjy, nu_ghz, area).astype(np.float32)
+
+    def alm(self, component: str, lmax: int | None = None) -> np.ndarray:
+        """alm (complex128) of a smooth map (kappa, ksz, tsz at 148 GHz); full-sky mocks only."""
+        return _analyze(self.maps[component], self.shape, self.wcs, lmax or self.lmax)
+
+    def sources(self, component: str):
+        """(ra, dec [deg], S_148 [mJy]) of 'cib' or 'radio' (the interface of ``train.s10.S10Inputs``)."""
+        cat = self.catalogs[component]
+        return cat.ra, cat.dec, cat.flux[:, I148]
+
+    def network_maps(self, flux_cut_mjy: float = 7.0) -> np.ndarray:
+        """(5, ny, nx) float32 in the network channel order, sources cut at ``flux_cut_mjy`` (148 GHz)."""
+        out = np.empty((5,) + tuple(self.shape), np.float32)
+        for c, name in enumerate(products.NETWORK_CHANNELS):
+            out[c] = self.source_map(name, 148, flux_cut_mjy) if name in ("cib", "radio") else self.maps[name]
+        return out
+
+
+# ----------------------------------------------------------------------------- harmonic helpers
+
+def legendre_table(lmax: int, mu: np.ndarray):
+    """Yield (l, P_l(mu)) for l = 0..lmax by the three-term recurrence."""
+    p0, p1 = np.ones_like(mu), mu.copy()
+    yield 0, p0
+    if lmax >= 1:
+        yield 1, p1
+    for ell in range(2, lmax + 1):
+        p0, p1 = p1, ((2 * ell - 1) * mu * p1 - (ell - 1) * p0) / ell
+        yield ell, p1
+
+
+def lognormal_gaussian_cl(cl: np.ndarray, shift: float) -> np.ndarray:
+    """C_l of the Gaussian g such that lam (exp(g - var/2) - 1) has spectrum ``cl`` (l = 0..lmax).
+
+    xi(theta) = sum (2l+1)/(4 pi) C_l P_l; xi_g = ln(1 + xi / lam^2); C_l^g = 2 pi int xi_g P_l dmu,
+    by Gauss-Legendre quadrature with 2 lmax + 2 nodes. Negative C_l^g (none for CMB-lensing-like
+    spectra) are clipped to zero."""
+    lmax = len(cl) - 1
+    mu, w = np.polynomial.legendre.leggauss(2 * lmax + 2)
+    xi = np.zeros_like(mu)
+    for ell, p in legendre_table(lmax, mu):
+        xi += (2 * ell + 1) / (4 * np.pi) * cl[ell] * p
+    xig = np.log1p(xi / shift**2)
+    clg = np.empty(lmax + 1)
+    for ell, p in legendre_table(lmax, mu):
+        clg[ell] = 2 * np.pi * np.sum(w * xig * p)
+    clg[:2] = 0.0
+    return np.clip(clg, 0.0, None)
+
+
+def _white_alm(rng: np.random.Generator, lmax: int) -> np.ndarray:
+    """Unit-variance complex alm (healpy/pixell order); m = 0 real."""
+    n = (lmax + 1) * (lmax + 2) // 2
+    alm = (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / np.sqrt(2)
+    alm[: lmax + 1] = rng.standard_normal(lmax + 1)
+    return alm
+
+
+def _synthesize(alm, shape, wcs) -> np.ndarray:
+    from pixell import curvedsky, enmap
+
+    return np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs, np.float64)))
+
+
+def _analyze(m, shape, wcs, lmax) -> np.ndarray:
+    from pixell import curvedsky, enmap
+
+    return curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax)
+
+
+def gaussian_beam(fwhm_arcmin: float, lmax: int) -> np.ndarray:
+    sigma = fwhm_arcmin * ARCMIN / np.sqrt(8 * np.log(2))
+    ell = np.arange(lmax + 1)
+    return np.exp(-0.5 * ell * (ell + 1) * sigma**2)
+
+
+def _filter(m: np.ndarray, fl: np.ndarray, shape, wcs, lmax: int) -> np.ndarray:
+    """m convolved with the isotropic filter fl(l): harmonic on the full sky, flat FFT on a patch."""
+    from pixell import curvedsky, enmap
+
+    if is_fullsky(shape, wcs):
+        return _synthesize(curvedsky.almxfl(_analyze(m, shape, wcs, lmax), fl), shape, wcs)
+    em = enmap.ndmap(np.asarray(m, np.float64), wcs)
+    ell = enmap.modlmap(shape, wcs)
+    f = np.interp(ell, np.arange(len(fl)), fl, right=0.0)
+    return np.asarray(enmap.ifft(enmap.fft(em) * f).real)
+
+
+# ----------------------------------------------------------------------------- point processes
+
+def pixel_positions(iy: np.ndarray, ix: np.ndarray, shape, wcs, rng: np.random.Generator):
+    """(ra, dec) [deg] uniform within CAR pixels (iy, ix)."""
+    from pixell import enmap
+
+    y = iy + rng.uniform(-0.5, 0.5, len(iy))
+    x = ix + rng.uniform(-0.5, 0.5, len(ix))
+    dec, ra = enmap.pix2sky(shape, wcs, np.array([y, x]))
+    return np.mod(np.degrees(ra), 360.0), np.degrees(dec)
+
+
+def bin_sources(ra_deg, dec_deg, flux, shape, wcs) -> np.ndarray:
+    """Sum of ``flux`` per CAR pixel (nearest pixel centre, RA wrapped), float64 (ny, nx)."""
+    from pixell import enmap
+
+    pix = enmap.sky2pix(shape, wcs, np.radians([np.asarray(dec_deg), np.asarray(ra_deg)]))
+    iy = np.rint(pix[0]).astype(np.int64)
+    ix = np.rint(pix[1]).astype(np.int64)
+    ny, nx = shape[-2:]
+    if is_fullsky(shape, wcs):
+        ix = np.mod(ix, nx)
+        iy = np.clip(iy, 0, ny - 1)
+    keep = (iy >= 0) & (iy < ny) & (ix >= 0) & (ix < nx)
+    out = np.bincount(iy[keep] * nx + ix[keep], weights=np.asarray(flux, float)[keep], minlength=ny * nx)
+    return out.reshape(ny, nx)
+
+
+def poisson_points(weight: np.ndarray, mean_per_pixel: np.ndarray, rng: np.random.Generator):
+    """Pixel indices (iy, ix), repeated per point, of Poisson draws with mean ``mean_per_pixel * weight``."""
+    counts = rng.poisson(np.asarray(mean_per_pixel * weight, np.float64))
+    flat = np.flatnonzero(counts)
+    idx = np.repeat(flat, counts.ravel()[flat])
+    return np.unravel_index(idx, weight.shape)
+
+
+def power_law_fluxes(n: int, model: SourceModel, rng: np.random.Generator) -> np.ndarray:
+    """n fluxes [mJy] with dN/dS ~ S^-gamma on [s_min, s_max] (inverse CDF)."""
+    a = 1.0 - model.gamma
+    lo, hi = model.s_min_mjy**a, model.s_max_mjy**a
+    return (lo + rng.uniform(size=n) * (hi - lo)) ** (1.0 / a)
+
+
+def _tracer_weight(g: np.ndarray, var_g: float, bias: float) -> np.ndarray:
+    """exp(b g - b^2 var / 2): a positive tracer field of mean one."""
+    return np.exp(bias * g - 0.5 * bias**2 * var_g)
+
+
+# ----------------------------------------------------------------------------- the sky
+
+def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None) -> MockSky:
+    """Draw the mock sky for ``seed`` on a CAR geometry, band-limited at ``lmax`` (smooth fields).
+
+    Every piece has its own stream, ``SeedSequence([seed, code])``, so e.g. the CIB of a seed does
+    not change when the halo model does."""
+    from pixell import curvedsky
+
+    cfg = config or MockConfig()
+    shape = tuple(shape[-2:])
+
+    def rng(name):
+        return np.random.default_rng(np.random.SeedSequence([int(seed), SEED_CODES[name]]))
+
+    # kappa: lognormal with the shipped C_L^kk
+    clkk = theory_spectra(lmax)["kk"]
+    clg = lognormal_gaussian_cl(clkk, cfg.kappa_shift)
+    ell = np.arange(lmax + 1)
+    var_g = float(np.sum((2 * ell + 1) / (4 * np.pi) * clg))
+    white = _white_alm(rng("kappa"), lmax)
+    g = _synthesize(curvedsky.almxfl(white, np.sqrt(clg)), shape, wcs)
+    kappa = cfg.kappa_shift * np.expm1(g - 0.5 * var_g)
+    if is_fullsky(shape, wcs):  # back onto l <= lmax, like every smooth map here
+        kappa = _synthesize(_analyze(kappa, shape, wcs, lmax), shape, wcs)
+
+    area = row_pixel_area(shape, wcs)[:, None] * np.ones((1, shape[1]))
+    area_deg2 = area * DEG2_PER_SR
+
+    # haloes per mass bin
+    r = rng("haloes")
+    edges = np.geomspace(cfg.m_min, cfg.m_max, cfg.mass_bins + 1)
+    a = 1.0 - cfg.mass_slope
+    frac = (edges[1:] ** a - edges[:-1] ** a) / (cfg.m_max**a - cfg.m_min**a)
+    halo_ra, halo_dec, halo_m = [], [], []
+    tsz = np.zeros(shape)
+    ksz_clusters = np.zeros(shape)
+    for b in range(cfg.mass_bins):
+        m_mid = np.sqrt(edges[b] * edges[b + 1])
+        bias = cfg.halo_bias_1e14 * (m_mid / 1e14) ** 0.3
+        iy, ix = poisson_points(_tracer_weight(g, var_g, bias), cfg.halo_density_deg2 * frac[b] * area_deg2, r)
+        n = len(iy)
+        u = r.uniform(size=n)
+        lo, hi = edges[b] ** a, edges[b + 1] ** a
+        mass = (lo + u * (hi - lo)) ** (1.0 / a)
+        ra, dec = pixel_positions(iy, ix, shape, wcs, r)
+        halo_ra.append(ra)
+        halo_dec.append(dec)
+        halo_m.append(mass)
+        # integrated signal per halo -> per-pixel surface brightness of a delta, then the profile
+        y_sr = cfg.y_1e14_arcmin2 * ARCMIN**2 * (mass / 1e14) ** (5 / 3)
+        t_int = float(tsz_spectral_function(148)) * T_CMB_K * 1e6 * y_sr  # uK sr
+        v = r.standard_normal(n)
+        k_int = cfg.ksz_cluster_ratio * np.abs(t_int) * (mass / 1e14) ** (-2 / 3) * v
+        beam = gaussian_beam(cfg.theta_1e14_arcmin * (m_mid / 1e14) ** (1 / 3), lmax)
+        tsz += _filter(bin_sources(ra, dec, t_int, shape, wcs) / area, beam, shape, wcs, lmax)
+        ksz_clusters += _filter(bin_sources(ra, dec, k_int, shape, wcs) / area, beam, shape, wcs, lmax)
+
+    # Gaussian kSZ, correlated with g per multipole
+    d = cfg.ksz_d3000_uk2 * (np.maximum(ell, 1) / 3000.0) ** 0.3
+    clksz = np.where(ell >= 2, 2 * np.pi * d / np.maximum(ell * (ell + 1), 1), 0.0)
+    rho = cfg.ksz_kappa_corr
+    own = _white_alm(rng("ksz"), lmax)
+    ksz_alm = curvedsky.almxfl(rho * white + np.sqrt(1 - rho**2) * own, np.sqrt(clksz))
+    ksz = _synthesize(ksz_alm, shape, wcs) + ksz_clusters
+
+    catalogs = {}
+    for comp in ("cib", "radio"):
+        model = getattr(cfg, comp)
+        rs = rng(comp)
+        iy, ix = poisson_points(_tracer_weight(g, var_g, model.bias), model.density_deg2 * area_deg2, rs)
+        ra, dec = pixel_positions(iy, ix, shape, wcs, rs)
+        s148 = power_law_fluxes(len(ra), model, rs)
+        alpha = draw_spectral_indices(len(ra), comp, rng(f"{comp}_index"))
+        catalogs[comp] = Catalog(ra, dec, fluxes_at_all_frequencies(s148, alpha), alpha)
+
+    maps = {"kappa": kappa.astype(np.float32), "ksz": ksz.astype(np.float32), "tsz": tsz.astype(np.float32)}
+    sky = MockSky(seed=int(seed), shape=shape, wcs=wcs, lmax=int(lmax), maps=maps, catalogs=catalogs,
+                  haloes={"ra": np.concatenate(halo_ra), "dec": np.concatenate(halo_dec),
+                          "mass": np.concatenate(halo_m)}, config=cfg)
+    for comp in ("cib", "radio"):
+        maps[comp] = sky.source_map(comp)
+    return sky
+
+
+def fluxes_at_all_frequencies(s148: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """(n, 6) fluxes at ``FREQUENCIES`` from 148 GHz fluxes and index vectors (n, 5) [same unit]."""
+    out = np.empty((len(s148), len(FREQUENCIES)), np.float64)
+    for i, nu in enumerate(FREQUENCIES):
+        out[:, i] = s148 if nu == 148 else s148 * (nu / 148) ** alpha[:, SPECTRAL_INDEX_FREQUENCIES_GHZ.index(nu)]
+    return out
+
+
+def equatorial_rows(shape, wcs, dec_max_deg: float) -> slice:
+    """Rows of a CAR geometry with |dec| < dec_max_deg."""
+    rows = np.flatnonzero(np.abs(np.degrees(row_dec(shape, wcs))) < dec_max_deg)
+    return slice(int(rows[0]), int(rows[-1]) + 1)
+
+
+# ----------------------------------------------------------------------------- S10 layout
+
+def write_s10(sky: MockSky, directory, nside: int | None = None) -> Path:
+    """Write ``sky`` (full sky) in the S10 layout of :mod:`mmdl.train.s10`: kappa, ksz, tsz at 148 GHz
+    as HEALPix RING maps (nside from the resolution unless given; Jy/sr, tsz / 0.75) through alm at
+    ``sky.lmax``, and the catalogues as text (CIB fluxes / 0.75), so the S10 loader's conventions
+    give back the mock's own values."""
+    import healpy
+
+    from mmdl.convert import nside_for_res
+    from mmdl.sky import uk_to_jysr
+    from mmdl.train import s10
+
+    if not is_fullsky(sky.shape, sky.wcs):
+        raise ValueError("write_s10 needs a full-sky mock (S10 files are full-sky HEALPix maps)")
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    nside = nside or nside_for_res(abs(sky.wcs.wcs.cdelt[0]) * 60)
+    for comp in s10.SMOOTH_COMPONENTS:
+        alm = _analyze(sky.maps[comp], sky.shape, sky.wcs, sky.lmax)
+        m = healpy.alm2map(alm, nside, lmax=sky.lmax)
+        unit = ""
+        if comp != "kappa":
+            m = m * uk_to_jysr(148) / s10.S10_RESCALE.get(comp, 1.0)
+            unit = "Jy/sr"
+        healpy.write_map(out / s10.map_file(comp), m.astype(np.float32), nest=False, column_units=unit,
+                         overwrite=True, dtype=np.float32)
+    header = f"id ra[deg] dec[deg] z S30 S90 S148 S219 S277 S350 [mJy] (mmdl mock sky, seed {sky.seed})"
+    radio = sky.catalogs["radio"]
+    _write_catalog(out / s10.RADIO_FILES[0], radio.ra, radio.dec, radio.flux, header)
+    cib = sky.catalogs["cib"]
+    flux = cib.flux / s10.S10_RESCALE["cib"]
+    s350 = flux[:, FREQUENCIES.index(350)]
+    smin, smax = 1e-2, 3e2  # LAMBDA's file split by 350 GHz flux: IRgal_S_1 brightest ... _10 faintest
+    number = np.clip(1 + (10 * np.log(np.maximum(s350, smin) / smax) / np.log(smin / smax)).astype(int), 1, 10)
+    blast = s350 > smax
+    _write_catalog(out / s10.CIB_FILES[0], cib.ra[blast], cib.dec[blast], flux[blast], header)
+    for i in range(1, 11):
+        sel = (number == i) & ~blast
+        _write_catalog(out / f"IRgal_S_{i}.dat", cib.ra[sel], cib.dec[sel], flux[sel], header)
+    return out
+
+
+def _write_catalog(path: Path, ra, dec, flux, header: str) -> None:
+    n = len(ra)
+    table = np.column_stack([np.arange(n), ra, dec, np.zeros(n), flux])
+    np.savetxt(path, table, fmt=["%d", "%.8f", "%.8f", "%.3f"] + ["%.7e"] * flux.shape[1], header=header)
