@@ -289,3 +289,61 @@ def test_flat_bispectrum_gaussian_zero_and_local_type_amplitude():
     amp = np.sum(b * tpl / v) / np.sum(tpl**2 / v)
     err = 1 / np.sqrt(np.sum(tpl**2 / v))
     assert err < 0.05 and abs(amp - 1) < 3 * err, (amp, err)
+
+
+# ----------------------------------------------------------------------------- lensing reconstruction
+
+def test_quadratic_estimator_cross_spectrum_matches_input_kappa():
+    """CMB lensed by a known kappa (pixell lens_map, phi = 2 kappa / L^2 by pixell FFTs), paper noise and
+    beam, l in [100, 3000]: C_L^{kappa_hat kappa} / C_L^{kappa kappa} is 1 within a few per cent."""
+    from pixell import lensing
+
+    from mmdl.sky import theory_spectra
+
+    shape, wcs = geometry.patch_geometry([[-10, 0], [10, 20]], 2.0)
+    th = theory_spectra(6000)
+    edges = np.array([100, 200, 300, 450, 600, 800, 1000, 1300, 1600, 2000])
+    ratios, crosses, norm = [], [], None
+    for s in range(4):
+        kap = enmap.rand_map(shape, wcs, th["kk"][None, None], seed=1 + s)
+        lm = kap.modlmap()
+        phi = enmap.ifft(enmap.fft(kap) * np.where(lm > 0, 2 / np.maximum(lm, 1) ** 2, 0)).real  # kappa = -lap(phi)/2
+        t = enmap.rand_map(shape, wcs, th["unlensed_tt"][None, None], seed=10 + s)
+        obs = S.observe(lensing.lens_map(t, enmap.grad(phi), order=3), seed=s)
+        kh, norm = S.reconstruct_kappa(enmap.ndmap(obs, wcs), th["lensed_tt"], norm=norm)
+        lc, cross, auto = S.reconstruction_cross(kh, kap, edges)
+        ratios.append(cross / auto)
+        crosses.append(cross)
+    # the sampling error from the reconstruction noise N0 = L^4 A / 4 (A: the estimator normalization)
+    from mmdl.stats.spectra import bin_2d, flat_lgrid
+
+    _, _, lmod = flat_lgrid(shape, (2.0, 2.0))
+    _, n0, nmodes = bin_2d(lmod**4 * norm / 4, lmod, edges)
+    sig = np.sqrt((auto + n0) / auto / (nmodes / 2) / len(ratios))
+    r = np.mean(ratios, 0)
+    assert np.all(np.abs(r - 1) < 4 * sig), (r, sig)
+    w = 1 / sig**2
+    amp = np.sum(r * w) / np.sum(w)
+    assert abs(amp - 1) < 0.03, amp
+    ckk = np.interp(lc, np.arange(len(th["kk"])), th["kk"])
+    assert abs(np.sum(np.mean(crosses, 0) / ckk * w) / np.sum(w) - 1) < 0.05
+
+
+def test_foreground_bias_is_percent_of_clean_cross():
+    np.testing.assert_allclose(S.foreground_bias([1.1, 0.95], [1.0, 1.0]), [10.0, -5.0])
+
+
+# ----------------------------------------------------------------------------- realization scatter
+
+def test_knox_scatter_of_gaussian_realizations_matches_the_formula():
+    shape, wcs = geometry.fullsky_geometry(120.0)  # 2-degree full sky: band-limited maps, exact quadrature
+    lmax, nreal = 40, 120
+    cl = theory(lmax)
+    cls = np.array([S.power_spectrum(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=100 + i),
+                                                       enmap.zeros(shape, wcs)), lmax=lmax) for i in range(nreal)])
+    err = np.sqrt(2 / (nreal - 1))  # sampling error of a variance from nreal realizations
+    rel = cls.var(0, ddof=1)[2:] / S.knox_variance(cl)[2:]
+    assert abs(rel.mean() - 1) < 3 * err / np.sqrt(len(rel))
+    out = S.scatter_ratio(cls, np.arange(2, lmax + 2, 6), cl_theory=cl)
+    assert np.all(np.abs(out["ratio"] - 1) < 4 * out["ratio_err"])
+    assert abs(out["ratio"].mean() - 1) < 3 * err / np.sqrt(len(out["ratio"]))

@@ -18,6 +18,15 @@ from mmdl.stats.bispectrum import (
     triangle_counts,
 )
 from mmdl.stats.counts import pixel_fluxes, source_counts
+from mmdl.stats.lensing import (
+    beam_transfer,
+    foreground_bias,
+    lens_patch,
+    observe,
+    qe_normalization,
+    reconstruct_kappa,
+    reconstruction_cross,
+)
 from mmdl.stats.minkowski import (
     gaussian_minkowski,
     minkowski_distance,
@@ -25,6 +34,7 @@ from mmdl.stats.minkowski import (
     minkowski_tiles,
 )
 from mmdl.stats.pdf import one_point_pdf, pdf_distances
+from mmdl.stats.scatter import knox_binned_variance, knox_variance, scatter_ratio, spectrum_scatter
 from mmdl.stats.spectra import (
     alm2cl,
     bin_spectrum,
@@ -41,6 +51,7 @@ __all__ = [
     "SkyMap",
     "alm2cl",
     "as_map",
+    "beam_transfer",
     "bin_by_l",
     "bin_spectrum",
     "binned_spectrum",
@@ -50,18 +61,28 @@ __all__ = [
     "default_lmax",
     "flat_bispectrum",
     "flat_power_spectrum",
+    "foreground_bias",
     "gaussian_minkowski",
+    "knox_binned_variance",
+    "knox_variance",
+    "lens_patch",
     "log_edges",
     "map2alm",
     "minkowski_distance",
     "minkowski_functionals",
     "minkowski_tiles",
+    "observe",
     "one_point_pdf",
     "pdf_distances",
     "pixel_fluxes",
     "power_spectrum",
+    "qe_normalization",
+    "reconstruct_kappa",
+    "reconstruction_cross",
+    "scatter_ratio",
     "source_counts",
     "spectra",
+    "spectrum_scatter",
     "squeezed_bispectrum",
     "triangle_counts",
 ]
