@@ -184,6 +184,21 @@ def _generate_job(args) -> int:
     return 1 if summary.failed else 0
 
 
+def _cmd_report(args) -> int:
+    from mmdl.products import FREQUENCIES_GHZ
+    from mmdl.report import Options, build_report
+
+    if args.frequency not in FREQUENCIES_GHZ:
+        raise ValueError(f"--frequency must be one of {list(FREQUENCIES_GHZ)} GHz; got {args.frequency}")
+    out = args.out or f"report-{args.release or 'mmdl'}-{args.seed}"
+    opts = Options(lmax=args.lmax, bispectrum_lmax=args.bispectrum_lmax, frequency=args.frequency)
+    seeds = _seeds(args.seeds) if args.seeds else None
+    build_report(args.seed, reference=args.reference, root=args.root, release=args.release, out=out,
+                 seeds=seeds, options=opts, log=lambda msg: print(msg, file=sys.stderr))
+    print(f"{out}/index.html")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mmdl", description="Deep-learning simulations of the millimetre-wave sky.")
     ap.add_argument("--version", action="version", version=f"mmdl {__import__('mmdl').__version__}")
@@ -271,6 +286,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--release", default="mmdl")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=_cmd_convert)
+
+    p = rooted(sub.add_parser("report", help="validation figures and HTML page of a realization against a reference"))
+    p.add_argument("--seed", type=int, default=0, help="the realization to validate")
+    p.add_argument("--release", default=None, help="its release (default mmdl)")
+    p.add_argument("--reference", help="RELEASE:SEED to compare with, e.g. mock:0 (default: none)")
+    p.add_argument("--seeds", help="seeds for the realization-scatter figure, e.g. 0-19")
+    p.add_argument("--out", default=None, help="output directory (default report-<release>-<seed>)")
+    p.add_argument("--frequency", type=int, default=148, help="frequency of tsz/cib/radio [GHz] (default 148)")
+    p.add_argument("--lmax", type=int, help="spectra band limit (default: 1250 at 4', 10000 at 0.5')")
+    p.add_argument("--bispectrum-lmax", type=int, default=1000, help="band limit of the bispectra (default 1000)")
+    p.set_defaults(func=_cmd_report)
     return ap
 
 

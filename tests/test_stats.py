@@ -60,7 +60,7 @@ def test_healpix_power_spectrum_and_cross_correlation():
     r_true = 0.6
     m1 = hp.alm2map(a, nside)
     m2 = hp.alm2map(hp.almxfl(a, [r_true] * (lmax + 1)) + hp.almxfl(b, [np.sqrt(1 - r_true**2)] * (lmax + 1)), nside)
-    out = S.spectra({"a": m1, "b": m2}, lmax=200)
+    out = S.all_spectra({"a": m1, "b": m2}, lmax=200)
     edges = np.arange(10, 201, 20)
     lc, gb = S.bin_spectrum(out[("a", "a")], edges)
     _, tb = S.bin_spectrum(cl[:201], edges)

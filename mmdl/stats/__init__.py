@@ -3,16 +3,17 @@
 Inputs are numpy arrays with a geometry: an ``xarray.DataArray`` from :func:`mmdl.open_product` (or
 a cutout of one), a pixell ndmap, a HEALPix RING array, or a plain 2-D patch with ``pixel_size``
 [arcmin]. Modules: ``spectra`` (auto/cross C_ell, binning, r_ell), ``pdf`` (one-point PDFs),
-``minkowski`` (F, U, chi), ``counts`` (dN/dS), ``bispectrum`` (binned and squeezed), ``lensing``
+``minkowski`` (F, U, chi), ``counts`` (dN/dS), ``bispectra`` (binned and squeezed), ``lensing``
 (TT quadratic estimator and foreground bias), ``scatter`` (realization scatter vs Knox).
 No torch. See docs/statistics.md.
 """
 
 from mmdl.stats._maps import SkyMap, as_map, default_lmax
-from mmdl.stats.bispectrum import (
+from mmdl.stats.bispectra import (
     bin_by_l,
     bispectrum,
     bispectrum_distance,
+    default_edges,
     flat_bispectrum,
     squeezed_bispectrum,
     triangle_counts,
@@ -36,6 +37,7 @@ from mmdl.stats.minkowski import (
 from mmdl.stats.pdf import one_point_pdf, pdf_distances
 from mmdl.stats.scatter import knox_binned_variance, knox_variance, scatter_ratio, spectrum_scatter
 from mmdl.stats.spectra import (
+    all_spectra,
     alm2cl,
     bin_spectrum,
     binned_spectrum,
@@ -44,11 +46,11 @@ from mmdl.stats.spectra import (
     log_edges,
     map2alm,
     power_spectrum,
-    spectra,
 )
 
 __all__ = [
     "SkyMap",
+    "all_spectra",
     "alm2cl",
     "as_map",
     "beam_transfer",
@@ -58,6 +60,7 @@ __all__ = [
     "bispectrum",
     "bispectrum_distance",
     "cross_correlation",
+    "default_edges",
     "default_lmax",
     "flat_bispectrum",
     "flat_power_spectrum",
@@ -81,7 +84,6 @@ __all__ = [
     "reconstruction_cross",
     "scatter_ratio",
     "source_counts",
-    "spectra",
     "spectrum_scatter",
     "squeezed_bispectrum",
     "triangle_counts",

@@ -54,32 +54,36 @@ def _functionals_one(u, t, corners, periodic, dy, dx, cell_ok):
     nf = (b00 & b01 & b11 & b10 & ok).sum()
     diag = ((b00 & b11 & ~b01 & ~b10) | (b01 & b10 & ~b00 & ~b11)) & centre & ok
     chi = nv - ne + nf - diag.sum()
-    # boundary length: marching squares, crossing points in cell coordinates (x right, y down)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xb = (t - v00) / (v01 - v00)   # edge y=0, from (0,0) to (1,0)
-        yr = (t - v01) / (v11 - v01)   # edge x=1, from (1,0) to (1,1)
-        xt = (t - v10) / (v11 - v10)   # edge y=1, from (0,1) to (1,1)
-        yl = (t - v00) / (v10 - v00)   # edge x=0, from (0,0) to (0,1)
+    # boundary length: marching squares on the cells the contour crosses, crossing points in cell
+    # coordinates (x right, y down)
     cb, cr, ct, cl = b00 != b01, b01 != b11, b10 != b11, b00 != b10
-    pts = {"b": (xb, 0.0), "r": (1.0, yr), "t": (xt, 1.0), "l": (0.0, yl)}
+    k = cb.astype(np.int8) + cr + ct + cl
+    sel = (k > 0) & ok
+    v00, v01, v11, v10 = v00[sel], v01[sel], v11[sel], v10[sel]
+    cb, cr, ct, cl, k = cb[sel], cr[sel], ct[sel], cl[sel], k[sel]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pts = {"b": ((t - v00) / (v01 - v00), 0.0),   # edge y=0, from (0,0) to (1,0)
+               "r": (1.0, (t - v01) / (v11 - v01)),   # edge x=1, from (1,0) to (1,1)
+               "t": ((t - v10) / (v11 - v10), 1.0),   # edge y=1, from (0,1) to (1,1)
+               "l": (0.0, (t - v00) / (v10 - v00))}   # edge x=0, from (0,0) to (0,1)
     cross = {"b": cb, "r": cr, "t": ct, "l": cl}
 
     def dist(p, q):
         with np.errstate(invalid="ignore"):
             return np.hypot((pts[p][0] - pts[q][0]) * dx, (pts[p][1] - pts[q][1]) * dy)
 
-    k = cb.astype(int) + cr + ct + cl
     length = np.zeros(v00.shape)
-    two = (k == 2) & ok
+    two = k == 2
     for p, q in (("b", "r"), ("b", "t"), ("b", "l"), ("r", "t"), ("r", "l"), ("t", "l")):
-        sel = two & cross[p] & cross[q]
-        length[sel] = dist(p, q)[sel]
-    four = (k == 4) & ok
+        pair = two & cross[p] & cross[q]
+        if pair.any():
+            length[pair] = dist(p, q)[pair]
+    four = k == 4
     if four.any():
-        iso = (b00 & b11 & centre) | (b01 & b10 & ~centre)   # segments cut off corners 01 and 10
-        l_iso = dist("b", "r") + dist("t", "l")
-        l_other = dist("b", "l") + dist("r", "t")
-        length[four] = np.where(iso, l_iso, l_other)[four]
+        c4 = centre[sel]
+        s00, s01, s11, s10 = (x[sel] for x in (b00, b01, b11, b10))
+        iso = (s00 & s11 & c4) | (s01 & s10 & ~c4)   # segments cut off corners 01 and 10
+        length[four] = np.where(iso, dist("b", "r") + dist("t", "l"), dist("b", "l") + dist("r", "t"))[four]
     return a, chi, length.sum()
 
 

@@ -56,7 +56,7 @@ def power_spectrum(m1, m2=None, lmax: int | None = None, mask=None) -> np.ndarra
     return alm2cl(a1, a2) / mask_correction(m1, mask)
 
 
-def spectra(maps: dict, lmax: int | None = None, mask=None, pairs=None) -> dict:
+def all_spectra(maps: dict, lmax: int | None = None, mask=None, pairs=None) -> dict:
     """All auto and cross C_ell (ell = 0..lmax) of a dict of full-sky maps {name: map}, one alm each.
 
     Returns {(a, b): C_ell} for a <= b in the dict order (or the given ``pairs``).

@@ -18,6 +18,7 @@ For a Gaussian field B is zero; for the local type x + f (x^2 - <x^2>) it is, to
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -29,6 +30,14 @@ from mmdl.stats.spectra import flat_fft, flat_lgrid, map2alm, mask_correction
 def default_edges(lmax: int, n: int = 12, lmin: int = 20) -> np.ndarray:
     """``n`` logarithmic bin edges from ``lmin`` to ``lmax`` + 1 (integers)."""
     return np.unique(np.round(np.geomspace(lmin, lmax + 1, n + 1)).astype(int))
+
+
+@functools.lru_cache(maxsize=8)
+def _gauss_legendre(n: int):
+    """Gauss-Legendre nodes and weights on [-1, 1] (scipy; numpy's leggauss is O(n^3))."""
+    from scipy.special import roots_legendre
+
+    return roots_legendre(n)
 
 
 def _legendre(lmax: int, mu: np.ndarray) -> np.ndarray:
@@ -52,7 +61,7 @@ def triangle_counts(edges, lmax: int | None = None, weights=None):
     """
     edges = np.asarray(edges)
     lmax = int(edges[-1] - 1) if lmax is None else lmax
-    mu, wq = np.polynomial.legendre.leggauss(int(3 * lmax // 2 + 2))
+    mu, wq = _gauss_legendre(int(3 * lmax // 2 + 2))
     leg = _legendre(lmax, mu)
     sums = []
     for lo, hi in itertools.pairwise(edges):
@@ -168,7 +177,7 @@ def squeezed_bispectrum(m, l1_bin=(30, 41), edges=None, lmax: int | None = None,
 
 def triangle_counts_pairs(bins, lmax):
     """N(b0, b_i, b_i) for the first bin b0 of ``bins`` against each bin (list of (lo, hi))."""
-    mu, wq = np.polynomial.legendre.leggauss(int(3 * lmax // 2 + 2))
+    mu, wq = _gauss_legendre(int(3 * lmax // 2 + 2))
     leg = _legendre(lmax, mu)
     sums = []
     for lo, hi in bins:

@@ -1,0 +1,762 @@
+"""The validation report: the paper's figures (section 4, appendix E) for a realization against a
+reference (another realization, the training sky, a mock sky), as PNG files plus one HTML page with a
+table of summary distances.
+
+``build_report(seed, reference="mock:0", root=..., out=...)`` reads the products from the store with
+:func:`mmdl.open_product` (CAR; HEALPix-only products are converted lazily), computes every statistic
+of :mod:`mmdl.stats` the same way for both, and draws them side by side (solid: the realization,
+dashed: the reference). A reference lacking a component gets that panel skipped and a note on the
+page. ``seeds=[0, ..., 19]`` adds the realization-scatter figure. Matplotlib Agg; no torch.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmdl import stats as S
+
+COMPONENTS = ("kappa", "ksz", "tsz", "cib", "radio")
+LABELS = {"kappa": r"$\kappa$", "ksz": "kSZ", "tsz": "tSZ", "cib": "CIB", "radio": "Radio"}
+UNITS = {"kappa": "", "ksz": r"$\mu$K", "tsz": r"$\mu$K", "cib": r"$\mu$K", "radio": r"$\mu$K"}
+SOURCES = ("cib", "radio")
+FOREGROUNDS = ("ksz", "tsz", "cib", "radio")
+SCATTER_COMPONENTS = ("kappa", "ksz", "cib")
+STYLE = {"main": {"ls": "-", "lw": 1.6, "color": "C0"}, "ref": {"ls": "--", "lw": 1.4, "color": "C1"}}
+FG_COLORS = {"ksz": "C2", "tsz": "C3", "cib": "C4", "radio": "C5", "all": "k"}
+
+
+@dataclass
+class Dataset:
+    """The maps of one (release, seed) at one frequency: {component: pixell ndmap}; ``missing`` names
+    the components the store does not have, with the reason."""
+
+    release: str
+    seed: int
+    label: str
+    maps: dict = field(default_factory=dict)
+    missing: dict = field(default_factory=dict)
+
+
+def parse_reference(text: str | None, default_release: str = "mmdl"):
+    """'RELEASE:SEED' (or 'SEED' for the default release) -> (release, seed); None stays None."""
+    if text is None:
+        return None
+    release, sep, seed = str(text).rpartition(":")
+    try:
+        return (release if sep else default_release), int(seed)
+    except ValueError:
+        raise ValueError(f"--reference must look like RELEASE:SEED (e.g. mock:0); got {text!r}") from None
+
+
+def load_dataset(seed: int, release: str | None = None, root=None, frequency: int = 148,
+                 components=COMPONENTS) -> Dataset:
+    """Read the CAR maps of a realization (components with a frequency axis at ``frequency`` GHz)."""
+    from pixell import enmap
+
+    from mmdl.catalog import open_product
+    from mmdl.products import component as spec
+    from mmdl.store import DEFAULT_RELEASE
+
+    release = release or DEFAULT_RELEASE
+    ds = Dataset(release, int(seed), f"{release}:{int(seed)}")
+    for comp in components:
+        try:
+            da = open_product(seed, comp, frequency if spec(comp).frequency_axis else None, root=root,
+                              release=release)
+        except ValueError as err:
+            ds.missing[comp] = str(err)
+            continue
+        sm = S.as_map(da)
+        if sm.kind != "car":
+            ds.missing[comp] = f"not a full-sky CAR map ({sm.kind})"
+            continue
+        ds.maps[comp] = enmap.ndmap(sm.data, sm.wcs)
+    if not ds.maps:
+        raise ValueError(f"release {release!r} seed {seed}: none of {', '.join(components)} is in the store "
+                         f"({'; '.join(sorted(set(ds.missing.values())))})")
+    return ds
+
+
+# ----------------------------------------------------------------------------- statistics
+
+@dataclass
+class Options:
+    """What the report computes (defaults follow the paper where the resolution allows)."""
+
+    lmax: int | None = None            # spectra band limit (default: 1250 at 4', 10000 at 0.5')
+    bispectrum_lmax: int = 1000        # band limit of the bispectra (cost grows as lmax^2 per bin)
+    bispectrum_bins: int = 10
+    squeezed_l1: tuple = (30, 41)      # the paper's l1 = 35
+    mf_thresholds: tuple = (-3.0, 5.0, 33)
+    mf_tiles: int = 100
+    mf_tile: int = 128
+    flux_edges_mjy: tuple = (0.05, 10.0, 23)
+    lens_patch_deg: float = 20.0       # equatorial patch for the quadratic estimator
+    lens_apod_deg: float = 2.0
+    lens_seed: int = 1234              # the unlensed CMB and noise (the same for both skies)
+    pdf_bins: int = 80
+    frequency: int = 148
+
+    def thresholds(self):
+        a, b, n = self.mf_thresholds
+        return np.linspace(a, b, int(n))
+
+    def flux_edges(self):
+        a, b, n = self.flux_edges_mjy
+        return np.geomspace(a, b, int(n))
+
+
+def _lmax(ds: Dataset, opts: Options) -> int:
+    return min(S.default_lmax(S.as_map(m)) for m in ds.maps.values()) if opts.lmax is None else opts.lmax
+
+
+def compute_statistics(ds: Dataset, opts: Options | None = None, pdf_ranges: dict | None = None,
+                       lmax: int | None = None, timings: dict | None = None) -> dict:
+    """Every statistic of the report for one dataset (see the module docstring of :mod:`mmdl.stats`)."""
+    from mmdl.sky import normalize
+
+    opts = opts or Options()
+    lmax = _lmax(ds, opts) if lmax is None else lmax
+    timings = {} if timings is None else timings
+    out: dict = {"lmax": lmax, "components": list(ds.maps)}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        r = fn()
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+        return r
+
+    alms = timed("alm", lambda: {c: S.map2alm(m, lmax) for c, m in ds.maps.items()})
+    names = list(alms)
+    out["cl"] = {f"{a}x{b}": S.alm2cl(alms[a], alms[b]) for i, a in enumerate(names) for b in names[i:]}
+    out["pdf"] = {}
+    for c, m in ds.maps.items():
+        lo, hi = (pdf_ranges or {}).get(c) or _pdf_range(m)
+        out["pdf"][c] = timed("pdf", lambda m=m, lo=lo, hi=hi: S.one_point_pdf(m, bins=np.linspace(lo, hi, opts.pdf_bins + 1)))
+    out["pdf_ranges"] = {c: _edges_range(out["pdf"][c][0]) for c in out["pdf"]}
+    out["minkowski"] = {c: timed("minkowski", lambda c=c, m=m: S.minkowski_tiles(
+        m, opts.thresholds(), tile=opts.mf_tile, n_tiles=opts.mf_tiles, transform=lambda x, c=c: normalize(x, c)))
+        for c, m in ds.maps.items()}
+    out["counts"] = {c: timed("counts", lambda m=m: S.source_counts(m, opts.flux_edges(), nu_ghz=opts.frequency))
+                     for c, m in ds.maps.items() if c in SOURCES}
+    blmax = min(opts.bispectrum_lmax, lmax)
+    edges = S.default_edges(blmax, opts.bispectrum_bins, lmin=20)
+    out["bispectrum"] = {c: timed("bispectrum", lambda a=a: S.bispectrum(None, edges, alm=_resize(a, lmax, blmax)))
+                         for c, a in alms.items()}
+    sq_edges = S.default_edges(blmax, opts.bispectrum_bins, lmin=100)
+    out["squeezed"] = {c: timed("squeezed", lambda a=a: S.squeezed_bispectrum(
+        None, l1_bin=opts.squeezed_l1, edges=sq_edges, alm=_resize(a, lmax, blmax))) for c, a in alms.items()}
+    if "kappa" in ds.maps:
+        out["lensing"] = timed("lensing", lambda: lensing_statistics(ds, opts))
+    return out
+
+
+def _edges_range(centres):
+    w = centres[1] - centres[0]
+    return float(centres[0] - w / 2), float(centres[-1] + w / 2)
+
+
+def _pdf_range(m):
+    x = np.asarray(m, dtype=float)
+    x = x / x.std()
+    lo, hi = np.quantile(x[::7], [1e-5, 1 - 1e-5]) if x.size > 1e6 else (x.min(), x.max())
+    return float(min(lo, -1.0)), float(max(hi, 1.0))
+
+
+def _resize(alm, lmax_in, lmax_out):
+    import healpy as hp
+
+    return alm if lmax_in == lmax_out else hp.resize_alm(alm, lmax_in, lmax_in, lmax_out, lmax_out)
+
+
+def _equatorial_patch(m, size_deg):
+    """The ``size_deg`` x ``size_deg`` equatorial patch of a full-sky CAR ndmap (pixels square at the equator)."""
+    res = abs(m.wcs.wcs.cdelt[1])
+    n = round(size_deg / res)
+    ny = m.shape[-2]
+    y0 = ny // 2 - n // 2
+    return m[..., y0:y0 + n, :n]
+
+
+def _apodization(shape, width_px):
+    def taper(n):
+        x = np.arange(n) + 0.5
+        d = np.minimum(x, n - x)
+        return np.where(d < width_px, 0.5 * (1 - np.cos(np.pi * d / width_px)), 1.0)
+
+    return taper(shape[0])[:, None] * taper(shape[1])[None, :]
+
+
+def lensing_statistics(ds: Dataset, opts: Options) -> dict:
+    """Quadratic-estimator lensing on an apodized equatorial patch: a Gaussian unlensed CMB (fixed
+    seed) lensed by the dataset's kappa, paper noise and beam; cross spectrum of the reconstruction
+    with the input kappa, and the percent bias from adding each foreground (and all) at 148 GHz."""
+    from pixell import enmap
+
+    from mmdl.sky import theory_spectra
+    from mmdl.stats.lensing import PAPER
+
+    kap = _equatorial_patch(ds.maps["kappa"], opts.lens_patch_deg)
+    res_arcmin = abs(kap.wcs.wcs.cdelt[1]) * 60
+    w = _apodization(kap.shape, opts.lens_apod_deg * 60 / res_arcmin)
+    kap_w = enmap.ndmap(np.asarray(kap) * w, kap.wcs)
+    nyq = np.pi / (res_arcmin * np.pi / 180 / 60)
+    lmax = int(min(PAPER["lmax"], 0.9 * nyq))
+    th = theory_spectra(max(6000, 2 * lmax))
+    t = enmap.rand_map(kap.shape, kap.wcs, th["unlensed_tt"][None, None], seed=opts.lens_seed)
+    lensed = S.lens_patch(t, kap_w)
+    edges = np.unique(np.round(np.geomspace(40, min(2000, lmax), 13)).astype(int))
+    rec = {"lmax_cmb": lmax, "lmin_cmb": PAPER["lmin"], "patch_deg": opts.lens_patch_deg, "edges": edges}
+
+    def reconstruct(extra=None):
+        sky = np.asarray(lensed) + (0 if extra is None else extra * w)
+        obs = S.observe(enmap.ndmap(sky, kap.wcs), seed=opts.lens_seed + 1)
+        kh, norm = S.reconstruct_kappa(enmap.ndmap(obs, kap.wcs), th["lensed_tt"], lmax=lmax, norm=rec.get("norm"))
+        rec["norm"] = norm
+        lc, cross, auto = S.reconstruction_cross(kh, kap_w, edges)
+        return lc, cross, auto
+
+    lc, cross, auto = reconstruct()
+    rec.update({"L": lc, "cross": cross, "auto": auto, "bias": {}})
+    fgs = {c: np.asarray(_equatorial_patch(ds.maps[c], opts.lens_patch_deg)) for c in FOREGROUNDS if c in ds.maps}
+    for c, f in fgs.items():
+        rec["bias"][c] = S.foreground_bias(reconstruct(f)[1], cross)
+    if len(fgs) > 1:
+        rec["bias"]["all"] = S.foreground_bias(reconstruct(sum(fgs.values()))[1], cross)
+    rec.pop("norm")
+    return rec
+
+
+def scatter_statistics(seeds, release=None, root=None, components=SCATTER_COMPONENTS, frequency=148,
+                       reference_cl: dict | None = None, lmax=None) -> dict:
+    """Power-spectrum variance over ``seeds`` against Knox (with the reference's C_l when given,
+    else the realizations' mean), per component."""
+    from mmdl.catalog import open_product
+    from mmdl.products import component as spec
+
+    out = {}
+    for comp in components:
+        cls = []
+        for s in seeds:
+            try:
+                da = open_product(s, comp, frequency if spec(comp).frequency_axis else None, root=root, release=release)
+            except ValueError:
+                cls = None
+                break
+            cls.append(S.power_spectrum(da, lmax=lmax))
+            lmax = len(cls[-1]) - 1
+        if not cls or len(cls) < 2:
+            continue
+        cls = np.array(cls)
+        edges = np.unique(np.round(np.geomspace(10, lmax + 1, 25)).astype(int))
+        ref = None if reference_cl is None or comp not in reference_cl else reference_cl[comp][: lmax + 1]
+        out[comp] = S.scatter_ratio(cls, edges, cl_theory=ref) | {"n": len(cls)}
+    return out
+
+
+# ----------------------------------------------------------------------------- distances
+
+def distances(main: dict, ref: dict, lrange=None) -> list[dict]:
+    """Summary distances between the statistics of the realization (``main``) and the reference."""
+    rows = []
+    lmax = min(main["lmax"], ref["lmax"])
+    lo, hi = lrange or (max(100, lmax // 20), lmax)
+
+    def add(stat, comp, value, what):
+        rows.append({"statistic": stat, "component": comp, "value": float(value), "measure": what})
+
+    for c in main["components"]:
+        if c not in ref["components"]:
+            continue
+        a, b = main["cl"][f"{c}x{c}"][: lmax + 1], ref["cl"][f"{c}x{c}"][: lmax + 1]
+        edges = np.unique(np.round(np.geomspace(lo, hi + 1, 21)).astype(int))
+        _, ab = S.bin_spectrum(a, edges)
+        _, bb = S.bin_spectrum(b, edges)
+        add("power spectrum", c, np.nanmean(np.abs(ab / bb - 1)), f"mean |dC_l/C_l|, l in [{lo}, {hi}], 20 log bins")
+        d = S.pdf_distances(np.linspace(*main["pdf_ranges"][c], len(main["pdf"][c][0]) + 1), main["pdf"][c][1], ref["pdf"][c][1])
+        add("one-point PDF", c, d["ks"], "KS distance (max |dCDF|)")
+        add("one-point PDF", c, d["l1"], "L1 distance (int |dp| dx)")
+        md = S.minkowski_distance(main["minkowski"][c], ref["minkowski"][c])
+        for k in ("F", "U", "chi"):
+            add(f"Minkowski {k}", c, md[k], "max |dV| / max |V_ref|")
+        if c in main["counts"] and c in ref["counts"]:
+            na, nb = main["counts"][c][1], ref["counts"][c][1]
+            ok = (main["counts"][c][3] >= 10) & (ref["counts"][c][3] >= 10)
+            if ok.any():
+                add("source counts", c, np.mean(np.abs(np.log(na[ok] / nb[ok]))), "mean |ln(N/N_ref)|, bins with >= 10 sources")
+        if c in main["bispectrum"] and c in ref["bispectrum"]:
+            add("bispectrum", c, S.bispectrum_distance(main["bispectrum"][c], ref["bispectrum"][c]), "median |dB/B_ref| over bin triplets")
+    for c in main["components"]:
+        if c == "kappa" or c not in ref["components"] or "kappa" not in ref["components"]:
+            continue
+        ra = S.cross_correlation(main["cl"][f"kappax{c}"], main["cl"]["kappaxkappa"], main["cl"][f"{c}x{c}"])
+        rb = S.cross_correlation(ref["cl"][f"kappax{c}"], ref["cl"]["kappaxkappa"], ref["cl"][f"{c}x{c}"])
+        edges = np.unique(np.round(np.geomspace(lo, hi + 1, 21)).astype(int))
+        _, ra_b = S.bin_spectrum(ra[: lmax + 1], edges)
+        _, rb_b = S.bin_spectrum(rb[: lmax + 1], edges)
+        add("cross-correlation r_l", f"kappa x {c}", np.nanmax(np.abs(ra_b - rb_b)), f"max |dr_l|, l in [{lo}, {hi}], 20 log bins")
+    if "lensing" in main and "lensing" in ref:
+        a, b = main["lensing"], ref["lensing"]
+        add("lensing reconstruction", "kappa", np.mean(np.abs(a["cross"] / b["cross"] - 1)), "mean |dC_L^(k_hat k) / C_L| over L bins")
+        for c in a["bias"]:
+            if c in b["bias"]:
+                add("lensing foreground bias", c, np.mean(np.abs(a["bias"][c] - b["bias"][c])), "mean |d bias| [percentage points]")
+    return rows
+
+
+# ----------------------------------------------------------------------------- figures
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _grid(n, ncols=5, size=(3.2, 2.8), rows=1, sharex=False):
+    plt = _plt()
+    fig, axes = plt.subplots(rows, n, figsize=(size[0] * n, size[1] * rows), squeeze=False, sharex=sharex)
+    return fig, axes
+
+
+def _legend_labels(labels):
+    return labels.get("main", "realization"), labels.get("ref", "reference")
+
+
+def _downsample(m, factor):
+    ny, nx = (m.shape[0] // factor) * factor, (m.shape[1] // factor) * factor
+    return np.asarray(m)[:ny, :nx].reshape(ny // factor, factor, nx // factor, factor).mean((1, 3))
+
+
+def mollweide_image(m, width: int = 800) -> np.ndarray:
+    """Reproject a full-sky CAR ndmap onto a Mollweide image (``width`` x ``width``/2, RA increasing to the
+    left, centred on RA = 0; NaN outside the ellipse), by nearest-pixel lookup of the inverse projection."""
+    from pixell import enmap
+
+    h = width // 2
+    x = (np.arange(width) + 0.5) / width * 4 * np.sqrt(2) - 2 * np.sqrt(2)
+    y = (np.arange(h) + 0.5) / h * 2 * np.sqrt(2) - np.sqrt(2)
+    xx, yy = np.meshgrid(x, y)
+    theta = np.arcsin(np.clip(yy / np.sqrt(2), -1, 1))
+    lat = np.arcsin(np.clip((2 * theta + np.sin(2 * theta)) / np.pi, -1, 1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lon = np.pi * xx / (2 * np.sqrt(2) * np.cos(theta))
+    inside = np.abs(lon) <= np.pi
+    ra = -np.where(inside, lon, 0.0)
+    pix = enmap.sky2pix(m.shape, m.wcs, np.array([lat.ravel(), ra.ravel()]))
+    iy = np.clip(np.round(pix[0]).astype(int), 0, m.shape[-2] - 1)
+    ix = np.round(pix[1]).astype(int) % m.shape[-1]
+    img = np.asarray(m)[iy, ix].reshape(lat.shape).astype(float)
+    img[~inside] = np.nan
+    return img
+
+
+def _mollweide(ax, m, vmin, vmax, cmap):
+    """A full-sky CAR map drawn as a Mollweide image on plain axes (block-averaged to ~0.25 degree)."""
+    res = abs(m.wcs.wcs.cdelt[1])
+    f = max(1, round(0.25 / res))
+    if f > 1:
+        from pixell import enmap
+
+        small = _downsample(m, f)
+        sub = enmap.ndmap(small, m[..., ::f, ::f].wcs)
+        # block means are centred half a block off the strided pixel centres
+        sub.wcs.wcs.crpix -= 0.5 * (f - 1) / f
+        m = sub
+    im = ax.imshow(mollweide_image(m), origin="lower", vmin=vmin, vmax=vmax, cmap=cmap, interpolation="nearest",
+                   extent=(2 * np.sqrt(2), -2 * np.sqrt(2), -np.sqrt(2), np.sqrt(2)))
+    t = np.linspace(0, 2 * np.pi, 200)
+    ax.plot(2 * np.sqrt(2) * np.cos(t), np.sqrt(2) * np.sin(t), color="k", lw=0.6)
+    ax.set_axis_off()
+    ax.set_aspect("equal")
+    return im
+
+
+def plot_maps(datasets: dict, labels: dict):
+    """The paper's map figure: per component, Mollweide views and 1x1 degree equatorial zooms."""
+    plt = _plt()
+    comps = [c for c in COMPONENTS if any(c in d.maps for d in datasets.values())]
+    keys = [k for k in ("ref", "main") if k in datasets]
+    fig = plt.figure(figsize=(6.4 * len(keys), 2.7 * len(comps)))
+    cmaps = {"kappa": "RdBu_r", "ksz": "RdBu_r", "tsz": "magma", "cib": "inferno", "radio": "inferno"}
+    for i, c in enumerate(comps):
+        vals = [np.asarray(d.maps[c]) for d in datasets.values() if c in d.maps]
+        if c in SOURCES:  # sparse: scale by the bright pixels
+            pos = vals[0][vals[0] > 0]
+            lo, hi = 0.0, float(np.quantile(pos, 0.9)) if pos.size else 1.0
+        else:
+            lo, hi = np.quantile(vals[0][::7, ::7], [0.005, 0.995])
+        if c in ("kappa", "ksz"):
+            lo, hi = -max(abs(lo), abs(hi)), max(abs(lo), abs(hi))
+        for j, k in enumerate(keys):
+            ds = datasets[k]
+            ax = fig.add_subplot(len(comps), 2 * len(keys), 2 * len(keys) * i + 2 * j + 1)
+            if c not in ds.maps:
+                ax.set_title(f"{labels[k]}: no {LABELS[c]}", fontsize=9)
+                continue
+            im = _mollweide(ax, ds.maps[c], lo, hi, cmaps[c])
+            ax.set_title(f"{labels[k]} {LABELS[c]}", fontsize=9)
+            zoom = fig.add_subplot(len(comps), 2 * len(keys), 2 * len(keys) * i + 2 * j + 2)
+            m = ds.maps[c]
+            res = abs(m.wcs.wcs.cdelt[1])
+            n = max(2, round(1.0 / res))
+            y0 = m.shape[0] // 2 - n // 2
+            zoom.imshow(np.asarray(m)[y0:y0 + n, :n], origin="lower", vmin=lo, vmax=hi, cmap=cmaps[c],
+                        extent=(0, n * res, -n * res / 2, n * res / 2), interpolation="nearest")
+            zoom.set_xlabel("RA offset [deg]", fontsize=8)
+            zoom.set_ylabel("Dec [deg]", fontsize=8)
+            zoom.set_title("1x1 deg zoom", fontsize=8)
+            zoom.tick_params(labelsize=7)
+            cb = fig.colorbar(im, ax=zoom, fraction=0.046, pad=0.04)
+            cb.set_label(UNITS[c] or "dimensionless", fontsize=8)
+            cb.ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_power_spectra(main: dict, ref: dict | None, labels: dict):
+    """D_l = l(l+1) C_l / 2 pi per component (top) and the ratio to the reference (bottom)."""
+    comps = main["components"]
+    fig, axes = _grid(len(comps), rows=2 if ref else 1, size=(3.4, 2.9))
+    lm, lr = _legend_labels(labels)
+    for i, c in enumerate(comps):
+        ax = axes[0, i]
+        for key, st, lab in (("main", main, lm), ("ref", ref, lr)):
+            if st is None or c not in st["components"]:
+                continue
+            cl = st["cl"][f"{c}x{c}"]
+            ell = np.arange(len(cl))
+            edges = np.unique(np.round(np.geomspace(2, len(cl), 40)).astype(int))
+            lc, cb = S.bin_spectrum(cl, edges)
+            ax.loglog(lc, lc * (lc + 1) * cb / (2 * np.pi), label=lab, **STYLE[key])
+            if key == "main":
+                ax.set_xlim(2, ell[-1])
+        ax.set_title(LABELS[c] + (" (148 GHz)" if c in ("tsz", "cib", "radio") else ""), fontsize=10)
+        ax.set_xlabel(r"$\ell$")
+        ax.set_ylabel(r"$\ell(\ell+1)C_\ell/2\pi$" + (f" [{UNITS[c]}$^2$]" if UNITS[c] else ""))
+        ax.legend(fontsize=7)
+        if ref is not None:
+            ax2 = axes[1, i]
+            if c in ref["components"]:
+                n = min(len(main["cl"][f"{c}x{c}"]), len(ref["cl"][f"{c}x{c}"]))
+                edges = np.unique(np.round(np.geomspace(2, n, 40)).astype(int))
+                lc, a = S.bin_spectrum(main["cl"][f"{c}x{c}"][:n], edges)
+                _, b = S.bin_spectrum(ref["cl"][f"{c}x{c}"][:n], edges)
+                ax2.semilogx(lc, a / b, "k-")
+                ax2.axhline(1, color="gray", lw=0.8)
+                ax2.set_ylim(0.5, 1.5)
+            else:
+                ax2.text(0.5, 0.5, "no reference", ha="center", transform=ax2.transAxes)
+            ax2.set_xlabel(r"$\ell$")
+            ax2.set_ylabel(r"$C_\ell / C_\ell^{\rm ref}$")
+    fig.tight_layout()
+    return fig
+
+
+def plot_cross_correlation(main: dict, ref: dict | None, labels: dict):
+    """r_l = C^{kappa X} / sqrt(C^kk C^XX) for X in the foregrounds."""
+    comps = [c for c in main["components"] if c != "kappa"] if "kappa" in main["components"] else []
+    fig, axes = _grid(max(1, len(comps)), size=(3.4, 2.9))
+    lm, lr = _legend_labels(labels)
+    for i, c in enumerate(comps):
+        ax = axes[0, i]
+        for key, st, lab in (("main", main, lm), ("ref", ref, lr)):
+            if st is None or c not in st["components"] or "kappa" not in st["components"]:
+                continue
+            cl = st["cl"]
+            edges = np.unique(np.round(np.geomspace(2, len(cl["kappaxkappa"]), 30)).astype(int))
+            lc, x = S.bin_spectrum(cl[f"kappax{c}"], edges)
+            _, a = S.bin_spectrum(cl["kappaxkappa"], edges)
+            _, b = S.bin_spectrum(cl[f"{c}x{c}"], edges)
+            ax.semilogx(lc, S.cross_correlation(x, a, b), label=lab, **STYLE[key])
+        ax.axhline(0, color="gray", lw=0.6)
+        ax.set_ylim(-1, 1)
+        ax.set_title(r"$\kappa$ x " + LABELS[c], fontsize=10)
+        ax.set_xlabel(r"$\ell$")
+        ax.set_ylabel(r"$r_\ell$")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_pdfs(main, ref, labels):
+    comps = main["components"]
+    fig, axes = _grid(len(comps), size=(3.2, 2.8))
+    lm, lr = _legend_labels(labels)
+    for i, c in enumerate(comps):
+        ax = axes[0, i]
+        for key, st, lab in (("main", main, lm), ("ref", ref, lr)):
+            if st is None or c not in st["pdf"]:
+                continue
+            x, p = st["pdf"][c]
+            ax.semilogy(x, np.where(p > 0, p, np.nan), label=lab, **STYLE[key])
+        ax.set_title(LABELS[c], fontsize=10)
+        ax.set_xlabel(r"pixel value / $\sigma$")
+        ax.set_ylabel("PDF")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_minkowski(main, ref, labels):
+    comps = main["components"]
+    fig, axes = _grid(len(comps), rows=3, size=(3.2, 2.4))
+    lm, lr = _legend_labels(labels)
+    names = {"F": "F (area fraction)", "U": r"U [deg$^{-1}$]", "chi": r"$\chi$ [deg$^{-2}$]"}
+    for i, c in enumerate(comps):
+        for r, k in enumerate(("F", "U", "chi")):
+            ax = axes[r, i]
+            for key, st, lab in (("main", main, lm), ("ref", ref, lr)):
+                if st is None or c not in st["minkowski"]:
+                    continue
+                mf = st["minkowski"][c]
+                ax.plot(mf["threshold"], mf[k], label=lab, **STYLE[key])
+            ax.set_ylabel(names[k], fontsize=8)
+            if r == 0:
+                ax.set_title(LABELS[c] + " (network units)", fontsize=9)
+                ax.legend(fontsize=7)
+            if r == 2:
+                ax.set_xlabel("threshold [normalised units]")
+    fig.tight_layout()
+    return fig
+
+
+def plot_counts(main, ref, labels, frequency=148):
+    comps = [c for c in SOURCES if c in main["counts"]]
+    fig, axes = _grid(max(1, len(comps)), size=(3.8, 3.0))
+    lm, lr = _legend_labels(labels)
+    for i, c in enumerate(comps):
+        ax = axes[0, i]
+        for key, st, lab in (("main", main, lm), ("ref", ref, lr)):
+            if st is None or c not in st["counts"]:
+                continue
+            s, _, per_bin, _ = st["counts"][c]
+            ax.loglog(s, np.where(per_bin > 0, per_bin, np.nan), label=lab, drawstyle="steps-mid", **STYLE[key])
+        ax.set_title(f"{LABELS[c]} sources, {frequency} GHz", fontsize=10)
+        ax.set_xlabel("S [mJy]")
+        ax.set_ylabel(r"N per deg$^2$ per flux bin")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def _bispec_sign(c):
+    # the paper plots -B for tSZ and |B| for kSZ
+    return {"tsz": -1.0}.get(c, 1.0)
+
+
+def plot_bispectra(main, ref, labels, squeezed=False):
+    key_stat = "squeezed" if squeezed else "bispectrum"
+    comps = main["components"]
+    fig, axes = _grid(len(comps), size=(3.3, 2.9))
+    lm, lr = _legend_labels(labels)
+    for i, c in enumerate(comps):
+        ax = axes[0, i]
+        for key, st, lab in (("main", main, lm), ("ref", ref, lr)):
+            if st is None or c not in st[key_stat]:
+                continue
+            r = st[key_stat][c]
+            if squeezed:
+                lc, b = r["l"], r["B"]
+            else:
+                edges = np.geomspace(r["l"].min() * 0.99, r["l"].max() * 1.01, 12)
+                lc, b = S.bin_by_l(r, edges)
+            y = np.abs(b) if c == "ksz" else _bispec_sign(c) * b
+            ax.loglog(lc, np.where(y > 0, y, np.nan), marker="o", ms=3, label=lab, **STYLE[key])
+        pre = {"tsz": r"$-B$", "ksz": r"$|B|$"}.get(c, r"$B$")
+        ax.set_ylabel(pre + (f" [{UNITS[c]}$^3$ sr$^2$]" if UNITS[c] else r" [sr$^2$]"), fontsize=8)
+        ax.set_xlabel(r"$\ell_2 = \ell_3$" + f" ($\\ell_1$ = {main[key_stat][c]['l1']:.0f})" if squeezed and c in main[key_stat]
+                      else r"$\ell = \sqrt{\ell_1^2+\ell_2^2+\ell_3^2}$", fontsize=8)
+        ax.set_title(LABELS[c], fontsize=10)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_lensing(main, ref, labels):
+    """Left: C_L^{kappa_hat kappa} (no foregrounds) against C_L^kk; right: percent foreground bias."""
+    from mmdl.sky import theory_spectra
+
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.5, 3.4))
+    lm, lr = _legend_labels(labels)
+    for key, st, lab in (("main", main, lm), ("ref", ref, lr)):
+        if st is None or "lensing" not in st:
+            continue
+        rec = st["lensing"]
+        a1.loglog(rec["L"], rec["cross"], marker="o", ms=3, label=f"{lab}: " + r"$C_L^{\hat\kappa\kappa}$", **STYLE[key])
+        a1.loglog(rec["L"], rec["auto"], alpha=0.5, label=f"{lab}: " + r"$C_L^{\kappa\kappa}$ (input)", **STYLE[key])
+        for c, b in rec["bias"].items():
+            a2.semilogx(rec["L"], b, label=f"{lab}: {LABELS.get(c, c)}", **(STYLE[key] | {"color": FG_COLORS[c]}))
+    L = np.arange(2, 3001)
+    a1.loglog(L, theory_spectra(3000)["kk"][2:], color="gray", lw=0.8, label=r"theory $C_L^{\kappa\kappa}$")
+    a1.set_xlabel("L")
+    a1.set_ylabel(r"$C_L$")
+    a1.set_title("TT quadratic estimator x input kappa", fontsize=10)
+    a1.legend(fontsize=6)
+    from matplotlib.ticker import NullFormatter
+
+    for ax in (a1, a2):
+        ax.xaxis.set_minor_formatter(NullFormatter())
+    a2.axhline(0, color="gray", lw=0.6)
+    a2.set_xlabel("L")
+    a2.set_ylabel("bias [%]")
+    a2.set_title("foreground bias at 148 GHz", fontsize=10)
+    a2.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    return fig
+
+
+def plot_scatter(scatter: dict):
+    comps = list(scatter)
+    fig, axes = _grid(max(1, len(comps)), rows=2, size=(3.6, 2.8))
+    for i, c in enumerate(comps):
+        s = scatter[c]
+        ax = axes[0, i]
+        ax.loglog(s["ell"], s["var"], "b-", label=f"{s['n']} realizations")
+        ax.loglog(s["ell"], s["knox"], "k--", label="Knox")
+        ax.set_title(LABELS[c], fontsize=10)
+        ax.set_xlabel(r"$\ell$")
+        ax.set_ylabel(r"Var($C_\ell$) (binned)")
+        ax.legend(fontsize=7)
+        ax2 = axes[1, i]
+        ax2.semilogx(s["ell"], s["ratio"], "b-")
+        ax2.fill_between(s["ell"], 1 - s["ratio_err"], 1 + s["ratio_err"], color="gray", alpha=0.3)
+        ax2.axhline(1, color="k", lw=0.6)
+        ax2.set_xlabel(r"$\ell$")
+        ax2.set_ylabel("variance / Knox")
+    fig.tight_layout()
+    return fig
+
+
+# ----------------------------------------------------------------------------- the page
+
+FIGURES = (
+    ("maps.png", "Maps at 148 GHz: Mollweide views and 1x1 degree equatorial zooms (the paper's map figure)."),
+    ("power_spectra.png", "Auto power spectra and their ratio to the reference."),
+    ("cross_correlation.png", "Cross-correlation coefficients of kappa with the foregrounds."),
+    ("pdf.png", "One-point PDFs of the maps divided by their standard deviation."),
+    ("minkowski.png", ("Minkowski functionals F, U, chi of the network-normalised maps, averaged over 128-pixel "
+                      "tiles within 10 degrees of the equator.")),
+    ("source_counts.png", "Source number counts per square degree per flux bin."),
+    ("bispectrum.png", "Binned bispectra against l = sqrt(l1^2 + l2^2 + l3^2)."),
+    ("bispectrum_squeezed.png", "Squeezed bispectra: l1 fixed, l2 = l3."),
+    ("lensing.png", ("Temperature quadratic-estimator lensing: cross spectrum with the input kappa and the "
+                    "percent bias from adding foregrounds.")),
+    ("scatter.png", "Realization scatter: power-spectrum variance over the seeds against the Knox formula."),
+)
+
+
+def write_html(out: Path, title: str, rows: list[dict], figures: list[str], notes: list[str], meta: dict) -> Path:
+    caption = dict(FIGURES)
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+             ("<style>body{font-family:sans-serif;max-width:1400px;margin:auto}table{border-collapse:collapse}"
+             "td,th{border:1px solid #bbb;padding:2px 8px;font-size:90%}td.v{text-align:right}"
+             "img{max-width:100%}</style></head><body>"), f"<h1>{html.escape(title)}</h1>"]
+    parts.append("<p>" + "<br>".join(f"<b>{html.escape(k)}</b>: {html.escape(str(v))}" for k, v in meta.items()) + "</p>")
+    if notes:
+        parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>")
+    if rows:
+        parts.append("<h2>Summary distances (realization vs reference)</h2><table><tr><th>statistic</th>"
+                     "<th>component</th><th>value</th><th>measure</th></tr>")
+        for r in rows:
+            parts.append(f"<tr><td>{html.escape(r['statistic'])}</td><td>{html.escape(r['component'])}</td>"
+                         f"<td class='v'>{r['value']:.4g}</td><td>{html.escape(r['measure'])}</td></tr>")
+        parts.append("</table>")
+    for f in figures:
+        parts.append(f"<h2>{html.escape(f.removesuffix('.png'))}</h2><figure><img src='{html.escape(f)}' "
+                     f"alt='{html.escape(f)}'><figcaption>{html.escape(caption.get(f, ''))}</figcaption></figure>")
+    parts.append("</body></html>")
+    path = out / "index.html"
+    path.write_text("\n".join(parts))
+    return path
+
+
+def build_report(seed: int, reference=None, root=None, release: str | None = None, out="report",
+                 seeds=None, options: Options | None = None, log=print) -> Path:
+    """Compute and draw the report; returns the path of ``index.html`` in ``out``.
+
+    ``reference``: 'RELEASE:SEED', (release, seed) or None (then the figures show the realization
+    alone). ``seeds``: realizations of ``release`` for the scatter figure.
+    """
+    plt = _plt()
+    opts = options or Options()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    main_ds = load_dataset(seed, release, root, opts.frequency)
+    ref_spec = parse_reference(reference) if isinstance(reference, str) or reference is None else tuple(reference)
+    ref_ds = load_dataset(ref_spec[1], ref_spec[0], root, opts.frequency) if ref_spec else None
+    labels = {"main": main_ds.label}
+    notes = [f"{main_ds.label}: no {c} ({why})" for c, why in main_ds.missing.items()]
+    if ref_ds is not None:
+        labels["ref"] = ref_ds.label + " (reference)"
+        for c, why in ref_ds.missing.items():
+            notes.append(f"reference {ref_ds.label} has no {c}: its curves and distances are skipped ({why})")
+    lmax = _lmax(main_ds, opts)
+    if ref_ds is not None:
+        lmax = min(lmax, _lmax(ref_ds, opts))
+    timings: dict = {}
+    log(f"statistics of {main_ds.label} (lmax {lmax}) ...")
+    main = compute_statistics(main_ds, opts, lmax=lmax, timings=timings)
+    ref = None
+    if ref_ds is not None:
+        log(f"statistics of {ref_ds.label} ...")
+        ref = compute_statistics(ref_ds, opts, pdf_ranges=main["pdf_ranges"], lmax=lmax)
+    if "lensing" in main:
+        lens = main["lensing"]
+        notes.append(f"lensing: {lens['patch_deg']:.0f}x{lens['patch_deg']:.0f} degree equatorial patch, CMB "
+                     f"multipoles [{lens['lmin_cmb']}, {lens['lmax_cmb']}]" +
+                     (" (the paper's 3000 is above this resolution's Nyquist limit)" if lens["lmax_cmb"] < 3000 else "")
+                     + ", white noise 10 uK-arcmin, 1.3' beam; flat-sky Hu-Okamoto TT estimator.")
+    datasets = {"main": main_ds} | ({"ref": ref_ds} if ref_ds is not None else {})
+    figures = []
+
+    def save(name, fig):
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+        figures.append(name)
+
+    save("maps.png", plot_maps(datasets, labels))
+    save("power_spectra.png", plot_power_spectra(main, ref, labels))
+    if "kappa" in main["components"] and len(main["components"]) > 1:
+        save("cross_correlation.png", plot_cross_correlation(main, ref, labels))
+    save("pdf.png", plot_pdfs(main, ref, labels))
+    save("minkowski.png", plot_minkowski(main, ref, labels))
+    if main["counts"]:
+        save("source_counts.png", plot_counts(main, ref, labels, opts.frequency))
+    save("bispectrum.png", plot_bispectra(main, ref, labels))
+    save("bispectrum_squeezed.png", plot_bispectra(main, ref, labels, squeezed=True))
+    if "lensing" in main:
+        save("lensing.png", plot_lensing(main, ref, labels))
+    else:
+        notes.append("lensing: skipped (no kappa map)")
+    if seeds:
+        log(f"scatter over {len(seeds)} seeds ...")
+        ref_cl = None
+        if ref is not None:
+            ref_cl = {c: ref["cl"][f"{c}x{c}"] for c in ref["components"]}
+        sc = scatter_statistics(seeds, release or main_ds.release, root, frequency=opts.frequency,
+                                reference_cl=ref_cl, lmax=lmax)
+        if sc:
+            save("scatter.png", plot_scatter(sc))
+            if ref_cl is not None:
+                notes.append("scatter: Knox variance from the reference's power spectrum (f_sky = 1)")
+        else:
+            notes.append("scatter: skipped (fewer than two seeds hold kappa, ksz or cib)")
+    rows = distances(main, ref) if ref is not None else []
+    (out / "summary.json").write_text(json.dumps({"rows": rows, "notes": notes, "timings_s": timings}, indent=1))
+    meta = {"realization": main_ds.label, "reference": labels.get("ref", "none"), "frequency": f"{opts.frequency} GHz",
+            "lmax": lmax, "generated": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "compute time": f"{time.perf_counter() - t_start:.0f} s"}
+    path = write_html(out, f"mmdl validation report: {main_ds.label}", rows, figures, notes, meta)
+    log(f"wrote {path} ({len(figures)} figures)")
+    return path

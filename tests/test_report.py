@@ -1,0 +1,96 @@
+"""The report renders from a real store: files exist, the page references every figure, a reference
+lacking a component is skipped with a note, and a figure of a known input draws the expected curve."""
+
+import re
+
+import numpy as np
+import pytest
+from pixell import curvedsky, enmap
+
+from mmdl import geometry, products
+from mmdl.catalog import commit
+from mmdl.cli import main
+from mmdl.sky import theory_spectra
+from mmdl.store import GroupWriter, MapGeometry, component_axis
+
+RES = 16.0
+LMAX = 312  # the report's default band limit at 16'
+COMPS = ("kappa", "ksz", "tsz", "cib", "radio")
+
+
+def _sky(shape, wcs, seed):
+    """kappa: a Gaussian draw of the theory C_L^kk; the rest: simple correlated fields and sources."""
+    rng = np.random.default_rng(seed)
+    cl = theory_spectra(3 * LMAX)["kk"]
+    kappa = curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=3 * LMAX // 2, seed=seed), enmap.zeros(shape, wcs))
+    ksz = 2.0 * rng.standard_normal(shape) + 50 * kappa
+    tsz = -np.abs(3.0 * rng.standard_normal(shape)) * (1 + 20 * np.abs(kappa))
+    cib = (rng.random(shape) < 5e-3) * rng.pareto(1.5, shape) * 30.0
+    radio = (rng.random(shape) < 1e-3) * rng.pareto(1.2, shape) * 60.0
+    return {"kappa": np.asarray(kappa), "ksz": ksz, "tsz": tsz, "cib": cib, "radio": radio}, cl
+
+
+def _write(root, release, seed, comps=COMPS):
+    shape, wcs = geometry.fullsky_geometry(RES)
+    maps, cl = _sky(shape, wcs, seed)
+    writer = GroupWriter(root, release, seed, MapGeometry.car(shape, wcs), components=list(comps))
+    for comp in comps:
+        axis, labels = component_axis(comp)
+        for i, nu in enumerate(labels or [None]):
+            scale = 1.0 if nu is None else products.FREQUENCIES_GHZ.index(nu) * 0.1 + 0.5
+            writer.write(comp, (maps[comp] * scale).astype(np.float32), index=i if axis else None)
+    writer.commit()
+    commit(root, release, seed, "car", components=list(comps))
+    return maps, cl
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reportroot")
+    truth = {s: _write(root, "mmdl", s) for s in (0, 1, 2)}
+    _write(root, "mock", 0, comps=("kappa", "ksz", "tsz", "cib"))  # no radio
+    return root, truth
+
+
+def test_report_renders_every_figure_and_notes_missing_components(store, tmp_path):
+    root, _ = store
+    out = tmp_path / "rep"
+    assert main(["report", "--root", str(root), "--seed", "1", "--reference", "mock:0", "--seeds", "0-1",
+                 "--out", str(out), "--bispectrum-lmax", "150"]) == 0
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    expected = {"maps.png", "power_spectra.png", "cross_correlation.png", "pdf.png", "minkowski.png",
+                "source_counts.png", "bispectrum.png", "bispectrum_squeezed.png", "lensing.png", "scatter.png"}
+    assert expected <= set(pngs)
+    page = (out / "index.html").read_text()
+    assert set(re.findall(r"<img src='([^']+)'", page)) == set(pngs)
+    assert "reference mock:0 has no radio" in page
+    # the table of distances: spectra, PDFs, Minkowski, counts, bispectra, r_l, lensing for the shared components
+    for stat in ("power spectrum", "one-point PDF", "Minkowski chi", "source counts", "bispectrum",
+                 "cross-correlation r_l", "lensing reconstruction", "lensing foreground bias"):
+        assert f"<td>{stat}</td>" in page, stat
+    assert "<td>radio</td>" not in page
+
+
+def test_power_spectrum_figure_of_a_known_input_draws_its_cl(store):
+    from mmdl.report import compute_statistics, load_dataset, plot_power_spectra
+
+    root, truth = store
+    ds = load_dataset(0, "mmdl", root, components=("kappa",))
+    st = compute_statistics(ds)
+    fig = plot_power_spectra(st, None, {"main": "mmdl:0"})
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == r"$\ell$" and "C_" in ax.get_ylabel() and ax.get_legend() is not None
+    line = ax.get_lines()[0]
+    lc, dl = np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
+    cl = truth[0][1]
+    ell = np.arange(len(cl))
+    want = np.interp(lc, ell, ell * (ell + 1) * cl / (2 * np.pi))
+    sel = lc > 30
+    # log bins of relative width ~ 0.15: Knox error per bin <~ 25% at l = 30, falling with l
+    assert np.all(np.abs(dl[sel] / want[sel] - 1) < 4 * np.sqrt(2 / ((2 * lc[sel] + 1) * 0.15 * lc[sel])) + 0.02)
+
+
+def test_report_without_reference_and_bad_reference(store, tmp_path):
+    root, _ = store
+    assert main(["report", "--root", str(root), "--seed", "0", "--reference", "mock", "--out", str(tmp_path / "x")]) == 2
+    assert main(["report", "--root", str(root), "--seed", "7", "--out", str(tmp_path / "y")]) == 2
