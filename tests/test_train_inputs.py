@@ -157,7 +157,7 @@ def test_patch_dataset_counts_splits_and_provenance(dataset):
         assert g[split].shape == (n, 5, 32, 32)
         assert np.isfinite(g[split][:]).all()
         rot = g[f"{split}_index"][:, 0]
-        np.testing.assert_array_equal(np.bincount(rot, minlength=4), patches.per_rotation_counts(n, 4))
+        np.testing.assert_array_equal(np.bincount(rot, minlength=4), patches.per_sky_counts(n, 4))
     keys = [set(map(tuple, g[f"{s}_index"][:])) for s in patches.SPLITS]
     assert sum(map(len, keys)) == sum(dataset["counts"].values())  # all distinct, splits disjoint
     assert g.attrs["provenance"]["seed"] == 7 and g.attrs["complete"]

@@ -35,7 +35,7 @@ def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner,
     if path.is_file():
         return {"band": band, "skipped": True}
     tiles_k = extract_band(kappa, tiling, band, method=products.component("kappa").extract)
-    z = normalize(tiles_k, "kappa")
+    z = normalize(tiles_k, "kappa", getattr(runner, "normalization", None))
     out = np.zeros((tiling.cols, len(products.NETWORK_CHANNELS), tiling.tile, tiling.tile), np.float32)
     sel = np.arange(tiling.cols) if cols is None else np.asarray(cols)
     out[sel] = runner(z[sel])  # tiles outside ``cols`` stay 0: a patch run is exact one tile inside its margin

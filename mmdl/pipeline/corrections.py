@@ -3,7 +3,7 @@
 Transfer functions come from the model's calibration (``mmdl.pipeline.model``): a separable 2-D
 Fourier filter outer(py, px) and a 1-D harmonic filter on C_ell scale (applied as almxfl). Each is
 the identity when absent. Point sources (cib, radio) at 148 GHz are corrected in mJy per pixel
-(``mmdl.sky.sources``) and cut at the preset's flux cut.
+(``mmdl.sky.sources``, or the model's own quantile tables) and cut at the preset's flux cut.
 """
 
 from __future__ import annotations
@@ -43,11 +43,24 @@ def apply_transfer_1d(m, geometry, fl: np.ndarray, lmax: int, out=None) -> np.nd
     return out
 
 
-def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float):
-    """148 GHz source maps [uK_CMB] -> corrected and cut [uK_CMB]; ``pixel_area_sr`` broadcasts (rows, 1)."""
-    cib = uk_to_mjy(cib_uk, REFERENCE_GHZ, pixel_area_sr)
-    radio = uk_to_mjy(radio_uk, REFERENCE_GHZ, pixel_area_sr)
-    cib = apply_flux_cut(cib_flux_correction(cib), flux_cut_mjy)
-    radio = apply_flux_cut(radio_flux_correction(radio), flux_cut_mjy)
+def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,
+                    calibration: dict | None = None):
+    """148 GHz source maps [uK_CMB] -> corrected and cut [uK_CMB]; ``pixel_area_sr`` broadcasts (rows, 1).
+
+    A model calibrated by ``mmdl.train.transfer`` carries quantile tables ``src_<comp>_in/_out``
+    [mJy], used instead of the paper's fixed corrections (which were fitted to the paper's networks)."""
+    from mmdl.train.transfer import map_fluxes
+
+    cal = calibration or {}
+    fixed = {"cib": cib_flux_correction, "radio": radio_flux_correction}
+    out = []
+    for comp, m in (("cib", cib_uk), ("radio", radio_uk)):
+        mjy = uk_to_mjy(m, REFERENCE_GHZ, pixel_area_sr)
+        if f"src_{comp}_in" in cal:
+            mjy = map_fluxes(mjy, cal[f"src_{comp}_in"], cal[f"src_{comp}_out"])
+        else:
+            mjy = fixed[comp](mjy)
+        out.append(apply_flux_cut(mjy, flux_cut_mjy))
+    cib, radio = out
     return (mjy_to_uk(cib, REFERENCE_GHZ, pixel_area_sr).astype(np.float32),
             mjy_to_uk(radio, REFERENCE_GHZ, pixel_area_sr).astype(np.float32))

@@ -4,11 +4,13 @@ A model directory holds ``model.json``::
 
     {"name": "...", "description": "...", "trained_on": "...",
      "pixgan": "pixgan.pt", "vaegan": "vaegan.pt",          # ours, or reference files + "format": "cosmikyu"
-     "calibration": "calibration.npz"}                        # optional: transfer functions
+     "calibration": "calibration.npz",                        # optional: transfer functions
+     "normalization": "normalization.json"}                   # optional: the network units
 
 ``calibration.npz`` (optional) holds ``tf1d_<comp>`` (C_ell-domain filter, ell = 0..lmax) and
 ``tf2d_<comp>_py`` / ``tf2d_<comp>_px`` (separable Fourier filters in numpy FFT order) for comp in
-kappa, ksz, tsz. Missing filters are the identity.
+kappa, ksz, tsz. Missing filters are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
+gives the normalisation the networks were trained with; without it the paper's table is used.
 """
 
 from __future__ import annotations
@@ -34,11 +36,12 @@ class Model:
     vaegan: Path | None
     format: str = "mmdl"
     calibration: dict = field(default_factory=dict)
+    normalization: dict | None = None  # component -> NormParams; None: the paper's table
 
     def record(self) -> dict:
         return {"name": self.name, "description": self.description, "trained_on": self.trained_on,
                 "path": str(self.path), "format": self.format,
-                "calibrated": sorted(self.calibration)}
+                "calibrated": sorted(self.calibration), "own_normalization": self.normalization is not None}
 
     def runner(self, **kw):
         from mmdl.nets.checkpoint import load
@@ -46,7 +49,7 @@ class Model:
 
         pix = load(self.pixgan, kind="pixgan")
         vae = load(self.vaegan, kind="vaegan") if self.vaegan else None
-        return TileInference(pix, vae, **kw)
+        return TileInference(pix, vae, normalization=self.normalization, **kw)
 
 
 def _search_paths(name: str) -> list[Path]:
@@ -81,7 +84,7 @@ def _read(path: Path) -> Model:
     for key in ("name", "pixgan"):
         if key not in meta:
             raise ValueError(f"{path / 'model.json'} lacks {key!r}")
-    files = {k: path / meta[k] for k in ("pixgan", "vaegan", "calibration") if meta.get(k)}
+    files = {k: path / meta[k] for k in ("pixgan", "vaegan", "calibration", "normalization") if meta.get(k)}
     for k, f in files.items():
         if not f.is_file():
             raise FileNotFoundError(f"model {meta['name']!r}: {k} file {f} is missing")
@@ -89,9 +92,16 @@ def _read(path: Path) -> Model:
     if "calibration" in files:
         with np.load(files["calibration"], allow_pickle=False) as f:
             calibration = {k: np.asarray(f[k]) for k in f.files}
+    normalization = None
+    if "normalization" in files:
+        from mmdl.sky.normalization import NormParams
+
+        raw = json.loads(files["normalization"].read_text())
+        normalization = {k: NormParams(**v) for k, v in raw.items() if k != "description"}
     return Model(path=path, name=meta["name"], description=meta.get("description", ""),
                  trained_on=meta.get("trained_on", "unknown"), pixgan=files["pixgan"],
-                 vaegan=files.get("vaegan"), format=meta.get("format", "mmdl"), calibration=calibration)
+                 vaegan=files.get("vaegan"), format=meta.get("format", "mmdl"), calibration=calibration,
+                 normalization=normalization)
 
 
 def save_model_dir(path, pixgan, vaegan=None, name="model", description="", trained_on="", calibration=None) -> Path:

@@ -1,19 +1,19 @@
-"""Primary patch datasets: random square patches of the equatorial band of rotated training skies.
+"""Primary patch datasets: random square patches of the equatorial band of training skies.
 
 A dataset is one Zarr group::
 
     <name>.zarr/
         train, validation, test       (N, 5, T, T) float32, channels [kappa, ksz, tsz, cib, radio]
                                       at 148 GHz in uK_CMB (kappa dimensionless), sources cut at 7 mJy
-        train_index, ...              (N, 3) int32: rotation number, first row, first column in the band
-        attrs: provenance (source, rotations, resolution, band, seed, counts), "normalization"
+        train_index, ...              (N, 3) int32: sky number, first row, first column in the band
+        attrs: provenance (source, skies, resolution, band, seed, counts), "normalization"
                (the paper's table form, from the validation split), "complete"
 
-Patches of a split are distinct positions of its rotation's band (the three splits never share a
-position); positions are drawn per rotation from ``SeedSequence([seed, rotation])``, so a dataset is
-reproducible from its attributes. The group is written as ``<name>.zarr.partial`` with a per-rotation
+Patches of a split are distinct positions of its sky's band (the three splits never share a
+position); positions are drawn per sky from ``SeedSequence([seed, sky])``, so a dataset is
+reproducible from its attributes. The group is written as ``<name>.zarr.partial`` with a per-sky
 checkpoint, and renamed into place when complete: nothing partial is ever at the final path, and a
-killed run resumes at its first unfinished rotation.
+killed run resumes at its first unfinished sky.
 """
 
 from __future__ import annotations
@@ -44,21 +44,21 @@ def band_geometry(res_arcmin: float, dec_max_deg: float = 10.0):
     return (rows.stop - rows.start, shape[1]), band_wcs
 
 
-def per_rotation_counts(total: int, n_rotations: int) -> list[int]:
-    """``total`` split as evenly as possible over rotations (the first ones take the remainder)."""
-    base, extra = divmod(int(total), n_rotations)
-    return [base + (i < extra) for i in range(n_rotations)]
+def per_sky_counts(total: int, n_skies: int) -> list[int]:
+    """``total`` split as evenly as possible over skies (the first ones take the remainder)."""
+    base, extra = divmod(int(total), n_skies)
+    return [base + (i < extra) for i in range(n_skies)]
 
 
-def draw_positions(seed: int, rotation: int, counts: dict, band_rows: int, nx: int, tile: int) -> dict:
-    """Distinct (row, col) corners per split for one rotation: {split: (n, 2) int}. Columns wrap in RA."""
+def draw_positions(seed: int, sky: int, counts: dict, band_rows: int, nx: int, tile: int) -> dict:
+    """Distinct (row, col) corners per split for one sky: {split: (n, 2) int}. Columns wrap in RA."""
     ny_valid = band_rows - tile + 1
     if ny_valid < 1:
         raise ValueError(f"the band has {band_rows} rows, fewer than one {tile}-pixel patch")
     need = sum(counts.values())
     if need > ny_valid * nx:
         raise ValueError(f"{need} distinct patches asked of a band with {ny_valid * nx} positions")
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(rotation)]))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(sky)]))
     flat = rng.choice(ny_valid * nx, size=need, replace=False)
     out, start = {}, 0
     for split in SPLITS:
@@ -79,13 +79,13 @@ def cut_patches(band: np.ndarray, corners: np.ndarray, tile: int) -> np.ndarray:
     return out
 
 
-def prepare_patches(out, sky_for_rotation, rotations, counts=None, tile: int = 128, res_arcmin: float = 0.5,
+def prepare_patches(out, sky_for, skies, counts=None, tile: int = 128, res_arcmin: float = 0.5,
                     dec_max_deg: float = 10.0, seed: int = 0, source: str = "", progress: bool = True) -> Path:
     """Write a patch dataset to ``out`` (a ``.zarr`` path).
 
-    ``sky_for_rotation(psi, theta) -> (5, rows, nx)`` gives a rotation's band (see
-    :func:`mmdl.train.s10.rotated_sky`); ``rotations`` is a list of (psi, theta); ``counts`` the
-    patches per split (all rotations together, spread evenly)."""
+    ``sky_for(*key) -> (5, rows, nx)`` gives the band of one training sky, for each key of ``skies``:
+    (psi, theta) rotations of S10 (see :func:`mmdl.train.s10.rotated_sky`), or e.g. (seed, psi, theta)
+    of mock skies; ``counts`` the patches per split (all skies together, spread evenly)."""
     import zarr
 
     counts = dict(PAPER_COUNTS if counts is None else counts)
@@ -98,10 +98,10 @@ def prepare_patches(out, sky_for_rotation, rotations, counts=None, tile: int = 1
     if out.exists():
         raise FileExistsError(f"{out} exists; remove it or choose another name")
     shape, _ = band_geometry(res_arcmin, dec_max_deg)
-    per_rot = {s: per_rotation_counts(counts.get(s, 0), len(rotations)) for s in SPLITS}
-    # the first rotation takes the most patches: if its draw is possible, every one is (checked before any sky)
+    per_rot = {s: per_sky_counts(counts.get(s, 0), len(skies)) for s in SPLITS}
+    # the first sky takes the most patches: if its draw is possible, every one is (checked before any sky)
     draw_positions(seed, 0, {s: per_rot[s][0] for s in SPLITS}, shape[0], shape[1], tile)
-    provenance = {"source": source, "rotations": [list(r) for r in rotations], "tile": tile,
+    provenance = {"source": source, "skies": [list(r) for r in skies], "tile": tile,
                   "res_arcmin": res_arcmin, "dec_max_deg": dec_max_deg, "seed": seed, "counts": counts,
                   "channels": list(CHANNELS), "units": {c: products.component(c).units for c in CHANNELS},
                   "flux_cut_mjy_148": 7.0, "mmdl_version": __version__}
@@ -117,19 +117,18 @@ def prepare_patches(out, sky_for_rotation, rotations, counts=None, tile: int = 1
             group.create_array(s, shape=(n, 5, tile, tile), chunks=(max(1, min(n, 32)), 5, tile, tile),
                                dtype="float32", fill_value=np.nan)
             group.create_array(f"{s}_index", shape=(n, 3), chunks=(max(1, n), 3), dtype="int32", fill_value=-1)
-        group.attrs.update({"provenance": provenance, "done_rotations": 0, "complete": False})
-    done = int(group.attrs["done_rotations"])
+        group.attrs.update({"provenance": provenance, "done_skies": 0, "complete": False})
+    done = int(group.attrs["done_skies"])
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(rotations), initial=done, desc="rotations", unit="sky")
+        bar = tqdm(total=len(skies), initial=done, desc="skies", unit="sky")
     offsets = {s: sum(per_rot[s][:done]) for s in SPLITS}
-    for r in range(done, len(rotations)):
-        psi, theta = rotations[r]
-        band = sky_for_rotation(psi, theta)
+    for r in range(done, len(skies)):
+        band = sky_for(*skies[r])
         if band.shape != (5,) + shape:
-            raise ValueError(f"rotation {psi}_{theta}: sky of shape {band.shape}, expected {(5,) + shape}")
+            raise ValueError(f"training sky {skies[r]}: band of shape {band.shape}, expected {(5,) + shape}")
         corners = draw_positions(seed, r, {s: per_rot[s][r] for s in SPLITS}, shape[0], shape[1], tile)
         for s in SPLITS:
             n = per_rot[s][r]
@@ -139,7 +138,7 @@ def prepare_patches(out, sky_for_rotation, rotations, counts=None, tile: int = 1
             group[s][a:a + n] = cut_patches(band, corners[s], tile)
             group[f"{s}_index"][a:a + n] = np.column_stack([np.full(n, r), corners[s]]).astype(np.int32)
             offsets[s] += n
-        group.attrs["done_rotations"] = r + 1
+        group.attrs["done_skies"] = r + 1
         if bar:
             bar.update(1)
     if bar:

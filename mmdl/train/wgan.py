@@ -1,0 +1,261 @@
+"""The WGAN-GP trainer of the three networks (paper sections 3.1-3.4 and its training appendix).
+
+- critic loss: -E[D(real)] + E[D(fake)] + lambda E[(|grad D(x_hat)|_2 - 1)^2], x_hat = eps real +
+  (1 - eps) fake, eps ~ U(0, 1) per sample, lambda = 10;
+- generator loss: -E[D(fake)] + gamma mean_{sample, channel} |Var_xy(real) - Var_xy(fake)| (the
+  paper's variance penalty; gamma = 100 for PIXGAN and VAEGAN, 0 for the DCWGAN-GP);
+- one critic step per batch, a generator step every ``n_critic`` = 5 batches (reusing that batch);
+  Adam lr 1e-4, betas (0.5, 0.9), batch 32, random flips.
+
+What the critic sees, per ``kind``: 'dcgan' (unconditional) real patches vs G(z); 'pixgan'
+(conditional) [kappa, 4 foregrounds] with the real kappa shared; 'vaegan' (unconditional) targets vs
+G(inputs), batches of 10 channels [input 5, target 5].
+
+Everything random is drawn from generators whose state is checkpointed with the batch counter,
+so a resumed run is the run straight through (to the last bit on the same machine and threads).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+KINDS = ("dcgan", "pixgan", "vaegan")
+
+
+@dataclass
+class WGANConfig:
+    lr: float = 1e-4
+    betas: tuple = (0.5, 0.9)
+    batch_size: int = 32
+    n_critic: int = 5
+    gp_lambda: float = 10.0
+    variance_penalty: float = 0.0  # gamma
+    flips: bool = True
+    seed: int = 0
+    checkpoint_every: int = 100_000  # samples
+    metrics_every: int = 100_000  # samples
+    halve_lr_on_degradation: float | None = None  # e.g. 1.5: metric > 1.5 x best -> back to best, lr / 2
+    device: str | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def gradient_penalty(critic: nn.Module, real: torch.Tensor, fake: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """E[(|grad_x D(x_hat)|_2 - 1)^2] with x_hat = eps real + (1 - eps) fake; eps (N, 1, 1, 1)."""
+    x_hat = (eps * real + (1 - eps) * fake).requires_grad_(True)
+    (grad,) = torch.autograd.grad(critic(x_hat).sum(), x_hat, create_graph=True)
+    return ((grad.flatten(1).norm(dim=1) - 1) ** 2).mean()
+
+
+def variance_loss(real: torch.Tensor, fake: torch.Tensor) -> torch.Tensor:
+    """Mean over samples and channels of |Var_xy(real) - Var_xy(fake)|."""
+    return (real.var(dim=(2, 3)) - fake.var(dim=(2, 3))).abs().mean()
+
+
+def flip_batch(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Flip each sample vertically / horizontally with probability 1/2 (all channels together)."""
+    v, h = torch.rand(2, x.shape[0], generator=gen) < 0.5
+    x = x.clone()
+    x[v] = x[v].flip(-2)
+    x[h] = x[h].flip(-1)
+    return x
+
+
+class BatchOrder:
+    """Batch k of a shuffled pass over n items: epoch e = k B // n uses randperm(n) seeded (seed, e)."""
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        if n < batch_size:
+            raise ValueError(f"{n} training samples, fewer than one batch of {batch_size}")
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self.per_epoch = n // batch_size
+        self._perm = (None, None)
+
+    def indices(self, k: int) -> np.ndarray:
+        epoch, i = divmod(k, self.per_epoch)
+        if self._perm[0] != epoch:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch]))
+            self._perm = (epoch, rng.permutation(self.n))
+        return np.sort(self._perm[1][i * self.batch_size:(i + 1) * self.batch_size])
+
+
+class Trainer:
+    """Trains ``generator`` against ``critic`` on ``data`` (an array-like (N, C, T, T) in normalised
+    units, read by index: numpy, zarr, or anything with ``__getitem__`` on sorted index arrays)."""
+
+    def __init__(self, kind: str, generator: nn.Module, critic: nn.Module, data, config: WGANConfig | None = None,
+                 workdir=None, metrics=None):
+        if kind not in KINDS:
+            raise ValueError(f"unknown network kind {kind!r}; valid: {', '.join(KINDS)}")
+        self.kind, self.cfg = kind, config or WGANConfig()
+        self.device = torch.device(self.cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.G, self.D = generator.to(self.device), critic.to(self.device)
+        self.data = data
+        self.order = BatchOrder(len(data), self.cfg.batch_size, self.cfg.seed)
+        self.opt_g = torch.optim.Adam(self.G.parameters(), lr=self.cfg.lr, betas=tuple(self.cfg.betas))
+        self.opt_d = torch.optim.Adam(self.D.parameters(), lr=self.cfg.lr, betas=tuple(self.cfg.betas))
+        self.gen = torch.Generator().manual_seed(self.cfg.seed)  # latents, eps, flips
+        self.batch = 0  # batches done
+        self.lr = self.cfg.lr
+        self.best = (np.inf, None)  # (metric, checkpoint path)
+        self.workdir = Path(workdir) if workdir else None
+        self.metrics = metrics  # callable(trainer) -> dict with a "distance" entry, or None
+        if self.workdir:
+            self.workdir.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def samples(self) -> int:
+        return self.batch * self.cfg.batch_size
+
+    # -- one batch
+    def _real_fake(self, x: torch.Tensor):
+        if self.kind == "dcgan":
+            z = torch.randn(x.shape[0], self.G.config["latent"], generator=self.gen).to(self.device)
+            return x, self.G(z)
+        if self.kind == "pixgan":
+            k = x[:, :1]
+            return x, torch.cat([k, self.G(k)], dim=1)
+        return x[:, 5:], self.G(x[:, :5])
+
+    def load_batch(self, k: int) -> torch.Tensor:
+        x = torch.from_numpy(np.asarray(self.data[self.order.indices(k)], np.float32))
+        if self.cfg.flips:
+            x = flip_batch(x, self.gen)
+        return x.to(self.device)
+
+    def critic_loss(self, real, fake):
+        eps = torch.rand(real.shape[0], 1, 1, 1, generator=self.gen).to(self.device)
+        wasserstein = self.D(fake).mean() - self.D(real).mean()
+        gp = gradient_penalty(self.D, real, fake, eps)
+        return wasserstein + self.cfg.gp_lambda * gp, wasserstein, gp
+
+    def step(self) -> dict:
+        """Train on the next batch: a critic step, and a generator step every n_critic batches."""
+        x = self.load_batch(self.batch)
+        self.G.train()
+        self.D.train()
+        real, fake = self._real_fake(x)
+        loss_d, w, gp = self.critic_loss(real, fake.detach())
+        self.opt_d.zero_grad(set_to_none=True)
+        loss_d.backward()
+        self.opt_d.step()
+        out = {"critic": loss_d.item(), "wasserstein": -w.item(), "gp": gp.item()}
+        if self.batch % self.cfg.n_critic == 0:
+            adv = -self.D(fake).mean()
+            var = variance_loss(real, fake) if self.cfg.variance_penalty else torch.zeros((), device=self.device)
+            loss_g = adv + self.cfg.variance_penalty * var
+            self.opt_g.zero_grad(set_to_none=True)
+            loss_g.backward()
+            self.opt_g.step()
+            out.update(generator=loss_g.item(), variance=var.item())
+        self.batch += 1
+        return out
+
+    # -- checkpoints
+    def state(self) -> dict:
+        return {"kind": self.kind, "generator": self.G.state_dict(), "critic": self.D.state_dict(),
+                "opt_g": self.opt_g.state_dict(), "opt_d": self.opt_d.state_dict(),
+                "rng": self.gen.get_state(), "batch": self.batch, "lr": self.lr,
+                "best": [float(self.best[0]), self.best[1]], "config": json.dumps(asdict(self.cfg), default=list)}
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        tmp = path.with_suffix(".tmp")
+        torch.save(self.state(), tmp)
+        tmp.replace(path)
+        return path
+
+    def load(self, path) -> None:
+        s = torch.load(path, map_location=self.device, weights_only=True)
+        if s["kind"] != self.kind:
+            raise ValueError(f"{path} is a {s['kind']} checkpoint, not {self.kind}")
+        self.G.load_state_dict(s["generator"])
+        self.D.load_state_dict(s["critic"])
+        self.opt_g.load_state_dict(s["opt_g"])
+        self.opt_d.load_state_dict(s["opt_d"])
+        self.gen.set_state(s["rng"])
+        self.batch, self.lr = int(s["batch"]), float(s["lr"])
+        self.best = (float(s["best"][0]), s["best"][1])
+        self._set_lr(self.lr)
+
+    def _set_lr(self, lr: float) -> None:
+        self.lr = lr
+        for opt in (self.opt_g, self.opt_d):
+            for group in opt.param_groups:
+                group["lr"] = lr
+
+    def latest(self) -> Path | None:
+        if not self.workdir:
+            return None
+        path = self.workdir / "checkpoint.pt"
+        return path if path.is_file() else None
+
+    # -- the loop
+    def fit(self, n_samples: int, progress: bool = True, log=None) -> list[dict]:
+        """Train until ``n_samples`` samples have been seen (resuming from ``workdir/checkpoint.pt``),
+        checkpointing and computing metrics every ``checkpoint_every`` / ``metrics_every`` samples.
+        Metrics and events go to ``workdir/metrics.jsonl`` (and are returned)."""
+        if self.latest():
+            self.load(self.latest())
+        total = -(-int(n_samples) // self.cfg.batch_size)
+        records, running, t0 = [], {}, time.perf_counter()
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, initial=self.batch, desc=f"train {self.kind}", unit="batch")
+        B = self.cfg.batch_size
+        while self.batch < total:
+            for k, v in self.step().items():
+                running.setdefault(k, []).append(v)
+            if bar:
+                bar.update(1)
+            if self.samples % self.cfg.metrics_every < B or self.batch == total:
+                rec = {"kind": self.kind, "samples": self.samples, "batches": self.batch, "lr": self.lr,
+                       "seconds": round(time.perf_counter() - t0, 2),
+                       **{k: float(np.mean(v)) for k, v in running.items()}}
+                running = {}
+                if self.metrics:
+                    self.G.eval()
+                    with torch.no_grad():
+                        rec.update(self.metrics(self))
+                    rec.update(self._maybe_restart(rec))
+                records.append(rec)
+                self._log(rec, log)
+            if self.workdir and (self.samples % self.cfg.checkpoint_every < B or self.batch == total):
+                self.save(self.workdir / "checkpoint.pt")
+        if bar:
+            bar.close()
+        return records
+
+    def _maybe_restart(self, rec: dict) -> dict:
+        """Keep the best checkpoint by ``distance``; with ``halve_lr_on_degradation`` go back to it at
+        half the learning rate when the distance grows beyond that factor of the best."""
+        d = rec.get("distance")
+        if d is None or not self.workdir:
+            return {}
+        if d < self.best[0]:
+            self.best = (d, str(self.workdir / "best.pt"))
+            self.save(self.workdir / "best.pt")
+            return {"best": True}
+        f = self.cfg.halve_lr_on_degradation
+        if f and d > f * self.best[0] and self.best[1]:
+            batch = self.batch
+            self.load(self.best[1])
+            self._set_lr(self.lr / 2)
+            return {"event": f"restart from best (batch {self.batch}, distance {self.best[0]:.3g}) "
+                             f"at batch {batch} with lr {self.lr:g}"}
+        return {}
+
+    def _log(self, rec: dict, log) -> None:
+        if self.workdir:
+            with open(self.workdir / "metrics.jsonl", "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+        if log:
+            log(rec)

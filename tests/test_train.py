@@ -1,0 +1,166 @@
+"""WGAN-GP trainer, the recipe at toy size, and calibration of the corrections."""
+
+import numpy as np
+import pytest
+import torch
+from pixell import curvedsky, enmap
+from torch import nn
+
+from mmdl import nets
+from mmdl.geometry import fullsky_geometry
+from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d
+from mmdl.sky import theory_spectra
+from mmdl.store import MapGeometry
+from mmdl.train import transfer
+from mmdl.train.recipe import tsz_curriculum
+from mmdl.train.wgan import Trainer, WGANConfig, gradient_penalty, variance_loss
+
+T = 16
+
+
+def _pixgan_trainer(data, workdir=None, seed=0, **kw):
+    torch.manual_seed(seed)
+    G = nets.UNetGenerator(base=4, depth=4, max_width=16, tile=T)
+    D = nets.Critic(5, base=4, depth=3, tile=T)
+    cfg = WGANConfig(batch_size=8, variance_penalty=100.0, seed=3, checkpoint_every=16, metrics_every=16, **kw)
+    return Trainer("pixgan", G, D, data, cfg, workdir=workdir)
+
+
+def _data(n=32, seed=0):
+    return np.random.default_rng(seed).standard_normal((n, 5, T, T)).astype(np.float32)
+
+
+class Linear(nn.Module):
+    def __init__(self, n):
+        super().__init__()
+        self.w = nn.Parameter(torch.linspace(-1, 2, n))
+
+    def forward(self, x):
+        return x.flatten(1) @ self.w + 0.3
+
+
+class Quadratic(nn.Module):
+    def forward(self, x):
+        return 0.5 * (x.flatten(1) ** 2).sum(1)
+
+
+def test_gradient_penalty_by_hand():
+    g = torch.Generator().manual_seed(0)
+    real, fake = torch.randn(6, 2, 3, 3, generator=g), torch.randn(6, 2, 3, 3, generator=g)
+    eps = torch.rand(6, 1, 1, 1, generator=g)
+    lin = Linear(18)
+    # D = w.x + b: the gradient is w at every x_hat, so the penalty is (|w| - 1)^2
+    want = (torch.linalg.norm(lin.w.detach()) - 1) ** 2
+    torch.testing.assert_close(gradient_penalty(lin, real, fake, eps), want)
+    # D = |x|^2 / 2: the gradient is x_hat itself
+    x_hat = eps * real + (1 - eps) * fake
+    want = ((x_hat.flatten(1).norm(dim=1) - 1) ** 2).mean()
+    torch.testing.assert_close(gradient_penalty(Quadratic(), real, fake, eps), want)
+    # the penalty is differentiable in the critic's parameters (it trains the critic)
+    gp = gradient_penalty(lin, real, fake, eps)
+    gp.backward()
+    w = lin.w.detach()
+    torch.testing.assert_close(lin.w.grad, 2 * (w.norm() - 1) * w / w.norm())
+
+
+def test_variance_loss_is_the_mean_absolute_variance_difference():
+    a = torch.zeros(2, 2, 4, 4)
+    b = torch.zeros(2, 2, 4, 4)
+    b[:, 0, 0, 0] = 4.0  # variance (unbiased) of one 4 among 15 zeros: 16/16 - (4/16)^2 * 16/15
+    v = torch.var(b[0, 0])
+    torch.testing.assert_close(variance_loss(a, b), v / 2)
+
+
+def test_one_critic_step_decreases_the_critic_loss_on_a_fixed_batch():
+    data = _data(8)
+    tr = _pixgan_trainer(data, flips=False)
+    tr.batch = 1  # not a generator batch, so the fakes stay fixed
+    x = tr.load_batch(1)
+    real, fake = tr._real_fake(x)
+    fake = fake.detach()
+    eps = torch.rand(8, 1, 1, 1, generator=torch.Generator().manual_seed(5))
+
+    def loss():
+        return (tr.D(fake).mean() - tr.D(real).mean() + 10 * gradient_penalty(tr.D, real, fake, eps)).item()
+
+    before = loss()
+    g_before = [p.clone() for p in tr.G.parameters()]
+    tr.step()
+    assert loss() < before
+    assert all(torch.equal(a, b) for a, b in zip(g_before, tr.G.parameters(), strict=True))
+
+
+def test_resuming_from_a_checkpoint_equals_training_straight_through(tmp_path):
+    data = _data(32)
+    straight = _pixgan_trainer(data, tmp_path / "a")
+    straight.fit(96, progress=False)
+    first = _pixgan_trainer(data, tmp_path / "b")
+    first.fit(48, progress=False)
+    resumed = _pixgan_trainer(data, tmp_path / "b", seed=99)  # other initial weights: the checkpoint wins
+    resumed.fit(96, progress=False)
+    assert resumed.batch == straight.batch == 12
+    for a, b in zip(straight.G.state_dict().values(), resumed.G.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for a, b in zip(straight.D.parameters(), resumed.D.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 6  # every 16 samples
+
+
+def test_learning_rate_halving_restart(tmp_path):
+    data = _data(32)
+    distances = iter([1.0, 0.5, 2.0, 0.4, 0.3, 0.2, 0.1, 0.1])
+    tr = _pixgan_trainer(data, tmp_path, halve_lr_on_degradation=1.5)
+    tr.metrics = lambda t: {"distance": next(distances)}
+    recs = tr.fit(64, progress=False)
+    events = [r["event"] for r in recs if "event" in r]
+    assert len(events) == 1 and tr.lr == pytest.approx(5e-5)
+
+
+def test_tsz_curriculum_takes_the_bottom_fraction():
+    x = np.zeros((10, 5, 4, 4))
+    for i in range(10):
+        x[i, 2, 0, 0] = 10 - i  # decreasing tSZ variance
+    np.testing.assert_array_equal(tsz_curriculum(x, 0.8), np.arange(2, 10))
+
+
+def test_calibration_restores_a_known_power_suppression():
+    shape, wcs = fullsky_geometry(60.0)
+    lmax = 80
+    cl = theory_spectra(lmax)["kk"]
+    ell = np.arange(lmax + 1)
+    suppression = np.exp(-((ell / 50.0) ** 2))  # the "network" loses power on small scales
+    refs, nets_ = [], []
+    for s in range(6):
+        alm = curvedsky.rand_alm(cl, lmax=lmax, seed=s)
+        refs.append(np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs))))
+        nets_.append(np.asarray(curvedsky.alm2map(curvedsky.almxfl(alm, suppression), enmap.zeros(shape, wcs))))
+    # alone, the 1-D transfer function is sqrt(C_ref / C_net) = 1 / suppression (smoothed, sigma_l = 10)
+    from scipy.ndimage import gaussian_filter1d
+
+    tf = transfer.transfer_1d(cl, cl * suppression**2)
+    ok = (ell >= 20) & (ell <= 60)
+    np.testing.assert_allclose(tf[ok], gaussian_filter1d(1 / suppression, 10, mode="nearest")[ok], rtol=1e-3)
+    # the 2-D filter, then the 1-D one on the 2-D-corrected maps, restore the power of a new realization
+    fit = transfer.fit_smooth_transfer(nets_, refs, wcs, lmax)
+    geom = MapGeometry.car(shape, wcs)
+    alm = curvedsky.rand_alm(cl, lmax=lmax, seed=100)  # a new realization
+    m = np.asarray(curvedsky.alm2map(curvedsky.almxfl(alm, suppression), enmap.zeros(shape, wcs)))
+    fixed = apply_transfer_1d(apply_transfer_2d(m.astype(np.float32), fit["py"], fit["px"]), geom, fit["tf1d"], lmax)
+    got = curvedsky.alm2cl(curvedsky.map2alm(enmap.ndmap(fixed.astype(float), wcs), lmax=lmax))
+    want = curvedsky.alm2cl(alm)
+    for lo, hi in ((10, 30), (30, 50), (50, 70)):
+        assert got[lo:hi].sum() / want[lo:hi].sum() == pytest.approx(1.0, abs=0.1), (lo, hi)
+
+
+def test_source_table_maps_network_counts_onto_the_reference():
+    rng = np.random.default_rng(0)
+    ref = np.where(rng.uniform(size=400_000) < 0.1, rng.pareto(1.5, 400_000) + 0.1, 0.0)
+    net = np.where(rng.uniform(size=400_000) < 0.3, 2.0 * rng.pareto(2.5, 400_000) ** 0.7 + 0.02, 0.0)
+    tin, tout = transfer.source_table([net], [ref])
+    assert np.all(np.diff(tin) > 0) and np.all(np.diff(tout) >= 0)
+    fresh = np.where(rng.uniform(size=400_000) < 0.3, 2.0 * rng.pareto(2.5, 400_000) ** 0.7 + 0.02, 0.0)
+    mapped = transfer.map_fluxes(fresh, tin, tout)
+    for q in (0.93, 0.97, 0.99, 0.995):
+        assert np.quantile(mapped, q) == pytest.approx(np.quantile(ref, q), rel=0.05)
+    assert transfer.map_fluxes(np.zeros(3), tin, tout).tolist() == [0, 0, 0]
