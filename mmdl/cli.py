@@ -145,9 +145,10 @@ def _generate_job(args) -> int:
     """``mmdl generate`` over many seeds on a dask cluster (local, existing scheduler, or SLURM)."""
     from mmdl.pipeline import cluster
     from mmdl.pipeline.jobs import run_job
-    from mmdl.pipeline.run import Realization
+    from mmdl.pipeline.run import Realization, memory_estimate
 
     seeds = _seeds(args.seeds if args.seeds is not None else str(args.seed))
+    seed_memory = args.seed_memory * 1e9 if args.seed_memory else memory_estimate(args.preset)
     slurm = None
     if args.slurm or args.slurm_config:
         slurm = cluster.SlurmOptions.from_sources(
@@ -155,12 +156,11 @@ def _generate_job(args) -> int:
             cores=args.cores, memory=args.memory, gpus=args.gpus, processes=args.processes, jobs=args.jobs)
     try:
         if slurm is not None and args.dry_run:
-            print(cluster.slurm_job_script(slurm))
+            print(cluster.slurm_job_script(slurm, seed_memory))
             return 0
         # build (and so check) the configuration before any cluster starts
-        template = Realization(seeds[0], args.preset, args.root, args.model, args.kappa, args.patch,
-                               args.skip_vaegan, threads=args.threads)
-        seed_memory = args.seed_memory * 1e9 if args.seed_memory else template.memory_estimate()
+        Realization(seeds[0], args.preset, args.root, args.model, args.kappa, args.patch, args.skip_vaegan,
+                    threads=args.threads)
         plan = None
         if not args.scheduler and slurm is None:
             plan = cluster.local_plan(args.workers, args.threads_per_worker, seed_memory=seed_memory)
@@ -170,7 +170,7 @@ def _generate_job(args) -> int:
             return 0
         dashboard = None if args.dashboard in ("none", "") else args.dashboard
         with cluster.open_client(args.scheduler, slurm, plan, dashboard_address=dashboard,
-                                 timeout=args.connect_timeout) as (client, desc):
+                                 timeout=args.connect_timeout, seed_memory=seed_memory) as (client, desc):
             print(desc, file=sys.stderr)
             summary = run_job(seeds, args.preset, args.root, args.model, client, kappa=args.kappa,
                               patch=args.patch, skip_vaegan=args.skip_vaegan, threads=args.threads,
@@ -182,6 +182,109 @@ def _generate_job(args) -> int:
         return 2
     print(summary.table())
     return 1 if summary.failed else 0
+
+
+def _cmd_mock(args) -> int:
+    """Draw mock skies; store them (release 'mock') and/or write them in the S10 layout."""
+    from mmdl.geometry import fullsky_geometry
+    from mmdl.mock import mock_sky, store_mock, write_s10
+
+    lmax = args.lmax or round(5000 / args.res)
+    shape, wcs = fullsky_geometry(args.res)
+    for seed in _seeds(args.seeds):
+        t0 = time.perf_counter()
+        sky = mock_sky(seed, shape, wcs, lmax)
+        done = []
+        if not args.no_store:
+            done.append(str(store_mock(sky, args.root, release=args.release, force=args.force)))
+        if args.s10:
+            done.append(str(write_s10(sky, args.s10 if len(_seeds(args.seeds)) == 1 else f"{args.s10}/{seed:05d}")))
+        n = {c: len(v) for c, v in sky.catalogs.items()}
+        print(f"mock seed {seed}: {shape[0]} x {shape[1]} at {args.res}', lmax {lmax}, {len(sky.haloes['mass'])} haloes, "
+              f"{n['cib']} CIB and {n['radio']} radio sources, {time.perf_counter() - t0:.1f} s -> {', '.join(done)}")
+    return 0
+
+
+def _counts(text: str) -> dict:
+    try:
+        train, val, test = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--counts takes TRAIN,VALIDATION,TEST (e.g. 200000,30000,30000); got {text!r}") from None
+    return {"train": train, "validation": val, "test": test}
+
+
+def _cmd_prepare(args) -> int:
+    """S10 directory or mock seeds -> a primary patch dataset."""
+    from mmdl.train import s10
+    from mmdl.train.patches import band_geometry, prepare_patches
+
+    counts = _counts(args.counts)
+    shape, wcs = band_geometry(args.res, args.dec_max)
+    lmax = args.lmax or round(5000 / args.res)
+    if bool(args.s10) == bool(args.mock_seeds):
+        raise ValueError("give one source: --s10 DIR (the Sehgal et al. files) or --mock-seeds LIST")
+    rotations = s10.rotations()[: args.rotations]
+    if args.s10:
+        inputs = s10.S10Inputs.open(args.s10, nside=args.nside, replicate_octants=not args.full_sky_catalogs)
+        alms = {}
+        skies, source = rotations, f"S10 files in {args.s10}"
+
+        def sky_for(psi, theta):
+            return s10.rotated_sky(inputs, psi, theta, shape, wcs, lmax, alms=alms)
+    else:
+        from mmdl.geometry import fullsky_geometry
+        from mmdl.mock import mock_sky
+
+        full = fullsky_geometry(args.res)
+        cache = {}
+        skies = [(seed, psi, theta) for seed in _seeds(args.mock_seeds) for psi, theta in rotations]
+        source = f"mmdl mock sky, seeds {args.mock_seeds}"
+
+        def sky_for(seed, psi, theta):
+            if cache.get("seed") != seed:
+                cache.clear()
+                cache.update(seed=seed, sky=mock_sky(seed, *full, lmax), alms={})
+            return s10.rotated_sky(cache["sky"], psi, theta, shape, wcs, lmax, alms=cache["alms"])
+
+    out = prepare_patches(args.out, sky_for, skies, counts, tile=args.tile, res_arcmin=args.res,
+                          dec_max_deg=args.dec_max, seed=args.seed, source=source)
+    print(f"patch dataset {out}: {counts} of {args.tile} px from {len(skies)} skies")
+    return 0
+
+
+def _cmd_train(args) -> int:
+    from mmdl.train.recipe import Recipe, RecipeConfig
+
+    recipe = Recipe(args.dir, RecipeConfig.from_toml(args.config))
+    recipe.run(args.step)
+    if args.model:
+        if args.step not in ("3", "all"):
+            raise ValueError("--model needs steps 2 and 3 trained (--step 3 or all)")
+        path = recipe.save_model(args.model, name=args.name, description=f"trained by mmdl train ({args.config})",
+                                 trained_on=args.trained_on)
+        print(f"model directory {path} (uncalibrated: run mmdl calibrate)")
+    return 0
+
+
+def _cmd_calibrate(args) -> int:
+    import json
+
+    import numpy as np
+
+    from mmdl.pipeline.model import load_model
+    from mmdl.pipeline.presets import load_preset
+    from mmdl.train.transfer import calibrate_model
+
+    preset = load_preset(args.preset)
+    model = load_model(args.model)
+    cal, report = calibrate_model(model.path, args.work, res_arcmin=preset.res_arcmin, lmax=preset.lmax,
+                                  seeds=tuple(_seeds(args.seeds)), preset=args.preset, progress=True)
+    np.savez(model.path / "calibration.npz", **cal)
+    meta = json.loads((model.path / "model.json").read_text())
+    meta["calibration"] = "calibration.npz"
+    (model.path / "model.json").write_text(json.dumps(meta, indent=1))
+    print(json.dumps(report, indent=1))
+    return 0
 
 
 def _cmd_report(args) -> int:
@@ -286,6 +389,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--release", default="mmdl")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=_cmd_convert)
+
+    p = rooted(sub.add_parser("mock", help="draw mock S10-like skies into the store (release 'mock') or S10 files"))
+    p.add_argument("--seeds", default="0", help="seeds: 0-9 or 1,5,7 (default 0)")
+    p.add_argument("--res", type=float, default=4.0, help="CAR resolution [arcmin] (default 4)")
+    p.add_argument("--lmax", type=int, help="band limit of the smooth maps (default 5000 / res)")
+    p.add_argument("--release", default="mock")
+    p.add_argument("--s10", help="also write the S10 layout (HEALPix Jy/sr, catalogues) into this directory")
+    p.add_argument("--no-store", action="store_true", help="do not write into the store")
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=_cmd_mock)
+
+    p = sub.add_parser("prepare", help="S10 files or mock skies -> a primary patch dataset (Zarr)")
+    p.add_argument("--s10", help="directory with the S10 files (LAMBDA layout)")
+    p.add_argument("--mock-seeds", help="mock sky seeds instead of S10: 0-3")
+    p.add_argument("--out", required=True, help="the dataset, a .zarr path")
+    p.add_argument("--res", type=float, default=0.5, help="CAR resolution [arcmin] (paper 0.5)")
+    p.add_argument("--lmax", type=int, help="harmonic band limit (default 5000 / res: 10000 at 0.5')")
+    p.add_argument("--tile", type=int, default=128)
+    p.add_argument("--dec-max", type=float, default=10.0, help="|dec| limit of the patch band [deg]")
+    p.add_argument("--counts", default="200000,30000,30000", help="TRAIN,VALIDATION,TEST patches")
+    p.add_argument("--rotations", type=int, default=25, help="use the first N of the 25 rotations")
+    p.add_argument("--nside", type=int, help="expected nside of the S10 maps (checked)")
+    p.add_argument("--full-sky-catalogs", action="store_true",
+                   help="the catalogues cover the full sky (default: one octant, replicated as S10's)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the patch positions")
+    p.set_defaults(func=_cmd_prepare)
+
+    p = sub.add_parser("train", help="train the networks: the paper's three steps (docs/training.md)")
+    p.add_argument("--config", required=True, help="recipe TOML (keys of mmdl.train.recipe.RecipeConfig)")
+    p.add_argument("--step", default="all", choices=("1", "2", "3", "all"))
+    p.add_argument("--dir", default="training", help="recipe directory (checkpoints, logs, products)")
+    p.add_argument("--model", help="write a model directory here after step 3")
+    p.add_argument("--name", default="model")
+    p.add_argument("--trained-on", default="unspecified", help="what the training sky was (recorded)")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("calibrate", help="transfer functions and source tables of a model (into its directory)")
+    p.add_argument("--model", required=True, help="model directory or name")
+    p.add_argument("--preset", default="demo", help="the preset whose geometry the model runs at")
+    p.add_argument("--seeds", default="300-302", help="calibration realizations (default 300-302)")
+    p.add_argument("--work", default="calibration-work", help="root for the calibration runs")
+    p.set_defaults(func=_cmd_calibrate)
 
     p = rooted(sub.add_parser("report", help="validation figures and HTML page of a realization against a reference"))
     p.add_argument("--seed", type=int, default=0, help="the realization to validate")

@@ -14,6 +14,8 @@ a SLURM cluster built with dask-jobqueue (the ``hpc`` extra).
 
 from __future__ import annotations
 
+import concurrent.futures
+import json
 import os
 import re
 import tomllib
@@ -101,11 +103,40 @@ def connect(address: str, timeout: float = 5.0):
         kwargs = {"scheduler_file": str(path)}
     else:
         kwargs = {"address": text}
+    def unanswered(err):
+        why = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+        return ClusterError(f"no dask scheduler answered at {text} within {timeout:g} s ({why}); is the scheduler "
+                            f"running and reachable from here?")
+
     try:
+        target = kwargs.get("address") or json.loads(Path(kwargs["scheduler_file"]).read_text())["address"]
+        _probe(target, timeout)
         return Client(**kwargs, timeout=timeout, set_as_default=False)
-    except (OSError, TimeoutError) as err:
-        raise ClusterError(f"no dask scheduler answered at {text} within {timeout:g} s ({type(err).__name__}: "
-                           f"{err}); is the scheduler running and reachable from here?") from None
+    except (OSError, TimeoutError, concurrent.futures.TimeoutError) as err:
+        raise unanswered(err) from None
+    except (KeyError, json.JSONDecodeError) as err:
+        raise ClusterError(f"{text}: not a dask scheduler file ({err})") from None
+
+
+def _probe(address: str, timeout: float) -> None:
+    """Open and close one dask comm to ``address`` (tcp only) within ``timeout`` seconds.
+
+    ``Client(timeout=...)`` waits for ever on a peer that accepts TCP connections but never
+    answers the dask handshake; this probe is bounded, in a thread of its own so that it works
+    beside a running event loop (notebooks)."""
+    if not (address.startswith("tcp://") or "://" not in address):
+        return
+    import asyncio
+
+    from distributed.comm import connect as comm_connect
+
+    async def go():
+        comm = await asyncio.wait_for(comm_connect(address, timeout=timeout), timeout)
+        await comm.close()
+
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        fut = pool.submit(asyncio.run, go())
+        fut.result(timeout + 2)
 
 
 # ----------------------------------------------------------------------------- SLURM
@@ -168,31 +199,42 @@ class SlurmOptions:
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
 
-    def worker_processes(self) -> int:
+    def worker_processes(self, seed_memory: float | None = None) -> int:
+        """Worker processes per job: as set, else as many single-threaded processes as the job's
+        memory holds seeds' heaviest tasks (at most one per core; with GPUs at most two per GPU, so
+        that one seed's CPU stages overlap another's inference)."""
         if self.processes:
             return int(self.processes)
-        return 1 if self.gpus else max(1, int(self.cores) // 4)
+        from dask.utils import parse_bytes
+
+        cores = int(self.cores)
+        fit = int(0.8 * parse_bytes(str(self.memory)) // seed_memory) if seed_memory else cores
+        procs = max(1, min(cores, fit))
+        return min(procs, 2 * int(self.gpus)) if self.gpus else procs
 
 
-def slurm_cluster(opts: SlurmOptions, **kwargs):
-    """A dask-jobqueue ``SLURMCluster`` (not yet scaled) for ``opts``; ``kwargs`` go to it as they are."""
+def slurm_cluster(opts: SlurmOptions, seed_memory: float | None = None, **kwargs):
+    """A dask-jobqueue ``SLURMCluster`` (not yet scaled) for ``opts``: each job books ``opts.cores``
+    cores and runs single-threaded worker processes, each with its share of the cores for torch and
+    ducc0; workers retire before the walltime. ``kwargs`` go to ``SLURMCluster`` as they are."""
     try:
         from dask_jobqueue import SLURMCluster
     except ImportError:
         raise ClusterError(HPC_HINT) from None
-    procs = opts.worker_processes()
+    procs = opts.worker_processes(seed_memory)
     lib = max(1, int(opts.cores) // procs)
     lifetime, stagger = default_lifetime(opts.walltime)
     extra = list(opts.job_extra)
     if opts.gpus:
         extra.append(f"--gres=gpu:{int(opts.gpus)}")
     env = [f"export {k}={v}" for k, v in library_env(lib).items()]
-    kw = {"queue": opts.partition, "account": opts.account, "walltime": opts.walltime, "cores": int(opts.cores),
-              "processes": procs, "memory": opts.memory, "job_extra_directives": extra,
-              "job_script_prologue": list(opts.prologue) + env,
-              "worker_extra_args": ["--lifetime", opts.lifetime or lifetime,
-                                 "--lifetime-stagger", opts.lifetime_stagger or stagger],
-              "scheduler_options": {"dashboard_address": ":8787"}}
+    # cores=procs gives every worker process one dask thread; job_cpu books the job's cores
+    kw = {"queue": opts.partition, "account": opts.account, "walltime": opts.walltime, "cores": procs,
+          "job_cpu": int(opts.cores), "processes": procs, "memory": opts.memory, "job_extra_directives": extra,
+          "job_script_prologue": list(opts.prologue) + env,
+          "worker_extra_args": ["--lifetime", opts.lifetime or lifetime,
+                                "--lifetime-stagger", opts.lifetime_stagger or stagger],
+          "scheduler_options": {"dashboard_address": ":8787"}}
     for key in ("local_directory", "log_directory", "interface", "python"):
         if getattr(opts, key):
             kw[key] = getattr(opts, key)
@@ -200,9 +242,9 @@ def slurm_cluster(opts: SlurmOptions, **kwargs):
     return SLURMCluster(**kw)
 
 
-def slurm_job_script(opts: SlurmOptions) -> str:
+def slurm_job_script(opts: SlurmOptions, seed_memory: float | None = None) -> str:
     """The SLURM job script a bulk job would submit (for ``--dry-run``); needs no SLURM."""
-    cluster = slurm_cluster(opts, scheduler_options={"dashboard_address": None})
+    cluster = slurm_cluster(opts, seed_memory, scheduler_options={"dashboard_address": ":0"})
     try:
         return cluster.job_script()
     finally:
@@ -226,6 +268,12 @@ def worker_threads(client) -> dict:
 
 def dashboard_link(client) -> str | None:
     """The dask dashboard address when the scheduler runs one (it needs bokeh), else None."""
+    import importlib.util
+
+    from distributed import LocalCluster
+
+    if isinstance(getattr(client, "cluster", None), LocalCluster) and importlib.util.find_spec("bokeh") is None:
+        return None  # the local scheduler serves no dashboard pages without bokeh
     try:
         services = client.scheduler_info(n_workers=0).get("services", {})
     except (OSError, KeyError, TimeoutError):
@@ -235,7 +283,7 @@ def dashboard_link(client) -> str | None:
 
 @contextmanager
 def open_client(scheduler: str | None = None, slurm: SlurmOptions | None = None, plan: LocalPlan | None = None,
-                dashboard_address: str | None = ":8787", timeout: float = 5.0, wait_workers: float = 0):
+                dashboard_address: str | None = ":8787", timeout: float = 5.0, seed_memory: float | None = None):
     """Yield ``(client, description)`` for a job: the scheduler at ``scheduler``, a SLURM cluster
     kept at ``slurm.jobs`` jobs (workers retiring before the walltime are replaced), or a
     LocalCluster from ``plan``. Clusters built here are closed on exit."""
@@ -249,10 +297,10 @@ def open_client(scheduler: str | None = None, slurm: SlurmOptions | None = None,
             client.close()
         return
     if slurm is not None:
-        cluster = slurm_cluster(slurm)
+        cluster = slurm_cluster(slurm, seed_memory)
         cluster.adapt(minimum_jobs=int(slurm.jobs), maximum_jobs=int(slurm.jobs))
         desc = (f"SLURMCluster: {slurm.jobs} job(s) of {slurm.cores} cores, {slurm.memory}, {slurm.gpus} GPU(s), "
-                f"{slurm.worker_processes()} worker process(es) each, walltime {slurm.walltime}")
+                f"{slurm.worker_processes(seed_memory)} worker process(es) each, walltime {slurm.walltime}")
     else:
         plan = plan or local_plan()
         cluster = local_cluster(plan, dashboard_address)

@@ -273,7 +273,7 @@ def run_job(seeds, preset="demo", root=None, model=None, client=None, *, kappa=N
         if result.status == "committed":
             summary.tiles += result.tiles
             show.line(f"seed {seed}: committed in {result.seconds:.1f} s (peak task RSS {result.peak_rss_gb:.2f} GB"
-                      f"{', resumed after ' + ', '.join(result.note.split(',')) if result.note else ''})")
+                      f"{'; resumed, done before: ' + result.note if result.note else ''})")
         elif result.status == "failed":
             show.line(f"seed {seed}: FAILED ({result.error})")
         elif result.note:
@@ -369,7 +369,7 @@ def run_job(seeds, preset="demo", root=None, model=None, client=None, *, kappa=N
         r = run.result
         r.status, r.seconds, r.attempts = "committed", time.perf_counter() - run.t0, run.attempts
         r.peak_rss_gb = max((s.get("peak_rss_gb", 0.0) for s in r.stages.values()), default=0.0)
-        r.note = ",".join(run.resumed) or None
+        r.note = ", ".join(run.resumed) or None
         finish(run.seed, r)
 
     def fail(run: _SeedRun, error: str, final: bool = False) -> None:

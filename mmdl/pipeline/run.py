@@ -81,10 +81,14 @@ def set_threads(n: int | None) -> None:
     n = max(1, int(n))
     for var in ("OMP_NUM_THREADS", "DUCC0_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(n)
+    import ducc0
     import torch
 
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
+    # ducc0 sizes its default pool at import; calls that pass no thread count use that pool
+    if hasattr(ducc0.misc, "resize_thread_pool") and ducc0.misc.thread_pool_size() != n:
+        ducc0.misc.resize_thread_pool(n)
 
 
 @dataclass
@@ -146,6 +150,26 @@ def _kappa_identity(source, data) -> str:
     return f"{source if isinstance(source, str | Path) else 'array'} (crc32 {crc:08x})"
 
 
+LENS_BUDGET = 8e9  # [bytes] lensing band budget (``Realization.lens_band_rows``)
+
+
+def lens_band_rows(nx: int, budget_bytes: float = LENS_BUDGET) -> int:
+    """Rows lensed per call: pixell's lensing holds ~150 bytes per output pixel (measured: 17.0 GB
+    peak for 2480 rows at 0.5'), kept within ``budget_bytes``. Each call also costs about one
+    full-sky transform at lmax, so fewer, larger bands are faster."""
+    return max(1, int(budget_bytes // (150 * nx)))
+
+
+def memory_estimate(preset) -> float:
+    """Peak memory of one seed's heaviest task [bytes] for a preset (name, file or ``Preset``), from
+    the measured figures (docs/performance.md): ~0.4 GB of interpreter, torch and model, plus the
+    lensing band (~100 B per output pixel) and pixell's full-sky lensing grid (~11 B per pixel).
+    Demo: 2.0 GB (1.8 measured); paper: 16 GB (14.2 measured)."""
+    p = preset if isinstance(preset, Preset) else load_preset(preset)
+    ny, nx = fullsky_geometry(p.res_arcmin)[0]
+    return 0.4e9 + min(lens_band_rows(nx), ny) * nx * 100.0 + 11.0 * ny * nx
+
+
 class Realization:
     """One seed's run: preset, model, geometry, work directory and its state."""
 
@@ -195,12 +219,8 @@ class Realization:
                           sort_keys=True)
 
     def memory_estimate(self) -> float:
-        """Peak memory of one seed's heaviest task [bytes], from the measured figures
-        (docs/performance.md): ~0.4 GB of interpreter, torch and model, plus the lensing band
-        (~100 B per output pixel) and pixell's full-sky lensing grid (~11 B per pixel). Demo: 2.0 GB
-        (1.8 measured); paper: 16 GB (14.2 measured)."""
-        ny, nx = self.shape
-        return 0.4e9 + min(self.lens_band_rows(), ny) * nx * 100.0 + 11.0 * ny * nx
+        """Peak memory of this seed's heaviest task [bytes]; see :func:`memory_estimate`."""
+        return memory_estimate(self.preset)
 
     def pending(self) -> list[str]:
         """Stages not yet recorded as done in the work directory (all of them when there is none)."""
@@ -345,7 +365,7 @@ class Realization:
             y1 = min(y0 + block, self.shape[0])
             area = row_pixel_area(self.shape, self.wcs, np.arange(y0, y1))[:, None]
             out[ic][y0:y1], out[ir][y0:y1] = correct_sources(raw[ic][y0:y1], raw[ir][y0:y1], area,
-                                                             self.preset.flux_cut_mjy)
+                                                             self.preset.flux_cut_mjy, cal)
 
     def stage_cmb(self):
         """Lensed CMB on the output rows (the patch's, or the full sky in bands of <= 2 GB)."""
@@ -359,11 +379,9 @@ class Realization:
         out = self._array("cmb", (3, rows[1] - rows[0], self.shape[1]))
         lensed_cmb(self.seed, kalm, self.shape, self.wcs, lmax, out=out, rows=rows, band_rows=self.lens_band_rows())
 
-    def lens_band_rows(self, budget_bytes: float = 8e9) -> int:
-        """Rows lensed per call: pixell's lensing holds ~150 bytes per output pixel (measured: 17.0 GB
-        peak for 2480 rows at 0.5'), kept within ``budget_bytes``. Each call also costs about one
-        full-sky transform at lmax, so fewer, larger bands are faster."""
-        return max(1, int(budget_bytes // (150 * self.shape[1])))
+    def lens_band_rows(self, budget_bytes: float = LENS_BUDGET) -> int:
+        """Rows lensed per call (:func:`lens_band_rows`)."""
+        return lens_band_rows(self.shape[1], budget_bytes)
 
     def stage_products(self, force=False, before_commit=None) -> Path:
         """Write the products shard by shard, verify, commit (``before_commit()`` is called first:
