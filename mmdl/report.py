@@ -153,7 +153,7 @@ def compute_statistics(ds: Dataset, opts: Options | None = None, pdf_ranges: dic
     out["squeezed"] = {c: timed("squeezed", lambda a=a: S.squeezed_bispectrum(
         None, l1_bin=opts.squeezed_l1, edges=sq_edges, alm=_resize(a, lmax, blmax))) for c, a in alms.items()}
     if "kappa" in ds.maps:
-        out["lensing"] = timed("lensing", lambda: lensing_statistics(ds, opts))
+        out["lensing"] = timed("lensing", lambda: lensing_statistics(ds, opts, lmax))
     return out
 
 
@@ -193,7 +193,7 @@ def _apodization(shape, width_px):
     return taper(shape[0])[:, None] * taper(shape[1])[None, :]
 
 
-def lensing_statistics(ds: Dataset, opts: Options) -> dict:
+def lensing_statistics(ds: Dataset, opts: Options, lmax_kappa: int | None = None) -> dict:
     """Quadratic-estimator lensing on an apodized equatorial patch: a Gaussian unlensed CMB (fixed
     seed) lensed by the dataset's kappa, paper noise and beam; cross spectrum of the reconstruction
     with the input kappa, and the percent bias from adding each foreground (and all) at 148 GHz."""
@@ -211,7 +211,8 @@ def lensing_statistics(ds: Dataset, opts: Options) -> dict:
     th = theory_spectra(max(6000, 2 * lmax))
     t = enmap.rand_map(kap.shape, kap.wcs, th["unlensed_tt"][None, None], seed=opts.lens_seed)
     lensed = S.lens_patch(t, kap_w)
-    edges = np.unique(np.round(np.geomspace(40, min(2000, lmax), 13)).astype(int))
+    lmax_out = min(2000, lmax, int(0.9 * lmax_kappa) if lmax_kappa else lmax)  # the products' band limit
+    edges = np.unique(np.round(np.geomspace(40, lmax_out, 13)).astype(int))
     rec = {"lmax_cmb": lmax, "lmin_cmb": PAPER["lmin"], "patch_deg": opts.lens_patch_deg, "edges": edges}
 
     def reconstruct(extra=None):
@@ -392,6 +393,9 @@ def plot_maps(datasets: dict, labels: dict):
         if c in SOURCES:  # sparse: scale by the bright pixels
             pos = vals[0][vals[0] > 0]
             lo, hi = 0.0, float(np.quantile(pos, 0.9)) if pos.size else 1.0
+        elif c == "tsz":  # a decrement at low frequency, an increment above 217 GHz: scale by the haloes
+            v = vals[0][::3, ::3]
+            lo, hi = min(float(np.quantile(v, 0.001)), 0.0), max(float(np.quantile(v, 0.999)), 0.0)
         else:
             lo, hi = np.quantile(vals[0][::7, ::7], [0.005, 0.995])
         if c in ("kappa", "ksz"):
