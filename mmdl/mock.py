@@ -99,17 +99,23 @@ class MockSky:
     haloes: dict  # ra, dec [deg], mass [M_sun]
     config: MockConfig
 
-    def source_map(self, component: str, nu_ghz: int = 148, flux_cut_mjy: float | None = None) -> np.ndarray:
-        """``component`` ('cib'|'radio') at ``nu_ghz`` [uK_CMB]; pixels whose summed 148 GHz flux exceeds
-        ``flux_cut_mjy`` are zeroed at every frequency (the survey mask of the paper)."""
+    def source_maps(self, component: str, flux_cut_mjy: float | None = None) -> np.ndarray:
+        """``component`` ('cib'|'radio') at the six ``FREQUENCIES`` (6, ny, nx) [uK_CMB]; pixels whose
+        summed 148 GHz flux exceeds ``flux_cut_mjy`` are zeroed at every frequency (the survey mask
+        of the paper)."""
         cat = self.catalogs[component]
-        nu = FREQUENCIES.index(int(nu_ghz))
-        mjy = bin_sources(cat.ra, cat.dec, cat.flux[:, nu], self.shape, self.wcs)
+        pix = pixel_index(cat.ra, cat.dec, self.shape, self.wcs)
+        n = self.shape[0] * self.shape[1]
+        mjy = np.stack([np.bincount(pix, weights=cat.flux[:, i], minlength=n) for i in range(len(FREQUENCIES))])
+        mjy = mjy.reshape((len(FREQUENCIES),) + tuple(self.shape))
         if flux_cut_mjy is not None:
-            s148 = mjy if nu == I148 else bin_sources(cat.ra, cat.dec, cat.flux[:, I148], self.shape, self.wcs)
-            mjy[s148 > flux_cut_mjy] = 0.0
+            mjy[:, mjy[I148] > flux_cut_mjy] = 0.0
         area = row_pixel_area(self.shape, self.wcs)[:, None]
-        return mjy_to_uk(mjy, nu_ghz, area).astype(np.float32)
+        return np.stack([mjy_to_uk(mjy[i], nu, area) for i, nu in enumerate(FREQUENCIES)]).astype(np.float32)
+
+    def source_map(self, component: str, nu_ghz: int = 148, flux_cut_mjy: float | None = None) -> np.ndarray:
+        """One frequency of :meth:`source_maps` (ny, nx) [uK_CMB]."""
+        return self.source_maps(component, flux_cut_mjy)[FREQUENCIES.index(int(nu_ghz))]
 
     def alm(self, component: str, lmax: int | None = None) -> np.ndarray:
         """alm (complex128) of a smooth map (kappa, ksz, tsz at 148 GHz); full-sky mocks only."""
@@ -210,8 +216,8 @@ def pixel_positions(iy: np.ndarray, ix: np.ndarray, shape, wcs, rng: np.random.G
     return np.mod(np.degrees(ra), 360.0), np.degrees(dec)
 
 
-def bin_sources(ra_deg, dec_deg, flux, shape, wcs) -> np.ndarray:
-    """Sum of ``flux`` per CAR pixel (nearest pixel centre, RA wrapped), float64 (ny, nx)."""
+def pixel_index(ra_deg, dec_deg, shape, wcs) -> np.ndarray:
+    """Flat index of the nearest CAR pixel of each position (RA wrapped on full-sky maps); -1 off the map."""
     from pixell import enmap
 
     pix = enmap.sky2pix(shape, wcs, np.radians([np.asarray(dec_deg), np.asarray(ra_deg)]))
@@ -222,8 +228,15 @@ def bin_sources(ra_deg, dec_deg, flux, shape, wcs) -> np.ndarray:
         ix = np.mod(ix, nx)
         iy = np.clip(iy, 0, ny - 1)
     keep = (iy >= 0) & (iy < ny) & (ix >= 0) & (ix < nx)
-    out = np.bincount(iy[keep] * nx + ix[keep], weights=np.asarray(flux, float)[keep], minlength=ny * nx)
-    return out.reshape(ny, nx)
+    return np.where(keep, iy * nx + ix, -1)
+
+
+def bin_sources(ra_deg, dec_deg, flux, shape, wcs) -> np.ndarray:
+    """Sum of ``flux`` per CAR pixel (nearest pixel centre), float64 (ny, nx)."""
+    pix = pixel_index(ra_deg, dec_deg, shape, wcs)
+    keep = pix >= 0
+    ny, nx = shape[-2:]
+    return np.bincount(pix[keep], weights=np.asarray(flux, float)[keep], minlength=ny * nx).reshape(ny, nx)
 
 
 def poisson_points(weight: np.ndarray, mean_per_pixel: np.ndarray, rng: np.random.Generator):
@@ -327,7 +340,7 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
                   haloes={"ra": np.concatenate(halo_ra), "dec": np.concatenate(halo_dec),
                           "mass": np.concatenate(halo_m)}, config=cfg)
     for comp in ("cib", "radio"):
-        maps[comp] = sky.source_map(comp)
+        maps[comp] = sky.source_map(comp)  # 148 GHz, no cut
     return sky
 
 
@@ -349,12 +362,11 @@ def equatorial_rows(shape, wcs, dec_max_deg: float) -> slice:
 
 def write_s10(sky: MockSky, directory, nside: int | None = None) -> Path:
     """Write ``sky`` (full sky) in the S10 layout of :mod:`mmdl.train.s10`: kappa, ksz, tsz at 148 GHz
-    as HEALPix RING maps (nside from the resolution unless given; Jy/sr, tsz / 0.75) through alm at
+    as HEALPix RING maps (nside: the smallest power of 2 with lmax <= 1.5 nside, unless given; Jy/sr, tsz / 0.75) through alm at
     ``sky.lmax``, and the catalogues as text (CIB fluxes / 0.75), so the S10 loader's conventions
     give back the mock's own values."""
     import healpy
 
-    from mmdl.convert import nside_for_res
     from mmdl.sky import uk_to_jysr
     from mmdl.train import s10
 
@@ -362,7 +374,7 @@ def write_s10(sky: MockSky, directory, nside: int | None = None) -> Path:
         raise ValueError("write_s10 needs a full-sky mock (S10 files are full-sky HEALPix maps)")
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
-    nside = nside or nside_for_res(abs(sky.wcs.wcs.cdelt[0]) * 60)
+    nside = nside or 2 ** int(np.ceil(np.log2(max(sky.lmax / 1.5, 1))))  # lmax <= 1.5 nside
     for comp in s10.SMOOTH_COMPONENTS:
         alm = _analyze(sky.maps[comp], sky.shape, sky.wcs, sky.lmax)
         m = healpy.alm2map(alm, nside, lmax=sky.lmax)
@@ -392,3 +404,43 @@ def _write_catalog(path: Path, ra, dec, flux, header: str) -> None:
     n = len(ra)
     table = np.column_stack([np.arange(n), ra, dec, np.zeros(n), flux])
     np.savetxt(path, table, fmt=["%d", "%.8f", "%.8f", "%.3f"] + ["%.7e"] * flux.shape[1], header=header)
+
+
+# ----------------------------------------------------------------------------- the store
+
+MOCK_RELEASE = "mock"
+MOCK_COMPONENTS = ("kappa", "ksz", "tsz", "cib", "radio")
+
+
+def store_mock(sky: MockSky, root=None, release: str = MOCK_RELEASE, flux_cut_mjy: float = 7.0,
+               force: bool = False):
+    """Write ``sky`` into the store as a realization of ``release`` (default 'mock'): kappa, ksz and,
+    at the six frequencies, tsz (f(nu) scaling), cib and radio (catalogue fluxes, pixels above
+    ``flux_cut_mjy`` at 148 GHz zeroed at every frequency), staged, verified and catalogued like
+    ``mmdl generate``'s products, so every reader (``open_product``, ``mmdl report``) takes it."""
+    from mmdl.catalog import commit
+    from mmdl.sky import tsz_ratio
+    from mmdl.store import GroupWriter, MapGeometry
+
+    geom = MapGeometry.car(sky.shape, sky.wcs)
+    attrs = {"mock": {"seed": sky.seed, "lmax": sky.lmax, "config": sky.config.record(),
+                      "flux_cut_mjy_148": flux_cut_mjy},
+             "model": {"name": "mock sky", "trained_on": "none: mmdl.mock, not a network"}}
+    writer = GroupWriter(root, release, sky.seed, geom, attrs=attrs, components=MOCK_COMPONENTS, overwrite=force)
+    try:
+        sources = {c: sky.source_maps(c, flux_cut_mjy) for c in ("cib", "radio")}
+        for sl in geom.shard_slices():
+            rows = sl[0]
+            writer.write("kappa", sky.maps["kappa"][rows], rows=rows)
+            writer.write("ksz", sky.maps["ksz"][rows], rows=rows)
+            for i, nu in enumerate(FREQUENCIES):
+                writer.write("tsz", sky.maps["tsz"][rows] * np.float32(tsz_ratio(nu)), index=i, rows=rows)
+                for c in ("cib", "radio"):
+                    writer.write(c, sources[c][i][rows], index=i, rows=rows)
+        path = writer.commit()
+    except BaseException:
+        writer.abort()
+        raise
+    commit(root, release, sky.seed, "car", components=list(MOCK_COMPONENTS),
+           provenance={"source": "mmdl.mock", "lmax": sky.lmax})
+    return path

@@ -23,6 +23,7 @@ x the equator flip) as the reference code did. The mock sky (``mmdl.mock.write_s
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -111,7 +112,11 @@ def read_catalog(path, columns=None) -> tuple[np.ndarray, np.ndarray, np.ndarray
     cols = columns or CATALOG_COLUMNS
     use = (cols["ra"], cols["dec"]) + tuple(cols["flux"])
     try:
-        table = np.loadtxt(path, usecols=use, comments="#", ndmin=2, dtype=np.float64)
+        with warnings.catch_warnings():  # an empty catalogue file (no sources in its flux range) is fine
+            warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
+            table = np.loadtxt(path, usecols=use, comments="#", ndmin=2, dtype=np.float64)
+        if table.size == 0:
+            table = np.zeros((0, len(use)))
         ok = np.isfinite(table).all(axis=1) & (np.abs(table[:, 1]) <= 90)
     except ValueError:
         ok = None
