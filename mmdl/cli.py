@@ -187,13 +187,21 @@ def _generate_job(args) -> int:
 def _cmd_mock(args) -> int:
     """Draw mock skies; store them (release 'mock') and/or write them in the S10 layout."""
     from mmdl.geometry import fullsky_geometry
-    from mmdl.mock import mock_sky, store_mock, write_s10
+    from mmdl.mock import MockConfig, mock_sky, store_mock, write_s10
 
     lmax = args.lmax or round(5000 / args.res)
     shape, wcs = fullsky_geometry(args.res)
+    cfg = MockConfig()
+    if args.source_scale != 1:
+        from dataclasses import replace
+
+        if not 0 < args.source_scale <= 1:
+            raise ValueError(f"--source-scale must be in (0, 1]; got {args.source_scale}")
+        cfg = replace(cfg, cib=replace(cfg.cib, density_deg2=cfg.cib.density_deg2 * args.source_scale),
+                      radio=replace(cfg.radio, density_deg2=cfg.radio.density_deg2 * args.source_scale))
     for seed in _seeds(args.seeds):
         t0 = time.perf_counter()
-        sky = mock_sky(seed, shape, wcs, lmax)
+        sky = mock_sky(seed, shape, wcs, lmax, cfg)
         done = []
         if not args.no_store:
             done.append(str(store_mock(sky, args.root, release=args.release, force=args.force)))
@@ -397,6 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--release", default="mock")
     p.add_argument("--s10", help="also write the S10 layout (HEALPix Jy/sr, catalogues) into this directory")
     p.add_argument("--no-store", action="store_true", help="do not write into the store")
+    p.add_argument("--source-scale", type=float, default=1.0,
+                   help="scale the CIB and radio source densities (< 1: fewer sources, for quick looks)")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=_cmd_mock)
 
