@@ -322,6 +322,13 @@ def _plt():
     return plt
 
 
+def _layout(fig, wspace=0.45, hspace=0.5):
+    """Fixed margins sized for the labels (tight_layout costs more than the rest of the report)."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=min(0.3, 0.75 / w), right=0.98, bottom=min(0.3, 0.55 / h), top=1 - min(0.2, 0.35 / h),
+                        wspace=wspace, hspace=hspace)
+
+
 def _grid(n, ncols=5, size=(3.2, 2.8), rows=1, sharex=False):
     plt = _plt()
     fig, axes = plt.subplots(rows, n, figsize=(size[0] * n, size[1] * rows), squeeze=False, sharex=sharex)
@@ -404,7 +411,9 @@ def plot_maps(datasets: dict, labels: dict):
             ds = datasets[k]
             ax = fig.add_subplot(len(comps), 2 * len(keys), 2 * len(keys) * i + 2 * j + 1)
             if c not in ds.maps:
-                ax.set_title(f"{labels[k]}: no {LABELS[c]}", fontsize=9)
+                ax.set_axis_off()
+                ax.text(0.5, 0.5, f"{labels[k]}: no {LABELS[c]}", ha="center", va="center", fontsize=9,
+                        transform=ax.transAxes)
                 continue
             im = _mollweide(ax, ds.maps[c], lo, hi, cmaps[c])
             ax.set_title(f"{labels[k]} {LABELS[c]}", fontsize=9)
@@ -422,7 +431,7 @@ def plot_maps(datasets: dict, labels: dict):
             cb = fig.colorbar(im, ax=zoom, fraction=0.046, pad=0.04)
             cb.set_label(UNITS[c] or "dimensionless", fontsize=8)
             cb.ax.tick_params(labelsize=7)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.03, right=0.94, bottom=0.04, top=0.97, wspace=0.45, hspace=0.4)
     return fig
 
 
@@ -461,7 +470,7 @@ def plot_power_spectra(main: dict, ref: dict | None, labels: dict):
                 ax2.text(0.5, 0.5, "no reference", ha="center", transform=ax2.transAxes)
             ax2.set_xlabel(r"$\ell$")
             ax2.set_ylabel(r"$C_\ell / C_\ell^{\rm ref}$")
-    fig.tight_layout()
+    _layout(fig)
     return fig
 
 
@@ -487,7 +496,7 @@ def plot_cross_correlation(main: dict, ref: dict | None, labels: dict):
         ax.set_xlabel(r"$\ell$")
         ax.set_ylabel(r"$r_\ell$")
         ax.legend(fontsize=7)
-    fig.tight_layout()
+    _layout(fig)
     return fig
 
 
@@ -506,7 +515,7 @@ def plot_pdfs(main, ref, labels):
         ax.set_xlabel(r"pixel value / $\sigma$")
         ax.set_ylabel("PDF")
         ax.legend(fontsize=7)
-    fig.tight_layout()
+    _layout(fig)
     return fig
 
 
@@ -529,7 +538,7 @@ def plot_minkowski(main, ref, labels):
                 ax.legend(fontsize=7)
             if r == 2:
                 ax.set_xlabel("threshold [normalised units]")
-    fig.tight_layout()
+    _layout(fig)
     return fig
 
 
@@ -548,7 +557,7 @@ def plot_counts(main, ref, labels, frequency=148):
         ax.set_xlabel("S [mJy]")
         ax.set_ylabel(r"N per deg$^2$ per flux bin")
         ax.legend(fontsize=7)
-    fig.tight_layout()
+    _layout(fig)
     return fig
 
 
@@ -581,7 +590,7 @@ def plot_bispectra(main, ref, labels, squeezed=False):
                       else r"$\ell = \sqrt{\ell_1^2+\ell_2^2+\ell_3^2}$", fontsize=8)
         ax.set_title(LABELS[c], fontsize=10)
         ax.legend(fontsize=7)
-    fig.tight_layout()
+    _layout(fig)
     return fig
 
 
@@ -615,7 +624,7 @@ def plot_lensing(main, ref, labels):
     a2.set_ylabel("bias [%]")
     a2.set_title("foreground bias at 148 GHz", fontsize=10)
     a2.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
+    _layout(fig)
     return fig
 
 
@@ -637,7 +646,7 @@ def plot_scatter(scatter: dict):
         ax2.axhline(1, color="k", lw=0.6)
         ax2.set_xlabel(r"$\ell$")
         ax2.set_ylabel("variance / Knox")
-    fig.tight_layout()
+    _layout(fig)
     return fig
 
 

@@ -13,8 +13,8 @@ from mmdl.cli import main
 from mmdl.sky import theory_spectra
 from mmdl.store import GroupWriter, MapGeometry, component_axis
 
-RES = 16.0
-LMAX = 312  # the report's default band limit at 16'
+RES = 30.0
+LMAX = 166  # the report's default band limit at 30'
 COMPS = ("kappa", "ksz", "tsz", "cib", "radio")
 
 
@@ -22,7 +22,7 @@ def _sky(shape, wcs, seed):
     """kappa: a Gaussian draw of the theory C_L^kk; the rest: simple correlated fields and sources."""
     rng = np.random.default_rng(seed)
     cl = theory_spectra(3 * LMAX)["kk"]
-    kappa = curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=3 * LMAX // 2, seed=seed), enmap.zeros(shape, wcs))
+    kappa = curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=LMAX, seed=seed), enmap.zeros(shape, wcs))
     ksz = 2.0 * rng.standard_normal(shape) + 50 * kappa
     tsz = -np.abs(3.0 * rng.standard_normal(shape)) * (1 + 20 * np.abs(kappa))
     cib = (rng.random(shape) < 5e-3) * rng.pareto(1.5, shape) * 30.0
