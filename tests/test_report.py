@@ -14,7 +14,7 @@ from mmdl.sky import theory_spectra
 from mmdl.store import GroupWriter, MapGeometry, component_axis
 
 RES = 30.0
-LMAX = 166  # the report's default band limit at 30'
+LMAX = 167  # the report's default band limit at 30' (10000 x 0.5 / 30, rounded)
 COMPS = ("kappa", "ksz", "tsz", "cib", "radio")
 
 
@@ -94,3 +94,24 @@ def test_report_without_reference_and_bad_reference(store, tmp_path):
     root, _ = store
     assert main(["report", "--root", str(root), "--seed", "0", "--reference", "mock", "--out", str(tmp_path / "x")]) == 2
     assert main(["report", "--root", str(root), "--seed", "7", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_products_and_cutouts_carry_their_geometry_into_the_statistics(store):
+    import mmdl
+    from mmdl import stats as S
+
+    root, truth = store
+    da = mmdl.open_product(0, "kappa", root=root)
+    sm = S.as_map(da)
+    assert sm.kind == "car" and S.default_lmax(sm) == LMAX
+    stored = S.power_spectrum(da, lmax=LMAX)
+    direct = S.power_spectrum(enmap.ndmap(truth[0][0]["kappa"], sm.wcs), lmax=LMAX)
+    np.testing.assert_allclose(stored[2:], direct[2:], rtol=1e-4)  # float32 storage
+    cut = mmdl.cutout(da, box=((-20, 30), (20, 70)))
+    patch = S.as_map(cut)
+    assert patch.kind == "patch" and patch.shape == cut.shape
+    # the rebuilt WCS puts every pixel where the cutout's coordinates say
+    pos = np.degrees(enmap.pix2sky(patch.shape, patch.wcs, [[0, patch.shape[0] - 1], [0, patch.shape[1] - 1]]))
+    np.testing.assert_allclose(pos[0], cut["dec"].values[[0, -1]], atol=1e-6)
+    np.testing.assert_allclose(np.mod(pos[1], 360), np.mod(cut["ra"].values[[0, -1]], 360), atol=1e-6)
+    assert abs(patch.pixel_size[0] - RES) < 1e-9 and patch.pixel_size[1] < RES

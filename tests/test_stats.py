@@ -192,6 +192,11 @@ def test_source_counts_recover_a_power_law(car):
     assert n.sum() == len(flux)
     slope = np.polyfit(np.log(s[ok]), np.log(dnds[ok]), 1)[0]
     assert abs(slope + alpha) < 0.05
+    # a mask (the northern sky) keeps the density: counts and area both halve
+    north = np.broadcast_to((geometry.row_dec(shape, wcs) > 0)[:, None], shape)
+    _, dnds_n, _, n_n = S.source_counts(enmap.ndmap(m, wcs), edges, mask=north)
+    assert abs(n_n.sum() / n.sum() - 0.5) < 4 * 0.5 / np.sqrt(n.sum())
+    assert np.all(np.abs(dnds_n[ok] / want[ok] - 1) < 4 / np.sqrt(np.maximum(n_n[ok], 1)))
 
 
 # ----------------------------------------------------------------------------- bispectrum
