@@ -292,7 +292,9 @@ def distances(main: dict, ref: dict, lrange=None) -> list[dict]:
             if ok.any():
                 add("source counts", c, np.mean(np.abs(np.log(na[ok] / nb[ok]))), "mean |ln(N/N_ref)|, bins with >= 10 sources")
         if c in main["bispectrum"] and c in ref["bispectrum"]:
-            add("bispectrum", c, S.bispectrum_distance(main["bispectrum"][c], ref["bispectrum"][c]), "median |dB/B_ref| over bin triplets")
+            add("bispectrum", c, S.bispectrum_distance(main["bispectrum"][c], ref["bispectrum"][c], main["cl"][f"{c}x{c}"],
+                                                       ref["cl"][f"{c}x{c}"]),
+                "rms of dB / sigma_B over bin triplets (Gaussian errors of both; ~1 for statistically equal skies)")
     for c in main["components"]:
         if c == "kappa" or c not in ref["components"] or "kappa" not in ref["components"]:
             continue
@@ -729,7 +731,9 @@ def build_report(seed: int, reference=None, root=None, release: str | None = Non
         notes.append(f"lensing: {lens['patch_deg']:.0f}x{lens['patch_deg']:.0f} degree equatorial patch, CMB "
                      f"multipoles [{lens['lmin_cmb']}, {lens['lmax_cmb']}]" +
                      (" (the paper's 3000 is above this resolution's Nyquist limit)" if lens["lmax_cmb"] < 3000 else "")
-                     + ", white noise 10 uK-arcmin, 1.3' beam; flat-sky Hu-Okamoto TT estimator.")
+                     + ", white noise 10 uK-arcmin, 1.3' beam; flat-sky Hu-Okamoto TT estimator."
+                     + (" At this resolution the reconstruction is noise-dominated: read its curves and distances"
+                        " as a smoke test." if lens["lmax_cmb"] < 1500 else ""))
     datasets = {"main": main_ds} | ({"ref": ref_ds} if ref_ds is not None else {})
     figures = []
 

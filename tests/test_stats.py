@@ -241,6 +241,7 @@ def test_curved_bispectrum_gaussian_zero_and_local_type_amplitude():
     tpl, v = np.array(tpl), np.array(v)
     np.testing.assert_allclose(rg["N"], [np.sum(wq * s0[a] * s0[b] * s0[c]) / (8 * np.pi) for a, b, c in rg["bins"]],
                                rtol=1e-6)
+    np.testing.assert_allclose(S.bispectrum_variance(cl, rg), v, rtol=1e-6)
     chi2 = np.mean(rg["B"] ** 2 / v)
     assert 0.6 < chi2 < 1.5, chi2
     amp = np.sum(rl["B"] * tpl / v) / np.sum(tpl**2 / v)

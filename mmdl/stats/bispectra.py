@@ -252,8 +252,27 @@ def flat_bispectrum(patch, edges, pixel_size=None, window=None) -> dict:
     return res
 
 
-def bispectrum_distance(b1: dict, b2: dict) -> float:
-    """Median over common triplets of |B1 - B2| / |B2| (the reference is ``b2``)."""
+def bispectrum_variance(cl, result: dict) -> np.ndarray:
+    """Gaussian variance of each binned B of a full-sky :func:`bispectrum` result, for a field of
+    spectrum ``cl`` (ell = 0..): g sum_{l in bins} h^2 C_l1 C_l2 C_l3 / N^2, g = 6, 2, 1 for three,
+    two or no equal bins (leading order; the binned estimator's noise floor)."""
+    edges = result["edges"]
+    lmax = int(edges[-1] - 1)
+    ccc = triangle_counts(edges, lmax, weights=np.asarray(cl, dtype=float)[: lmax + 1])
+    t = result["bins"]
+    g = np.where((t[:, 0] == t[:, 1]) & (t[:, 1] == t[:, 2]), 6.0,
+                 np.where((t[:, 0] == t[:, 1]) | (t[:, 1] == t[:, 2]), 2.0, 1.0))
+    return g * ccc[t[:, 0], t[:, 1], t[:, 2]] / result["N"] ** 2
+
+
+def bispectrum_distance(b1: dict, b2: dict, cl1=None, cl2=None) -> float:
+    """Distance of two binned bispectra on the same bins. With the spectra ``cl1``, ``cl2`` of the two
+    maps: rms over triplets of (B1 - B2) / sqrt(var1 + var2) (Gaussian errors; about 1 for two
+    independent skies of the same statistics). Without: median of |B1 - B2| / |B2|."""
+    if cl1 is not None and cl2 is not None:
+        var = bispectrum_variance(cl1, b1) + bispectrum_variance(cl2, b2)
+        ok = var > 0
+        return float(np.sqrt(np.mean((b1["B"][ok] - b2["B"][ok]) ** 2 / var[ok]))) if ok.any() else float("nan")
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.abs(b1["B"] - b2["B"]) / np.abs(b2["B"])
     r = r[np.isfinite(r)]
