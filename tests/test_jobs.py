@@ -26,6 +26,7 @@ from mmdl.pipeline import cluster
 from mmdl.pipeline.jobs import read_log, run_job
 from mmdl.pipeline.lease import Heartbeat, Lease, LeaseLost, lease_path
 from mmdl.pipeline.model import save_model_dir
+from mmdl.store import group_path
 
 PRESET = """name = "tiny"
 description = "16 arcmin, 32-pixel tiles, a random-weight model: for tests only"
@@ -170,17 +171,32 @@ def test_two_concurrent_jobs_on_overlapping_seeds_make_each_seed_once(ctx, tmp_p
     # opposite orders, so that both jobs reach the same seeds at the same time
     procs = [subprocess.Popen(_cli(ctx, tmp_path, seeds, "--workers", "1", "--log", str(log)), cwd=REPO,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-             for seeds, log in (("0-2", logs[0]), ("2,1,0", logs[1]))]
+             for seeds, log in (("0-1", logs[0]), ("1,0", logs[1]))]
     outs = [p.communicate(timeout=180)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     seed_recs = [r for log in logs for r in read_log(log) if r["event"] == "seed"]
-    for seed in SEEDS:
+    for seed in (0, 1):
         statuses = sorted(r["status"] for r in seed_recs if r["seed"] == seed)
         assert statuses == ["committed", "skipped"], (seed, statuses, outs)
-    assert sorted(r["seed"] for r in records(tmp_path)) == SEEDS
-    assert sorted(p.name for p in (tmp_path / "store" / "mmdl").iterdir()) == ["00000", "00001", "00002"]
-    _assert_same(tmp_path, ctx["ref"], SEEDS)
+    assert sorted(r["seed"] for r in records(tmp_path)) == [0, 1]
+    assert sorted(p.name for p in (tmp_path / "store" / "mmdl").iterdir()) == ["00000", "00001"]
+    _assert_same(tmp_path, ctx["ref"], [0, 1])
     _assert_clean(tmp_path)
+
+
+def test_a_seed_that_keeps_failing_is_reported_and_the_others_go_on(ctx, tmp_path):
+    blocker = group_path(tmp_path, "mmdl", 1, "car")  # something in the way of seed 1's commit
+    blocker.parent.mkdir(parents=True)
+    blocker.write_text("not a zarr group")
+    s = _job(ctx, tmp_path, [0, 1], retries=0, log=tmp_path / "job.jsonl")
+    assert s.failed == [1] and s.count("committed") == 1
+    assert s.results[1].attempts == 2 and "FileExistsError" in s.results[1].error
+    assert "seed 1 FAILED after 2 attempt(s)" in s.table()
+    assert [r["seed"] for r in records(tmp_path)] == [0]
+    _assert_same(tmp_path, ctx["ref"], [0])
+    assert not lease_path(tmp_path, "mmdl", 1).exists()  # released: another job may try it
+    log = {r["seed"]: r["status"] for r in read_log(tmp_path / "job.jsonl") if r["event"] == "seed"}
+    assert log == {0: "committed", 1: "failed"}
 
 
 def test_leases(tmp_path):

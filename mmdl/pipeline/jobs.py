@@ -12,7 +12,8 @@
    band (in parallel), stitch, corrections, cmb, products (written, verified, committed). Tasks
    read and write files (a filesystem shared by the workers) and return small records; dask
    retries a failed task ``retries`` times; a seed whose task still fails is resumed once more
-   (``seed_attempts``), then reported as failed while the other seeds go on.
+   (``seed_attempts``; the last attempt starts afresh, discarding its work files), then reported as
+   failed while the other seeds go on.
 
 Seeds run in parallel up to the number of worker threads and the memory budget (workers' memory
 limits / one seed's heaviest task); earlier seeds have priority. The driver holds the leases and
@@ -379,8 +380,16 @@ def run_job(seeds, preset="demo", root=None, model=None, client=None, *, kappa=N
         run.futures = set()
         if not final and run.attempts < seed_attempts:
             run.attempts += 1
-            show.line(f"seed {run.seed}: attempt {run.attempts - 1} failed ({error}); resuming")
-            run.real.clean_partial()
+            if run.attempts == seed_attempts:  # the last attempt starts afresh: the work files may be at fault
+                show.line(f"seed {run.seed}: attempt {run.attempts - 1} failed ({error}); starting it afresh")
+                run.real.finish()
+                run.real._state()
+                run.resumed = []
+                run.result.stages = {}
+                run.result.tiles = 0
+            else:
+                show.line(f"seed {run.seed}: attempt {run.attempts - 1} failed ({error}); resuming")
+                run.real.clean_partial()
             run.pending = run.real.pending()
             try:
                 submit_next(run)
