@@ -1,0 +1,108 @@
+"""Time and peak memory of preparing primary patches, measured on a mock-sky dec band and projected
+to the full S10 preparation (25 rotations, 0.5', 128-px patches, 200,000/30,000/30,000).
+
+    python scripts/bench_prepare.py [--res 0.5] [--dec-max 10] [--lmax-probe 2000 3000]
+
+Measured, in one run:
+
+1. ``mock band``: the mock sky drawn directly on the |dec| < 10 deg band at ``--res`` (the mock
+   itself, not part of an S10 preparation);
+2. ``patches``: one rotation's share of the paper's counts (8,000 + 1,200 + 1,200 patches) cut from
+   that band and written to Zarr;
+3. ``synthesis``: one component's band synthesised from alm at lmax 10000 (``curvedsky.alm2map``
+   on the band rows), the per-rotation, per-component harmonic cost of S10;
+4. ``rotation``: ``healpy.rotate_alm`` at the probe lmax values, scaled as lmax^3 to 10000;
+5. ``sources``: rotating and binning 1e7 catalogue positions (S10 holds ~1e8 IR + radio sources
+   after the octant copies), scaled linearly.
+
+The S10 projection is 25 x (3 x (rotation + synthesis) + sources + patches) plus the one-off
+HEALPix analyses (3 x map2alm at nside 8192, not measured here: about an hour each on 2 cores by
+the same lmax^3 scaling of the rotation probes is an upper bound quoted, not measured).
+Peak memory is the process's VmHWM after each phase.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def rss_gb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2**20
+    return float("nan")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--res", type=float, default=0.5)
+    p.add_argument("--dec-max", type=float, default=10.0)
+    p.add_argument("--lmax-probe", type=int, nargs="+", default=(1500, 3000))
+    p.add_argument("--sources", type=int, default=10_000_000)
+    args = p.parse_args(argv)
+    import healpy
+    from pixell import curvedsky
+
+    from mmdl.mock import mock_sky
+    from mmdl.train import s10
+    from mmdl.train.patches import band_geometry, prepare_patches
+
+    lmax = round(5000 / args.res)
+    shape, wcs = band_geometry(args.res, args.dec_max)
+    rows = []
+    t0 = time.perf_counter()
+    sky = mock_sky(0, shape, wcs, lmax)
+    rows.append(("mock band", time.perf_counter() - t0, rss_gb(), f"{shape[0]} x {shape[1]} px, lmax {lmax}"))
+    band = sky.network_maps()
+    del sky
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        t0 = time.perf_counter()
+        prepare_patches(tmp / "p.zarr", lambda: band, [()], {"train": 8000, "validation": 1200, "test": 1200},
+                        tile=128, res_arcmin=args.res, dec_max_deg=args.dec_max, progress=False)
+        t_patch = time.perf_counter() - t0
+        rows.append(("patches (1 rotation)", t_patch, rss_gb(), "10,400 patches of 128 px, Zarr"))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    del band
+    rng = np.random.default_rng(0)
+    alm = (rng.standard_normal((lmax + 1) * (lmax + 2) // 2) + 0j).astype(np.complex128)
+    t0 = time.perf_counter()
+    s10.synthesize_rows(alm, shape, wcs)
+    t_syn = time.perf_counter() - t0
+    rows.append(("synthesis (1 component)", t_syn, rss_gb(), f"alm2map lmax {lmax} on the band"))
+    del alm
+    probes = []
+    for lp in args.lmax_probe:
+        a = (rng.standard_normal((lp + 1) * (lp + 2) // 2) + 0j).astype(np.complex128)
+        t0 = time.perf_counter()
+        healpy.rotate_alm(a, 0.3, 0.7, 0.0)
+        probes.append((lp, time.perf_counter() - t0))
+    t_rot = np.median([t * (lmax / lp) ** 3 for lp, t in probes])
+    rows.append(("rotation (1 component)", t_rot, rss_gb(),
+                 "rotate_alm " + ", ".join(f"{t:.1f} s at {lp}" for lp, t in probes) + f", x (l/lp)^3 to {lmax}"))
+    ra, dec = rng.uniform(0, 360, args.sources), np.degrees(np.arcsin(rng.uniform(-1, 1, args.sources)))
+    flux = rng.pareto(1.5, args.sources)
+    t0 = time.perf_counter()
+    r2, d2 = s10.rotate_positions(ra, dec, 45, 40)
+    s10.place_sources(r2, d2, flux, shape, wcs)
+    t_src = (time.perf_counter() - t0) * 1e8 / args.sources
+    rows.append(("sources (1e8, scaled)", t_src, rss_gb(), f"measured on {args.sources:.0e} positions"))
+    per_rot = 3 * (t_rot + t_syn) + t_src + t_patch
+    print(f"{'phase':<26} {'seconds':>9} {'peak RSS [GB]':>14}  note")
+    for name, t, m, note in rows:
+        print(f"{name:<26} {t:9.1f} {m:14.2f}  {note}")
+    print(f"\nS10 per rotation: 3 x (rotation + synthesis) + sources + patches = {per_rot:.0f} s")
+    print(f"S10, 25 rotations: {25 * per_rot / 3600:.1f} h (plus the 3 one-off HEALPix analyses)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
