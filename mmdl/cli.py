@@ -169,19 +169,35 @@ def _generate_job(args) -> int:
             print(f"{len(seeds)} seeds, one seed's heaviest task ~{seed_memory / 1e9:.1f} GB")
             return 0
         dashboard = None if args.dashboard in ("none", "") else args.dashboard
-        with cluster.open_client(args.scheduler, slurm, plan, dashboard_address=dashboard,
-                                 timeout=args.connect_timeout, seed_memory=seed_memory) as (client, desc):
-            print(desc, file=sys.stderr)
-            summary = run_job(seeds, args.preset, args.root, args.model, client, kappa=args.kappa,
-                              patch=args.patch, skip_vaegan=args.skip_vaegan, threads=args.threads,
-                              force=args.force, retries=args.retries, seed_memory=seed_memory,
-                              max_in_flight=args.max_seeds, lease_timeout=args.lease_timeout,
-                              log=args.log or True, progress=not args.no_progress, cluster=desc)
+
+        def stop(signum, frame):  # SIGTERM (SLURM's walltime warning): stop cleanly, leases released
+            raise KeyboardInterrupt(f"signal {signum}")
+
+        import signal
+
+        previous = signal.signal(signal.SIGTERM, stop)
+        try:
+            summary = _run_generate_job(args, cluster, run_job, seeds, slurm, plan, dashboard, seed_memory)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     except cluster.ClusterError as err:
         print(f"mmdl: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as err:
+        print(f"mmdl: interrupted ({err or 'Ctrl-C'}); rerun the same command to continue", file=sys.stderr)
+        return 130
     print(summary.table())
     return 1 if summary.failed else 0
+
+
+def _run_generate_job(args, cluster, run_job, seeds, slurm, plan, dashboard, seed_memory):
+    with cluster.open_client(args.scheduler, slurm, plan, dashboard_address=dashboard, timeout=args.connect_timeout,
+                             seed_memory=seed_memory) as (client, desc):
+        print(desc, file=sys.stderr)
+        return run_job(seeds, args.preset, args.root, args.model, client, kappa=args.kappa, patch=args.patch,
+                       skip_vaegan=args.skip_vaegan, threads=args.threads, force=args.force, retries=args.retries,
+                       seed_memory=seed_memory, max_in_flight=args.max_seeds, lease_timeout=args.lease_timeout,
+                       log=args.log or True, progress=not args.no_progress, cluster=desc)
 
 
 def _cmd_mock(args) -> int:

@@ -6,8 +6,8 @@ exists (``mmdl/data/models/demo/model.json``), else a random-weight model of the
 (throughput does not depend on the weights). Each job is ``mmdl generate --seeds ... --workers W``
 in a fresh process on a fresh root; its job log gives the job's seconds (cluster start-up
 excluded), the tiles and the band tasks' seconds. The inference-only rate (the runner on batches of
-normalised kappa tiles, all cores, the preset's batch size) is measured before and after the jobs
-and the median taken.
+normalised kappa tiles at the preset's batch size, in as many processes of as many threads as the
+job's workers, at the same time) is measured before and after the jobs, and the median taken.
 
 Usage: ``python scripts/bench_bulk.py [--seeds 4] [--workdir DIR]``.
 """
@@ -25,7 +25,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from mmdl import nets
@@ -48,18 +47,31 @@ def model_dir(work: Path) -> tuple[str, str]:
         return str(path), f"a random-weight model of the demo's size ({n / 1e6:.2f} M parameters)"
 
 
-def inference_only(model: str, batch: int, repeat: int = 5) -> float:
-    """Tiles/s of the runner alone on normalised kappa tiles, all cores (median of ``repeat``)."""
-    torch.set_num_threads(os.cpu_count() or 1)
-    run = load_model(model).runner(batch_size=batch, threads=os.cpu_count())
-    x = np.random.default_rng(0).normal(size=(4 * batch, 1, 64, 64)).astype(np.float32)
-    run(x[:batch])
-    rates = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        run(x)
-        rates.append(len(x) / (time.perf_counter() - t0))
-    return statistics.median(rates)
+CHILD = """
+import json, sys, time
+import numpy as np
+from mmdl.pipeline.model import load_model
+from mmdl.pipeline.run import set_threads, tune_allocator
+model, batch, threads, seconds = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+tune_allocator()
+set_threads(threads)
+run = load_model(model).runner(batch_size=batch, threads=threads)
+x = np.random.default_rng(0).normal(size=(batch, 1, 64, 64)).astype(np.float32)
+run(x)
+n, t0 = 0, time.perf_counter()
+while time.perf_counter() - t0 < seconds:
+    run(x)
+    n += batch
+print(json.dumps(n / (time.perf_counter() - t0)))
+"""
+
+
+def inference_only(model: str, batch: int, workers: int, threads: int, seconds: float = 20.0) -> float:
+    """Tiles/s of the runner alone on normalised kappa tiles, laid out as a job's workers are:
+    ``workers`` processes of ``threads`` torch threads at the same time, rates summed."""
+    procs = [subprocess.Popen([sys.executable, "-c", CHILD, model, str(batch), str(threads), str(seconds)],
+                              stdout=subprocess.PIPE, text=True) for _ in range(workers)]
+    return sum(float(p.communicate()[0].strip().splitlines()[-1]) for p in procs)
 
 
 def job(model: str, root: Path, seeds: int, workers: int) -> dict:
@@ -93,31 +105,34 @@ def main() -> None:
     preset = load_preset("demo")
     try:
         model, what = model_dir(work)
-        inf = [inference_only(model, preset.batch_size)]
+        cores = os.cpu_count() or 1
+        layouts = {w: (w, max(1, cores // w)) for w in (1, 2)}  # what the LocalCluster plan gives
+        inf = {w: [inference_only(model, preset.batch_size, *layout)] for w, layout in layouts.items()}
         runs = []
         for workers in (1, 2):
             root = work / f"root-{workers}"
             runs.append(job(model, root, args.seeds, workers))
             shutil.rmtree(root / "store", ignore_errors=True)  # ~1.2 GB per seed
-        inf.append(inference_only(model, preset.batch_size))
-        rate = statistics.median(inf)
-        cores = os.cpu_count()
+        for w, layout in layouts.items():  # again after the jobs: the machine drifts
+            inf[w].append(inference_only(model, preset.batch_size, *layout))
+        rate = {w: statistics.median(v) for w, v in inf.items()}
         print(f"demo preset (4', 64-px tiles), {what}, {cores} cores, CPU; {args.seeds} seeds per job")
-        print(f"inference only (runner, batch {preset.batch_size}, {cores} threads): "
-              f"{rate:.1f} tiles/s (runs: {', '.join(f'{r:.1f}' for r in inf)})")
+        for w, (p, t) in layouts.items():
+            print(f"inference only (runner, batch {preset.batch_size}), {p} process(es) x {t} thread(s): "
+                  f"{rate[w]:.1f} tiles/s (before, after: {', '.join(f'{r:.1f}' for r in inf[w])})")
         print()
         print("| workers | job [s] | seeds/hour | scaling efficiency | tiles/s end to end | vs inference only "
-              "| band tasks: tiles/s per worker | vs inference only | median seed [s] | peak task RSS [GB] |")
+              "| tiles/s inside band tasks | vs inference only | median seed [s] | peak task RSS [GB] |")
         print("|---|---|---|---|---|---|---|---|---|---|")
         base = None
         for r in runs:
+            w = r["workers"]
             sph = 3600 * r["seeds"] / r["seconds"]
             base = base or sph
-            eff = sph / (base * r["workers"])
             tps = r["tiles"] / r["seconds"]
-            band = r["tiles"] / r["band_task_seconds"] * r["workers"]  # tiles/s of the workers while in band tasks
-            print(f"| {r['workers']} | {r['seconds']:.0f} | {sph:.1f} | {eff:.0%} | {tps:.1f} | {tps / rate:.0%} "
-                  f"| {band / r['workers']:.1f} | {band / rate:.0%} | {r['seed_seconds']:.0f} | {r['peak_rss_gb']:.2f} |")
+            band = r["tiles"] / r["band_task_seconds"] * w  # all workers, were they all running band tasks
+            print(f"| {w} | {r['seconds']:.0f} | {sph:.1f} | {sph / (base * w):.0%} | {tps:.1f} | {tps / rate[w]:.0%} "
+                  f"| {band:.1f} | {band / rate[w]:.0%} | {r['seed_seconds']:.0f} | {r['peak_rss_gb']:.2f} |")
         print()
         print("median task seconds per stage (per seed):")
         for r in runs:
