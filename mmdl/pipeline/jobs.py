@@ -130,6 +130,12 @@ def default_log_path(root) -> Path:
     return root_dir(root) / "logs" / f"generate-{stamp}-{socket.gethostname()}-{os.getpid()}.jsonl"
 
 
+def _duration(seconds: float) -> str:
+    """'1d 02:03:04', '02:03:04'."""
+    d, rest = divmod(int(seconds), 86400)
+    return (f"{d}d " if d else "") + time.strftime("%H:%M:%S", time.gmtime(rest))
+
+
 class Progress:
     """A live line (tqdm when interactive): seeds done/running/failed, held by other jobs, tiles/s, ETA;
     plus one printed line per finished seed."""
@@ -156,7 +162,7 @@ class Progress:
         if self.bar is None:
             return
         self.bar.n = done
-        eta = "?" if eta_s is None else time.strftime("%H:%M:%S", time.gmtime(eta_s))
+        eta = "?" if eta_s is None else _duration(eta_s)
         self.bar.set_postfix_str(f"running {running}, failed {failed}, held elsewhere {held}, "
                                  f"{tiles_per_s:.1f} tiles/s, ETA {eta}", refresh=True)
 
