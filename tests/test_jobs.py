@@ -166,6 +166,21 @@ def test_job_killed_mid_seed_resumes_at_its_first_incomplete_stage(ctx, tmp_path
     _assert_clean(tmp_path)
 
 
+def test_sigterm_stops_a_job_cleanly(ctx, tmp_path):
+    """SIGTERM (SLURM's walltime warning, scancel): tasks cancelled, lease released, work kept."""
+    proc = subprocess.Popen(_cli(ctx, tmp_path, "0", "--workers", "1"), cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    state = tmp_path / "store" / "_staging" / "work-mmdl-00000" / "state.json"
+    deadline = time.time() + 90
+    while not (state.is_file() and "kappa" in state.read_text()):
+        assert time.time() < deadline and proc.poll() is None, "the job ended before it was stopped"
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=60)[1]
+    assert proc.returncode == 130 and "rerun the same command to continue" in err, err
+    assert not lease_path(tmp_path, "mmdl", 0).exists() and state.is_file() and records(tmp_path) == []
+
+
 def test_two_concurrent_jobs_on_overlapping_seeds_make_each_seed_once(ctx, tmp_path):
     logs = [tmp_path / "a.jsonl", tmp_path / "b.jsonl"]
     # opposite orders, so that both jobs reach the same seeds at the same time

@@ -41,10 +41,18 @@ NET = products.NETWORK_CHANNELS
 
 
 def peak_rss_gb() -> float:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 2**20
+    """This process's peak resident memory [GiB] (VmHWM; ``getrusage`` where there is no /proc)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**20
+    except OSError:
+        import resource
+        import sys
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # bytes on macOS, kB elsewhere
+        return peak / 2**30 if sys.platform == "darwin" else peak / 2**20
     return float("nan")
 
 
