@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     p.add_argument("--work", type=Path, required=True)
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "mmdl/data/models/demo")
     p.add_argument("--phase", choices=("data", "train", "calibrate", "all"), default="all")
-    p.add_argument("--samples", type=int, nargs=2, default=(24000, 24000), metavar=("STEP2", "STEP3"))
+    p.add_argument("--samples", type=int, nargs=2, default=(160000, 160000), metavar=("STEP2", "STEP3"))
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice; 1 on a shared machine)")
     args = p.parse_args(argv)
     if args.threads:
