@@ -60,8 +60,8 @@ def _search_paths(name: str) -> list[Path]:
 
 
 HOW_TO_GET = {
-    "demo": "the demo model is trained on the mock sky by scripts/train_demo.py (not shipped in this "
-            "version); or pass --model DIR with a model directory of your own",
+    "demo": "the demo model ships in mmdl/data/models/demo (rebuild it with scripts/train_demo.py); "
+            "or pass --model DIR with a model directory of your own",
     "paper": "put the reference checkpoints (cosmikyu resources/pixgan/generator_6.pt and "
              "resources/vaegan/generator_13.pt, via git lfs pull) in $MMDL_MODELS/paper with a model.json "
              "saying \"format\": \"cosmikyu\" (see docs/pipeline.md), or pass --model DIR",
