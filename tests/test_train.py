@@ -164,3 +164,34 @@ def test_source_table_maps_network_counts_onto_the_reference():
     for q in (0.93, 0.97, 0.99, 0.995):
         assert np.quantile(mapped, q) == pytest.approx(np.quantile(ref, q), rel=0.05)
     assert transfer.map_fluxes(np.zeros(3), tin, tout).tolist() == [0, 0, 0]
+
+
+def test_recipe_step1_trains_a_dcgan_and_writes_intermediate_product_1(tmp_path):
+    import zarr
+
+    from mmdl.train.patches import band_geometry, prepare_patches
+    from mmdl.train.recipe import Recipe, RecipeConfig
+
+    shape, _ = band_geometry(16.0, 10.0)
+    rng = np.random.default_rng(0)
+
+    def sky(i):  # any 5-channel band in physical units will do for the mechanics
+        x = rng.standard_normal((5,) + shape).astype(np.float32)
+        x[3:] = np.abs(x[3:]) * 5
+        return x
+
+    primary = prepare_patches(tmp_path / "p.zarr", sky, [(0,), (1,)], {"train": 16, "validation": 8, "test": 0},
+                              tile=16, res_arcmin=16.0, progress=False)
+    cfg = tmp_path / "r.toml"
+    cfg.write_text(f'primary = "{primary}"\nip1_count = 20\nmetrics_batch = 8\n'
+                   'samples = {"1" = 16, "2" = 0, "3" = 0}\nwgan = {batch_size = 8, metrics_every = 8}\n'
+                   "[nets]\ntile = 16\nlatent = 8\ndcgan_base = 4\ndcgan_depth = 3\ncritic_base = 4\ncritic_depth = 3\n")
+    recipe = Recipe(tmp_path / "recipe", RecipeConfig.from_toml(cfg), progress=False)
+    ip1 = recipe.step1()
+    x = zarr.open_array(f"{ip1}/train", mode="r")[:]
+    assert x.shape == (20, 5, 16, 16) and np.isfinite(x).all()
+    assert (tmp_path / "recipe" / "step1" / "generator.pt").is_file()
+    assert len((tmp_path / "recipe" / "step1" / "metrics.jsonl").read_text().splitlines()) == 2
+    with pytest.raises(ValueError, match="another configuration"):
+        cfg.write_text(cfg.read_text().replace("ip1_count = 20", "ip1_count = 30"))
+        Recipe(tmp_path / "recipe", RecipeConfig.from_toml(cfg), progress=False)
