@@ -48,7 +48,6 @@ def main(argv=None) -> int:
     p.add_argument("--sources", type=int, default=10_000_000)
     args = p.parse_args(argv)
     import healpy
-    from pixell import curvedsky
 
     from mmdl.mock import mock_sky
     from mmdl.train import s10
@@ -65,7 +64,7 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp())
     try:
         t0 = time.perf_counter()
-        prepare_patches(tmp / "p.zarr", lambda: band, [()], {"train": 8000, "validation": 1200, "test": 1200},
+        prepare_patches(tmp / "p.zarr", lambda band=band: band, [()], {"train": 8000, "validation": 1200, "test": 1200},
                         tile=128, res_arcmin=args.res, dec_max_deg=args.dec_max, progress=False)
         t_patch = time.perf_counter() - t0
         rows.append(("patches (1 rotation)", t_patch, rss_gb(), "10,400 patches of 128 px, Zarr"))

@@ -56,15 +56,15 @@ def main(argv=None) -> int:
         tr = Trainer(kind, G, nets.Critic(5, tile=t), data, WGANConfig(variance_penalty=100.0, device=device))
         x = tr.load_batch(0)
 
-        def forward():
+        def forward(tr=tr, x=x):
             with torch.no_grad():
                 tr._real_fake(x)
 
-        def critic_batch():
+        def critic_batch(tr=tr):
             tr.batch = 1  # a batch without a generator step
             tr.step()
 
-        def both_batch():
+        def both_batch(tr=tr):
             tr.batch = 0  # a batch with the generator step
             tr.step()
 

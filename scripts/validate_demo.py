@@ -18,6 +18,7 @@ Prints a JSON record (and writes it with ``--json``); ``--report DIR`` also draw
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 
@@ -39,7 +40,7 @@ def spectra(maps: dict, wcs, lmax: int) -> dict:
 def binned(cl: np.ndarray, edges) -> np.ndarray:
     ell = np.arange(len(cl))
     return np.array([np.sum((2 * ell[a:b] + 1) * cl[a:b]) / np.sum(2 * ell[a:b] + 1)
-                     for a, b in zip(edges[:-1], edges[1:], strict=True)])
+                     for a, b in itertools.pairwise(edges)])
 
 
 def pdf_distance(a, b, bins: int = 80) -> float:

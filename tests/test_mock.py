@@ -1,5 +1,7 @@
 """The mock sky: its spectra and statistics, its S10 files, calibration of its spectral indices."""
 
+import itertools
+
 import numpy as np
 import pytest
 from pixell import curvedsky, enmap
@@ -28,7 +30,7 @@ def test_kappa_spectrum_matches_its_input_within_sampling_error(sky):
     cl = _cl(sky.maps["kappa"], sky.wcs)
     th = theory_spectra(LMAX)["kk"]
     edges = np.r_[np.arange(10, 100, 15), np.arange(100, LMAX, 40)]
-    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+    for lo, hi in itertools.pairwise(edges):
         ell = np.arange(lo, hi)
         ratio = cl[lo:hi].sum() / th[lo:hi].sum()
         sigma = np.sqrt(2.0 / np.sum(2 * ell + 1))  # cosmic variance of the binned power
