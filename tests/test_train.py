@@ -140,7 +140,11 @@ def test_calibration_restores_a_known_power_suppression():
 
     tf = transfer.transfer_1d(cl, cl * suppression**2)
     ok = (ell >= 20) & (ell <= 60)
-    np.testing.assert_allclose(tf[ok], gaussian_filter1d(1 / suppression, 10, mode="nearest")[ok], rtol=1e-3)
+    np.testing.assert_allclose(tf[ok], gaussian_filter1d(1 / suppression[2:], 10, mode="nearest")[ok[2:]], rtol=1e-3)
+    # a monopole the reference lacks is removed; one it has is rescaled
+    offset = transfer.transfer_1d(np.r_[0.0, 0.0, cl[2:]], np.r_[4.0, 1.0, cl[2:]])
+    assert offset[0] == 0 and offset[1] == 0
+    assert transfer.transfer_1d(np.r_[1.0, 0.0, cl[2:]], np.r_[4.0, 0.0, cl[2:]])[0] == 0.5
     # the 2-D filter, then the 1-D one on the 2-D-corrected maps, restore the power of a new realization
     fit = transfer.fit_smooth_transfer(nets_, refs, wcs, lmax)
     geom = MapGeometry.car(shape, wcs)

@@ -47,14 +47,16 @@ def full_px(px_half: np.ndarray, nx: int) -> np.ndarray:
 
 
 def transfer_1d(cl_ref: np.ndarray, cl_net: np.ndarray, sigma_l: float = SIGMA_L) -> np.ndarray:
-    """sqrt(C_ref / C_net), Gaussian-smoothed in ell; 1 where either spectrum vanishes (ell < 2)."""
+    """sqrt(C_ref / C_net), Gaussian-smoothed in ell for ell >= 2; the monopole and dipole are the
+    unsmoothed ratios (so a network offset the reference lacks is removed: kappa and kSZ average
+    to zero, tSZ keeps its decrement); 1 where either spectrum vanishes."""
     from scipy.ndimage import gaussian_filter1d
 
     tf = np.ones(len(cl_ref))
-    ok = (cl_net > 0) & (cl_ref > 0)
+    ok = (cl_net > 0) & (cl_ref >= 0)
     tf[ok] = np.sqrt(cl_ref[ok] / cl_net[ok])
-    tf[:2] = 1.0
-    return gaussian_filter1d(tf, sigma_l, mode="nearest")
+    tf[2:] = gaussian_filter1d(tf[2:], sigma_l, mode="nearest")
+    return tf
 
 
 def quantile_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 160) -> tuple[np.ndarray, np.ndarray]:
