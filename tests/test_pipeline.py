@@ -141,8 +141,13 @@ def test_bad_input_fails_before_work(setup, tmp_path):
         generate(0, preset=setup["preset"], root=tmp_path, model=setup["model"], kappa=kappa, progress=False)
     with pytest.raises(ValueError, match=r"kappa map has shape \(10, 10\)"):
         generate(0, preset=setup["preset"], root=tmp_path, model=setup["model"], kappa=np.zeros((10, 10)), progress=False)
-    with pytest.raises(FileNotFoundError, match="model 'demo' not found.*train_demo.py"):
-        generate(0, preset="demo", root=tmp_path, progress=False)
+    with pytest.raises(FileNotFoundError, match="model 'paper' not found.*generator_6.pt"):
+        generate(0, preset="paper", root=tmp_path, progress=False)
+    from mmdl.pipeline.model import load_model
+
+    demo = load_model("demo")  # shipped in the package, labelled with its training sky
+    assert "mock sky" in demo.trained_on and "NOT the Sehgal" in demo.trained_on
+    assert demo.normalization is not None and "tf1d_kappa" in demo.calibration
     with pytest.raises(ValueError, match="unknown preset 'huge'"):
         generate(0, preset="huge", root=tmp_path, model=setup["model"], progress=False)
     assert records(tmp_path) == [] and not (tmp_path / "store").exists()
