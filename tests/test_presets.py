@@ -34,11 +34,17 @@ def test_seed_layout_is_keyed_by_seed_and_purpose():
         rng_for(0, "dust")
 
 
-def test_missing_models_say_how_to_get_them():
-    with pytest.raises(FileNotFoundError, match="train_demo.py"):
-        load_model("demo")
+def test_missing_models_say_how_to_get_them(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="generator_6.pt"):
         load_model("paper")
+    with pytest.raises(FileNotFoundError, match="pass --model DIR"):
+        load_model("no-such-model")
+    # a model directory whose weights are missing is named as such
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "model.json").write_text('{"name": "broken", "pixgan": "pixgan.pt"}')
+    monkeypatch.setenv("MMDL_MODELS", str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="pixgan file .* is missing"):
+        load_model("broken")
 
 
 def test_reference_transfer_functions_read(resources_dir):
