@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mmdl.products import FREQUENCIES_GHZ as CATALOG_FREQUENCIES
 from mmdl.sky.spectral_index import SPECTRAL_INDEX_FREQUENCIES_GHZ
-
-CATALOG_FREQUENCIES = (30, 90, 148, 219, 277, 350)
 
 
 def spectral_indices(flux: np.ndarray, flux_cut_mjy: float = 7.0) -> np.ndarray:

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmdl.products import FREQUENCIES_GHZ
 from mmdl.sky import jysr_to_uk, mjy_to_uk
 
 S10_RESCALE = {"tsz": 0.75, "cib": 0.75}
@@ -38,7 +39,7 @@ KAPPA_FILE = "kappa_healpix.fits"
 RADIO_FILES = ("radio.cat",)
 CIB_FILES = ("IRBlastPop.dat",) + tuple(f"IRgal_S_{i}.dat" for i in range(1, 11))
 CATALOG_COLUMNS = {"ra": 1, "dec": 2, "flux": (4, 5, 6, 7, 8, 9)}  # flux columns: 30 ... 350 GHz
-CATALOG_FREQUENCIES = (30, 90, 148, 219, 277, 350)
+CATALOG_FREQUENCIES = FREQUENCIES_GHZ  # the six flux columns, GHz
 FLUX_CUT_MJY = 7.0
 
 
