@@ -153,8 +153,10 @@ def lognormal_gaussian_cl(cl: np.ndarray, shift: float) -> np.ndarray:
     xi(theta) = sum (2l+1)/(4 pi) C_l P_l; xi_g = ln(1 + xi / lam^2); C_l^g = 2 pi int xi_g P_l dmu,
     by Gauss-Legendre quadrature with 2 lmax + 2 nodes. Negative C_l^g (none for CMB-lensing-like
     spectra) are clipped to zero."""
+    from scipy.special import roots_legendre  # numpy's leggauss is O(n^3): hours at lmax 10000
+
     lmax = len(cl) - 1
-    mu, w = np.polynomial.legendre.leggauss(2 * lmax + 2)
+    mu, w = roots_legendre(2 * lmax + 2)
     xi = np.zeros_like(mu)
     for ell, p in legendre_table(lmax, mu):
         xi += (2 * ell + 1) / (4 * np.pi) * cl[ell] * p

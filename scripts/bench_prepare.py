@@ -1,9 +1,11 @@
 """Time and peak memory of preparing primary patches, measured on a mock-sky dec band and projected
 to the full S10 preparation (25 rotations, 0.5', 128-px patches, 200,000/30,000/30,000).
 
-    python scripts/bench_prepare.py [--res 0.5] [--dec-max 10] [--lmax-probe 2000 3000]
+    python scripts/bench_prepare.py [--res 0.5] [--dec-max 2.5] [--lmax-probe 1500 3000]
 
-Measured, in one run:
+Measured on the |dec| < ``--dec-max`` band (default 2.5 deg, a quarter of the paper's 10 deg band:
+the 0.5' mock on the full 10 deg band needs more than 19 GB, float64 maps and their FFTs, and was
+killed on this 24 GB machine), then scaled by the ratio of band rows, in one run:
 
 1. ``mock band``: the mock sky drawn directly on the |dec| < 10 deg band at ``--res`` (the mock
    itself, not part of an S10 preparation);
@@ -43,7 +45,7 @@ def rss_gb() -> float:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--res", type=float, default=0.5)
-    p.add_argument("--dec-max", type=float, default=10.0)
+    p.add_argument("--dec-max", type=float, default=2.5)
     p.add_argument("--lmax-probe", type=int, nargs="+", default=(1500, 3000))
     p.add_argument("--sources", type=int, default=10_000_000)
     args = p.parse_args(argv)
@@ -55,19 +57,21 @@ def main(argv=None) -> int:
 
     lmax = round(5000 / args.res)
     shape, wcs = band_geometry(args.res, args.dec_max)
+    scale = band_geometry(args.res, 10.0)[0][0] / shape[0]  # rows of the paper's band / measured rows
     rows = []
     t0 = time.perf_counter()
     sky = mock_sky(0, shape, wcs, lmax)
-    rows.append(("mock band", time.perf_counter() - t0, rss_gb(), f"{shape[0]} x {shape[1]} px, lmax {lmax}"))
+    rows.append(("mock band (measured)", time.perf_counter() - t0, rss_gb(), f"{shape[0]} x {shape[1]} px, lmax {lmax}"))
     band = sky.network_maps()
     del sky
     tmp = Path(tempfile.mkdtemp())
     try:
         t0 = time.perf_counter()
-        prepare_patches(tmp / "p.zarr", lambda band=band: band, [()], {"train": 8000, "validation": 1200, "test": 1200},
+        share = {k: round(v / scale) for k, v in {"train": 8000, "validation": 1200, "test": 1200}.items()}
+        prepare_patches(tmp / "p.zarr", lambda band=band: band, [()], share,
                         tile=128, res_arcmin=args.res, dec_max_deg=args.dec_max, progress=False)
-        t_patch = time.perf_counter() - t0
-        rows.append(("patches (1 rotation)", t_patch, rss_gb(), "10,400 patches of 128 px, Zarr"))
+        t_patch = (time.perf_counter() - t0) * scale
+        rows.append(("patches (1 rotation)", t_patch, rss_gb(), f"{sum(share.values())} patches of 128 px, Zarr, x {scale:g}"))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     del band
@@ -75,8 +79,8 @@ def main(argv=None) -> int:
     alm = (rng.standard_normal((lmax + 1) * (lmax + 2) // 2) + 0j).astype(np.complex128)
     t0 = time.perf_counter()
     s10.synthesize_rows(alm, shape, wcs)
-    t_syn = time.perf_counter() - t0
-    rows.append(("synthesis (1 component)", t_syn, rss_gb(), f"alm2map lmax {lmax} on the band"))
+    t_syn = (time.perf_counter() - t0) * scale
+    rows.append(("synthesis (1 component)", t_syn, rss_gb(), f"alm2map lmax {lmax} on the band, x {scale:g}"))
     del alm
     probes = []
     for lp in args.lmax_probe:
