@@ -10,6 +10,7 @@ from mmdl import nets
 from mmdl.geometry import fullsky_geometry
 from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d
 from mmdl.sky import theory_spectra
+from mmdl.sky.sources import map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train import transfer
 from mmdl.train.recipe import tsz_curriculum
@@ -164,10 +165,10 @@ def test_source_table_maps_network_counts_onto_the_reference():
     tin, tout = transfer.source_table([net], [ref])
     assert np.all(np.diff(tin) > 0) and np.all(np.diff(tout) >= 0)
     fresh = np.where(rng.uniform(size=400_000) < 0.3, 2.0 * rng.pareto(2.5, 400_000) ** 0.7 + 0.02, 0.0)
-    mapped = transfer.map_fluxes(fresh, tin, tout)
+    mapped = map_fluxes(fresh, tin, tout)
     for q in (0.93, 0.97, 0.99, 0.995):
         assert np.quantile(mapped, q) == pytest.approx(np.quantile(ref, q), rel=0.05)
-    assert transfer.map_fluxes(np.zeros(3), tin, tout).tolist() == [0, 0, 0]
+    assert map_fluxes(np.zeros(3), tin, tout).tolist() == [0, 0, 0]
 
 
 def test_recipe_step1_trains_a_dcgan_and_writes_intermediate_product_1(tmp_path):

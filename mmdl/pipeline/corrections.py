@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from mmdl.sky import apply_flux_cut, cib_flux_correction, mjy_to_uk, radio_flux_correction, uk_to_mjy
+from mmdl.sky.sources import map_fluxes
 
 REFERENCE_GHZ = 148
 
@@ -49,8 +50,6 @@ def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.
 
     A model calibrated by ``mmdl.train.transfer`` carries quantile tables ``src_<comp>_in/_out``
     [mJy], used instead of the paper's fixed corrections (which were fitted to the paper's networks)."""
-    from mmdl.train.transfer import map_fluxes
-
     cal = calibration or {}
     fixed = {"cib": cib_flux_correction, "radio": radio_flux_correction}
     out = []

@@ -9,7 +9,8 @@ A model directory holds ``model.json``::
 
 ``calibration.npz`` (optional) holds ``tf1d_<comp>`` (C_ell-domain filter, ell = 0..lmax) and
 ``tf2d_<comp>_py`` / ``tf2d_<comp>_px`` (separable Fourier filters in numpy FFT order) for comp in
-kappa, ksz, tsz. Missing filters are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
+kappa, ksz, tsz, and ``src_<comp>_in`` / ``src_<comp>_out`` (quantile tables of 148 GHz pixel fluxes
+[mJy]) for cib and radio. Missing filters are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
 gives the normalisation the networks were trained with; without it the paper's table is used.
 """
 

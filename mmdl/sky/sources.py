@@ -32,3 +32,15 @@ def apply_flux_cut(flux_mjy, cut_mjy=FLUX_CUT_MJY):
     s = np.array(flux_mjy, dtype=np.float64, copy=True)
     s[s > cut_mjy] = 0.0
     return s
+
+
+def map_fluxes(flux: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) -> np.ndarray:
+    """Apply a model's source quantile table (made by ``mmdl.train.transfer``) to fluxes [mJy]:
+    interpolated inside, proportional below the first and above the last entry; zero stays zero."""
+    flux = np.asarray(flux, np.float64)
+    out = np.interp(flux, table_in, table_out)
+    low, high = flux < table_in[0], flux > table_in[-1]
+    out[low] = flux[low] * (table_out[0] / table_in[0])
+    out[high] = flux[high] * (table_out[-1] / table_in[-1])
+    out[flux <= 0] = 0.0
+    return out

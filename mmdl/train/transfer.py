@@ -70,18 +70,6 @@ def quantile_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 160) -> tuple
     return qin[keep], np.maximum.accumulate(qout[keep])
 
 
-def map_fluxes(flux: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) -> np.ndarray:
-    """Apply a quantile table: interpolated inside, proportional below the first and above the last
-    entry, zero stays zero."""
-    flux = np.asarray(flux, np.float64)
-    out = np.interp(flux, table_in, table_out)
-    low, high = flux < table_in[0], flux > table_in[-1]
-    out[low] = flux[low] * (table_out[0] / table_in[0])
-    out[high] = flux[high] * (table_out[-1] / table_in[-1])
-    out[flux <= 0] = 0.0
-    return out
-
-
 def fit_smooth_transfer(nets, refs, wcs, lmax: int) -> dict:
     """2-D then 1-D transfer functions taking maps ``nets`` to the power of ``refs`` (lists of
     full-sky CAR maps (ny, nx), one per realization): {"py", "px", "tf1d"}."""
