@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +43,6 @@ class WGANConfig:
     metrics_every: int = 100_000  # samples
     halve_lr_on_degradation: float | None = None  # e.g. 1.5: metric > 1.5 x best -> back to best, lr / 2
     device: str | None = None
-    extra: dict = field(default_factory=dict)
 
 
 def gradient_penalty(critic: nn.Module, real: torch.Tensor, fake: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
