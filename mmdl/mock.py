@@ -29,6 +29,7 @@ import numpy as np
 from mmdl import products
 from mmdl.geometry import is_fullsky, row_dec, row_pixel_area
 from mmdl.sky import draw_spectral_indices, mjy_to_uk, theory_spectra, tsz_spectral_function
+from mmdl.sky.spectra import white_alm
 from mmdl.sky.spectral_index import SPECTRAL_INDEX_FREQUENCIES_GHZ
 from mmdl.sky.units import T_CMB_K
 
@@ -168,14 +169,6 @@ def lognormal_gaussian_cl(cl: np.ndarray, shift: float) -> np.ndarray:
     return np.clip(clg, 0.0, None)
 
 
-def _white_alm(rng: np.random.Generator, lmax: int) -> np.ndarray:
-    """Unit-variance complex alm (healpy/pixell order); m = 0 real."""
-    n = (lmax + 1) * (lmax + 2) // 2
-    alm = (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / np.sqrt(2)
-    alm[: lmax + 1] = rng.standard_normal(lmax + 1)
-    return alm
-
-
 def _synthesize(alm, shape, wcs) -> np.ndarray:
     from pixell import curvedsky, enmap
 
@@ -281,7 +274,7 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
     clg = lognormal_gaussian_cl(clkk, cfg.kappa_shift)
     ell = np.arange(lmax + 1)
     var_g = float(np.sum((2 * ell + 1) / (4 * np.pi) * clg))
-    white = _white_alm(rng("kappa"), lmax)
+    white = white_alm(rng("kappa"), lmax)
     g = _synthesize(curvedsky.almxfl(white, np.sqrt(clg)), shape, wcs)
     kappa = cfg.kappa_shift * np.expm1(g - 0.5 * var_g)
     if is_fullsky(shape, wcs):  # back onto l <= lmax, like every smooth map here
@@ -323,7 +316,7 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
     d = cfg.ksz_d3000_uk2 * (np.maximum(ell, 1) / 3000.0) ** 0.3
     clksz = np.where(ell >= 2, 2 * np.pi * d / np.maximum(ell * (ell + 1), 1), 0.0)
     rho = cfg.ksz_kappa_corr
-    own = _white_alm(rng("ksz"), lmax)
+    own = white_alm(rng("ksz"), lmax)
     ksz_alm = curvedsky.almxfl(rho * white + np.sqrt(1 - rho**2) * own, np.sqrt(clksz))
     ksz = _synthesize(ksz_alm, shape, wcs) + ksz_clusters
 

@@ -34,14 +34,6 @@ from pathlib import Path
 import numpy as np
 
 
-def rss_gb() -> float:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 2**20
-    return float("nan")
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--res", type=float, default=0.5)
@@ -52,6 +44,7 @@ def main(argv=None) -> int:
     import healpy
 
     from mmdl.mock import mock_sky
+    from mmdl.pipeline.run import peak_rss_gb as rss_gb
     from mmdl.train import s10
     from mmdl.train.patches import band_geometry, prepare_patches
 

@@ -57,7 +57,7 @@ def counts(m_uk, area, edges_mjy):
 
     s = uk_to_mjy(m_uk, 148, area).ravel()
     n, _ = np.histogram(s[s > 0], edges_mjy)
-    deg2 = area.sum() * m_uk.shape[1] * (180 / np.pi) ** 2 if area.shape[1] == 1 else area.sum() * (180 / np.pi) ** 2
+    deg2 = np.broadcast_to(area, m_uk.shape).sum() * (180 / np.pi) ** 2
     return n / deg2 / np.diff(edges_mjy)
 
 

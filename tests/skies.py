@@ -53,3 +53,34 @@ def write_realization(root, seed, release="mmdl", res=RES):
     maps, shape, wcs = realization_maps(seed, res)
     write_maps(root, seed, maps, MapGeometry.car(shape, wcs), release)
     return maps, shape, wcs
+
+
+TINY_PRESET = """name = "tiny"
+description = "16 arcmin, 32-pixel tiles, a random-weight model: for tests only"
+res_arcmin = 16.0
+tile = 32
+overlap = 5
+lmax = 312
+lmax_cmb = 312
+batch_size = 512
+flux_cut_mjy = 7.0
+flux_cut_all_frequencies = false
+stitch_smooth = "linear"
+model = "none"
+"""
+
+
+def tiny_model_and_preset(base):
+    """A random-weight 32-px model directory and the 16' preset that runs it: (model, preset) paths."""
+    import torch
+
+    from mmdl import nets
+    from mmdl.pipeline.model import save_model_dir
+
+    torch.manual_seed(0)
+    pix = nets.UNetGenerator(base=8, depth=5, max_width=32, tile=32).eval()
+    vae = nets.VAEGANGenerator(base=8, depth=4, tile=32).eval()
+    model = save_model_dir(base / "model", pix, vae, name="tiny-random", trained_on="nothing: random weights")
+    preset = base / "tiny.toml"
+    preset.write_text(TINY_PRESET)
+    return model, preset

@@ -16,31 +16,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from skies import tiny_model_and_preset
 
 import mmdl
-from mmdl import nets, products
+from mmdl import products
 from mmdl.catalog import records
 from mmdl.cli import main
 from mmdl.pipeline import cluster
 from mmdl.pipeline.jobs import read_log, run_job
 from mmdl.pipeline.lease import Heartbeat, Lease, LeaseLost, lease_path
-from mmdl.pipeline.model import save_model_dir
 from mmdl.store import group_path
 
-PRESET = """name = "tiny"
-description = "16 arcmin, 32-pixel tiles, a random-weight model: for tests only"
-res_arcmin = 16.0
-tile = 32
-overlap = 5
-lmax = 312
-lmax_cmb = 312
-batch_size = 512
-flux_cut_mjy = 7.0
-flux_cut_all_frequencies = false
-stitch_smooth = "linear"
-model = "none"
-"""
 SEEDS = [0, 1, 2]
 REPO = Path(__file__).resolve().parents[1]
 THREADS = max(1, cluster.host_cores() // 2)  # library threads of each of the 2 single-threaded workers
@@ -51,12 +37,7 @@ def ctx(tmp_path_factory):
     from dask.distributed import Client, LocalCluster
 
     base = tmp_path_factory.mktemp("jobs")
-    torch.manual_seed(0)
-    pix = nets.UNetGenerator(base=8, depth=5, max_width=32, tile=32).eval()
-    vae = nets.VAEGANGenerator(base=8, depth=4, tile=32).eval()
-    model = save_model_dir(base / "model", pix, vae, name="tiny-random", trained_on="nothing: random weights")
-    preset = base / "tiny.toml"
-    preset.write_text(PRESET)
+    model, preset = tiny_model_and_preset(base)
     ref = base / "reference"
     # one by one, no cluster, with the library threads each worker of the cluster below uses (ducc0's
     # thread count changes lensed Q/U at float32 rounding level in a few pixels)

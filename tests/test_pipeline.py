@@ -1,39 +1,19 @@
 import numpy as np
 import pytest
-import torch
 from pixell import curvedsky, enmap
+from skies import tiny_model_and_preset
 
 import mmdl
-from mmdl import nets, products
+from mmdl import products
 from mmdl.catalog import records
-from mmdl.pipeline.model import save_model_dir
 from mmdl.pipeline.run import Realization, generate
 from mmdl.sky import theory_spectra, uk_to_mjy
-
-PRESET = """name = "tiny"
-description = "16 arcmin, 32-pixel tiles, a random-weight model: for tests only"
-res_arcmin = 16.0
-tile = 32
-overlap = 5
-lmax = 312
-lmax_cmb = 312
-batch_size = 512
-flux_cut_mjy = 7.0
-flux_cut_all_frequencies = false
-stitch_smooth = "linear"
-model = "none"
-"""
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     base = tmp_path_factory.mktemp("pipe")
-    torch.manual_seed(0)
-    pix = nets.UNetGenerator(base=8, depth=5, max_width=32, tile=32).eval()
-    vae = nets.VAEGANGenerator(base=8, depth=4, tile=32).eval()
-    model = save_model_dir(base / "model", pix, vae, name="tiny-random", trained_on="nothing: random weights")
-    preset = base / "tiny.toml"
-    preset.write_text(PRESET)
+    model, preset = tiny_model_and_preset(base)
     root = base / "root"
     generate(1, preset=str(preset), root=root, model=str(model), progress=False)
     return {"base": base, "model": str(model), "preset": str(preset), "root": root}

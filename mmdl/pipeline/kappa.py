@@ -16,15 +16,10 @@ def gaussian_kappa(seed: int, shape, wcs, lmax: int, out=None) -> np.ndarray:
     from pixell import curvedsky, enmap
 
     from mmdl.sky import theory_spectra
+    from mmdl.sky.spectra import white_alm
 
     cl = theory_spectra(lmax)["kk"]
-    rng = rng_for(seed, "kappa")
-    nalm = (lmax + 1) * (lmax + 2) // 2
-    white = (rng.standard_normal(nalm) + 1j * rng.standard_normal(nalm)) / np.sqrt(2)
-    # m = 0 coefficients are real with unit variance
-    white[: lmax + 1] = rng.standard_normal(lmax + 1)
-    alm = curvedsky.almxfl(white.astype(np.complex128), np.sqrt(cl))
-    del white
+    alm = curvedsky.almxfl(white_alm(rng_for(seed, "kappa"), lmax), np.sqrt(cl))
     target = enmap.zeros(shape, wcs, dtype=np.float32) if out is None else enmap.ndmap(out, wcs)
     return np.asarray(curvedsky.alm2map(alm.astype(np.complex64), target))
 

@@ -60,3 +60,12 @@ def read_cosmikyu_clkk(path) -> np.ndarray:
     if arr.ndim != 2 or arr.shape[1] != 2 or not np.array_equal(arr[:, 0], np.arange(len(arr))):
         raise ValueError(f"{path}: expected columns (L, C_L) with L = 0, 1, 2, ...; got shape {arr.shape}")
     return arr[:, 1].copy()
+
+
+def white_alm(rng: np.random.Generator, lmax: int) -> np.ndarray:
+    """Unit-variance complex128 alm up to lmax (healpy/pixell order), m = 0 real; multiply by
+    sqrt(C_l) (``curvedsky.almxfl``) for a Gaussian draw with spectrum C_l."""
+    n = (lmax + 1) * (lmax + 2) // 2
+    alm = (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / np.sqrt(2)
+    alm[: lmax + 1] = rng.standard_normal(lmax + 1)
+    return alm
