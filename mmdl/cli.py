@@ -302,7 +302,8 @@ def _cmd_calibrate(args) -> int:
     preset = load_preset(args.preset)
     model = load_model(args.model)
     cal, report = calibrate_model(model.path, args.work, res_arcmin=preset.res_arcmin, lmax=preset.lmax,
-                                  seeds=tuple(_seeds(args.seeds)), preset=args.preset, progress=True)
+                                  seeds=tuple(_seeds(args.seeds)), preset=args.preset, mixing=not args.no_mixing,
+                                  progress=True)
     np.savez(model.path / "calibration.npz", **cal)
     meta = json.loads((model.path / "model.json").read_text())
     meta["calibration"] = "calibration.npz"
@@ -456,6 +457,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="demo", help="the preset whose geometry the model runs at")
     p.add_argument("--seeds", default="300-302", help="calibration realizations (default 300-302)")
     p.add_argument("--work", default="calibration-work", help="root for the calibration runs")
+    p.add_argument("--no-mixing", action="store_true",
+                   help="only the paper's corrections (1-D transfer functions for ksz and tsz; no kappa mixing)")
     p.set_defaults(func=_cmd_calibrate)
 
     p = rooted(sub.add_parser("report", help="validation figures and HTML page of a realization against a reference"))

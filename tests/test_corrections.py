@@ -46,3 +46,36 @@ def test_source_corrections_in_mjy():
     expected_radio = np.array([[(1.5**1.25 - 1) / 1.25, (6**1.25 - 1) / 1.25, 0.0]])
     np.testing.assert_allclose(cib, mjy_to_uk(expected_cib, 148, area), rtol=1e-5)
     np.testing.assert_allclose(radio, mjy_to_uk(expected_radio, 148, area), rtol=1e-5)
+
+
+def test_collapse_peaks_leaves_one_pixel_per_blob_with_its_flux():
+    from mmdl.sky.sources import collapse_peaks
+
+    m = np.zeros((40, 60))
+    blob = np.array([[0.1, 0.3, 0.1], [0.3, 1.0, 0.3], [0.1, 0.3, 0.1]])  # 2.6 in total
+    m[9:12, 19:22] = blob
+    m[29:32, 4:7] = 2 * blob
+    m[19:22, [59, 0, 1]] = 3 * blob  # straddles the column wrap of a full-sky map
+    out = collapse_peaks(m)
+    assert np.count_nonzero(out) == 3
+    assert out[10, 20] == pytest.approx(2.6) and out[30, 5] == pytest.approx(5.2) and out[20, 0] == pytest.approx(7.8)
+    assert out.sum() == pytest.approx(m.sum())
+    # without the wrap, the straddling blob's halves each peak at the edges
+    assert np.count_nonzero(collapse_peaks(m, wrap_x=False)) == 4
+
+
+def test_source_rows_with_a_halo_equal_the_whole_map():
+    from mmdl.pipeline.corrections import correct_source_rows
+
+    rng = np.random.default_rng(1)
+    shape = (50, 30)
+    area = np.full((shape[0], 1), 3e-7)
+    flux = np.where(rng.uniform(size=shape) < 0.3, rng.pareto(2.0, shape) * 0.5, 0.0)
+    uk = mjy_to_uk(flux, 148, area)
+    cal = {"src_cib_in": np.array([0.01, 1.0, 10.0]), "src_cib_out": np.array([0.02, 1.5, 12.0]),
+           "src_radio_in": np.array([0.01, 1.0, 10.0]), "src_radio_out": np.array([0.01, 0.8, 9.0]),
+           "src_cib_peaks": np.array(0), "src_radio_peaks": np.array(1)}
+    whole = correct_sources(uk, uk, area, 7.0, cal)
+    rows = [correct_source_rows(uk, uk, y0, min(y0 + 7, 50), lambda a, b: area[a:b], 7.0, cal) for y0 in range(0, 50, 7)]
+    for k in range(2):
+        np.testing.assert_allclose(np.concatenate([r[k] for r in rows]), whole[k], rtol=1e-6)

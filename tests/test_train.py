@@ -200,3 +200,48 @@ def test_recipe_step1_trains_a_dcgan_and_writes_intermediate_product_1(tmp_path)
     with pytest.raises(ValueError, match="another configuration"):
         cfg.write_text(cfg.read_text().replace("ip1_count = 20", "ip1_count = 30"))
         Recipe(tmp_path / "recipe", RecipeConfig.from_toml(cfg), progress=False)
+
+
+def test_kappa_mixing_gives_the_reference_auto_and_cross_spectra():
+    lmax = 60
+    ell = np.arange(lmax + 1.0)
+    ckk = 1.0 / (ell + 10) ** 2
+    # network: the foreground is too weakly (and oppositely) correlated and too bright; reference: r = 0.6
+    net = (ckk, -0.1 * ckk * 3, 9 * ckk)
+    ref = (ckk, 0.6 * ckk * 2, 4 * ckk)
+    alpha, beta = transfer.kappa_mixing(net, ref, sigma_l=1e-3)
+    xx = alpha**2 * net[0] + 2 * alpha * beta * net[1] + beta**2 * net[2]
+    kx = alpha * net[0] + beta * net[1]
+    np.testing.assert_allclose(xx[2:], ref[2][2:], rtol=1e-6)
+    np.testing.assert_allclose(kx[2:], ref[1][2:], rtol=1e-6)
+    # identity above lmax_apply, after the roll-off
+    a2, b2 = transfer.kappa_mixing(net, ref, sigma_l=1e-3, lmax_apply=40)
+    assert np.all(a2[46:] == 0) and np.all(b2[46:] == 1) and np.allclose(a2[:40], alpha[:40])
+
+
+def test_kappa_mixing_fitted_on_maps_restores_r_on_a_new_realization():
+    from mmdl.pipeline.corrections import apply_kappa_mixing, car_alm
+
+    shape, wcs = fullsky_geometry(60.0)
+    geom = MapGeometry.car(shape, wcs)
+    lmax = 80
+    ckk = np.r_[0.0, 0.0, np.full(lmax - 1, 1e-2)]  # white: every mode weighs the same, r is sharp
+
+    def sky(seed, r, amp):  # (kappa, X) with correlation r and C^XX = amp^2 C^kk
+        rng_alm = [curvedsky.rand_alm(ckk, lmax=lmax, seed=seed + k) for k in (0, 1000)]
+        x = amp * (r * rng_alm[0] + np.sqrt(1 - r * r) * rng_alm[1])
+        return [np.asarray(curvedsky.alm2map(a, enmap.zeros(shape, wcs))).astype(np.float32) for a in (rng_alm[0], x)]
+
+    nets_ = [sky(s, -0.2, 3.0) for s in range(4)]
+    refs = [sky(50 + s, 0.6, 2.0) for s in range(4)]
+    spectra = [transfer.pair_spectra([car_alm(k, geom, lmax) for k, _ in pairs], [car_alm(x, geom, lmax) for _, x in pairs])
+               for pairs in (nets_, refs)]
+    alpha, beta = transfer.kappa_mixing(*spectra)
+    k, x = sky(500, -0.2, 3.0)  # a new network realization
+    kalm = car_alm(k, geom, lmax)
+    fixed = apply_kappa_mixing(x, kalm, geom, alpha, beta, lmax)
+    xalm = car_alm(fixed, geom, lmax)
+    sl = slice(10, 70)
+    cxx, ckx, ckk_ = curvedsky.alm2cl(xalm)[sl].sum(), curvedsky.alm2cl(kalm, xalm)[sl].sum(), curvedsky.alm2cl(kalm)[sl].sum()
+    assert ckx / np.sqrt(cxx * ckk_) == pytest.approx(0.6, abs=0.04)  # 3 sigma for 4800 modes
+    assert cxx / ckk_ == pytest.approx(4.0, rel=0.06)

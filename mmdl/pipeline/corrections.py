@@ -1,9 +1,14 @@
-"""Post-network corrections: transfer functions (kappa, ksz, tsz) and point-source recalibration.
+"""Post-network corrections: transfer functions (kappa, ksz, tsz), point-source recalibration
+and the kappa mixing.
 
 Transfer functions come from the model's calibration (``mmdl.pipeline.model``): a separable 2-D
 Fourier filter outer(py, px) and a 1-D harmonic filter on C_ell scale (applied as almxfl). Each is
 the identity when absent. Point sources (cib, radio) at 148 GHz are corrected in mJy per pixel
-(``mmdl.sky.sources``, or the model's own quantile tables) and cut at the preset's flux cut.
+(``mmdl.sky.sources``, or the model's own quantile tables, optionally after collapsing the
+network's source blobs to single pixels) and cut at the preset's flux cut. A model may also carry,
+per foreground X, a harmonic mixing X' = X + synth((beta_l - 1) X_lm + alpha_l kappa_lm) fitted
+(``mmdl.train.transfer.kappa_mixing``) so that X has the reference's auto spectrum and its cross
+spectrum with the corrected kappa.
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from mmdl.sky import apply_flux_cut, cib_flux_correction, mjy_to_uk, radio_flux_correction, uk_to_mjy
-from mmdl.sky.sources import map_fluxes
+from mmdl.sky.sources import collapse_peaks, map_fluxes
 
 REFERENCE_GHZ = 148
 
@@ -44,18 +49,50 @@ def apply_transfer_1d(m, geometry, fl: np.ndarray, lmax: int, out=None) -> np.nd
     return out
 
 
+def car_alm(m, geometry, lmax: int) -> np.ndarray:
+    """alm (nalm,) complex64 of a full-sky CAR map (array, memmap or zarr array), read in row bands."""
+    from mmdl.convert import car_map2alm_bands
+
+    return car_map2alm_bands(lambda a, b: np.asarray(m[a:b])[None], geometry, lmax)[0]
+
+
+def apply_kappa_mixing(m, kappa_alm: np.ndarray, geometry, alpha: np.ndarray, beta: np.ndarray, lmax: int,
+                       out=None) -> np.ndarray:
+    """m + synth((beta - 1) m_lm + alpha kappa_lm) for a full-sky CAR map ``m`` (ny, nx) and the alm
+    of the corrected kappa up to ``lmax``; band by band into ``out`` (may be ``m``: the analysis
+    completes before the synthesis writes)."""
+    from pixell import curvedsky
+
+    from mmdl.convert import synthesize_car_rows
+
+    lmax = min(lmax, len(alpha) - 1, len(beta) - 1)
+    delta = (curvedsky.almxfl(car_alm(m, geometry, lmax), beta[: lmax + 1] - 1.0)
+             + curvedsky.almxfl(kappa_alm, alpha[: lmax + 1]))
+    out = np.empty(m.shape, np.float32) if out is None else out
+    band = 540
+    for y0 in range(0, m.shape[0], band):
+        y1 = min(y0 + band, m.shape[0])
+        out[y0:y1] = np.asarray(m[y0:y1]) + synthesize_car_rows(delta[None], lmax, geometry, y0, y1)[0]
+    return out
+
+
 def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,
                     calibration: dict | None = None):
     """148 GHz source maps [uK_CMB] -> corrected and cut [uK_CMB]; ``pixel_area_sr`` broadcasts (rows, 1).
 
     A model calibrated by ``mmdl.train.transfer`` carries quantile tables ``src_<comp>_in/_out``
-    [mJy], used instead of the paper's fixed corrections (which were fitted to the paper's networks)."""
+    [mJy], used instead of the paper's fixed corrections (which were fitted to the paper's networks),
+    and, where ``src_<comp>_peaks`` is set, applied to the network's blobs collapsed to single
+    pixels (:func:`mmdl.sky.sources.collapse_peaks`; pass whole rows, with one halo row above and
+    below a block of the map, as :func:`correct_source_rows` does)."""
     cal = calibration or {}
     fixed = {"cib": cib_flux_correction, "radio": radio_flux_correction}
     out = []
     for comp, m in (("cib", cib_uk), ("radio", radio_uk)):
         mjy = uk_to_mjy(m, REFERENCE_GHZ, pixel_area_sr)
         if f"src_{comp}_in" in cal:
+            if int(cal.get(f"src_{comp}_peaks", 0)):
+                mjy = collapse_peaks(mjy)
             mjy = map_fluxes(mjy, cal[f"src_{comp}_in"], cal[f"src_{comp}_out"])
         else:
             mjy = fixed[comp](mjy)
@@ -63,3 +100,13 @@ def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.
     cib, radio = out
     return (mjy_to_uk(cib, REFERENCE_GHZ, pixel_area_sr).astype(np.float32),
             mjy_to_uk(radio, REFERENCE_GHZ, pixel_area_sr).astype(np.float32))
+
+
+def correct_source_rows(cib, radio, y0: int, y1: int, area_of_rows, flux_cut_mjy: float, calibration=None):
+    """Rows [y0, y1) of the corrected 148 GHz (cib, radio) maps [uK_CMB] from full-map arrays,
+    reading one halo row on each side so that the peak collapse sees every neighbour.
+    ``area_of_rows(a, b)`` -> pixel areas [sr] of rows a:b, shape (b - a, 1)."""
+    a, b = max(0, y0 - 1), min(cib.shape[0], y1 + 1)
+    c, r = correct_sources(np.asarray(cib[a:b]), np.asarray(radio[a:b]), area_of_rows(a, b), flux_cut_mjy,
+                           calibration)
+    return c[y0 - a:y1 - a], r[y0 - a:y1 - a]

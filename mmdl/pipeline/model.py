@@ -9,8 +9,10 @@ A model directory holds ``model.json``::
 
 ``calibration.npz`` (optional) holds ``tf1d_<comp>`` (C_ell-domain filter, ell = 0..lmax) and
 ``tf2d_<comp>_py`` / ``tf2d_<comp>_px`` (separable Fourier filters in numpy FFT order) for comp in
-kappa, ksz, tsz, and ``src_<comp>_in`` / ``src_<comp>_out`` (quantile tables of 148 GHz pixel fluxes
-[mJy]) for cib and radio. Missing filters are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
+kappa, ksz, tsz, ``src_<comp>_in`` / ``src_<comp>_out`` (quantile tables of 148 GHz pixel fluxes
+[mJy]) and ``src_<comp>_peaks`` (0/1: the table applies to collapsed peaks) for cib and radio, and
+``mix_<comp>_alpha`` / ``mix_<comp>_beta`` (kappa mixing, ell = 0..lmax; replaces ``tf1d_<comp>``)
+for ksz, tsz, cib, radio. Missing filters are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
 gives the normalisation the networks were trained with; without it the paper's table is used.
 """
 

@@ -28,7 +28,13 @@ from mmdl import __version__, products
 from mmdl.geometry import fullsky_geometry, row_pixel_area, tiling_for
 from mmdl.pipeline import bands as bandlib
 from mmdl.pipeline.cmb import lensed_cmb
-from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d, correct_sources
+from mmdl.pipeline.corrections import (
+    apply_kappa_mixing,
+    apply_transfer_1d,
+    apply_transfer_2d,
+    car_alm,
+    correct_source_rows,
+)
 from mmdl.pipeline.frequencies import block_indices, sources_at, tsz_at
 from mmdl.pipeline.kappa import gaussian_kappa, read_kappa
 from mmdl.pipeline.model import SMOOTH, load_model
@@ -349,31 +355,41 @@ class Realization:
                 raw[0][a:b] = np.where(keep, raw[0][a:b], kappa[a:b])
 
     def stage_corrections(self):
-        """Transfer functions and source corrections, streaming through memory-mapped maps; only the
-        2-D Fourier filter (when the model has one) holds one full map and its FFT."""
+        """Transfer functions, source corrections and the kappa mixing, streaming through the work
+        arrays; only the 2-D Fourier filter (when the model has one) holds one full map and its FFT."""
 
         raw = self._channels("raw")
         out = self._channels("corrected", self.shape)
         geom = MapGeometry.car(self.shape, self.wcs)
         cal = self.model.calibration
+        lmax = self.preset.lmax
         block = 1080
         for c, name in enumerate(NET):
             if name not in SMOOTH:
                 continue
-            has2d, has1d = f"tf2d_{name}_py" in cal, f"tf1d_{name}" in cal
+            has2d, has1d = f"tf2d_{name}_py" in cal, f"tf1d_{name}" in cal and f"mix_{name}_beta" not in cal
             if has2d:
                 out[c][:] = apply_transfer_2d(np.asarray(raw[c][:]), cal[f"tf2d_{name}_py"], cal[f"tf2d_{name}_px"])
             if has1d:  # the analysis completes before the synthesis writes, so in place is safe
-                apply_transfer_1d(out[c] if has2d else raw[c], geom, cal[f"tf1d_{name}"], self.preset.lmax, out=out[c])
+                apply_transfer_1d(out[c] if has2d else raw[c], geom, cal[f"tf1d_{name}"], lmax, out=out[c])
             if not (has1d or has2d):
                 for y0 in range(0, self.shape[0], block):
                     out[c][y0:y0 + block] = raw[c][y0:y0 + block]
         ic, ir = NET.index("cib"), NET.index("radio")
+
+        def area(a, b):
+            return row_pixel_area(self.shape, self.wcs, np.arange(a, b))[:, None]
+
         for y0 in range(0, self.shape[0], block):
             y1 = min(y0 + block, self.shape[0])
-            area = row_pixel_area(self.shape, self.wcs, np.arange(y0, y1))[:, None]
-            out[ic][y0:y1], out[ir][y0:y1] = correct_sources(raw[ic][y0:y1], raw[ir][y0:y1], area,
-                                                             self.preset.flux_cut_mjy, cal)
+            out[ic][y0:y1], out[ir][y0:y1] = correct_source_rows(raw[ic], raw[ir], y0, y1, area,
+                                                                 self.preset.flux_cut_mjy, cal)
+        mixed = [c for c, name in enumerate(NET) if f"mix_{name}_beta" in cal]
+        if mixed:
+            kalm = car_alm(out[NET.index("kappa")], geom, lmax)
+            for c in mixed:
+                apply_kappa_mixing(out[c], kalm, geom, cal[f"mix_{NET[c]}_alpha"], cal[f"mix_{NET[c]}_beta"], lmax,
+                                   out=out[c])
 
     def stage_cmb(self):
         """Lensed CMB on the output rows (the patch's, or the full sky in bands of <= 2 GB)."""

@@ -44,3 +44,18 @@ def map_fluxes(flux: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) ->
     out[high] = flux[high] * (table_out[-1] / table_in[-1])
     out[flux <= 0] = 0.0
     return out
+
+
+def collapse_peaks(flux: np.ndarray, wrap_x: bool = True) -> np.ndarray:
+    """Network source map (ny, nx) [any flux unit per pixel] -> point sources: each local maximum
+    of its 3x3 neighbourhood (ties kept) gets the sum of the positive flux in that neighbourhood,
+    every other pixel is zero. The networks draw a source as a blob of a few pixels; the
+    training sky's sources are single pixels. ``wrap_x``: the columns close on themselves (full-sky
+    CAR); rows are edge-padded."""
+    from scipy import ndimage
+
+    flux = np.asarray(flux, np.float64)
+    mode = ("nearest", "wrap" if wrap_x else "nearest")
+    peak = (flux >= ndimage.maximum_filter(flux, size=3, mode=mode)) & (flux > 0)
+    total = ndimage.uniform_filter(np.maximum(flux, 0.0), size=3, mode=mode) * 9.0
+    return np.where(peak, total, 0.0)

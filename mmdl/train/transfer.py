@@ -8,9 +8,11 @@ For several seeds the pipeline runs the model up to the raw stitched maps; fresh
 - the 1-D transfer function: sqrt(C_ref / C_net) of the 2-D-corrected maps, averaged over
   realizations and Gaussian-smoothed with sigma_l = 10;
 
-and for cib and radio the source-count correction: the monotone map of network pixel fluxes onto
-the reference's at equal quantiles (mJy at 148 GHz), applied before the flux cut. Everything is saved
-as the arrays ``mmdl.pipeline.model`` reads (``calibration.npz``).
+and for cib and radio the source-count correction: the monotone map of network pixel fluxes (or of
+the network's collapsed peaks) onto the reference's at equal quantiles (mJy at 148 GHz), applied
+before the flux cut. Beyond the paper, the kappa mixing (:func:`kappa_mixing`) gives ksz, tsz, cib
+and radio the reference's cross spectrum with kappa as well as its auto spectrum. Everything is
+saved as the arrays ``mmdl.pipeline.model`` reads (``calibration.npz``).
 """
 
 from __future__ import annotations
@@ -59,6 +61,50 @@ def transfer_1d(cl_ref: np.ndarray, cl_net: np.ndarray, sigma_l: float = SIGMA_L
     return tf
 
 
+def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, lmax_apply: int | None = None):
+    """Harmonic mixing X' = alpha_l kappa + beta_l X that gives the network pair (kappa, X) the
+    reference's auto and cross spectra: the 2-point generalisation of :func:`transfer_1d`.
+
+    ``cl_net``, ``cl_ref``: (C^kk, C^kX, C^XX), each (lmax + 1,), summed over realizations. With the
+    Cholesky factors L = [[a, 0], [b, c]] of [[C^kk, C^kX], [C^kX, C^XX]] (a = sqrt C^kk,
+    b = C^kX / a, c = sqrt(C^XX - b^2)), the mixing is the second row of L_ref L_net^-1:
+    alpha = (b_ref - c_ref b_net / c_net) / a_net, beta = c_ref / c_net. Then
+    C^X'X' = C^XX_ref and C^kX' = (a_net / a_ref) C^kX_ref (kappa is left alone; it is already
+    calibrated, a_net = a_ref). Spectra are Gaussian-smoothed with sigma_l for ell >= 2; the
+    monopole and dipole get beta = sqrt(C^XX_ref / C^XX_net), alpha = 0. Above ``lmax_apply``
+    the mixing is the identity (alpha 0, beta 1) after a cosine roll-off over lmax_apply / 8.
+    Returns (alpha, beta), each (lmax + 1,)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    def factors(cl):
+        kk, kx, xx = (np.asarray(v, np.float64).copy() for v in cl)
+        for v in (kk, kx, xx):
+            v[2:] = gaussian_filter1d(v[2:], sigma_l, mode="nearest")
+        a = np.sqrt(np.maximum(kk, 0.0))
+        b = np.divide(kx, a, out=np.zeros_like(kx), where=a > 0)
+        c = np.sqrt(np.maximum(xx - b * b, 0.0))
+        return a, b, c, xx
+
+    an, bn, cn, xn = factors(cl_net)
+    _, br, cr, xr = factors(cl_ref)
+    ok = (an > 0) & (cn > 0)
+    alpha = np.zeros(len(an))
+    beta = np.ones(len(an))
+    alpha[ok] = (br[ok] - cr[ok] * bn[ok] / cn[ok]) / an[ok]
+    beta[ok] = cr[ok] / cn[ok]
+    for ell in (0, 1):
+        alpha[ell] = 0.0
+        beta[ell] = np.sqrt(xr[ell] / xn[ell]) if xn[ell] > 0 and xr[ell] >= 0 else 1.0
+    if lmax_apply is not None and lmax_apply < len(an) - 1:
+        width = max(1, lmax_apply // 8)
+        ell = np.arange(len(an))
+        w = np.clip((lmax_apply + width - ell) / width, 0.0, 1.0)
+        w = np.sin(0.5 * np.pi * w) ** 2
+        alpha *= w
+        beta = 1.0 + (beta - 1.0) * w
+    return alpha, beta
+
+
 def quantile_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 160) -> tuple[np.ndarray, np.ndarray]:
     """(flux_in, flux_out) at common quantile levels of two positive pixel-flux samples (zeros
     included), strictly increasing in flux_in; levels dense in the bright tail."""
@@ -70,6 +116,17 @@ def quantile_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 160) -> tuple
     return qin[keep], np.maximum.accumulate(qout[keep])
 
 
+def fit_transfer_2d(nets, refs) -> tuple[np.ndarray, np.ndarray]:
+    """Separable 2-D transfer function (py, px), numpy FFT order, taking the full-map 2-D Fourier
+    power of ``nets`` to that of ``refs`` (lists of CAR maps (ny, nx), one per realization)."""
+    p_net = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in nets)
+    p_ref = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in refs)
+    floor = 1e-8 * p_net.max()
+    ratio = np.where(p_net > floor, np.sqrt(p_ref / np.maximum(p_net, floor)), np.nan)
+    py, pxh = separable_fit(ratio, p_ref)
+    return py, full_px(pxh, nets[0].shape[-1])
+
+
 def fit_smooth_transfer(nets, refs, wcs, lmax: int) -> dict:
     """2-D then 1-D transfer functions taking maps ``nets`` to the power of ``refs`` (lists of
     full-sky CAR maps (ny, nx), one per realization): {"py", "px", "tf1d"}."""
@@ -77,12 +134,7 @@ def fit_smooth_transfer(nets, refs, wcs, lmax: int) -> dict:
 
     from mmdl.pipeline.corrections import apply_transfer_2d
 
-    p_net = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in nets)
-    p_ref = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in refs)
-    floor = 1e-8 * p_net.max()
-    ratio = np.where(p_net > floor, np.sqrt(p_ref / np.maximum(p_net, floor)), np.nan)
-    py, pxh = separable_fit(ratio, p_ref)
-    px = full_px(pxh, nets[0].shape[-1])
+    py, px = fit_transfer_2d(nets, refs)
 
     def cl(m):
         return curvedsky.alm2cl(curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax))
@@ -92,6 +144,16 @@ def fit_smooth_transfer(nets, refs, wcs, lmax: int) -> dict:
     return {"py": py, "px": px, "tf1d": transfer_1d(cl_ref, cl_net)}
 
 
+def pair_spectra(kappa_alms, x_alms) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(C^kk, C^kX, C^XX) summed over realizations (lists of alm of equal lmax)."""
+    from pixell import curvedsky
+
+    kk = sum(curvedsky.alm2cl(k) for k in kappa_alms)
+    kx = sum(curvedsky.alm2cl(k, x) for k, x in zip(kappa_alms, x_alms, strict=True))
+    xx = sum(curvedsky.alm2cl(x) for x in x_alms)
+    return kk, kx, xx
+
+
 def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
     """Quantile table from lists of network and reference 148 GHz pixel-flux maps [mJy]."""
     return quantile_table(np.concatenate([np.ravel(m) for m in nets_mjy]),
@@ -99,36 +161,82 @@ def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
 
 
 def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 301, 302),
-                    mock_seeds=None, preset: str = "demo", progress: bool = False) -> tuple[dict, dict]:
-    """Transfer functions and source tables for the model in ``model_dir`` from full-sky pipeline
-    runs at the preset's resolution against mock skies. Returns (calibration arrays, a report)."""
+                    mock_seeds=None, preset: str = "demo", mixing: bool = True, progress: bool = False
+                    ) -> tuple[dict, dict]:
+    """Corrections for the model in ``model_dir`` from full-sky pipeline runs at the preset's
+    resolution against mock skies; returns (calibration arrays, a report).
+
+    kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then (``mixing``)
+    the kappa mixing in place of the 1-D one. cib, radio: the quantile tables, fitted to the
+    network's collapsed peaks where the network has at least as many peaks as the reference has
+    occupied pixels (else to its pixels), then (``mixing``) the kappa mixing up to ``lmax``.
+    Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper."""
     from mmdl.geometry import fullsky_geometry, row_pixel_area
     from mmdl.mock import mock_sky
+    from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d, car_alm, correct_sources
+    from mmdl.pipeline.presets import load_preset
     from mmdl.pipeline.run import Realization
     from mmdl.sky import uk_to_mjy
+    from mmdl.sky.sources import collapse_peaks
+    from mmdl.store import MapGeometry
 
     shape, wcs = fullsky_geometry(res_arcmin)
+    geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
     mock_seeds = mock_seeds or tuple(10_000 + s for s in seeds)
+    cut = load_preset(preset).flux_cut_mjy
     nets, refs = [], []
     for seed, mseed in zip(seeds, mock_seeds, strict=True):
         real = Realization(seed, preset=preset, root=work, model=str(model_dir))
         real.run(stop_after="stitch", progress=progress)
         nets.append(np.stack([np.asarray(a[:]) for a in real._channels("raw")]))
-        refs.append(mock_sky(mseed, shape, wcs, lmax).network_maps())
+        refs.append(mock_sky(mseed, shape, wcs, lmax).network_maps(cut))
     cal, report = {}, {}
-    for c in SMOOTH:
+    ik = NETWORK_CHANNELS.index("kappa")
+    fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax)
+    cal["tf2d_kappa_py"], cal["tf2d_kappa_px"], cal["tf1d_kappa"] = fit["py"], fit["px"], fit["tf1d"]
+    report["kappa"] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
+    kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom, fit["tf1d"], lmax)
+             for n in nets]
+    k_net = [car_alm(k, geom, lmax) for k in kappa]
+    k_ref = [car_alm(r[ik], geom, lmax) for r in refs]
+
+    def mix(c, corrected, lmax_apply=None):
+        x_net = [car_alm(m, geom, lmax) for m in corrected]
+        x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom, lmax) for r in refs]
+        alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), lmax_apply=lmax_apply)
+        cal[f"mix_{c}_alpha"], cal[f"mix_{c}_beta"] = alpha, beta
+        report[c]["median_mix_beta_l50+"] = float(np.median(beta[50:]))
+        report[c]["median_mix_alpha_l50+"] = float(np.median(alpha[50:]))
+
+    for c in SMOOTH[1:]:
         i = NETWORK_CHANNELS.index(c)
-        fit = fit_smooth_transfer([n[i] for n in nets], [r[i] for r in refs], wcs, lmax)
-        cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"], cal[f"tf1d_{c}"] = fit["py"], fit["px"], fit["tf1d"]
-        report[c] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:])),
-                     "median_tf2d_py": float(np.median(fit["py"])), "median_tf2d_px": float(np.median(fit["px"]))}
+        if mixing:
+            py, px = fit_transfer_2d([n[i] for n in nets], [r[i] for r in refs])
+            cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"] = py, px
+            report[c] = {}
+            mix(c, [apply_transfer_2d(n[i], py, px) for n in nets])
+        else:
+            fit = fit_smooth_transfer([n[i] for n in nets], [r[i] for r in refs], wcs, lmax)
+            cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"], cal[f"tf1d_{c}"] = fit["py"], fit["px"], fit["tf1d"]
+            report[c] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
     for c in SOURCES:
         i = NETWORK_CHANNELS.index(c)
         net = [uk_to_mjy(n[i], 148, area) for n in nets]
         ref = [uk_to_mjy(r[i], 148, area) for r in refs]
-        cal[f"src_{c}_in"], cal[f"src_{c}_out"] = source_table(net, ref)
+        peaks = [collapse_peaks(m) for m in net]
+        ref_occupied = float(np.mean([np.mean(m > 0) for m in ref]))
+        net_peaks = float(np.mean([np.mean(m > 0) for m in peaks]))
+        collapse = net_peaks >= ref_occupied
+        cal[f"src_{c}_in"], cal[f"src_{c}_out"] = source_table(peaks if collapse else net, ref)
+        cal[f"src_{c}_peaks"] = np.array(int(collapse))
         report[c] = {"net_nonzero_fraction": float(np.mean([np.mean(m > 0) for m in net])),
-                     "ref_nonzero_fraction": float(np.mean([np.mean(m > 0) for m in ref])),
+                     "net_peak_fraction": net_peaks, "ref_nonzero_fraction": ref_occupied,
+                     "collapse_peaks": bool(collapse),
                      "net_p99_mjy": float(np.quantile(net[0], 0.99)), "ref_p99_mjy": float(np.quantile(ref[0], 0.99))}
+    if mixing:
+        ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
+        corrected = [correct_sources(n[ic], n[ir], area, cut, cal) for n in nets]
+        mix("cib", [c[0] for c in corrected], lmax)
+        mix("radio", [c[1] for c in corrected], lmax)
     return cal, report
