@@ -13,6 +13,8 @@ spectrum with the corrected kappa.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from mmdl.sky import apply_flux_cut, cib_flux_correction, mjy_to_uk, radio_flux_correction, uk_to_mjy
@@ -23,12 +25,15 @@ REFERENCE_GHZ = 148
 
 def apply_transfer_2d(m: np.ndarray, py: np.ndarray, px: np.ndarray) -> np.ndarray:
     """Filter a CAR map (ny, nx) by outer(py, px) in 2-D Fourier space (numpy FFT order, symmetric)."""
+    import ducc0
+
     ny, nx = m.shape
     if py.shape != (ny,) or px.shape != (nx,):
         raise ValueError(f"2-D transfer function of shape ({py.size}, {px.size}) does not fit a ({ny}, {nx}) map")
-    f = np.fft.rfft2(m.astype(np.float32))
+    threads = max(1, int(os.environ.get("DUCC0_NUM_THREADS", "1") or 1))  # set per worker (set_threads)
+    f = ducc0.fft.r2c(np.ascontiguousarray(m, np.float32), axes=(0, 1), nthreads=threads)
     f *= (py[:, None] * px[None, : nx // 2 + 1]).astype(np.float32)
-    return np.fft.irfft2(f, s=m.shape).astype(np.float32)
+    return ducc0.fft.c2r(f, axes=(0, 1), lastsize=nx, forward=False, inorm=2, nthreads=threads)
 
 
 def apply_transfer_1d(m, geometry, fl: np.ndarray, lmax: int, out=None) -> np.ndarray:

@@ -17,10 +17,10 @@ def tsz_at(tsz_148: np.ndarray, nu_ghz: int) -> np.ndarray:
 
 
 def block_indices(seed: int, component: str, block: int, n_sources: int) -> np.ndarray:
-    """Index vectors (n, 5) of the sources of one row block: SeedSequence([seed, code, block])."""
+    """Index vectors (n, 5) float32 of the sources of one row block: SeedSequence([seed, code, block])."""
     code = SEED_LAYOUT[f"{component}_index"]
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), code, int(block)]))
-    return draw_spectral_indices(n_sources, component, rng)
+    return draw_spectral_indices(n_sources, component, rng, dtype=np.float32)
 
 
 def sources_at(src_148: np.ndarray, nu_ghz: int, alphas: np.ndarray, pixel_area_sr=None,

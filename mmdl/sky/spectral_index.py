@@ -39,13 +39,14 @@ def read_cosmikyu_spectral_index(path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def draw_spectral_indices(n_sources: int, component: str, rng: np.random.Generator,
-                          mean=None, cov=None) -> np.ndarray:
-    """Draw (n_sources, 5) correlated index vectors, columns in ``SPECTRAL_INDEX_FREQUENCIES_GHZ`` order."""
+                          mean=None, cov=None, dtype=np.float64) -> np.ndarray:
+    """Draw (n_sources, 5) correlated index vectors, columns in ``SPECTRAL_INDEX_FREQUENCIES_GHZ``
+    order; ``dtype`` float32 draws twice as fast (the pipeline's choice), float64 is the default."""
     if mean is None or cov is None:
         mean, cov = spectral_index_table(component)
-    chol = np.linalg.cholesky(np.asarray(cov, float))
-    z = rng.standard_normal((int(n_sources), len(mean)))
-    return np.asarray(mean, float) + z @ chol.T
+    chol = np.linalg.cholesky(np.asarray(cov, float)).astype(dtype)
+    z = rng.standard_normal((int(n_sources), len(mean)), dtype=dtype)
+    return np.asarray(mean, dtype) + z @ chol.T
 
 
 def index_column(nu_ghz: float) -> int:
@@ -61,16 +62,20 @@ def index_column(nu_ghz: float) -> int:
 def scale_source_flux(flux_148, nu_ghz: float, alphas: np.ndarray):
     """Flux at ``nu_ghz`` of sources with ``flux_148`` (any flux unit) and index vectors ``alphas`` (n, 5).
 
-    At the reference frequency (148 GHz) the flux is returned unchanged.
+    At the reference frequency (148 GHz) the flux is returned unchanged. Computed in the input's
+    precision (float32 stays float32).
     """
-    flux = np.asarray(flux_148, dtype=float)
+    flux = np.asarray(flux_148)
+    flux = flux.astype(np.result_type(flux.dtype, np.float32), copy=False)
     if int(nu_ghz) == REFERENCE_FREQUENCY_GHZ:
         return flux.copy()
     alpha = np.asarray(alphas)[..., index_column(nu_ghz)]
-    return flux * (nu_ghz / REFERENCE_FREQUENCY_GHZ) ** alpha
+    return flux * np.exp(alpha * alpha.dtype.type(np.log(nu_ghz / REFERENCE_FREQUENCY_GHZ)))
 
 
 def scale_source_temperature(temp_148_uk, nu_ghz: float, alphas: np.ndarray):
     """Source pixel values in uK_CMB at 148 GHz -> uK_CMB at ``nu_ghz`` via Jy/sr and (nu/148)^alpha."""
-    jysr = np.asarray(temp_148_uk, dtype=float) * uk_to_jysr(REFERENCE_FREQUENCY_GHZ)
-    return scale_source_flux(jysr, nu_ghz, alphas) * jysr_to_uk(nu_ghz)
+    t = np.asarray(temp_148_uk)
+    t = t.astype(np.result_type(t.dtype, np.float32), copy=False)
+    jysr = t * t.dtype.type(uk_to_jysr(REFERENCE_FREQUENCY_GHZ))
+    return scale_source_flux(jysr, nu_ghz, alphas) * jysr.dtype.type(jysr_to_uk(nu_ghz))
