@@ -297,13 +297,16 @@ def _cmd_calibrate(args) -> int:
 
     from mmdl.pipeline.model import load_model
     from mmdl.pipeline.presets import load_preset
-    from mmdl.train.transfer import calibrate_model
+    from mmdl.train.transfer import calibrate_model, s10_reference
 
     preset = load_preset(args.preset)
     model = load_model(args.model)
+    refs = None
+    if args.s10:
+        refs = [s10_reference(args.s10, preset.res_arcmin, preset.lmax, preset.flux_cut_mjy)]
     cal, report = calibrate_model(model.path, args.work, res_arcmin=preset.res_arcmin, lmax=preset.lmax,
                                   seeds=tuple(_seeds(args.seeds)), preset=args.preset, mixing=not args.no_mixing,
-                                  progress=True)
+                                  references=refs, progress=True)
     np.savez(model.path / "calibration.npz", **cal)
     meta = json.loads((model.path / "model.json").read_text())
     meta["calibration"] = "calibration.npz"
@@ -457,6 +460,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="demo", help="the preset whose geometry the model runs at")
     p.add_argument("--seeds", default="300-302", help="calibration realizations (default 300-302)")
     p.add_argument("--work", default="calibration-work", help="root for the calibration runs")
+    p.add_argument("--s10", metavar="DIR",
+                   help="calibrate against the S10 sky in this directory (default: fresh mock skies)")
     p.add_argument("--no-mixing", action="store_true",
                    help="only the paper's corrections (1-D transfer functions for ksz and tsz; no kappa mixing)")
     p.set_defaults(func=_cmd_calibrate)

@@ -59,3 +59,68 @@ def test_prepare_names_missing_inputs(tmp_path, capsys):
     assert "lacks kappa_healpix.fits" in capsys.readouterr().err
     assert main(["prepare", "--out", str(tmp_path / "x.zarr")]) == 2
     assert "--s10 DIR" in capsys.readouterr().err
+
+
+def _r_and_power(maps, lmax, lo=30, hi=250):
+    """Per component X of (kappa, ksz, tsz, cib, radio) maps: (r of kappa x X, sum C^XX) over lo..hi."""
+    from pixell import curvedsky
+
+    from mmdl.geometry import fullsky_geometry
+    from mmdl.pipeline.corrections import car_alm
+    from mmdl.store import MapGeometry
+
+    geom = MapGeometry.car(*fullsky_geometry(16.0))
+    alms = [car_alm(np.asarray(m, np.float32), geom, lmax) for m in maps]
+    cl = [curvedsky.alm2cl(a)[lo:hi].sum() for a in alms]
+    r = [curvedsky.alm2cl(alms[0], a)[lo:hi].sum() / np.sqrt(cl[0] * c) for a, c in zip(alms, cl, strict=True)]
+    return np.array(r[1:]), np.array(cl)
+
+
+def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
+    import shutil
+    from dataclasses import replace
+
+    from mmdl.geometry import fullsky_geometry
+    from mmdl.mock import MockConfig, mock_sky, write_s10
+    from mmdl.pipeline.run import Realization
+    from mmdl.train.transfer import calibrate_model
+
+    from skies import tiny_model_and_preset
+
+    model, preset = tiny_model_and_preset(tmp_path)
+    shape, wcs = fullsky_geometry(16.0)
+    cfg = MockConfig()
+    cfg = replace(cfg, cib=replace(cfg.cib, density_deg2=cfg.cib.density_deg2 * 0.05),
+                  radio=replace(cfg.radio, density_deg2=cfg.radio.density_deg2 * 0.2))
+    skies = [mock_sky(s, shape, wcs, 312, cfg) for s in (10, 11)]
+    refs = [s.network_maps(7.0) for s in skies]
+    # unsmoothed filters (a random-weight network's spectra have sharp tile harmonics, which the
+    # paper's sigma_l = 10 smooths over): the mixing is linear, so on the calibration seeds the
+    # pipeline must give the references' mean spectra exactly if it applies what was fitted
+    cal, report = calibrate_model(model, tmp_path / "work", 16.0, 312, seeds=(0, 1), preset=str(preset),
+                                  references=refs, sigma_l=1e-3)
+    assert {"tf1d_kappa", "mix_ksz_beta", "mix_radio_alpha", "src_cib_in", "src_radio_peaks"} <= set(cal)
+    assert "tf1d_ksz" not in cal and report["radio"]["ref_nonzero_fraction"] > 0
+    # the pipeline, run with the calibration, gives the calibration seeds the references' r and power
+    calibrated = tmp_path / "calibrated"
+    shutil.copytree(model, calibrated)
+    np.savez(calibrated / "calibration.npz", **cal)
+    meta = json.loads((calibrated / "model.json").read_text())
+    meta["calibration"] = "calibration.npz"
+    (calibrated / "model.json").write_text(json.dumps(meta))
+    got = []
+    for seed in (0, 1):
+        real = Realization(seed, preset=str(preset), root=tmp_path / "run", model=str(calibrated))
+        real.run(stop_after="corrections", progress=False)
+        got.append(_r_and_power([a[:] for a in real._channels("corrected")], 312))
+    want = [_r_and_power(r, 312) for r in refs]
+    r_got, r_want = np.mean([g[0] for g in got], 0), np.mean([w[0] for w in want], 0)
+    p_got, p_want = np.mean([g[1] for g in got], 0), np.mean([w[1] for w in want], 0)
+    np.testing.assert_allclose(r_got, r_want, atol=0.01)
+    np.testing.assert_allclose(p_got / p_want, 1.0, atol=0.01)
+    # the command, against an S10 directory written from the first sky
+    write_s10(skies[0], tmp_path / "s10")
+    assert main(["calibrate", "--model", str(calibrated), "--preset", str(preset), "--seeds", "0-1",
+                 "--work", str(tmp_path / "work"), "--s10", str(tmp_path / "s10")]) == 0
+    with np.load(calibrated / "calibration.npz") as f:
+        assert "mix_tsz_alpha" in f.files and not np.allclose(f["mix_tsz_beta"], cal["mix_tsz_beta"])

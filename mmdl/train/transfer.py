@@ -65,7 +65,7 @@ def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, lmax_apply: int | Non
     """Harmonic mixing X' = alpha_l kappa + beta_l X that gives the network pair (kappa, X) the
     reference's auto and cross spectra: the 2-point generalisation of :func:`transfer_1d`.
 
-    ``cl_net``, ``cl_ref``: (C^kk, C^kX, C^XX), each (lmax + 1,), summed over realizations. With the
+    ``cl_net``, ``cl_ref``: (C^kk, C^kX, C^XX), each (lmax + 1,), averaged over realizations. With the
     Cholesky factors L = [[a, 0], [b, c]] of [[C^kk, C^kX], [C^kX, C^XX]] (a = sqrt C^kk,
     b = C^kX / a, c = sqrt(C^XX - b^2)), the mixing is the second row of L_ref L_net^-1:
     alpha = (b_ref - c_ref b_net / c_net) / a_net, beta = c_ref / c_net. Then
@@ -119,15 +119,15 @@ def quantile_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 160) -> tuple
 def fit_transfer_2d(nets, refs) -> tuple[np.ndarray, np.ndarray]:
     """Separable 2-D transfer function (py, px), numpy FFT order, taking the full-map 2-D Fourier
     power of ``nets`` to that of ``refs`` (lists of CAR maps (ny, nx), one per realization)."""
-    p_net = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in nets)
-    p_ref = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in refs)
+    p_net = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in nets) / len(nets)
+    p_ref = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in refs) / len(refs)
     floor = 1e-8 * p_net.max()
     ratio = np.where(p_net > floor, np.sqrt(p_ref / np.maximum(p_net, floor)), np.nan)
     py, pxh = separable_fit(ratio, p_ref)
     return py, full_px(pxh, nets[0].shape[-1])
 
 
-def fit_smooth_transfer(nets, refs, wcs, lmax: int) -> dict:
+def fit_smooth_transfer(nets, refs, wcs, lmax: int, sigma_l: float = SIGMA_L) -> dict:
     """2-D then 1-D transfer functions taking maps ``nets`` to the power of ``refs`` (lists of
     full-sky CAR maps (ny, nx), one per realization): {"py", "px", "tf1d"}."""
     from pixell import curvedsky, enmap
@@ -139,18 +139,19 @@ def fit_smooth_transfer(nets, refs, wcs, lmax: int) -> dict:
     def cl(m):
         return curvedsky.alm2cl(curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax))
 
-    cl_net = sum(cl(apply_transfer_2d(np.asarray(m, np.float32), py, px)) for m in nets)
-    cl_ref = sum(cl(m) for m in refs)
-    return {"py": py, "px": px, "tf1d": transfer_1d(cl_ref, cl_net)}
+    cl_net = sum(cl(apply_transfer_2d(np.asarray(m, np.float32), py, px)) for m in nets) / len(nets)
+    cl_ref = sum(cl(m) for m in refs) / len(refs)
+    return {"py": py, "px": px, "tf1d": transfer_1d(cl_ref, cl_net, sigma_l)}
 
 
 def pair_spectra(kappa_alms, x_alms) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(C^kk, C^kX, C^XX) summed over realizations (lists of alm of equal lmax)."""
+    """(C^kk, C^kX, C^XX) averaged over realizations (lists of alm of equal lmax)."""
     from pixell import curvedsky
 
-    kk = sum(curvedsky.alm2cl(k) for k in kappa_alms)
-    kx = sum(curvedsky.alm2cl(k, x) for k, x in zip(kappa_alms, x_alms, strict=True))
-    xx = sum(curvedsky.alm2cl(x) for x in x_alms)
+    n = len(kappa_alms)
+    kk = sum(curvedsky.alm2cl(k) for k in kappa_alms) / n
+    kx = sum(curvedsky.alm2cl(k, x) for k, x in zip(kappa_alms, x_alms, strict=True)) / n
+    xx = sum(curvedsky.alm2cl(x) for x in x_alms) / n
     return kk, kx, xx
 
 
@@ -161,10 +162,16 @@ def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
 
 
 def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 301, 302),
-                    mock_seeds=None, preset: str = "demo", mixing: bool = True, progress: bool = False
-                    ) -> tuple[dict, dict]:
-    """Corrections for the model in ``model_dir`` from full-sky pipeline runs at the preset's
-    resolution against mock skies; returns (calibration arrays, a report).
+                    mock_seeds=None, preset="demo", mixing: bool = True, references=None,
+                    sigma_l: float = SIGMA_L, progress: bool = False) -> tuple[dict, dict]:
+    """Corrections for the model in ``model_dir`` from full-sky pipeline runs of ``seeds`` at the
+    preset's resolution against reference skies; returns (calibration arrays, a report).
+
+    ``references``: the reference skies, each (5, ny, nx) in the network channel order at 148 GHz
+    (uK_CMB, kappa dimensionless; sources cut at the preset's flux cut) on the preset's full-sky
+    geometry, e.g. the S10 sky from :func:`s10_reference`; any number, spectra are averaged.
+    Default: fresh mock skies, ``mock_seeds`` (10000 + each seed). ``sigma_l``: the Gaussian
+    smoothing in ell of the 1-D transfer functions and of the spectra behind the mixing.
 
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then (``mixing``)
     the kappa mixing in place of the 1-D one. cib, radio: the quantile tables, fitted to the
@@ -183,17 +190,22 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     shape, wcs = fullsky_geometry(res_arcmin)
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
-    mock_seeds = mock_seeds or tuple(10_000 + s for s in seeds)
     cut = load_preset(preset).flux_cut_mjy
-    nets, refs = [], []
-    for seed, mseed in zip(seeds, mock_seeds, strict=True):
+    if references is None:
+        mock_seeds = mock_seeds or tuple(10_000 + s for s in seeds)
+        references = [mock_sky(m, shape, wcs, lmax).network_maps(cut) for m in mock_seeds]
+    refs = [np.asarray(r, np.float32) for r in references]
+    if not refs or any(r.shape != (5,) + tuple(shape) for r in refs):
+        raise ValueError(f"reference skies must be (5, {shape[0]}, {shape[1]}) at {res_arcmin}'; got "
+                         f"{[r.shape for r in refs]}")
+    nets = []
+    for seed in seeds:
         real = Realization(seed, preset=preset, root=work, model=str(model_dir))
         real.run(stop_after="stitch", progress=progress)
         nets.append(np.stack([np.asarray(a[:]) for a in real._channels("raw")]))
-        refs.append(mock_sky(mseed, shape, wcs, lmax).network_maps(cut))
     cal, report = {}, {}
     ik = NETWORK_CHANNELS.index("kappa")
-    fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax)
+    fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax, sigma_l)
     cal["tf2d_kappa_py"], cal["tf2d_kappa_px"], cal["tf1d_kappa"] = fit["py"], fit["px"], fit["tf1d"]
     report["kappa"] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
     kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom, fit["tf1d"], lmax)
@@ -204,7 +216,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     def mix(c, corrected, lmax_apply=None):
         x_net = [car_alm(m, geom, lmax) for m in corrected]
         x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom, lmax) for r in refs]
-        alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), lmax_apply=lmax_apply)
+        alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l, lmax_apply)
         cal[f"mix_{c}_alpha"], cal[f"mix_{c}_beta"] = alpha, beta
         report[c]["median_mix_beta_l50+"] = float(np.median(beta[50:]))
         report[c]["median_mix_alpha_l50+"] = float(np.median(alpha[50:]))
@@ -217,7 +229,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
             report[c] = {}
             mix(c, [apply_transfer_2d(n[i], py, px) for n in nets])
         else:
-            fit = fit_smooth_transfer([n[i] for n in nets], [r[i] for r in refs], wcs, lmax)
+            fit = fit_smooth_transfer([n[i] for n in nets], [r[i] for r in refs], wcs, lmax, sigma_l)
             cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"], cal[f"tf1d_{c}"] = fit["py"], fit["px"], fit["tf1d"]
             report[c] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
     for c in SOURCES:
@@ -240,3 +252,14 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         mix("cib", [c[0] for c in corrected], lmax)
         mix("radio", [c[1] for c in corrected], lmax)
     return cal, report
+
+
+def s10_reference(directory, res_arcmin: float, lmax: int, flux_cut_mjy: float = 7.0) -> np.ndarray:
+    """The S10 sky of an S10-layout directory (``mmdl.train.s10``) as a calibration reference:
+    (5, ny, nx) float32 on the full-sky CAR geometry at ``res_arcmin``, unrotated, band-limited at
+    ``lmax`` for the smooth fields, sources binned into their pixels and cut at ``flux_cut_mjy``."""
+    from mmdl.geometry import fullsky_geometry
+    from mmdl.train.s10 import S10Inputs, rotated_sky
+
+    shape, wcs = fullsky_geometry(res_arcmin)
+    return rotated_sky(S10Inputs.open(directory), 0.0, 0.0, shape, wcs, lmax, flux_cut_mjy=flux_cut_mjy)
