@@ -20,4 +20,4 @@ def __getattr__(name):
     raise AttributeError(f"module 'mmdl' has no attribute {name!r}")
 
 
-__all__ = ["open_catalog", "open_product", "cutout", "__version__"]
+__all__ = ["__version__", "cutout", "open_catalog", "open_product"]

@@ -37,7 +37,7 @@ REFERENCE_NSIDE = 8192
 
 def threads() -> int:
     """Threads for ducc0 inside one task (DUCC0_NUM_THREADS, else all cores)."""
-    return int(os.environ.get("DUCC0_NUM_THREADS", 0)) or (os.cpu_count() or 1)
+    return int(os.environ.get("DUCC0_NUM_THREADS", "0")) or (os.cpu_count() or 1)
 
 
 def nside_for_res(res_arcmin: float) -> int:
@@ -55,7 +55,7 @@ def res_for_nside(nside: int) -> float:
 def lmax_for(component: str, geometry: MapGeometry) -> int:
     """The spec's band limit at reference resolution (0.5') scaled to ``geometry``'s resolution."""
     res = geometry.resolution_arcmin() if geometry.pixelization == "car" else res_for_nside(geometry.nside)
-    return int(round(products.component(component).lmax_reference * REFERENCE_RES_ARCMIN / res))
+    return round(products.component(component).lmax_reference * REFERENCE_RES_ARCMIN / res)
 
 
 def target_geometry(source: MapGeometry, target: str) -> MapGeometry:
@@ -214,7 +214,7 @@ def healpix_to_car_pixels(read_pixels, nside: int, target: MapGeometry, y0: int,
     import healpy as hp
     from pixell import enmap
 
-    ny, nx = target.shape
+    _ny, nx = target.shape
     dec_edges = enmap.pix2sky(target.shape, target.wcs, [np.array([y0 - 0.5, y1 - 0.5]), np.zeros(2)])[0]
     th_lo = np.pi / 2 - dec_edges.max() - 2 * np.pi / (4 * nside)
     th_hi = np.pi / 2 - dec_edges.min() + 2 * np.pi / (4 * nside)

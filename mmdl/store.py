@@ -285,7 +285,7 @@ def verify_group(path, components=None) -> None:
                     raise ValueError(f"{path}: {comp} shard {key} was never written")
                 try:
                     block = arr[((index,) if axis else ()) + sl]
-                except Exception as err:  # a damaged shard file fails to decode
+                except Exception as err:  # noqa: BLE001 -- a damaged shard fails to decode in many ways
                     raise ValueError(f"{path}: {comp} shard {key} cannot be read: {err}") from None
                 if shard_checksum(block) != sums[key]:
                     raise ValueError(f"{path}: {comp} shard {key} does not match its checksum (corrupted)")

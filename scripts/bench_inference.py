@@ -71,7 +71,7 @@ def bench_device(device, batches, repeat, precision="fp32"):
         kappa = np.random.default_rng(0).normal(size=(b, 1, 128, 128)).astype(np.float32)
         x = torch.from_numpy(kappa).to(device)
 
-        def raw():
+        def raw(x=x):
             with torch.inference_mode():
                 if precision == "fp32":
                     y = vae(torch.cat([x, pix(x)], 1))
@@ -86,7 +86,7 @@ def bench_device(device, batches, repeat, precision="fp32"):
         t_raw, t_run = [], []
         for _ in range(repeat):
             t_raw.append(median_time(raw, 1, warmup=0))
-            t_run.append(median_time(lambda: runner(kappa), 1, warmup=0))
+            t_run.append(median_time(lambda kappa=kappa: runner(kappa), 1, warmup=0))
         t_raw, t_run = statistics.median(t_raw), statistics.median(t_run)
         rows.append((b, b / t_run, t_raw, t_run, 100 * (t_run / t_raw - 1), FULL_SKY_TILES / (b / t_run)))
     return rows

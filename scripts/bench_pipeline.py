@@ -40,12 +40,12 @@ print(json.dumps({"stages": s.stages, "total": time.perf_counter() - t0, "bands"
                   "cut_rows": (real.cut[1] - real.cut[0]) if real.cut else real.shape[0], "ny": real.shape[0]}))
 """
 
-DEMO_NETS = {"pixgan": dict(base=16, depth=6, max_width=128, tile=64), "vaegan": dict(base=16, depth=4, tile=64)}
+DEMO_NETS = {"pixgan": {"base": 16, "depth": 6, "max_width": 128, "tile": 64}, "vaegan": {"base": 16, "depth": 4, "tile": 64}}
 PAPER_NETS = {"pixgan": {}, "vaegan": {}}
 
 
 def run(cfg):
-    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], capture_output=True, text=True, check=False)
     if out.returncode:
         raise RuntimeError(out.stderr[-3000:])
     return json.loads(out.stdout.strip().splitlines()[-1])

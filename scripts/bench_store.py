@@ -114,10 +114,11 @@ def main() -> None:
     work = Path(args.workdir or tempfile.mkdtemp(prefix="mmdl-bench-store-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
-        import mmdl
         from pixell import enmap
 
-        m, shape, wcs, t_store, t_npy = make_product(work, args.res)
+        import mmdl
+
+        m, shape, _wcs, t_store, t_npy = make_product(work, args.res)
         gb = m.nbytes / 1e9
         box_deg = ((-0.5, 10.0), (0.5, 11.0))
 

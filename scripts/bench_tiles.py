@@ -69,8 +69,8 @@ def main() -> None:
         for r in (tiling.band_rows(b), rows):
             r = r[r < shape[0]]
             sky[r] = rng.standard_normal((len(r), shape[1]), dtype=np.float32)
-        ext_t[b], tiles = timed(lambda: geometry.extract_band(sky, tiling, b)[:, None], args.repeat)
-        st_t[b], _ = timed(lambda: geometry.stitch_band(tiles, tiling, b, "linear"), args.repeat)
+        ext_t[b], tiles = timed(lambda b=b: geometry.extract_band(sky, tiling, b)[:, None], args.repeat)
+        st_t[b], _ = timed(lambda b=b, tiles=tiles: geometry.stitch_band(tiles, tiling, b, "linear"), args.repeat)
         print(f"band {b:4d}: extract {ext_t[b]:.3f} s, stitch {st_t[b]:.3f} s", flush=True)
 
     eq = tiling.rows // 2

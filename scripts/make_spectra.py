@@ -17,7 +17,7 @@ import numpy as np
 
 LMAX = 10000
 
-COSMOLOGY = dict(h=0.71, omega_m=0.264, omega_b=0.044, ns=0.96, sigma8=0.80, tau=0.088, yhe=0.24)
+COSMOLOGY = {"h": 0.71, "omega_m": 0.264, "omega_b": 0.044, "ns": 0.96, "sigma8": 0.80, "tau": 0.088, "yhe": 0.24}
 # The reference spectra (2008-era CAMB) match best with the original Smith et al. (2003) halofit.
 HALOFIT = "original"
 

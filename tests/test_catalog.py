@@ -2,11 +2,10 @@ import dask.array as dsa
 import numpy as np
 import pytest
 import yaml
+from skies import write_realization
 
 import mmdl
 from mmdl import products
-
-from skies import write_realization
 
 
 @pytest.fixture(scope="module")

@@ -3,14 +3,14 @@ import subprocess
 import sys
 
 import pytest
+from skies import write_realization
 
 from mmdl.cli import _seeds, main
 
-from skies import write_realization
-
 
 def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "mmdl.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+    return subprocess.run([sys.executable, "-m", "mmdl.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=600,
+                          check=False)
 
 
 def test_seed_ranges():

@@ -80,12 +80,12 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     import shutil
     from dataclasses import replace
 
+    from skies import tiny_model_and_preset
+
     from mmdl.geometry import fullsky_geometry
     from mmdl.mock import MockConfig, mock_sky, write_s10
     from mmdl.pipeline.run import Realization
     from mmdl.train.transfer import calibrate_model
-
-    from skies import tiny_model_and_preset
 
     model, preset = tiny_model_and_preset(tmp_path)
     shape, wcs = fullsky_geometry(16.0)

@@ -2,13 +2,12 @@ import healpy as hp
 import numpy as np
 import pytest
 from pixell import curvedsky, enmap
+from skies import write_maps, write_realization
 
 import mmdl
 from mmdl import products
 from mmdl.convert import converted_product, healpix_to_car_pixels, nside_for_res, persist
 from mmdl.store import MapGeometry, group_path
-
-from skies import write_maps, write_realization
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +24,7 @@ def test_geometry_rules():
 
 
 def test_harmonic_conversion_matches_healpy_and_caches_alm(sky):
-    root, maps, shape, wcs = sky
+    root, maps, _shape, wcs = sky
     hmap = mmdl.open_product(4, "kappa", pixelization="healpix", root=root)
     assert hmap.attrs["geometry"]["nside"] == 256 and hmap.attrs["conversion"] == "harmonic"
     values = hmap.values
@@ -36,7 +35,7 @@ def test_harmonic_conversion_matches_healpy_and_caches_alm(sky):
 
 
 def test_polarization_converts_as_spin_two(sky):
-    root, maps, shape, wcs = sky
+    root, maps, _shape, wcs = sky
     q = mmdl.open_product(4, "cmb", stokes="Q", pixelization="healpix", root=root).values
     tqu = enmap.ndmap(np.stack([maps["cmb_T"], maps["cmb_Q"], maps["cmb_U"]]).astype(float), wcs)
     alm = curvedsky.map2alm(tqu, lmax=312)
@@ -63,7 +62,7 @@ def test_car_healpix_car_round_trip_recovers_band_limited_map(sky, tmp_path):
 
 
 def test_total_is_the_sum_of_converted_parts(sky):
-    root, maps, shape, wcs = sky
+    root, _maps, _shape, _wcs = sky
     total = converted_product(root, "mmdl", 4, "total", 90, source="car", target="healpix").values
     parts = sum(mmdl.open_product(4, c, f, pixelization="healpix", stokes=s, root=root).values
                 for c, f, s in (("cmb", None, "T"), ("ksz", None, None), ("tsz", 90, None),
@@ -72,7 +71,7 @@ def test_total_is_the_sum_of_converted_parts(sky):
 
 
 def test_healpix_cutout_reads_only_touched_blocks(sky):
-    root, maps, shape, wcs = sky
+    root, _maps, _shape, _wcs = sky
     hmap = mmdl.open_product(4, "tsz", 148, pixelization="healpix", root=root)
     cut = mmdl.cutout(hmap, disc=(10.0, 5.0, 5.0))
     ipix = hp.query_disc(256, hp.ang2vec(10.0, 5.0, lonlat=True), np.radians(5.0), inclusive=True)
@@ -82,7 +81,7 @@ def test_healpix_cutout_reads_only_touched_blocks(sky):
 
 
 def test_persist_writes_store_and_catalogue(sky):
-    root, maps, shape, wcs = sky
+    root, _maps, _shape, _wcs = sky
     path = persist(root, "mmdl", 4, "healpix")
     assert path == group_path(root, "mmdl", 4, "healpix")
     cat = mmdl.open_catalog(root)

@@ -57,7 +57,7 @@ def test_patch_geometry_pixels_coincide_with_fullsky():
 
 
 def test_bad_input_errors(sky4):
-    shape, wcs, tiling = sky4
+    shape, _wcs, tiling = sky4
     with pytest.raises(ValueError, match=r"shape \(10, 10\), but its geometry needs \(\.\.\., 2700, 5400\)"):
         geometry.extract_band(np.zeros((10, 10)), tiling, 0)
     bad = np.zeros(shape)
@@ -88,7 +88,7 @@ def test_taper_is_a_partition_of_unity():
 
 
 def test_cubic_extraction_equals_periodic_cubic_spline(sky4):
-    shape, wcs, tiling = sky4
+    shape, _wcs, tiling = sky4
     rng = np.random.default_rng(3)
     m = rng.normal(size=shape)
     band = 7
@@ -102,7 +102,7 @@ def test_cubic_extraction_equals_periodic_cubic_spline(sky4):
 
 
 def test_constant_map_roundtrips_exactly_everywhere(sky4):
-    shape, wcs, tiling = sky4
+    shape, _wcs, tiling = sky4
     m = np.full(shape, 3.25)
     for ext, st in (("cubic", "linear"), ("area", "nearest"), ("cubic", "cubic")):
         out = _roundtrip(m, tiling, ext, st)
@@ -154,7 +154,7 @@ def test_point_sources_keep_flux_and_pixels(sky4):
 
 
 def test_streamed_stitching_holds_two_bands(sky4):
-    shape, wcs, tiling = sky4
+    shape, _wcs, tiling = sky4
     m = np.random.default_rng(0).normal(size=shape)
     bands = [(b, geometry.extract_band(m, tiling, b)[:, None]) for b in range(tiling.rows)]
     pieces = list(geometry.stitch_bands(iter(bands), tiling, "linear"))
@@ -167,7 +167,7 @@ def test_streamed_stitching_holds_two_bands(sky4):
 
 
 def test_pole_fix_mirrors_neighbour_band(sky4):
-    shape, wcs, tiling = sky4
+    shape, _wcs, tiling = sky4
     m = np.random.default_rng(1).normal(size=shape)
     t0 = geometry.extract_band(m, tiling, 0)
     t1 = geometry.extract_band(m, tiling, 1)

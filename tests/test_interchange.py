@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from astropy.io import fits
 from pixell import enmap
+from skies import write_realization
 
 import mmdl
 from mmdl import products
@@ -12,13 +13,11 @@ from mmdl.catalog import records
 from mmdl.interchange import export_seed, ingest_tree, parse_reference_name
 from mmdl.store import group_path
 
-from skies import write_realization
-
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("root")
-    maps, shape, wcs = write_realization(root, 8)
+    maps, _shape, _wcs = write_realization(root, 8)
     out = tmp_path_factory.mktemp("fits")
     files = export_seed(root, 8, out)
     return root, maps, out, files
@@ -65,7 +64,7 @@ def test_ingest_of_an_exported_tree_gives_the_same_rows_and_data(exported, tmp_p
 
 
 def test_ingest_refuses_symlinks_and_escapes(exported, tmp_path):
-    root, maps, out, _ = exported
+    _root, _maps, out, _ = exported
     tree = tmp_path / "tree"
     (tree / "00008").mkdir(parents=True)
     os.symlink(out / "00008" / "kappa_00008.fits", tree / "00008" / "kappa_00008.fits")
@@ -80,7 +79,7 @@ def test_ingest_refuses_symlinks_and_escapes(exported, tmp_path):
 
 
 def test_ingest_bad_files_write_nothing(exported, tmp_path):
-    root, maps, out, _ = exported
+    _root, _maps, out, _ = exported
     tree = tmp_path / "tree"
     (tree / "00008").mkdir(parents=True)
     fits.PrimaryHDU(np.zeros((10, 20), np.float32)).writeto(tree / "00008" / "kappa_00008.fits")

@@ -4,12 +4,11 @@ import pickle
 import numpy as np
 import pytest
 import torch
+from conftest import DATA
 
 from mmdl import nets
 from mmdl.nets.blocks import LinearChannel, ScaledArcTanh, ScaledTanh
 from mmdl.sky import normalization
-
-from conftest import DATA
 
 REFERENCE_KEYS = json.loads((DATA / "cosmikyu_state_dict_keys.json").read_text())
 # numel of the parameters in the reference files (paper / torchsummary / LFS sizes), unused modules included
@@ -18,10 +17,10 @@ REFERENCE_TOTALS = {"pixgan": 41_849_916, "vaegan": 22_309_439, "dcgan": 15_361_
 
 def small(kind):
     return {
-        "pixgan": dict(base=8, depth=5, max_width=32, tile=32),
-        "vaegan": dict(base=8, depth=4, tile=32),
-        "dcgan": dict(latent=16, base=8, depth=4, tile=32),
-        "critic": dict(base=8, depth=4, tile=32),
+        "pixgan": {"base": 8, "depth": 5, "max_width": 32, "tile": 32},
+        "vaegan": {"base": 8, "depth": 4, "tile": 32},
+        "dcgan": {"latent": 16, "base": 8, "depth": 4, "tile": 32},
+        "critic": {"base": 8, "depth": 4, "tile": 32},
     }[kind]
 
 

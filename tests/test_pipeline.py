@@ -58,7 +58,7 @@ def test_lensed_cmb_matches_the_lensed_theory_spectrum(setup):
     maps = _maps(setup["root"], 1)
     from mmdl.geometry import fullsky_geometry
 
-    shape, wcs = fullsky_geometry(16.0)
+    _shape, wcs = fullsky_geometry(16.0)
     alm = curvedsky.map2alm(enmap.ndmap(maps["cmb_T"].astype(float), wcs), lmax=312)
     cl = curvedsky.alm2cl(alm)
     theory = theory_spectra(312)["lensed_tt"]
@@ -136,7 +136,7 @@ def test_bad_input_fails_before_work(setup, tmp_path):
 def test_user_kappa_skipping_vaegan(setup, tmp_path):
     from mmdl.geometry import fullsky_geometry
 
-    shape, wcs = fullsky_geometry(16.0)
+    shape, _wcs = fullsky_geometry(16.0)
     kappa = 0.05 * np.random.default_rng(0).standard_normal(shape).astype(np.float32)
     generate(0, preset=setup["preset"], root=tmp_path, model=setup["model"], kappa=kappa, skip_vaegan=True,
              progress=False)

@@ -4,7 +4,7 @@ from astropy import units as u
 from scipy import optimize
 
 from mmdl import sky
-from mmdl.sky import normalization, spectral_index, spectra, units
+from mmdl.sky import normalization, spectra, spectral_index, units
 
 
 @pytest.mark.parametrize("nu", [30, 90, 148, 219, 277, 350, 545])
@@ -36,8 +36,8 @@ def test_tsz_null_and_values():
     assert null == pytest.approx(217.5, abs=0.5)
     ref_f = {30: -1.954, 90: -1.598, 148: -0.979, 219: 0.0223, 277: 0.952, 350: 2.188}
     ref_ratio = {30: 1.996, 90: 1.633, 148: 1.0, 219: -0.0228, 277: -0.972, 350: -2.235}
-    for nu in ref_f:
-        assert sky.tsz_spectral_function(nu) == pytest.approx(ref_f[nu], abs=2e-3)
+    for nu, f_nu in ref_f.items():
+        assert sky.tsz_spectral_function(nu) == pytest.approx(f_nu, abs=2e-3)
         assert sky.tsz_ratio(nu) == pytest.approx(ref_ratio[nu], abs=2e-3)
     # low-frequency (Rayleigh-Jeans) limit: f -> -2
     assert sky.tsz_spectral_function(0.1) == pytest.approx(-2.0, abs=1e-6)

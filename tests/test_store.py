@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 import xarray as xr
 import zarr
+from skies import realization_maps, write_realization
 
 from mmdl import products
 from mmdl.catalog import commit, open_catalog, open_product, records
 from mmdl.store import GroupWriter, MapGeometry, clean_staging, group_path, verify_group
-
-from skies import realization_maps, write_realization
 
 HERE = os.path.dirname(__file__)
 
@@ -26,7 +25,7 @@ def sky(tmp_path_factory):
 
 
 def test_round_trip_is_exact_and_attributes_are_complete(sky):
-    root, maps, shape, wcs = sky
+    root, maps, shape, _wcs = sky
     for p in products.PRODUCTS:
         da = open_product(7, p.component, p.frequency, stokes=p.stokes, root=root)
         np.testing.assert_array_equal(da.values, maps[p.key])
@@ -43,7 +42,7 @@ def test_round_trip_is_exact_and_attributes_are_complete(sky):
 
 
 def test_plain_xarray_opens_the_store(sky):
-    root, maps, shape, wcs = sky
+    root, maps, _shape, _wcs = sky
     ds = xr.open_zarr(group_path(root, "mmdl", 7, "car"))
     assert set(ds.data_vars) == set(products.COMPONENTS)
     np.testing.assert_array_equal(ds["tsz"].sel(freq=90).values, maps["tsz_090"])
@@ -87,7 +86,7 @@ def test_writer_rejects_bad_input(tmp_path):
 
 
 def test_corrupted_chunk_is_detected(tmp_path):
-    maps, shape, wcs = write_realization(tmp_path, 2)
+    _maps, _shape, _wcs = write_realization(tmp_path, 2)
     path = group_path(tmp_path, "mmdl", 2, "car")
     verify_group(path)
     shard = next(p for p in (path / "ksz").rglob("*") if p.is_file() and p.name != "zarr.json")
@@ -99,7 +98,7 @@ def test_corrupted_chunk_is_detected(tmp_path):
 
 
 def test_recommit_is_idempotent_and_overwrite_needs_force(tmp_path):
-    maps, shape, wcs = write_realization(tmp_path, 3)
+    _maps, shape, wcs = write_realization(tmp_path, 3)
     before = records(tmp_path)
     commit(tmp_path, "mmdl", 3, "car")
     assert records(tmp_path) == before

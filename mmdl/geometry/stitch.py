@@ -88,11 +88,9 @@ def stitch_bands(bands: Iterable, tiling: Tiling, methods) -> Iterator[tuple[int
     (first_row, rows (C, n, nx)) as soon as no later band can touch those rows. Memory: two bands."""
     t, stride, ny = tiling.tile, tiling.stride, tiling.shape[0]
     pending = None
-    expected = 0
-    for band, tiles in bands:
+    for expected, (band, tiles) in enumerate(bands):
         if band != expected:
             raise ValueError(f"bands must arrive in order; expected band {expected}, got {band}")
-        expected += 1
         num, den = stitch_band(tiles, tiling, band, methods)
         r0 = stride * band
         if pending is not None:

@@ -17,7 +17,7 @@ def tile_grid(shape, tile: int = 128, overlap: int = 20) -> tuple[int, int]:
     """
     ny, nx = (int(n) for n in shape[-2:])
     if not (isinstance(tile, int | np.integer) and isinstance(overlap, int | np.integer)):
-        raise ValueError(f"tile and overlap must be integers; got {tile!r}, {overlap!r}")
+        raise ValueError(f"tile and overlap must be integers; got {tile!r}, {overlap!r}")  # noqa: TRY004 -- bad input
     if tile <= 0 or overlap < 0 or 2 * overlap >= tile:
         raise ValueError(f"need 0 <= overlap < tile / 2; got tile={tile}, overlap={overlap}")
     if tile > ny or tile > nx:

@@ -14,8 +14,22 @@ from mmdl.nets.unet import UNetGenerator
 from mmdl.nets.vaegan import VAEGANGenerator
 
 __all__ = [
-    "LinearChannel", "ScaledArcTanh", "ScaledTanh", "count_parameters",
-    "UnsafeCheckpointError", "load", "read_metadata", "save",
-    "KINDS", "cosmikyu_layout", "from_cosmikyu_state_dict", "to_cosmikyu_state_dict",
-    "Critic", "DCGANGenerator", "TileInference", "cached_runner", "UNetGenerator", "VAEGANGenerator",
+    "KINDS",
+    "Critic",
+    "DCGANGenerator",
+    "LinearChannel",
+    "ScaledArcTanh",
+    "ScaledTanh",
+    "TileInference",
+    "UNetGenerator",
+    "UnsafeCheckpointError",
+    "VAEGANGenerator",
+    "cached_runner",
+    "cosmikyu_layout",
+    "count_parameters",
+    "from_cosmikyu_state_dict",
+    "load",
+    "read_metadata",
+    "save",
+    "to_cosmikyu_state_dict",
 ]

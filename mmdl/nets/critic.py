@@ -19,7 +19,7 @@ class Critic(nn.Module):
         super().__init__()
         if tile % 2**depth:
             raise ValueError(f"tile {tile} must be divisible by 2^depth = {2**depth}")
-        self.config = dict(in_channels=in_channels, base=base, depth=depth, tile=tile)
+        self.config = {"in_channels": in_channels, "base": base, "depth": depth, "tile": tile}
         widths = [in_channels] + [base * 2**i for i in range(depth)]
         self.features = nn.Sequential(*(Down(widths[i], widths[i + 1], norm=False) for i in range(depth)))
         self.head = nn.Linear(widths[-1] * (tile // 2**depth) ** 2, 1)

@@ -18,7 +18,7 @@ class DCGANGenerator(nn.Module):
         super().__init__()
         if tile % 2**depth:
             raise ValueError(f"tile {tile} must be divisible by 2^depth = {2**depth}")
-        self.config = dict(latent=latent, channels=channels, base=base, depth=depth, tile=tile)
+        self.config = {"latent": latent, "channels": channels, "base": base, "depth": depth, "tile": tile}
         self.start = tile // 2**depth
         widths = [base * 2 ** (depth - 1 - i) for i in range(depth)]
         self.project = nn.Linear(latent, widths[0] * self.start**2)

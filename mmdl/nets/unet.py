@@ -23,8 +23,8 @@ class UNetGenerator(nn.Module):
         super().__init__()
         if tile % 2**depth:
             raise ValueError(f"tile {tile} must be divisible by 2^depth = {2**depth}")
-        self.config = dict(in_channels=in_channels, out_channels=out_channels, base=base, depth=depth,
-                           max_width=max_width, tile=tile)
+        self.config = {"in_channels": in_channels, "out_channels": out_channels, "base": base, "depth": depth,
+                           "max_width": max_width, "tile": tile}
         enc = [min(base * 2**i, max_width) for i in range(depth)]
         self.down = nn.ModuleList(
             Down(in_channels if i == 0 else enc[i - 1], enc[i],

@@ -6,7 +6,13 @@ import torch
 from torch import nn
 
 from mmdl.nets.blocks import (
-    Down, LinearChannel, ScaledArcTanh, ScaledTanh, Up, check_tile_batch, init_weights,
+    Down,
+    LinearChannel,
+    ScaledArcTanh,
+    ScaledTanh,
+    Up,
+    check_tile_batch,
+    init_weights,
 )
 
 
@@ -24,7 +30,7 @@ class VAEGANGenerator(nn.Module):
         super().__init__()
         if tile % 2**depth:
             raise ValueError(f"tile {tile} must be divisible by 2^depth = {2**depth}")
-        self.config = dict(channels=channels, base=base, depth=depth, tile=tile)
+        self.config = {"channels": channels, "base": base, "depth": depth, "tile": tile}
         enc = [base * 2**i for i in range(depth)]
         self.down = nn.Sequential(
             *(Down(channels if i == 0 else enc[i - 1], enc[i], norm=i > 0) for i in range(depth))

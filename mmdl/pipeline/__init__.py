@@ -8,4 +8,4 @@
 from mmdl.pipeline.presets import PRESETS, Preset, load_preset
 from mmdl.pipeline.seeds import SEED_LAYOUT, rng_for
 
-__all__ = ["PRESETS", "Preset", "load_preset", "SEED_LAYOUT", "rng_for"]
+__all__ = ["PRESETS", "SEED_LAYOUT", "Preset", "load_preset", "rng_for"]

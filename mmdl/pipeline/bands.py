@@ -48,7 +48,7 @@ def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner,
     np.savez(tmp, core=core, head_num=num[:, :ov], head_den=den[:, :ov], tail_num=num[:, t - ov:],
              tail_den=den[:, t - ov:])
     os.replace(tmp, path)
-    return {"band": band, "skipped": False, "tiles": int(len(sel))}
+    return {"band": band, "skipped": False, "tiles": len(sel)}
 
 
 def assemble(work: Path, tiling: Tiling, bands, out) -> None:

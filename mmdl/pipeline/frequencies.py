@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from mmdl.pipeline.seeds import SEED_LAYOUT
 from mmdl.sky import apply_flux_cut, draw_spectral_indices, mjy_to_uk, tsz_ratio, uk_to_mjy
 from mmdl.sky.spectral_index import scale_source_temperature
-from mmdl.pipeline.seeds import SEED_LAYOUT
 
 REFERENCE_GHZ = 148
 

@@ -140,7 +140,7 @@ def _patch_selection(tiling, shape, wcs, patch):
     ys = enmap.sky2pix(shape, wcs, np.radians([[dec0, dec1], [ra0, ra0]]))[0]
     y0, y1 = int(np.clip(np.ceil(min(ys) - 0.5), 0, ny - 1)), int(np.clip(np.floor(max(ys) + 0.5), 0, ny - 1)) + 1
     xa = enmap.sky2pix(shape, wcs, np.radians([[0.0, 0.0], [ra0, ra1]]))[1]
-    width = int(round(np.mod(ra1 - ra0, 360.0) / abs(wcs.wcs.cdelt[0])))
+    width = round(np.mod(ra1 - ra0, 360.0) / abs(wcs.wcs.cdelt[0]))
     x_start = int(np.round(xa[1] if wcs.wcs.cdelt[0] < 0 else xa[0]))  # columns in the map's own order
     xs = np.mod(x_start + np.arange(width + 1), nx)
     s = tiling.stride

@@ -3,7 +3,7 @@ the network normalisation and the theory spectra. Pure numpy; units are in every
 """
 
 from mmdl.sky.normalization import NORMALIZATION, normalize, unnormalize
-from mmdl.sky.sources import cib_flux_correction, radio_flux_correction, apply_flux_cut
+from mmdl.sky.sources import apply_flux_cut, cib_flux_correction, radio_flux_correction
 from mmdl.sky.spectra import theory_spectra
 from mmdl.sky.spectral_index import (
     SPECTRAL_INDEX_FREQUENCIES_GHZ,
@@ -21,10 +21,22 @@ from mmdl.sky.units import (
 )
 
 __all__ = [
-    "NORMALIZATION", "normalize", "unnormalize",
-    "cib_flux_correction", "radio_flux_correction", "apply_flux_cut",
+    "NORMALIZATION",
+    "SPECTRAL_INDEX_FREQUENCIES_GHZ",
+    "T_CMB_K",
+    "apply_flux_cut",
+    "cib_flux_correction",
+    "draw_spectral_indices",
+    "jysr_to_uk",
+    "mjy_to_uk",
+    "normalize",
+    "radio_flux_correction",
+    "scale_source_flux",
+    "spectral_index_table",
     "theory_spectra",
-    "SPECTRAL_INDEX_FREQUENCIES_GHZ", "draw_spectral_indices", "scale_source_flux", "spectral_index_table",
-    "tsz_ratio", "tsz_spectral_function",
-    "T_CMB_K", "jysr_to_uk", "mjy_to_uk", "uk_to_jysr", "uk_to_mjy",
+    "tsz_ratio",
+    "tsz_spectral_function",
+    "uk_to_jysr",
+    "uk_to_mjy",
+    "unnormalize",
 ]

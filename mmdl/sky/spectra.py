@@ -18,9 +18,9 @@ _KEYS = ("unlensed_tt", "unlensed_ee", "unlensed_bb", "unlensed_te",
 
 def theory_spectra(lmax: int | None = None) -> dict[str, np.ndarray]:
     """The shipped spectra (``scripts/make_spectra.py``; WMAP5-like S10 cosmology), cut at ``lmax``."""
-    with resources.files("mmdl.data").joinpath("theory_spectra.npz").open("rb") as fh:
-        with np.load(fh, allow_pickle=False) as f:
-            out = {k: np.array(f[k]) for k in _KEYS}
+    with resources.files("mmdl.data").joinpath("theory_spectra.npz").open("rb") as fh, \
+            np.load(fh, allow_pickle=False) as f:
+        out = {k: np.array(f[k]) for k in _KEYS}
     if lmax is not None:
         have = len(out["kk"]) - 1
         if lmax > have:
