@@ -64,15 +64,17 @@ def car_alm(m, geometry, lmax: int) -> np.ndarray:
 def apply_kappa_mixing(m, kappa_alm: np.ndarray, geometry, alpha: np.ndarray, beta: np.ndarray, lmax: int,
                        out=None) -> np.ndarray:
     """m + synth((beta - 1) m_lm + alpha kappa_lm) for a full-sky CAR map ``m`` (ny, nx) and the alm
-    of the corrected kappa up to ``lmax``; band by band into ``out`` (may be ``m``: the analysis
-    completes before the synthesis writes)."""
+    of the corrected kappa at ``lmax`` (alpha, beta: ell = 0.., padded with the identity); band by
+    band into ``out`` (may be ``m``: the analysis completes before the synthesis writes)."""
     from pixell import curvedsky
 
     from mmdl.convert import synthesize_car_rows
 
-    lmax = min(lmax, len(alpha) - 1, len(beta) - 1)
-    delta = (curvedsky.almxfl(car_alm(m, geometry, lmax), beta[: lmax + 1] - 1.0)
-             + curvedsky.almxfl(kappa_alm, alpha[: lmax + 1]))
+    n = lmax + 1  # a mixing calibrated to a lower lmax is the identity above it
+    a, b = np.zeros(n), np.ones(n)
+    a[: min(n, len(alpha))] = alpha[:n]
+    b[: min(n, len(beta))] = beta[:n]
+    delta = curvedsky.almxfl(car_alm(m, geometry, lmax), b - 1.0) + curvedsky.almxfl(kappa_alm, a)
     out = np.empty(m.shape, np.float32) if out is None else out
     band = 540
     for y0 in range(0, m.shape[0], band):
