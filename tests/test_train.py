@@ -214,9 +214,6 @@ def test_kappa_mixing_gives_the_reference_auto_and_cross_spectra():
     kx = alpha * net[0] + beta * net[1]
     np.testing.assert_allclose(xx[2:], ref[2][2:], rtol=1e-6)
     np.testing.assert_allclose(kx[2:], ref[1][2:], rtol=1e-6)
-    # identity above lmax_apply, after the roll-off
-    a2, b2 = transfer.kappa_mixing(net, ref, sigma_l=1e-3, lmax_apply=40)
-    assert np.all(a2[46:] == 0) and np.all(b2[46:] == 1) and np.allclose(a2[:40], alpha[:40])
 
 
 def test_kappa_mixing_fitted_on_maps_restores_r_on_a_new_realization():

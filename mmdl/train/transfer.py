@@ -61,7 +61,7 @@ def transfer_1d(cl_ref: np.ndarray, cl_net: np.ndarray, sigma_l: float = SIGMA_L
     return tf
 
 
-def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, lmax_apply: int | None = None):
+def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L):
     """Harmonic mixing X' = alpha_l kappa + beta_l X that gives the network pair (kappa, X) the
     reference's auto and cross spectra: the 2-point generalisation of :func:`transfer_1d`.
 
@@ -71,8 +71,7 @@ def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, lmax_apply: int | Non
     alpha = (b_ref - c_ref b_net / c_net) / a_net, beta = c_ref / c_net. Then
     C^X'X' = C^XX_ref and C^kX' = (a_net / a_ref) C^kX_ref (kappa is left alone; it is already
     calibrated, a_net = a_ref). Spectra are Gaussian-smoothed with sigma_l for ell >= 2; the
-    monopole and dipole get beta = sqrt(C^XX_ref / C^XX_net), alpha = 0. Above ``lmax_apply``
-    the mixing is the identity (alpha 0, beta 1) after a cosine roll-off over lmax_apply / 8.
+    monopole and dipole get beta = sqrt(C^XX_ref / C^XX_net), alpha = 0.
     Returns (alpha, beta), each (lmax + 1,)."""
     from scipy.ndimage import gaussian_filter1d
 
@@ -95,13 +94,6 @@ def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, lmax_apply: int | Non
     for ell in (0, 1):
         alpha[ell] = 0.0
         beta[ell] = np.sqrt(xr[ell] / xn[ell]) if xn[ell] > 0 and xr[ell] >= 0 else 1.0
-    if lmax_apply is not None and lmax_apply < len(an) - 1:
-        width = max(1, lmax_apply // 8)
-        ell = np.arange(len(an))
-        w = np.clip((lmax_apply + width - ell) / width, 0.0, 1.0)
-        w = np.sin(0.5 * np.pi * w) ** 2
-        alpha *= w
-        beta = 1.0 + (beta - 1.0) * w
     return alpha, beta
 
 
@@ -176,7 +168,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then (``mixing``)
     the kappa mixing in place of the 1-D one. cib, radio: the quantile tables, fitted to the
     network's collapsed peaks where the network has at least as many peaks as the reference has
-    occupied pixels (else to its pixels), then (``mixing``) the kappa mixing up to ``lmax``.
+    occupied pixels (else to its pixels), then (``mixing``) the kappa mixing.
     Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper."""
     from mmdl.geometry import fullsky_geometry, row_pixel_area
     from mmdl.mock import mock_sky
@@ -213,10 +205,10 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     k_net = [car_alm(k, geom, lmax) for k in kappa]
     k_ref = [car_alm(r[ik], geom, lmax) for r in refs]
 
-    def mix(c, corrected, lmax_apply=None):
+    def mix(c, corrected):
         x_net = [car_alm(m, geom, lmax) for m in corrected]
         x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom, lmax) for r in refs]
-        alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l, lmax_apply)
+        alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l)
         cal[f"mix_{c}_alpha"], cal[f"mix_{c}_beta"] = alpha, beta
         report[c]["median_mix_beta_l50+"] = float(np.median(beta[50:]))
         report[c]["median_mix_alpha_l50+"] = float(np.median(alpha[50:]))
@@ -249,8 +241,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     if mixing:
         ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
         corrected = [correct_sources(n[ic], n[ir], area, cut, cal) for n in nets]
-        mix("cib", [c[0] for c in corrected], lmax)
-        mix("radio", [c[1] for c in corrected], lmax)
+        mix("cib", [c[0] for c in corrected])
+        mix("radio", [c[1] for c in corrected])
     return cal, report
 
 
