@@ -306,7 +306,7 @@ def _cmd_calibrate(args) -> int:
         refs = [s10_reference(args.s10, preset.res_arcmin, preset.lmax, preset.flux_cut_mjy)]
     cal, report = calibrate_model(model.path, args.work, res_arcmin=preset.res_arcmin, lmax=preset.lmax,
                                   seeds=tuple(_seeds(args.seeds)), preset=args.preset, mixing=not args.no_mixing,
-                                  references=refs, progress=True)
+                                  pixel_tables=() if args.no_mixing else ("tsz",), references=refs, progress=True)
     np.savez(model.path / "calibration.npz", **cal)
     meta = json.loads((model.path / "model.json").read_text())
     meta["calibration"] = "calibration.npz"
@@ -463,7 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--s10", metavar="DIR",
                    help="calibrate against the S10 sky in this directory (default: fresh mock skies)")
     p.add_argument("--no-mixing", action="store_true",
-                   help="only the paper's corrections (1-D transfer functions for ksz and tsz; no kappa mixing)")
+                   help="only the paper's corrections (1-D transfer functions for ksz and tsz; no kappa mixing, "
+                        "no tSZ pixel table)")
     p.set_defaults(func=_cmd_calibrate)
 
     p = rooted(sub.add_parser("report", help="validation figures and HTML page of a realization against a reference"))

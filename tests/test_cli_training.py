@@ -99,7 +99,7 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     # pipeline must give the references' mean spectra exactly if it applies what was fitted
     cal, report = calibrate_model(model, tmp_path / "work", 16.0, 312, seeds=(0, 1), preset=str(preset),
                                   references=refs, sigma_l=1e-3)
-    assert {"tf1d_kappa", "mix_ksz_beta", "mix_radio_alpha", "src_cib_in", "src_radio_peaks"} <= set(cal)
+    assert {"tf1d_kappa", "mix_ksz_beta", "mix_radio_alpha", "src_cib_in", "src_radio_peaks", "pix_tsz_in"} <= set(cal)
     assert "tf1d_ksz" not in cal and report["radio"]["ref_nonzero_fraction"] > 0
     # the pipeline, run with the calibration, gives the calibration seeds the references' r and power
     calibrated = tmp_path / "calibrated"

@@ -242,3 +242,20 @@ def test_kappa_mixing_fitted_on_maps_restores_r_on_a_new_realization():
     cxx, ckx, ckk_ = curvedsky.alm2cl(xalm)[sl].sum(), curvedsky.alm2cl(kalm, xalm)[sl].sum(), curvedsky.alm2cl(kalm)[sl].sum()
     assert ckx / np.sqrt(cxx * ckk_) == pytest.approx(0.6, abs=0.04)  # 3 sigma for 4800 modes
     assert cxx / ckk_ == pytest.approx(4.0, rel=0.06)
+
+
+def test_pixel_table_maps_a_signed_distribution_onto_the_reference():
+    from mmdl.pipeline.corrections import apply_pixel_table
+
+    rng = np.random.default_rng(2)
+    ref = -rng.exponential(2.0, 300_000) + 0.3 * rng.standard_normal(300_000)  # a tSZ-like decrement tail
+    net = 0.2 * rng.standard_normal(300_000) - 0.05
+    tin, tout = transfer.pixel_table(net, ref)
+    assert np.all(np.diff(tin) > 0) and np.all(np.diff(tout) >= 0)
+    fresh = apply_pixel_table(0.2 * rng.standard_normal(300_000) - 0.05, tin, tout)
+    for q in (0.001, 0.01, 0.1, 0.5, 0.9, 0.99):
+        assert np.quantile(fresh, q) == pytest.approx(np.quantile(ref, q), abs=0.05 * np.std(ref))
+    # beyond the table: scaled by the end ratio when the ends keep their sign, else held
+    assert apply_pixel_table(np.array([2 * tin[0]]), tin, tout)[0] == pytest.approx(2 * tout[0], rel=1e-5)
+    held = apply_pixel_table(np.array([-5.0, 5.0]), np.array([-1.0, 1.0]), np.array([1.0, 2.0]))
+    np.testing.assert_allclose(held, [1.0, 10.0])

@@ -36,6 +36,17 @@ def apply_transfer_2d(m: np.ndarray, py: np.ndarray, px: np.ndarray) -> np.ndarr
     return ducc0.fft.c2r(f, axes=(0, 1), lastsize=nx, forward=False, inorm=2, nthreads=threads)
 
 
+def apply_pixel_table(m: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) -> np.ndarray:
+    """Monotone map of pixel values (``mmdl.train.transfer.pixel_table``): interpolated inside the
+    table, scaled by the end ratio beyond it when the ends keep their sign (else held at the end)."""
+    m = np.asarray(m, np.float64)
+    out = np.interp(m, table_in, table_out)
+    for beyond, x0, y0 in ((m < table_in[0], table_in[0], table_out[0]), (m > table_in[-1], table_in[-1], table_out[-1])):
+        if x0 != 0 and y0 / x0 > 0:
+            out[beyond] = m[beyond] * (y0 / x0)
+    return out.astype(np.float32)
+
+
 def apply_transfer_1d(m, geometry, fl: np.ndarray, lmax: int, out=None) -> np.ndarray:
     """Filter a full-sky CAR map (array or memmap) by the harmonic transfer function fl (ell = 0..)
     up to lmax; analysis and synthesis go band by band, writing into ``out`` (default: new array)."""

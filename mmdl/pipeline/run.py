@@ -30,6 +30,7 @@ from mmdl.pipeline import bands as bandlib
 from mmdl.pipeline.cmb import lensed_cmb
 from mmdl.pipeline.corrections import (
     apply_kappa_mixing,
+    apply_pixel_table,
     apply_transfer_1d,
     apply_transfer_2d,
     car_alm,
@@ -368,11 +369,17 @@ class Realization:
             if name not in SMOOTH:
                 continue
             has2d, has1d = f"tf2d_{name}_py" in cal, f"tf1d_{name}" in cal and f"mix_{name}_beta" not in cal
+            src = raw[c]
+            if f"pix_{name}_in" in cal:  # the pixel table first, as it was fitted on the raw maps
+                for y0 in range(0, self.shape[0], block):
+                    out[c][y0:y0 + block] = apply_pixel_table(raw[c][y0:y0 + block], cal[f"pix_{name}_in"],
+                                                              cal[f"pix_{name}_out"])
+                src = out[c]
             if has2d:
-                out[c][:] = apply_transfer_2d(np.asarray(raw[c][:]), cal[f"tf2d_{name}_py"], cal[f"tf2d_{name}_px"])
+                out[c][:] = apply_transfer_2d(np.asarray(src[:]), cal[f"tf2d_{name}_py"], cal[f"tf2d_{name}_px"])
             if has1d:  # the analysis completes before the synthesis writes, so in place is safe
-                apply_transfer_1d(out[c] if has2d else raw[c], geom, cal[f"tf1d_{name}"], lmax, out=out[c])
-            if not (has1d or has2d):
+                apply_transfer_1d(out[c] if has2d else src, geom, cal[f"tf1d_{name}"], lmax, out=out[c])
+            if src is raw[c] and not (has1d or has2d):
                 for y0 in range(0, self.shape[0], block):
                     out[c][y0:y0 + block] = raw[c][y0:y0 + block]
         ic, ir = NET.index("cib"), NET.index("radio")

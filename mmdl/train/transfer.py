@@ -97,6 +97,17 @@ def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L):
     return alpha, beta
 
 
+def pixel_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """(value_in, value_out) at common quantile levels of two signed pixel samples, levels dense in
+    both tails; value_in strictly increasing. The smooth-field analogue of :func:`quantile_table`."""
+    n = min(net.size, ref.size)
+    tail = np.geomspace(3.0 / n, 0.05, n_tail)
+    levels = np.unique(np.concatenate([tail, np.linspace(0.05, 0.95, 91), 1 - tail]))
+    qin, qout = np.quantile(net, levels), np.quantile(ref, levels)
+    keep = np.r_[True, np.diff(qin) > 0]
+    return qin[keep], np.maximum.accumulate(qout[keep])
+
+
 def quantile_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 160) -> tuple[np.ndarray, np.ndarray]:
     """(flux_in, flux_out) at common quantile levels of two positive pixel-flux samples (zeros
     included), strictly increasing in flux_in; levels dense in the bright tail."""
@@ -155,7 +166,8 @@ def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
 
 def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 301, 302),
                     mock_seeds=None, preset="demo", mixing: bool = True, references=None,
-                    sigma_l: float = SIGMA_L, progress: bool = False) -> tuple[dict, dict]:
+                    sigma_l: float = SIGMA_L, pixel_tables=("tsz",), progress: bool = False
+                    ) -> tuple[dict, dict]:
     """Corrections for the model in ``model_dir`` from full-sky pipeline runs of ``seeds`` at the
     preset's resolution against reference skies; returns (calibration arrays, a report).
 
@@ -164,6 +176,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     geometry, e.g. the S10 sky from :func:`s10_reference`; any number, spectra are averaged.
     Default: fresh mock skies, ``mock_seeds`` (10000 + each seed). ``sigma_l``: the Gaussian
     smoothing in ell of the 1-D transfer functions and of the spectra behind the mixing.
+    ``pixel_tables``: smooth components whose raw pixel values are first mapped onto the
+    reference's at equal quantiles (:func:`pixel_table`), before the 2-D transfer function.
 
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then (``mixing``)
     the kappa mixing in place of the 1-D one. cib, radio: the quantile tables, fitted to the
@@ -172,7 +186,13 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper."""
     from mmdl.geometry import fullsky_geometry, row_pixel_area
     from mmdl.mock import mock_sky
-    from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d, car_alm, correct_sources
+    from mmdl.pipeline.corrections import (
+        apply_pixel_table,
+        apply_transfer_1d,
+        apply_transfer_2d,
+        car_alm,
+        correct_sources,
+    )
     from mmdl.pipeline.presets import load_preset
     from mmdl.pipeline.run import Realization
     from mmdl.sky import uk_to_mjy
@@ -182,6 +202,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     shape, wcs = fullsky_geometry(res_arcmin)
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
+    if set(pixel_tables) - {"ksz", "tsz"}:
+        raise ValueError(f"pixel tables are for ksz and tsz (kappa is the networks' input); got {list(pixel_tables)}")
     cut = load_preset(preset).flux_cut_mjy
     if references is None:
         mock_seeds = mock_seeds or tuple(10_000 + s for s in seeds)
@@ -215,15 +237,21 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
 
     for c in SMOOTH[1:]:
         i = NETWORK_CHANNELS.index(c)
+        maps = [n[i] for n in nets]
+        report[c] = {}
+        if c in pixel_tables:
+            tin, tout = pixel_table(np.concatenate([m.ravel() for m in maps]),
+                                    np.concatenate([r[i].ravel() for r in refs]))
+            cal[f"pix_{c}_in"], cal[f"pix_{c}_out"] = tin, tout
+            maps = [apply_pixel_table(m, tin, tout) for m in maps]
         if mixing:
-            py, px = fit_transfer_2d([n[i] for n in nets], [r[i] for r in refs])
+            py, px = fit_transfer_2d(maps, [r[i] for r in refs])
             cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"] = py, px
-            report[c] = {}
-            mix(c, [apply_transfer_2d(n[i], py, px) for n in nets])
+            mix(c, [apply_transfer_2d(m, py, px) for m in maps])
         else:
-            fit = fit_smooth_transfer([n[i] for n in nets], [r[i] for r in refs], wcs, lmax, sigma_l)
+            fit = fit_smooth_transfer(maps, [r[i] for r in refs], wcs, lmax, sigma_l)
             cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"], cal[f"tf1d_{c}"] = fit["py"], fit["px"], fit["tf1d"]
-            report[c] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
+            report[c]["median_tf1d_l50+"] = float(np.median(fit["tf1d"][50:]))
     for c in SOURCES:
         i = NETWORK_CHANNELS.index(c)
         net = [uk_to_mjy(n[i], 148, area) for n in nets]
