@@ -1,7 +1,8 @@
-"""Post-network corrections: transfer functions (kappa, ksz, tsz), point-source recalibration
-and the kappa mixing.
+"""Post-network corrections: pixel tables and transfer functions (kappa, ksz, tsz), point-source
+recalibration and the kappa mixing.
 
-Transfer functions come from the model's calibration (``mmdl.pipeline.model``): a separable 2-D
+Everything comes from the model's calibration (``mmdl.pipeline.model``). A smooth field may first
+get a monotone pixel table (its raw values onto the reference's quantiles). Transfer functions: a separable 2-D
 Fourier filter outer(py, px) and a 1-D harmonic filter on C_ell scale (applied as almxfl). Each is
 the identity when absent. Point sources (cib, radio) at 148 GHz are corrected in mJy per pixel
 (``mmdl.sky.sources``, or the model's own quantile tables, optionally after collapsing the

@@ -12,7 +12,8 @@ A model directory holds ``model.json``::
 kappa, ksz, tsz, ``src_<comp>_in`` / ``src_<comp>_out`` (quantile tables of 148 GHz pixel fluxes
 [mJy]) and ``src_<comp>_peaks`` (0/1: the table applies to collapsed peaks) for cib and radio, and
 ``mix_<comp>_alpha`` / ``mix_<comp>_beta`` (kappa mixing, ell = 0..lmax; replaces ``tf1d_<comp>``)
-for ksz, tsz, cib, radio. Missing filters are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
+for ksz, tsz, cib, radio, and ``pix_<comp>_in`` / ``pix_<comp>_out`` (a monotone map of the raw
+pixel values, applied first) for ksz or tsz. Missing filters are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
 gives the normalisation the networks were trained with; without it the paper's table is used.
 """
 

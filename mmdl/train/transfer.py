@@ -11,7 +11,8 @@ For several seeds the pipeline runs the model up to the raw stitched maps; fresh
 and for cib and radio the source-count correction: the monotone map of network pixel fluxes (or of
 the network's collapsed peaks) onto the reference's at equal quantiles (mJy at 148 GHz), applied
 before the flux cut. Beyond the paper, the kappa mixing (:func:`kappa_mixing`) gives ksz, tsz, cib
-and radio the reference's cross spectrum with kappa as well as its auto spectrum. Everything is
+and radio the reference's cross spectrum with kappa as well as its auto spectrum, and a pixel
+table (:func:`pixel_table`) maps the raw tSZ values onto the reference's before the filters. Everything is
 saved as the arrays ``mmdl.pipeline.model`` reads (``calibration.npz``).
 """
 
