@@ -2,9 +2,9 @@
 recalibration and the kappa mixing.
 
 Everything comes from the model's calibration (``mmdl.pipeline.model``). A smooth field may first
-get a monotone pixel table (its raw values onto the reference's quantiles). Transfer functions: a separable 2-D
-Fourier filter outer(py, px) and a 1-D harmonic filter on C_ell scale (applied as almxfl). Each is
-the identity when absent. Point sources (cib, radio) at 148 GHz are corrected in mJy per pixel
+get a monotone pixel table (its raw values onto the reference's quantiles). The transfer
+functions are a separable 2-D Fourier filter outer(py, px) and a 1-D harmonic filter on C_ell
+scale (applied as almxfl). Each is the identity when absent. Point sources (cib, radio) at 148 GHz are corrected in mJy per pixel
 (``mmdl.sky.sources``, or the model's own quantile tables, optionally after collapsing the
 network's source blobs to single pixels) and cut at the preset's flux cut. A model may also carry,
 per foreground X, a harmonic mixing X' = X + synth((beta_l - 1) X_lm + alpha_l kappa_lm) fitted
