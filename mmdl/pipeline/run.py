@@ -356,8 +356,9 @@ class Realization:
                 raw[0][a:b] = np.where(keep, raw[0][a:b], kappa[a:b])
 
     def stage_corrections(self):
-        """Transfer functions, source corrections and the kappa mixing, streaming through the work
-        arrays; only the 2-D Fourier filter (when the model has one) holds one full map and its FFT."""
+        """Pixel tables, transfer functions, source corrections and the kappa mixing (in that order),
+        streaming through the work arrays; only the 2-D Fourier filter (when the model has one)
+        holds one full map and its FFT."""
 
         raw = self._channels("raw")
         out = self._channels("corrected", self.shape)
