@@ -1,6 +1,6 @@
 """Validate the shipped demo model against a fresh mock sky (issue acceptance; docs/validation.md).
 
-    python scripts/validate_demo.py --root /tmp/demo-val [--seed 1000] [--mock-seed 2000] [--report DIR]
+    python scripts/validate_demo.py --root /tmp/demo-val [--seed 1000] [--mock-seed 2000] [--pairs N] [--report DIR]
 
 Generates one realization with the demo preset (the shipped, calibrated demo model) and stores a
 fresh mock sky at the same resolution, then compares, over the multipoles between a tile
@@ -12,7 +12,10 @@ fresh mock sky at the same resolution, then compares, over the multipoles betwee
 - one-point PDFs of the unit-variance maps (half the L1 distance of histograms) and the 148 GHz
   source counts (dN/dS per deg^2 per flux bin, ratio and distance).
 
-Prints a JSON record (and writes it with ``--json``); ``--report DIR`` also draws ``mmdl report``.
+Prints a JSON record (and writes it with ``--json``); with ``--pairs N`` one record per pair
+(seeds and mock seeds counting up) and a summary: the mean over the pairs, and the largest
+deviation between the mock skies' own spectra, the floor under any one-pair comparison.
+``--report DIR`` also draws ``mmdl report`` for the first pair.
 """
 
 from __future__ import annotations
@@ -61,16 +64,8 @@ def counts(m_uk, area, edges_mjy):
     return n / deg2 / np.diff(edges_mjy)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--root", type=Path, required=True)
-    p.add_argument("--seed", type=int, default=1000)
-    p.add_argument("--mock-seed", type=int, default=2000)
-    p.add_argument("--model", default=None, help="model directory (default: the preset's, i.e. the shipped demo)")
-    p.add_argument("--json", type=Path)
-    p.add_argument("--report", type=Path)
-    args = p.parse_args(argv)
-
+def validate_pair(seed: int, mock_seed: int, root: Path, model=None) -> dict:
+    """One realization against one fresh mock sky: the record described in the module doc."""
     import mmdl
     from mmdl.geometry import fullsky_geometry, row_pixel_area
     from mmdl.mock import mock_sky, store_mock
@@ -81,17 +76,18 @@ def main(argv=None) -> int:
     preset = load_preset("demo")
     shape, wcs = fullsky_geometry(preset.res_arcmin)
     lmax = preset.lmax
-    generate(args.seed, preset="demo", root=args.root, model=args.model, progress=False)
-    if not group_path(args.root, "mock", args.mock_seed, "car").exists():
-        store_mock(mock_sky(args.mock_seed, shape, wcs, lmax), args.root)
-    net = {c: np.asarray(mmdl.open_product(args.seed, c, None if c in ("kappa", "ksz") else 148, root=args.root).values)
+    generate(seed, preset="demo", root=root, model=model, progress=False)
+    if not group_path(root, "mock", mock_seed, "car").exists():
+        store_mock(mock_sky(mock_seed, shape, wcs, lmax), root)
+    net = {c: np.asarray(mmdl.open_product(seed, c, None if c in ("kappa", "ksz") else 148, root=root).values)
            for c in COMPONENTS}
-    ref = {c: np.asarray(mmdl.open_product(args.mock_seed, c, None if c in ("kappa", "ksz") else 148, root=args.root,
+    ref = {c: np.asarray(mmdl.open_product(mock_seed, c, None if c in ("kappa", "ksz") else 148, root=root,
                                            release="mock").values) for c in COMPONENTS}
     edges = np.unique(np.geomspace(42, lmax + 1, 13).astype(int))
     s_net, s_ref = spectra(net, wcs, lmax), spectra(ref, wcs, lmax)
-    record = {"seed": args.seed, "mock_seed": args.mock_seed, "ell_edges": edges.tolist(), "auto": {}, "r": {},
-              "pdf_distance": {}, "counts": {}}
+    record = {"seed": seed, "mock_seed": mock_seed, "ell_edges": edges.tolist(), "auto": {}, "r": {},
+              "pdf_distance": {}, "counts": {},
+              "mock_auto": {c: binned(s_ref[c], edges).tolist() for c in COMPONENTS}}
     for c in COMPONENTS:
         ratio = binned(s_net[c], edges) / binned(s_ref[c], edges)
         record["auto"][c] = {"ratio": np.round(ratio, 3).tolist(), "max_abs_dev": float(np.max(np.abs(ratio - 1)))}
@@ -109,7 +105,41 @@ def main(argv=None) -> int:
         record["counts"][c] = {"flux_edges_mjy": np.round(fedges, 3).tolist(),
                                "ratio": np.round(np.where(ok, cn / np.where(ok, cr, 1), np.nan), 3).tolist(),
                                "median_abs_log10_ratio": float(np.median(np.abs(np.log10(np.maximum(cn[ok], 1e-12) / cr[ok]))))}
-    text = json.dumps(record, indent=1)
+    return record
+
+
+def summarize(records: list[dict]) -> dict:
+    """Over several pairs: the mean auto ratio and mean r difference per bin (their max abs), and
+    the largest pairwise deviation between the mock skies' own spectra (the realization floor)."""
+    out = {"pairs": len(records), "mean_auto_max_abs_dev": {}, "mean_r_max_abs_diff": {}, "mock_vs_mock_max_dev": {}}
+    for c in COMPONENTS:
+        mean = np.mean([r["auto"][c]["ratio"] for r in records], axis=0)
+        out["mean_auto_max_abs_dev"][c] = float(np.max(np.abs(mean - 1)))
+        mocks = np.array([r["mock_auto"][c] for r in records])
+        out["mock_vs_mock_max_dev"][c] = float(np.max(np.abs(mocks[:, None] / mocks[None] - 1))) if len(records) > 1 else None
+    for c in COMPONENTS[1:]:
+        diff = np.mean([np.subtract(r["r"][c]["net"], r["r"][c]["mock"]) for r in records], axis=0)
+        out["mean_r_max_abs_diff"][c] = float(np.max(np.abs(diff)))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--mock-seed", type=int, default=2000)
+    p.add_argument("--pairs", type=int, default=1,
+                   help="validate seeds seed.. seed+N-1 against mock-seed.. mock-seed+N-1, and summarize")
+    p.add_argument("--model", default=None, help="model directory (default: the preset's, i.e. the shipped demo)")
+    p.add_argument("--json", type=Path)
+    p.add_argument("--report", type=Path)
+    args = p.parse_args(argv)
+    if args.pairs < 1:
+        p.error(f"--pairs must be at least 1; got {args.pairs}")
+
+    records = [validate_pair(args.seed + k, args.mock_seed + k, args.root, args.model) for k in range(args.pairs)]
+    result = records[0] if args.pairs == 1 else {"pairs": records, "summary": summarize(records)}
+    text = json.dumps(result, indent=1)
     print(text)
     if args.json:
         args.json.write_text(text)
