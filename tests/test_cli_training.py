@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 import zarr
 
 import mmdl
@@ -124,3 +125,15 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
                  "--work", str(tmp_path / "work"), "--s10", str(tmp_path / "s10")]) == 0
     with np.load(calibrated / "calibration.npz") as f:
         assert "mix_tsz_alpha" in f.files and not np.allclose(f["mix_tsz_beta"], cal["mix_tsz_beta"])
+    # now the seeds carry the S10 sky's kappa and ksz power (its Jy/sr read back in uK) and its
+    # kappa-ksz correlation (sigma_l = 10 here)
+    got = []
+    for seed in (0, 1):
+        real = Realization(seed, preset=str(preset), root=tmp_path / "run-s10", model=str(calibrated))
+        real.run(stop_after="corrections", progress=False)
+        got.append(_r_and_power([a[:] for a in real._channels("corrected")], 312))
+    r_s10, p_s10 = _r_and_power(refs[0], 312)
+    assert np.mean([g[1][0] for g in got]) / p_s10[0] == pytest.approx(1.0, abs=0.05)
+    # (sigma_l = 10 over a random network's tile harmonics leaves ~10 %; a units slip would be 1e2+)
+    assert np.mean([g[1][1] for g in got]) / p_s10[1] == pytest.approx(1.0, abs=0.2)
+    assert np.mean([g[0][0] for g in got]) == pytest.approx(r_s10[0], abs=0.05)
