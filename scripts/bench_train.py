@@ -13,28 +13,15 @@ VAEGAN 50 + 13 epochs of 200,000).
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
+from bench_inference import median_time  # scripts/ is on sys.path when run as a script
 
 from mmdl import nets
 from mmdl.train.wgan import Trainer, WGANConfig
 
 PAPER_SAMPLES = {"dcgan": 30 * 200_000, "pixgan": 6 * 800_000, "vaegan": 63 * 200_000}
-
-
-def _median_time(fn, n: int) -> float:
-    fn()  # warm-up
-    out = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        out.append(time.perf_counter() - t0)
-    return statistics.median(out)
 
 
 def main(argv=None) -> int:
@@ -68,9 +55,9 @@ def main(argv=None) -> int:
             tr.batch = 0  # a batch with the generator step
             tr.step()
 
-        t_fwd = _median_time(forward, args.batches)
-        t_c = _median_time(critic_batch, args.batches)
-        t_g = max(_median_time(both_batch, args.batches) - t_c, 0.0)
+        t_fwd = median_time(forward, args.batches)
+        t_c = median_time(critic_batch, args.batches)
+        t_g = max(median_time(both_batch, args.batches) - t_c, 0.0)
         t_train = t_c + t_g / tr.cfg.n_critic
         hours = PAPER_SAMPLES[kind] / 32 * t_train / 3600
         total += hours

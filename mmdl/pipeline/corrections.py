@@ -53,17 +53,9 @@ def apply_transfer_1d(m, geometry, fl: np.ndarray, lmax: int, out=None) -> np.nd
     up to lmax; analysis and synthesis go band by band, writing into ``out`` (default: new array)."""
     from pixell import curvedsky
 
-    from mmdl.convert import car_map2alm_bands, synthesize_car_rows
-
     lmax = min(lmax, len(fl) - 1)
-    alm = car_map2alm_bands(lambda a, b: np.asarray(m[a:b])[None], geometry, lmax)
-    alm = curvedsky.almxfl(alm[0], fl[: lmax + 1])[None]
-    out = np.empty(m.shape, np.float32) if out is None else out
-    band = 540
-    for y0 in range(0, m.shape[0], band):
-        y1 = min(y0 + band, m.shape[0])
-        out[y0:y1] = synthesize_car_rows(alm, lmax, geometry, y0, y1)[0]
-    return out
+    alm = curvedsky.almxfl(car_alm(m, geometry, lmax), fl[: lmax + 1])
+    return synthesize_into(alm, lmax, geometry, m.shape, out)
 
 
 def car_alm(m, geometry, lmax: int) -> np.ndarray:
@@ -73,6 +65,20 @@ def car_alm(m, geometry, lmax: int) -> np.ndarray:
     return car_map2alm_bands(lambda a, b: np.asarray(m[a:b])[None], geometry, lmax)[0]
 
 
+def synthesize_into(alm: np.ndarray, lmax: int, geometry, shape, out=None, base=None) -> np.ndarray:
+    """The CAR map (ny, nx) of ``alm``, plus ``base`` rows when given, written band by band into
+    ``out`` (default: a new float32 array; may be ``base`` itself)."""
+    from mmdl.convert import synthesize_car_rows
+
+    out = np.empty(shape, np.float32) if out is None else out
+    band = 540
+    for y0 in range(0, shape[0], band):
+        y1 = min(y0 + band, shape[0])
+        rows = synthesize_car_rows(alm[None], lmax, geometry, y0, y1)[0]
+        out[y0:y1] = rows if base is None else np.asarray(base[y0:y1]) + rows
+    return out
+
+
 def apply_kappa_mixing(m, kappa_alm: np.ndarray, geometry, alpha: np.ndarray, beta: np.ndarray, lmax: int,
                        out=None) -> np.ndarray:
     """m + synth((beta - 1) m_lm + alpha kappa_lm) for a full-sky CAR map ``m`` (ny, nx) and the alm
@@ -80,19 +86,12 @@ def apply_kappa_mixing(m, kappa_alm: np.ndarray, geometry, alpha: np.ndarray, be
     band into ``out`` (may be ``m``: the analysis completes before the synthesis writes)."""
     from pixell import curvedsky
 
-    from mmdl.convert import synthesize_car_rows
-
     n = lmax + 1  # a mixing calibrated to a lower lmax is the identity above it
     a, b = np.zeros(n), np.ones(n)
     a[: min(n, len(alpha))] = alpha[:n]
     b[: min(n, len(beta))] = beta[:n]
     delta = curvedsky.almxfl(car_alm(m, geometry, lmax), b - 1.0) + curvedsky.almxfl(kappa_alm, a)
-    out = np.empty(m.shape, np.float32) if out is None else out
-    band = 540
-    for y0 in range(0, m.shape[0], band):
-        y1 = min(y0 + band, m.shape[0])
-        out[y0:y1] = np.asarray(m[y0:y1]) + synthesize_car_rows(delta[None], lmax, geometry, y0, y1)[0]
-    return out
+    return synthesize_into(delta, lmax, geometry, m.shape, out, base=m)
 
 
 def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,

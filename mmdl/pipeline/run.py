@@ -401,12 +401,10 @@ class Realization:
 
     def stage_cmb(self):
         """Lensed CMB on the output rows (the patch's, or the full sky in bands of <= 2 GB)."""
-        from mmdl.convert import car_map2alm_bands
-
         kappa = self._array("corrected_kappa")
         geom = MapGeometry.car(self.shape, self.wcs)
         lmax = self.preset.lmax_cmb
-        kalm = car_map2alm_bands(lambda a, b: kappa[a:b][None], geom, lmax)[0]
+        kalm = car_alm(kappa, geom, lmax)
         rows = (self.cut[0], self.cut[1]) if self.patch else (0, self.shape[0])
         out = self._array("cmb", (3, rows[1] - rows[0], self.shape[1]))
         lensed_cmb(self.seed, kalm, self.shape, self.wcs, lmax, out=out, rows=rows, band_rows=self.lens_band_rows())
