@@ -84,3 +84,28 @@ def tiny_model_and_preset(base):
     preset = base / "tiny.toml"
     preset.write_text(TINY_PRESET)
     return model, preset
+
+
+def tiny_calibration(shape=(675, 1350), lmax=312) -> dict:
+    """Calibration arrays for the tiny preset that exercise every correction the pipeline applies:
+    2-D and 1-D transfer functions, a pixel table, the kappa mixing, source tables with and without
+    the peak collapse (smooth, gentle gains drawn from a fixed generator)."""
+    rng = np.random.default_rng(7)
+    ny, nx = shape
+    ell = np.arange(lmax + 1.0)
+
+    def fourier(n):
+        k = np.abs(np.fft.fftfreq(n))
+        return 1.0 + 0.2 * np.sin(12 * k) * rng.uniform(0.5, 1.0)
+
+    smooth_gain = 1.0 + 0.1 * np.cos(ell / 40.0)
+    fluxes = np.linspace(0.1, 20.0, 41)
+    return {
+        "tf2d_kappa_py": fourier(ny), "tf2d_kappa_px": fourier(nx), "tf1d_kappa": smooth_gain,
+        "tf1d_tsz": smooth_gain[::-1].copy(),
+        "pix_ksz_in": np.linspace(-5.0, 5.0, 21), "pix_ksz_out": 1.2 * np.linspace(-5.0, 5.0, 21) ** 3 / 25.0,
+        "mix_ksz_alpha": 0.5 * np.exp(-ell / 100.0), "mix_ksz_beta": 1.0 + 0.05 * np.sin(ell / 30.0),
+        "src_cib_in": fluxes, "src_cib_out": 0.8 * fluxes, "src_cib_peaks": np.int64(0),
+        "src_radio_in": fluxes, "src_radio_out": 1.5 * fluxes, "src_radio_peaks": np.int64(1),
+        "mix_radio_alpha": 1e-3 * np.exp(-ell / 50.0), "mix_radio_beta": np.ones(lmax + 1),
+    }

@@ -1,0 +1,67 @@
+"""The tiny calibrated pipeline against figures recorded before the issue-14 refactor.
+
+``tests/data/tiny_products.json`` holds, per product of seed 3 of the tiny preset with a model
+that carries every kind of correction (``skies.tiny_calibration``), the float64 sum, the sum of
+squares and 16 fixed pixels, as the pipeline produced them before its modules were reorganised.
+The refactor promised no behaviour change; this test holds it to that (to float32 rounding, so
+that other CPUs' arithmetic passes; on the machine that recorded them the arrays were identical:
+``scripts/product_digest.py``)."""
+
+import json
+
+import numpy as np
+import torch
+from skies import TINY_PRESET, tiny_calibration
+
+import mmdl
+from mmdl import nets, products
+from mmdl.pipeline.model import save_model_dir
+from mmdl.pipeline.run import generate
+
+RECORD = "data/tiny_products.json"
+SEED = 3
+PIXELS = [(y, x) for y in (1, 100, 250, 337, 338, 500, 600, 673) for x in (0, 777)]
+
+
+def summary(root) -> dict:
+    out = {}
+    for p in products.PRODUCTS:
+        m = np.asarray(mmdl.open_product(SEED, p.component, p.frequency, stokes=p.stokes, root=root).values,
+                       np.float64)
+        out[p.key] = {"sum": float(m.sum()), "sum2": float((m * m).sum()),
+                      "pixels": [float(m[y, x]) for y, x in PIXELS]}
+    return out
+
+
+def tiny_calibrated_run(base) -> dict:
+    torch.manual_seed(0)
+    pix = nets.UNetGenerator(base=8, depth=5, max_width=32, tile=32).eval()
+    vae = nets.VAEGANGenerator(base=8, depth=4, tile=32).eval()
+    model = save_model_dir(base / "model", pix, vae, name="tiny-calibrated", trained_on="nothing",
+                           calibration=tiny_calibration())
+    preset = base / "tiny.toml"
+    preset.write_text(TINY_PRESET)
+    generate(SEED, preset=preset, root=base, model=model, progress=False)
+    return summary(base)
+
+
+def test_tiny_calibrated_products_equal_the_recorded_ones(tmp_path, request):
+    record = json.loads((request.path.parent / RECORD).read_text())
+    got = tiny_calibrated_run(tmp_path)
+    assert set(got) == set(record) == {p.key for p in products.PRODUCTS}
+    for key, want in record.items():
+        scale = np.sqrt(want["sum2"] / (675 * 1350)) or 1.0  # the map's rms
+        np.testing.assert_allclose(got[key]["sum2"], want["sum2"], rtol=1e-4, err_msg=key)
+        np.testing.assert_allclose(got[key]["sum"], want["sum"], rtol=1e-4, atol=1e-3 * scale * 675 * 1350,
+                                   err_msg=key)
+        np.testing.assert_allclose(got[key]["pixels"], want["pixels"], rtol=1e-4, atol=1e-4 * scale,
+                                   err_msg=key)
+
+
+if __name__ == "__main__":  # records the figures: python tests/test_pipeline_regression.py DIR
+    import pathlib
+    import sys
+
+    base = pathlib.Path(sys.argv[1])
+    base.mkdir(parents=True, exist_ok=True)
+    (pathlib.Path(__file__).parent / RECORD).write_text(json.dumps(tiny_calibrated_run(base), indent=0))
