@@ -29,15 +29,18 @@ import numpy as np
 
 from mmdl import products
 from mmdl.geometry import col_ra, row_dec, row_pixel_area
+from mmdl.geometry.harmonics import (
+    car_map2alm_bands,
+    healpix_map2alm,
+    healpix_rings,
+    synthesize_car_rows,
+    synthesize_healpix_block,
+    synthesize_healpix_ranges,
+)
 from mmdl.store import DEFAULT_RELEASE, GroupWriter, MapGeometry, component_axis, group_path, root_dir
 
 REFERENCE_RES_ARCMIN = 0.5
 REFERENCE_NSIDE = 8192
-
-
-def threads() -> int:
-    """Threads for ducc0 inside one task (DUCC0_NUM_THREADS, else all cores)."""
-    return int(os.environ.get("DUCC0_NUM_THREADS", "0")) or (os.cpu_count() or 1)
 
 
 def nside_for_res(res_arcmin: float) -> int:
@@ -69,114 +72,6 @@ def target_geometry(source: MapGeometry, target: str) -> MapGeometry:
 
 # ----------------------------------------------------------------------------- harmonic route
 
-def healpix_map2alm(m: np.ndarray, lmax: int, spin: int = 0) -> np.ndarray:
-    """alm (ncomp, nalm) of a RING HEALPix map (spin 0: (npix,); spin 2: (2, npix) Q, U),
-    by healpy with 3 Jacobi iterations."""
-    import healpy as hp
-
-    if spin == 0:
-        return np.atleast_2d(hp.map2alm(np.asarray(m, np.float64), lmax=lmax, iter=3, use_pixel_weights=False))
-    qu = np.asarray(m, np.float64)
-    teb = hp.map2alm([np.zeros_like(qu[0]), qu[0], qu[1]], lmax=lmax, iter=3, pol=True)
-    return np.asarray(teb[1:])
-
-
-def symmetric_row_bands(ny: int, band: int) -> list[np.ndarray]:
-    """Row sets that pair each band of the southern half with its mirror in the northern half, so
-    ducc0 transforms every ring pair (theta, pi - theta) together (half the Legendre work)."""
-    half = ny // 2
-    out = []
-    for a in range(0, half, band):
-        b = min(a + band, half)
-        rows = [np.arange(a, b), np.arange(ny - b, ny - a)]
-        if ny % 2 and b == half:
-            rows.append(np.array([half]))
-        out.append(np.concatenate(rows))
-    if not out:
-        out.append(np.arange(ny))
-    return out
-
-
-def car_map2alm_bands(read_rows, geometry: MapGeometry, lmax: int, spin: int = 0, band: int = 540) -> np.ndarray:
-    """alm (ncomp, nalm) complex64 of a full-sky Fejer1 CAR map read band by band (single precision,
-    as the float32 products; like pixell's ``map2alm`` of a float32 map).
-
-    read_rows(y0, y1) -> (ncomp, y1 - y0, nx). The alm is the sum over row bands of the adjoint
-    synthesis weighted by the Fejer1 quadrature weights (equal to pixell's ``map2alm`` to 1e-14);
-    mirrored bands are transformed together. Memory holds two bands and the alm, never the map.
-    """
-    import ducc0
-
-    ny, nx = geometry.shape
-    weights = ducc0.sht.experimental.get_gridweights("F1", ny) / nx
-    dec, ra = row_dec(geometry.shape, geometry.wcs), col_ra(geometry.shape, geometry.wcs)
-    step = -1 if ra[-1] < ra[0] else 1  # pixell's full-sky RA decreases with column
-    phi0 = np.mod(ra[-1] if step < 0 else ra[0], 2 * np.pi)
-    alm = None
-    for rows in symmetric_row_bands(ny, band):
-        parts = []
-        for run in np.split(rows, np.flatnonzero(np.diff(rows) != 1) + 1):
-            parts.append(np.asarray(read_rows(int(run[0]), int(run[-1]) + 1), dtype=np.float32))
-        data = np.concatenate(parts, axis=1)[..., ::step] * weights[rows][:, None].astype(np.float32)
-        n = len(rows)
-        part = ducc0.sht.adjoint_synthesis(
-            map=data.reshape(data.shape[0], -1), theta=np.pi / 2 - dec[rows], lmax=lmax, mmax=lmax,
-            nphi=np.full(n, nx, dtype=np.uint64), phi0=np.full(n, phi0),
-            ringstart=(np.arange(n) * nx).astype(np.uint64), spin=spin, nthreads=threads())
-        if alm is None:
-            alm = part
-        else:
-            alm += part
-    return alm
-
-
-def _healpix_rings(nside: int):
-    import ducc0
-
-    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
-    return info["theta"], info["nphi"], info["phi0"], info["ringstart"]
-
-
-def synthesize_healpix_ranges(alm: np.ndarray, lmax: int, nside: int, ranges, spin: int = 0) -> list[np.ndarray]:
-    """RING HEALPix pixels of several ranges [(p0, p1), ...] of the map of ``alm`` in one ducc0
-    call over the union of their rings: [(ncomp, p1 - p0) float64, ...]. Passing a range with its
-    mirror (npix - p1, npix - p0) lets ducc0 pair the rings."""
-    import ducc0
-
-    theta, nphi, phi0, start = _healpix_rings(nside)
-    rings = set()
-    for p0, p1 in ranges:
-        r0 = int(np.searchsorted(start, p0, side="right") - 1)
-        r1 = int(np.searchsorted(start, p1 - 1, side="right"))
-        rings.update(range(r0, r1))
-    rings = np.array(sorted(rings))
-    rs = np.concatenate([[0], np.cumsum(nphi[rings])[:-1]]).astype(np.uint64)
-    out = ducc0.sht.synthesis(alm=np.ascontiguousarray(alm), theta=theta[rings], lmax=lmax, mmax=lmax,
-                              nphi=nphi[rings], phi0=phi0[rings], ringstart=rs, spin=spin, nthreads=threads())
-    pos = {int(r): int(o) for r, o in zip(rings, rs)}
-    result = []
-    for p0, p1 in ranges:
-        r0 = int(np.searchsorted(start, p0, side="right") - 1)
-        off = pos[r0] + (p0 - int(start[r0]))
-        result.append(out[:, off:off + (p1 - p0)])
-    return result
-
-
-def synthesize_healpix_block(alm: np.ndarray, lmax: int, nside: int, p0: int, p1: int, spin: int = 0) -> np.ndarray:
-    """Pixels [p0, p1) of the RING-ordered HEALPix map of ``alm``: (ncomp, p1 - p0) float64."""
-    return synthesize_healpix_ranges(alm, lmax, nside, [(p0, p1)], spin)[0]
-
-
-def synthesize_car_rows(alm: np.ndarray, lmax: int, geometry: MapGeometry, y0: int, y1: int, spin: int = 0) -> np.ndarray:
-    """Rows [y0, y1) of the CAR map of ``alm``: (ncomp, y1 - y0, nx) float64."""
-    from pixell import curvedsky, enmap
-
-    bshape, bwcs = enmap.slice_geometry(geometry.shape, geometry.wcs, (slice(y0, y1), slice(None)))
-    band = enmap.zeros((alm.shape[0],) + tuple(bshape[-2:]), bwcs, dtype=np.float64)
-    curvedsky.alm2map(alm if spin else alm[0], band if spin else band[0], spin=spin, method="cyl")
-    return np.asarray(band)
-
-
 # ----------------------------------------------------------------------------- pixel route
 
 def car_to_healpix_pixels(read_rows, source: MapGeometry, nside: int, p0: int, p1: int) -> np.ndarray:
@@ -188,7 +83,7 @@ def car_to_healpix_pixels(read_rows, source: MapGeometry, nside: int, p0: int, p
     import healpy as hp
     from pixell import enmap
 
-    theta, _, _, start = _healpix_rings(nside)
+    theta, _, _, start = healpix_rings(nside)
     r0 = int(np.searchsorted(start, p0, side="right") - 1)
     r1 = int(np.searchsorted(start, p1 - 1, side="right"))
     dec_hi = np.pi / 2 - theta[r0] + 2 * np.pi / (4 * nside)
@@ -218,7 +113,7 @@ def healpix_to_car_pixels(read_pixels, nside: int, target: MapGeometry, y0: int,
     dec_edges = enmap.pix2sky(target.shape, target.wcs, [np.array([y0 - 0.5, y1 - 0.5]), np.zeros(2)])[0]
     th_lo = np.pi / 2 - dec_edges.max() - 2 * np.pi / (4 * nside)
     th_hi = np.pi / 2 - dec_edges.min() + 2 * np.pi / (4 * nside)
-    theta, _, _, start = _healpix_rings(nside)
+    theta, _, _, start = healpix_rings(nside)
     r0 = max(int(np.searchsorted(theta, th_lo)) - 1, 0)
     r1 = min(int(np.searchsorted(theta, th_hi)) + 1, len(theta))
     p0 = int(start[r0])
@@ -260,7 +155,8 @@ def cached_alm(root, release: str, seed: int, component: str, source: str, stoke
     geometry = MapGeometry.from_attrs(maps[0].attrs["geometry"])
     lmax = lmax_for(component, geometry)
     if geometry.pixelization == "car":
-        alm = car_map2alm_bands(lambda y0, y1: np.stack([m[y0:y1].values for m in maps]), geometry, lmax, spin)
+        alm = car_map2alm_bands(lambda y0, y1: np.stack([m[y0:y1].values for m in maps]), geometry.shape,
+                                geometry.wcs, lmax, spin)
     else:
         m = np.stack([np.asarray(x.values) for x in maps])
         alm = healpix_map2alm(m if spin else m[0], lmax, spin)
@@ -335,7 +231,7 @@ def converted_product(root, release: str, seed: int, component: str, frequency=N
         else:
             def compute_block(a, b, alm_info):
                 alm, lmax, spin = alm_info
-                return synthesize_car_rows(alm, lmax, tgeom, a, b, spin)[comp_index].astype(np.float32)
+                return synthesize_car_rows(alm, lmax, tgeom.shape, tgeom.wcs, a, b, spin)[comp_index].astype(np.float32)
     else:
         if target == "healpix":
             def compute_block(a, b):

@@ -67,11 +67,11 @@ def _r_and_power(maps, lmax, lo=30, hi=250):
     from pixell import curvedsky
 
     from mmdl.geometry import fullsky_geometry
-    from mmdl.pipeline.corrections import car_alm
+    from mmdl.geometry.harmonics import car_alm
     from mmdl.store import MapGeometry
 
     geom = MapGeometry.car(*fullsky_geometry(16.0))
-    alms = [car_alm(np.asarray(m, np.float32), geom, lmax) for m in maps]
+    alms = [car_alm(np.asarray(m, np.float32), geom.shape, geom.wcs, lmax) for m in maps]
     cl = [curvedsky.alm2cl(a)[lo:hi].sum() for a in alms]
     r = [curvedsky.alm2cl(alms[0], a)[lo:hi].sum() / np.sqrt(cl[0] * c) for a, c in zip(alms, cl, strict=True)]
     return np.array(r[1:]), np.array(cl)

@@ -82,13 +82,14 @@ def test_source_rows_with_a_halo_equal_the_whole_map():
 
 
 def test_kappa_mixing_shorter_than_lmax_is_the_identity_above_it():
-    from mmdl.pipeline.corrections import apply_kappa_mixing, car_alm
+    from mmdl.geometry.harmonics import car_alm
+    from mmdl.pipeline.corrections import apply_kappa_mixing
 
     shape, wcs = fullsky_geometry(16.0)
     geom = MapGeometry.car(shape, wcs)
     k = _band_limited(shape, wcs, seed=1).astype(np.float32)
     x = _band_limited(shape, wcs, seed=2).astype(np.float32)
-    out = apply_kappa_mixing(x, car_alm(k, geom, 200), geom, np.zeros(101), np.full(101, 2.0), 200)
-    ratio = curvedsky.alm2cl(car_alm(out, geom, 200)) / curvedsky.alm2cl(car_alm(x, geom, 200))
+    out = apply_kappa_mixing(x, car_alm(k, geom.shape, geom.wcs, 200), geom, np.zeros(101), np.full(101, 2.0), 200)
+    ratio = curvedsky.alm2cl(car_alm(out, geom.shape, geom.wcs, 200)) / curvedsky.alm2cl(car_alm(x, geom.shape, geom.wcs, 200))
     np.testing.assert_allclose(ratio[10:101], 4.0, rtol=1e-3)
     np.testing.assert_allclose(ratio[101:200], 1.0, rtol=1e-3)

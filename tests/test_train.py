@@ -217,7 +217,8 @@ def test_kappa_mixing_gives_the_reference_auto_and_cross_spectra():
 
 
 def test_kappa_mixing_fitted_on_maps_restores_r_on_a_new_realization():
-    from mmdl.pipeline.corrections import apply_kappa_mixing, car_alm
+    from mmdl.geometry.harmonics import car_alm
+    from mmdl.pipeline.corrections import apply_kappa_mixing
 
     shape, wcs = fullsky_geometry(60.0)
     geom = MapGeometry.car(shape, wcs)
@@ -231,13 +232,13 @@ def test_kappa_mixing_fitted_on_maps_restores_r_on_a_new_realization():
 
     nets_ = [sky(s, -0.2, 3.0) for s in range(4)]
     refs = [sky(50 + s, 0.6, 2.0) for s in range(4)]
-    spectra = [transfer.pair_spectra([car_alm(k, geom, lmax) for k, _ in pairs], [car_alm(x, geom, lmax) for _, x in pairs])
+    spectra = [transfer.pair_spectra([car_alm(k, geom.shape, geom.wcs, lmax) for k, _ in pairs], [car_alm(x, geom.shape, geom.wcs, lmax) for _, x in pairs])
                for pairs in (nets_, refs)]
     alpha, beta = transfer.kappa_mixing(*spectra)
     k, x = sky(500, -0.2, 3.0)  # a new network realization
-    kalm = car_alm(k, geom, lmax)
+    kalm = car_alm(k, geom.shape, geom.wcs, lmax)
     fixed = apply_kappa_mixing(x, kalm, geom, alpha, beta, lmax)
-    xalm = car_alm(fixed, geom, lmax)
+    xalm = car_alm(fixed, geom.shape, geom.wcs, lmax)
     sl = slice(10, 70)
     cxx, ckx, ckk_ = curvedsky.alm2cl(xalm)[sl].sum(), curvedsky.alm2cl(kalm, xalm)[sl].sum(), curvedsky.alm2cl(kalm)[sl].sum()
     assert ckx / np.sqrt(cxx * ckk_) == pytest.approx(0.6, abs=0.04)  # 3 sigma for 4800 modes

@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from mmdl.geometry.harmonics import car_alm, synthesize_into
 from mmdl.sky import apply_flux_cut, cib_flux_correction, mjy_to_uk, radio_flux_correction, uk_to_mjy
 from mmdl.sky.sources import collapse_peaks, map_fluxes
 
@@ -54,29 +55,8 @@ def apply_transfer_1d(m, geometry, fl: np.ndarray, lmax: int, out=None) -> np.nd
     from pixell import curvedsky
 
     lmax = min(lmax, len(fl) - 1)
-    alm = curvedsky.almxfl(car_alm(m, geometry, lmax), fl[: lmax + 1])
-    return synthesize_into(alm, lmax, geometry, m.shape, out)
-
-
-def car_alm(m, geometry, lmax: int) -> np.ndarray:
-    """alm (nalm,) complex64 of a full-sky CAR map (array, memmap or zarr array), read in row bands."""
-    from mmdl.convert import car_map2alm_bands
-
-    return car_map2alm_bands(lambda a, b: np.asarray(m[a:b])[None], geometry, lmax)[0]
-
-
-def synthesize_into(alm: np.ndarray, lmax: int, geometry, shape, out=None, base=None) -> np.ndarray:
-    """The CAR map (ny, nx) of ``alm``, plus ``base`` rows when given, written band by band into
-    ``out`` (default: a new float32 array; may be ``base`` itself)."""
-    from mmdl.convert import synthesize_car_rows
-
-    out = np.empty(shape, np.float32) if out is None else out
-    band = 540
-    for y0 in range(0, shape[0], band):
-        y1 = min(y0 + band, shape[0])
-        rows = synthesize_car_rows(alm[None], lmax, geometry, y0, y1)[0]
-        out[y0:y1] = rows if base is None else np.asarray(base[y0:y1]) + rows
-    return out
+    alm = curvedsky.almxfl(car_alm(m, geometry.shape, geometry.wcs, lmax), fl[: lmax + 1])
+    return synthesize_into(alm, lmax, geometry.shape, geometry.wcs, out)
 
 
 def apply_kappa_mixing(m, kappa_alm: np.ndarray, geometry, alpha: np.ndarray, beta: np.ndarray, lmax: int,
@@ -90,8 +70,8 @@ def apply_kappa_mixing(m, kappa_alm: np.ndarray, geometry, alpha: np.ndarray, be
     a, b = np.zeros(n), np.ones(n)
     a[: min(n, len(alpha))] = alpha[:n]
     b[: min(n, len(beta))] = beta[:n]
-    delta = curvedsky.almxfl(car_alm(m, geometry, lmax), b - 1.0) + curvedsky.almxfl(kappa_alm, a)
-    return synthesize_into(delta, lmax, geometry, m.shape, out, base=m)
+    delta = curvedsky.almxfl(car_alm(m, geometry.shape, geometry.wcs, lmax), b - 1.0) + curvedsky.almxfl(kappa_alm, a)
+    return synthesize_into(delta, lmax, geometry.shape, geometry.wcs, out, base=m)
 
 
 def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,

@@ -26,6 +26,7 @@ import numpy as np
 
 from mmdl import __version__, products
 from mmdl.geometry import fullsky_geometry, row_pixel_area, tiling_for
+from mmdl.geometry.harmonics import car_alm
 from mmdl.pipeline import bands as bandlib
 from mmdl.pipeline.cmb import lensed_cmb
 from mmdl.pipeline.corrections import (
@@ -33,7 +34,6 @@ from mmdl.pipeline.corrections import (
     apply_pixel_table,
     apply_transfer_1d,
     apply_transfer_2d,
-    car_alm,
     correct_source_rows,
 )
 from mmdl.pipeline.frequencies import block_indices, sources_at, tsz_at
@@ -394,7 +394,7 @@ class Realization:
                                                                  self.preset.flux_cut_mjy, cal)
         mixed = [c for c, name in enumerate(NET) if f"mix_{name}_beta" in cal]
         if mixed:
-            kalm = car_alm(out[NET.index("kappa")], geom, lmax)
+            kalm = car_alm(out[NET.index("kappa")], geom.shape, geom.wcs, lmax)
             for c in mixed:
                 apply_kappa_mixing(out[c], kalm, geom, cal[f"mix_{NET[c]}_alpha"], cal[f"mix_{NET[c]}_beta"], lmax,
                                    out=out[c])
@@ -404,7 +404,7 @@ class Realization:
         kappa = self._array("corrected_kappa")
         geom = MapGeometry.car(self.shape, self.wcs)
         lmax = self.preset.lmax_cmb
-        kalm = car_alm(kappa, geom, lmax)
+        kalm = car_alm(kappa, geom.shape, geom.wcs, lmax)
         rows = (self.cut[0], self.cut[1]) if self.patch else (0, self.shape[0])
         out = self._array("cmb", (3, rows[1] - rows[0], self.shape[1]))
         lensed_cmb(self.seed, kalm, self.shape, self.wcs, lmax, out=out, rows=rows, band_rows=self.lens_band_rows())

@@ -186,12 +186,12 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     occupied pixels (else to its pixels), then (``mixing``) the kappa mixing.
     Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper."""
     from mmdl.geometry import fullsky_geometry, row_pixel_area
+    from mmdl.geometry.harmonics import car_alm
     from mmdl.mock import mock_sky
     from mmdl.pipeline.corrections import (
         apply_pixel_table,
         apply_transfer_1d,
         apply_transfer_2d,
-        car_alm,
         correct_sources,
     )
     from mmdl.pipeline.presets import load_preset
@@ -225,12 +225,12 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     report["kappa"] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
     kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom, fit["tf1d"], lmax)
              for n in nets]
-    k_net = [car_alm(k, geom, lmax) for k in kappa]
-    k_ref = [car_alm(r[ik], geom, lmax) for r in refs]
+    k_net = [car_alm(k, geom.shape, geom.wcs, lmax) for k in kappa]
+    k_ref = [car_alm(r[ik], geom.shape, geom.wcs, lmax) for r in refs]
 
     def mix(c, corrected):
-        x_net = [car_alm(m, geom, lmax) for m in corrected]
-        x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom, lmax) for r in refs]
+        x_net = [car_alm(m, geom.shape, geom.wcs, lmax) for m in corrected]
+        x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom.shape, geom.wcs, lmax) for r in refs]
         alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l)
         cal[f"mix_{c}_alpha"], cal[f"mix_{c}_beta"] = alpha, beta
         report[c]["median_mix_beta_l50+"] = float(np.median(beta[50:]))
