@@ -1,8 +1,10 @@
 """The 29 products of a realization, read from the declarative spec ``data/products.toml``.
 
 ``PRODUCTS`` is the tuple of product records; ``COMPONENTS`` maps a component name to its spec;
-``FREQUENCIES_GHZ`` are the six frequencies; ``NETWORK_CHANNELS`` is the channel order inside the
-networks. Nothing else in mmdl hard-codes these lists.
+``FREQUENCIES_GHZ`` are the six frequencies and ``REFERENCE_FREQUENCY_GHZ`` the one the networks
+work at; ``NETWORK_CHANNELS`` is the channel order inside the networks, ``SMOOTH_FIELDS`` its
+smooth fields (harmonic conversion) and ``SOURCE_MAPS`` its point-source maps (scaled by spectral
+indices). Nothing else in mmdl hard-codes these lists.
 """
 
 from __future__ import annotations
@@ -96,6 +98,10 @@ PRODUCTS: tuple[Product, ...] = tuple(p for c in COMPONENTS.values() for p in _e
 NETWORK_CHANNELS: tuple[str, ...] = tuple(
     c.name for c in sorted(COMPONENTS.values(), key=lambda c: c.network_channel) if c.network_channel >= 0
 )
+
+
+SMOOTH_FIELDS: tuple[str, ...] = tuple(c for c in NETWORK_CHANNELS if COMPONENTS[c].conversion == "harmonic")
+SOURCE_MAPS: tuple[str, ...] = tuple(c for c in NETWORK_CHANNELS if COMPONENTS[c].scaling == "spectral_index")
 
 
 def component(name: str) -> Component:
