@@ -297,7 +297,7 @@ def _cmd_calibrate(args) -> int:
 
     from mmdl.pipeline.model import load_model
     from mmdl.pipeline.presets import load_preset
-    from mmdl.train.transfer import calibrate_model, s10_reference
+    from mmdl.train.calibrate import calibrate_model, s10_reference
 
     preset = load_preset(args.preset)
     model = load_model(args.model)

@@ -10,7 +10,7 @@ Phases (each resumable; rerun the same command after a kill):
    again at will, the S10 sky cannot);
 2. ``train``: steps 2 (PIXGAN) and 3 (VAEGAN, tSZ curriculum) of the paper's recipe at demo size;
 3. ``calibrate``: transfer functions and source-count corrections from pipeline runs of the trained
-   networks against fresh mock skies (``mmdl.train.transfer``); writes the model directory.
+   networks against fresh mock skies (``mmdl.train.calibrate``); writes the model directory.
 
 The model is trained on the mmdl mock sky, not on the S10 simulation: it is labelled so everywhere.
 """
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
         recipe.save_model(args.work / "uncalibrated", name="demo", description="demo model, uncalibrated",
                           trained_on=TRAINED_ON)
     if args.phase in ("calibrate", "all"):
-        from mmdl.train.transfer import calibrate_model
+        from mmdl.train.calibrate import calibrate_model
 
         t = time.perf_counter()
         calibration, report = calibrate_model(args.work / "uncalibrated", args.work / "calibration",

@@ -86,7 +86,7 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     from mmdl.geometry import fullsky_geometry
     from mmdl.mock import MockConfig, mock_sky, write_s10
     from mmdl.pipeline.run import Realization
-    from mmdl.train.transfer import calibrate_model
+    from mmdl.train.calibrate import calibrate_model
 
     model, preset = tiny_model_and_preset(tmp_path)
     shape, wcs = fullsky_geometry(16.0)

@@ -10,7 +10,7 @@ from scipy.stats import skew
 from mmdl.geometry import fullsky_geometry
 from mmdl.mock import MockConfig, SourceModel, mock_sky, power_law_fluxes
 from mmdl.sky import spectral_index_table, theory_spectra
-from mmdl.train import calibrate
+from mmdl.train import spectral_tables
 
 RES, LMAX = 16.0, 312
 FAST = MockConfig(cib=SourceModel(60.0, 0.05, 300.0, 2.5, 1.5))
@@ -79,9 +79,9 @@ def test_power_law_counts():
         assert abs(np.mean(s > x) - expect) < 5 * np.sqrt(expect / len(s))
 
 
-def test_calibrate_recovers_the_index_distribution_the_mock_drew_from(sky):
+def test_spectral_tables_recover_the_index_distribution_the_mock_drew_from(sky):
     for comp in ("cib", "radio"):
-        mean, cov, n = calibrate.spectral_index_statistics(sky.catalogs[comp].flux, flux_cut_mjy=7.0)
+        mean, cov, n = spectral_tables.spectral_index_statistics(sky.catalogs[comp].flux, flux_cut_mjy=7.0)
         true_mean, true_cov = spectral_index_table(comp)
         assert n > 1000
         np.testing.assert_array_less(np.abs(mean - true_mean), 5 * np.sqrt(np.diag(true_cov) / n))
@@ -90,8 +90,8 @@ def test_calibrate_recovers_the_index_distribution_the_mock_drew_from(sky):
         np.testing.assert_array_less(np.abs(cov - true_cov), 5 * err)
 
 
-def test_calibrate_refuses_too_few_sources():
+def test_spectral_tables_refuse_too_few_sources():
     with pytest.raises(ValueError, match="too few"):
-        calibrate.spectral_index_statistics(np.full((3, 6), 1.0))
+        spectral_tables.spectral_index_statistics(np.full((3, 6), 1.0))
     with pytest.raises(ValueError, match=r"\(n, 6\)"):
-        calibrate.spectral_indices(np.ones((3, 5)))
+        spectral_tables.spectral_indices(np.ones((3, 5)))

@@ -12,7 +12,7 @@ from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d
 from mmdl.sky import theory_spectra
 from mmdl.sky.sources import map_fluxes
 from mmdl.store import MapGeometry
-from mmdl.train import transfer
+from mmdl.train import calibrate
 from mmdl.train.recipe import tsz_curriculum
 from mmdl.train.wgan import Trainer, WGANConfig, gradient_penalty, variance_loss
 
@@ -139,15 +139,15 @@ def test_calibration_restores_a_known_power_suppression():
     # alone, the 1-D transfer function is sqrt(C_ref / C_net) = 1 / suppression (smoothed, sigma_l = 10)
     from scipy.ndimage import gaussian_filter1d
 
-    tf = transfer.transfer_1d(cl, cl * suppression**2)
+    tf = calibrate.transfer_1d(cl, cl * suppression**2)
     ok = (ell >= 20) & (ell <= 60)
     np.testing.assert_allclose(tf[ok], gaussian_filter1d(1 / suppression[2:], 10, mode="nearest")[ok[2:]], rtol=1e-3)
     # a monopole the reference lacks is removed; one it has is rescaled
-    offset = transfer.transfer_1d(np.r_[0.0, 0.0, cl[2:]], np.r_[4.0, 1.0, cl[2:]])
+    offset = calibrate.transfer_1d(np.r_[0.0, 0.0, cl[2:]], np.r_[4.0, 1.0, cl[2:]])
     assert offset[0] == 0 and offset[1] == 0
-    assert transfer.transfer_1d(np.r_[1.0, 0.0, cl[2:]], np.r_[4.0, 0.0, cl[2:]])[0] == 0.5
+    assert calibrate.transfer_1d(np.r_[1.0, 0.0, cl[2:]], np.r_[4.0, 0.0, cl[2:]])[0] == 0.5
     # the 2-D filter, then the 1-D one on the 2-D-corrected maps, restore the power of a new realization
-    fit = transfer.fit_smooth_transfer(nets_, refs, wcs, lmax)
+    fit = calibrate.fit_smooth_transfer(nets_, refs, wcs, lmax)
     geom = MapGeometry.car(shape, wcs)
     alm = curvedsky.rand_alm(cl, lmax=lmax, seed=100)  # a new realization
     m = np.asarray(curvedsky.alm2map(curvedsky.almxfl(alm, suppression), enmap.zeros(shape, wcs)))
@@ -162,7 +162,7 @@ def test_source_table_maps_network_counts_onto_the_reference():
     rng = np.random.default_rng(0)
     ref = np.where(rng.uniform(size=400_000) < 0.1, rng.pareto(1.5, 400_000) + 0.1, 0.0)
     net = np.where(rng.uniform(size=400_000) < 0.3, 2.0 * rng.pareto(2.5, 400_000) ** 0.7 + 0.02, 0.0)
-    tin, tout = transfer.source_table([net], [ref])
+    tin, tout = calibrate.source_table([net], [ref])
     assert np.all(np.diff(tin) > 0) and np.all(np.diff(tout) >= 0)
     fresh = np.where(rng.uniform(size=400_000) < 0.3, 2.0 * rng.pareto(2.5, 400_000) ** 0.7 + 0.02, 0.0)
     mapped = map_fluxes(fresh, tin, tout)
@@ -209,7 +209,7 @@ def test_kappa_mixing_gives_the_reference_auto_and_cross_spectra():
     # network: the foreground is too weakly (and oppositely) correlated and too bright; reference: r = 0.6
     net = (ckk, -0.1 * ckk * 3, 9 * ckk)
     ref = (ckk, 0.6 * ckk * 2, 4 * ckk)
-    alpha, beta = transfer.kappa_mixing(net, ref, sigma_l=1e-3)
+    alpha, beta = calibrate.kappa_mixing(net, ref, sigma_l=1e-3)
     xx = alpha**2 * net[0] + 2 * alpha * beta * net[1] + beta**2 * net[2]
     kx = alpha * net[0] + beta * net[1]
     np.testing.assert_allclose(xx[2:], ref[2][2:], rtol=1e-6)
@@ -232,9 +232,9 @@ def test_kappa_mixing_fitted_on_maps_restores_r_on_a_new_realization():
 
     nets_ = [sky(s, -0.2, 3.0) for s in range(4)]
     refs = [sky(50 + s, 0.6, 2.0) for s in range(4)]
-    spectra = [transfer.pair_spectra([car_alm(k, geom.shape, geom.wcs, lmax) for k, _ in pairs], [car_alm(x, geom.shape, geom.wcs, lmax) for _, x in pairs])
+    spectra = [calibrate.pair_spectra([car_alm(k, geom.shape, geom.wcs, lmax) for k, _ in pairs], [car_alm(x, geom.shape, geom.wcs, lmax) for _, x in pairs])
                for pairs in (nets_, refs)]
-    alpha, beta = transfer.kappa_mixing(*spectra)
+    alpha, beta = calibrate.kappa_mixing(*spectra)
     k, x = sky(500, -0.2, 3.0)  # a new network realization
     kalm = car_alm(k, geom.shape, geom.wcs, lmax)
     fixed = apply_kappa_mixing(x, kalm, geom, alpha, beta, lmax)
@@ -251,7 +251,7 @@ def test_pixel_table_maps_a_signed_distribution_onto_the_reference():
     rng = np.random.default_rng(2)
     ref = -rng.exponential(2.0, 300_000) + 0.3 * rng.standard_normal(300_000)  # a tSZ-like decrement tail
     net = 0.2 * rng.standard_normal(300_000) - 0.05
-    tin, tout = transfer.pixel_table(net, ref)
+    tin, tout = calibrate.pixel_table(net, ref)
     assert np.all(np.diff(tin) > 0) and np.all(np.diff(tout) >= 0)
     fresh = apply_pixel_table(0.2 * rng.standard_normal(300_000) - 0.05, tin, tout)
     for q in (0.001, 0.01, 0.1, 0.5, 0.9, 0.99):

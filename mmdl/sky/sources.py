@@ -35,7 +35,7 @@ def apply_flux_cut(flux_mjy, cut_mjy=FLUX_CUT_MJY):
 
 
 def map_fluxes(flux: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) -> np.ndarray:
-    """Apply a model's source quantile table (made by ``mmdl.train.transfer``) to fluxes [mJy]:
+    """Apply a model's source quantile table (made by ``mmdl.train.calibrate``) to fluxes [mJy]:
     interpolated inside, proportional below the first and above the last entry; zero stays zero."""
     flux = np.asarray(flux, np.float64)
     out = np.interp(flux, table_in, table_out)

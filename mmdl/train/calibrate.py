@@ -1,47 +1,286 @@
-"""Spectral-index statistics from a source catalogue, as the paper's appendix table was made.
+"""Calibration of the pipeline's corrections for a trained model (paper section 3.5).
 
-alpha_nu = ln(S_nu / S_148) / ln(nu / 148) per source, for sources with 0 < S_148 <= the flux cut
-(7 mJy) and positive flux at every frequency; the table is the mean vector and covariance matrix over
-nu = 30, 90, 219, 277, 350 GHz.
+For several seeds the pipeline runs the model up to the raw stitched maps; fresh training skies
+(mock) at the same resolution are the reference. Then, for kappa, ksz and tsz:
+
+- the 2-D transfer function: the separable fit outer(py, px) of sqrt(P_ref / P_net) over the
+  full-map 2-D Fourier power (averaged over realizations), which absorbs the tiling's anisotropy;
+- the 1-D transfer function: sqrt(C_ref / C_net) of the 2-D-corrected maps, averaged over
+  realizations and Gaussian-smoothed with sigma_l = 10;
+
+and for cib and radio the source-count correction: the monotone map of network pixel fluxes (or of
+the network's collapsed peaks) onto the reference's at equal quantiles (mJy at 148 GHz), applied
+before the flux cut. Beyond the paper, the kappa mixing (:func:`kappa_mixing`) gives ksz, tsz, cib
+and radio the reference's cross spectrum with kappa as well as its auto spectrum, and a pixel
+table (:func:`pixel_table`) maps the raw tSZ values onto the reference's before the filters. Everything is
+saved as the arrays ``mmdl.pipeline.model`` reads (``calibration.npz``).
 """
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 
-from mmdl.products import FREQUENCIES_GHZ as CATALOG_FREQUENCIES
-from mmdl.sky.spectral_index import SPECTRAL_INDEX_FREQUENCIES_GHZ
+from mmdl.products import NETWORK_CHANNELS
+
+SMOOTH = ("kappa", "ksz", "tsz")
+SOURCES = ("cib", "radio")
+SIGMA_L = 10.0
 
 
-def spectral_indices(flux: np.ndarray, flux_cut_mjy: float = 7.0) -> np.ndarray:
-    """(n_selected, 5) indices from fluxes (n, 6) [mJy] at ``CATALOG_FREQUENCIES``."""
-    flux = np.asarray(flux, np.float64)
-    if flux.ndim != 2 or flux.shape[1] != len(CATALOG_FREQUENCIES):
-        raise ValueError(f"fluxes must be (n, {len(CATALOG_FREQUENCIES)}) at {CATALOG_FREQUENCIES} GHz; got {flux.shape}")
-    s148 = flux[:, CATALOG_FREQUENCIES.index(148)]
-    keep = (s148 > 0) & (s148 <= flux_cut_mjy) & np.all(flux > 0, axis=1)
-    cols = [CATALOG_FREQUENCIES.index(nu) for nu in SPECTRAL_INDEX_FREQUENCIES_GHZ]
-    nus = np.array(SPECTRAL_INDEX_FREQUENCIES_GHZ, float)
-    return np.log(flux[keep][:, cols] / s148[keep, None]) / np.log(nus / 148.0)
+def separable_fit(ratio: np.ndarray, weight: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """outer(a, b) ~ ratio by weighted least squares in log space, on (ny, nx//2+1) rfft2 bins
+    (weights: e.g. the reference power, so empty bins do not count); returns (py (ny,), px_half)."""
+    w = np.where(np.isfinite(ratio) & (ratio > 0), weight, 0.0)
+    lr = np.log(np.where(w > 0, ratio, 1.0))
+    a = np.zeros(ratio.shape[0])
+    b = np.zeros(ratio.shape[1])
+    for _ in range(iterations):  # alternating weighted means converge to the least-squares fit
+        a = (w * (lr - b[None])).sum(1) / np.maximum(w.sum(1), 1e-300)
+        b = (w * (lr - a[:, None])).sum(0) / np.maximum(w.sum(0), 1e-300)
+    return np.exp(a), np.exp(b)
 
 
-def spectral_index_statistics(flux: np.ndarray, flux_cut_mjy: float = 7.0) -> tuple[np.ndarray, np.ndarray, int]:
-    """(mean (5,), covariance (5, 5), number of sources used) of the spectral indices."""
-    alpha = spectral_indices(flux, flux_cut_mjy)
-    if len(alpha) < 10:
-        raise ValueError(f"only {len(alpha)} sources with 0 < S_148 <= {flux_cut_mjy} mJy: too few for a covariance")
-    return alpha.mean(axis=0), np.cov(alpha, rowvar=False), len(alpha)
+def full_px(px_half: np.ndarray, nx: int) -> np.ndarray:
+    """A full numpy-FFT-order filter (nx,) from its non-negative-frequency half (nx//2+1,)."""
+    out = np.empty(nx)
+    out[: nx // 2 + 1] = px_half
+    k = np.arange(nx // 2 + 1, nx)
+    out[k] = px_half[nx - k]
+    return out
 
 
-def write_spectral_index_table(path, tables: dict, description: str) -> Path:
-    """Write {'cib': (mean, cov, n), 'radio': ...} in the form of ``mmdl/data/spectral_indices.json``."""
-    out = {"description": description, "frequencies_ghz": list(SPECTRAL_INDEX_FREQUENCIES_GHZ),
-           "reference_frequency_ghz": 148}
-    for comp, (mean, cov, n) in tables.items():
-        out[comp] = {"mean": np.asarray(mean).tolist(), "cov": np.asarray(cov).tolist(), "n_sources": int(n)}
-    path = Path(path)
-    path.write_text(json.dumps(out, indent=1))
-    return path
+def transfer_1d(cl_ref: np.ndarray, cl_net: np.ndarray, sigma_l: float = SIGMA_L) -> np.ndarray:
+    """sqrt(C_ref / C_net), Gaussian-smoothed in ell for ell >= 2; the monopole and dipole are the
+    unsmoothed ratios (so a network offset the reference lacks is removed: kappa and kSZ average
+    to zero, tSZ keeps its decrement); 1 where either spectrum vanishes."""
+    from scipy.ndimage import gaussian_filter1d
+
+    tf = np.ones(len(cl_ref))
+    ok = (cl_net > 0) & (cl_ref >= 0)
+    tf[ok] = np.sqrt(cl_ref[ok] / cl_net[ok])
+    tf[2:] = gaussian_filter1d(tf[2:], sigma_l, mode="nearest")
+    return tf
+
+
+def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L):
+    """Harmonic mixing X' = alpha_l kappa + beta_l X that gives the network pair (kappa, X) the
+    reference's auto and cross spectra: the 2-point generalisation of :func:`transfer_1d`.
+
+    ``cl_net``, ``cl_ref``: (C^kk, C^kX, C^XX), each (lmax + 1,), averaged over realizations. With the
+    Cholesky factors L = [[a, 0], [b, c]] of [[C^kk, C^kX], [C^kX, C^XX]] (a = sqrt C^kk,
+    b = C^kX / a, c = sqrt(C^XX - b^2)), the mixing is the second row of L_ref L_net^-1:
+    alpha = (b_ref - c_ref b_net / c_net) / a_net, beta = c_ref / c_net. Then
+    C^X'X' = C^XX_ref and C^kX' = (a_net / a_ref) C^kX_ref (kappa is left alone; it is already
+    calibrated, a_net = a_ref). Spectra are Gaussian-smoothed with sigma_l for ell >= 2; the
+    monopole and dipole get beta = sqrt(C^XX_ref / C^XX_net), alpha = 0.
+    Returns (alpha, beta), each (lmax + 1,)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    def factors(cl):
+        kk, kx, xx = (np.asarray(v, np.float64).copy() for v in cl)
+        for v in (kk, kx, xx):
+            v[2:] = gaussian_filter1d(v[2:], sigma_l, mode="nearest")
+        a = np.sqrt(np.maximum(kk, 0.0))
+        b = np.divide(kx, a, out=np.zeros_like(kx), where=a > 0)
+        c = np.sqrt(np.maximum(xx - b * b, 0.0))
+        return a, b, c, xx
+
+    an, bn, cn, xn = factors(cl_net)
+    _, br, cr, xr = factors(cl_ref)
+    ok = (an > 0) & (cn > 0)
+    alpha = np.zeros(len(an))
+    beta = np.ones(len(an))
+    alpha[ok] = (br[ok] - cr[ok] * bn[ok] / cn[ok]) / an[ok]
+    beta[ok] = cr[ok] / cn[ok]
+    for ell in (0, 1):
+        alpha[ell] = 0.0
+        beta[ell] = np.sqrt(xr[ell] / xn[ell]) if xn[ell] > 0 and xr[ell] >= 0 else 1.0
+    return alpha, beta
+
+
+def pixel_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """(value_in, value_out) at common quantile levels of two signed pixel samples, levels dense in
+    both tails; value_in strictly increasing. The smooth-field analogue of :func:`quantile_table`."""
+    n = min(net.size, ref.size)
+    tail = np.geomspace(3.0 / n, 0.05, n_tail)
+    levels = np.unique(np.concatenate([tail, np.linspace(0.05, 0.95, 91), 1 - tail]))
+    qin, qout = np.quantile(net, levels), np.quantile(ref, levels)
+    keep = np.r_[True, np.diff(qin) > 0]
+    return qin[keep], np.maximum.accumulate(qout[keep])
+
+
+def quantile_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 160) -> tuple[np.ndarray, np.ndarray]:
+    """(flux_in, flux_out) at common quantile levels of two positive pixel-flux samples (zeros
+    included), strictly increasing in flux_in; levels dense in the bright tail."""
+    n = min(net.size, ref.size)
+    levels = np.unique(np.concatenate([np.linspace(0.0, 0.9, 46), 1 - np.geomspace(0.1, 3.0 / n, n_tail)]))
+    qin = np.quantile(net, levels)
+    qout = np.quantile(ref, levels)
+    keep = np.r_[True, np.diff(qin) > 0] & (qin > 0)
+    return qin[keep], np.maximum.accumulate(qout[keep])
+
+
+def fit_transfer_2d(nets, refs) -> tuple[np.ndarray, np.ndarray]:
+    """Separable 2-D transfer function (py, px), numpy FFT order, taking the full-map 2-D Fourier
+    power of ``nets`` to that of ``refs`` (lists of CAR maps (ny, nx), one per realization)."""
+    p_net = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in nets) / len(nets)
+    p_ref = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in refs) / len(refs)
+    floor = 1e-8 * p_net.max()
+    ratio = np.where(p_net > floor, np.sqrt(p_ref / np.maximum(p_net, floor)), np.nan)
+    py, pxh = separable_fit(ratio, p_ref)
+    return py, full_px(pxh, nets[0].shape[-1])
+
+
+def fit_smooth_transfer(nets, refs, wcs, lmax: int, sigma_l: float = SIGMA_L) -> dict:
+    """2-D then 1-D transfer functions taking maps ``nets`` to the power of ``refs`` (lists of
+    full-sky CAR maps (ny, nx), one per realization): {"py", "px", "tf1d"}."""
+    from pixell import curvedsky, enmap
+
+    from mmdl.pipeline.corrections import apply_transfer_2d
+
+    py, px = fit_transfer_2d(nets, refs)
+
+    def cl(m):
+        return curvedsky.alm2cl(curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax))
+
+    cl_net = sum(cl(apply_transfer_2d(np.asarray(m, np.float32), py, px)) for m in nets) / len(nets)
+    cl_ref = sum(cl(m) for m in refs) / len(refs)
+    return {"py": py, "px": px, "tf1d": transfer_1d(cl_ref, cl_net, sigma_l)}
+
+
+def pair_spectra(kappa_alms, x_alms) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(C^kk, C^kX, C^XX) averaged over realizations (lists of alm of equal lmax)."""
+    from pixell import curvedsky
+
+    n = len(kappa_alms)
+    kk = sum(curvedsky.alm2cl(k) for k in kappa_alms) / n
+    kx = sum(curvedsky.alm2cl(k, x) for k, x in zip(kappa_alms, x_alms, strict=True)) / n
+    xx = sum(curvedsky.alm2cl(x) for x in x_alms) / n
+    return kk, kx, xx
+
+
+def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
+    """Quantile table from lists of network and reference 148 GHz pixel-flux maps [mJy]."""
+    return quantile_table(np.concatenate([np.ravel(m) for m in nets_mjy]),
+                          np.concatenate([np.ravel(m) for m in refs_mjy]))
+
+
+def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 301, 302),
+                    mock_seeds=None, preset="demo", mixing: bool = True, references=None,
+                    sigma_l: float = SIGMA_L, pixel_tables=("tsz",), progress: bool = False
+                    ) -> tuple[dict, dict]:
+    """Corrections for the model in ``model_dir`` from full-sky pipeline runs of ``seeds`` at the
+    preset's resolution against reference skies; returns (calibration arrays, a report).
+
+    ``references``: the reference skies, each (5, ny, nx) in the network channel order at 148 GHz
+    (uK_CMB, kappa dimensionless; sources cut at the preset's flux cut) on the preset's full-sky
+    geometry, e.g. the S10 sky from :func:`s10_reference`; any number, spectra are averaged.
+    Default: fresh mock skies, ``mock_seeds`` (10000 + each seed). ``sigma_l``: the Gaussian
+    smoothing in ell of the 1-D transfer functions and of the spectra behind the mixing.
+    ``pixel_tables``: smooth components whose raw pixel values are first mapped onto the
+    reference's at equal quantiles (:func:`pixel_table`), before the 2-D transfer function.
+
+    kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then (``mixing``)
+    the kappa mixing in place of the 1-D one. cib, radio: the quantile tables, fitted to the
+    network's collapsed peaks where the network has at least as many peaks as the reference has
+    occupied pixels (else to its pixels), then (``mixing``) the kappa mixing.
+    Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper."""
+    from mmdl.geometry import fullsky_geometry, row_pixel_area
+    from mmdl.geometry.harmonics import car_alm
+    from mmdl.mock import mock_sky
+    from mmdl.pipeline.corrections import (
+        apply_pixel_table,
+        apply_transfer_1d,
+        apply_transfer_2d,
+        correct_sources,
+    )
+    from mmdl.pipeline.presets import load_preset
+    from mmdl.pipeline.run import Realization
+    from mmdl.sky import uk_to_mjy
+    from mmdl.sky.sources import collapse_peaks
+    from mmdl.store import MapGeometry
+
+    shape, wcs = fullsky_geometry(res_arcmin)
+    geom = MapGeometry.car(shape, wcs)
+    area = row_pixel_area(shape, wcs)[:, None]
+    if set(pixel_tables) - {"ksz", "tsz"}:
+        raise ValueError(f"pixel tables are for ksz and tsz (kappa is the networks' input); got {list(pixel_tables)}")
+    cut = load_preset(preset).flux_cut_mjy
+    if references is None:
+        mock_seeds = mock_seeds or tuple(10_000 + s for s in seeds)
+        references = [mock_sky(m, shape, wcs, lmax).network_maps(cut) for m in mock_seeds]
+    refs = [np.asarray(r, np.float32) for r in references]
+    if not refs or any(r.shape != (5,) + tuple(shape) for r in refs):
+        raise ValueError(f"reference skies must be (5, {shape[0]}, {shape[1]}) at {res_arcmin}'; got "
+                         f"{[r.shape for r in refs]}")
+    nets = []
+    for seed in seeds:
+        real = Realization(seed, preset=preset, root=work, model=str(model_dir))
+        real.run(stop_after="stitch", progress=progress)
+        nets.append(np.stack([np.asarray(a[:]) for a in real._channels("raw")]))
+    cal, report = {}, {}
+    ik = NETWORK_CHANNELS.index("kappa")
+    fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax, sigma_l)
+    cal["tf2d_kappa_py"], cal["tf2d_kappa_px"], cal["tf1d_kappa"] = fit["py"], fit["px"], fit["tf1d"]
+    report["kappa"] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
+    kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom, fit["tf1d"], lmax)
+             for n in nets]
+    k_net = [car_alm(k, geom.shape, geom.wcs, lmax) for k in kappa]
+    k_ref = [car_alm(r[ik], geom.shape, geom.wcs, lmax) for r in refs]
+
+    def mix(c, corrected):
+        x_net = [car_alm(m, geom.shape, geom.wcs, lmax) for m in corrected]
+        x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom.shape, geom.wcs, lmax) for r in refs]
+        alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l)
+        cal[f"mix_{c}_alpha"], cal[f"mix_{c}_beta"] = alpha, beta
+        report[c]["median_mix_beta_l50+"] = float(np.median(beta[50:]))
+        report[c]["median_mix_alpha_l50+"] = float(np.median(alpha[50:]))
+
+    for c in SMOOTH[1:]:
+        i = NETWORK_CHANNELS.index(c)
+        maps = [n[i] for n in nets]
+        report[c] = {}
+        if c in pixel_tables:
+            tin, tout = pixel_table(np.concatenate([m.ravel() for m in maps]),
+                                    np.concatenate([r[i].ravel() for r in refs]))
+            cal[f"pix_{c}_in"], cal[f"pix_{c}_out"] = tin, tout
+            maps = [apply_pixel_table(m, tin, tout) for m in maps]
+        if mixing:
+            py, px = fit_transfer_2d(maps, [r[i] for r in refs])
+            cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"] = py, px
+            mix(c, [apply_transfer_2d(m, py, px) for m in maps])
+        else:
+            fit = fit_smooth_transfer(maps, [r[i] for r in refs], wcs, lmax, sigma_l)
+            cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"], cal[f"tf1d_{c}"] = fit["py"], fit["px"], fit["tf1d"]
+            report[c]["median_tf1d_l50+"] = float(np.median(fit["tf1d"][50:]))
+    for c in SOURCES:
+        i = NETWORK_CHANNELS.index(c)
+        net = [uk_to_mjy(n[i], 148, area) for n in nets]
+        ref = [uk_to_mjy(r[i], 148, area) for r in refs]
+        peaks = [collapse_peaks(m) for m in net]
+        ref_occupied = float(np.mean([np.mean(m > 0) for m in ref]))
+        net_peaks = float(np.mean([np.mean(m > 0) for m in peaks]))
+        collapse = net_peaks >= ref_occupied
+        cal[f"src_{c}_in"], cal[f"src_{c}_out"] = source_table(peaks if collapse else net, ref)
+        cal[f"src_{c}_peaks"] = np.array(int(collapse))
+        report[c] = {"net_nonzero_fraction": float(np.mean([np.mean(m > 0) for m in net])),
+                     "net_peak_fraction": net_peaks, "ref_nonzero_fraction": ref_occupied,
+                     "collapse_peaks": bool(collapse),
+                     "net_p99_mjy": float(np.quantile(net[0], 0.99)), "ref_p99_mjy": float(np.quantile(ref[0], 0.99))}
+    if mixing:
+        ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
+        corrected = [correct_sources(n[ic], n[ir], area, cut, cal) for n in nets]
+        mix("cib", [c[0] for c in corrected])
+        mix("radio", [c[1] for c in corrected])
+    return cal, report
+
+
+def s10_reference(directory, res_arcmin: float, lmax: int, flux_cut_mjy: float = 7.0) -> np.ndarray:
+    """The S10 sky of an S10-layout directory (``mmdl.train.s10``) as a calibration reference:
+    (5, ny, nx) float32 on the full-sky CAR geometry at ``res_arcmin``, unrotated, band-limited at
+    ``lmax`` for the smooth fields, sources binned into their pixels and cut at ``flux_cut_mjy``."""
+    from mmdl.geometry import fullsky_geometry
+    from mmdl.train.s10 import S10Inputs, rotated_sky
+
+    shape, wcs = fullsky_geometry(res_arcmin)
+    return rotated_sky(S10Inputs.open(directory), 0.0, 0.0, shape, wcs, lmax, flux_cut_mjy=flux_cut_mjy)
