@@ -127,7 +127,7 @@ def test_bad_input_fails_before_work(setup, tmp_path):
 
     demo = load_model("demo")  # shipped in the package, labelled with its training sky
     assert "mock sky" in demo.trained_on and "NOT the Sehgal" in demo.trained_on
-    assert demo.normalization is not None and "tf1d_kappa" in demo.calibration
+    assert demo.normalization is not None and "kappa" in demo.calibration.transfer_1d
     with pytest.raises(ValueError, match="unknown preset 'huge'"):
         generate(0, preset="huge", root=tmp_path, model=setup["model"], progress=False)
     assert records(tmp_path) == [] and not (tmp_path / "store").exists()

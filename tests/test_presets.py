@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from mmdl.pipeline import PRESETS, SEED_LAYOUT, load_preset, rng_for
-from mmdl.pipeline.model import load_model, read_cosmikyu_transfer
+from mmdl.pipeline.calibration import read_cosmikyu_transfer
+from mmdl.pipeline.model import load_model
 
 
 def test_shipped_presets():
@@ -50,6 +51,6 @@ def test_missing_models_say_how_to_get_them(tmp_path, monkeypatch):
 def test_reference_transfer_functions_read(resources_dir):
     cal = read_cosmikyu_transfer(resources_dir / "033021_mlsims_transf_1dspec_final.npz",
                                  resources_dir / "033021_mlsims_transf_2dspec_final.npz")
-    assert cal["tf1d_kappa"].shape == (10001,) and cal["tf2d_tsz_px"].shape == (43200,)
-    assert cal["tf1d_kappa"][1000] == pytest.approx(0.951, abs=1e-3)  # the reference value at l = 1000
-    assert cal["tf2d_kappa_py"].shape == (21600,)
+    assert cal.transfer_1d["kappa"].shape == (10001,) and cal.transfer_2d["tsz"][1].shape == (43200,)
+    assert cal.transfer_1d["kappa"][1000] == pytest.approx(0.951, abs=1e-3)  # the reference value at l = 1000
+    assert cal.transfer_2d["kappa"][0].shape == (21600,)

@@ -16,7 +16,7 @@ from mmdl.geometry.car import (
 )
 from mmdl.geometry.extract import extract_band
 from mmdl.geometry.stitch import stitch_band, stitch_bands, stitch_map
-from mmdl.geometry.tiles import Tiling, taper_profile, tile_grid, tiling_for
+from mmdl.geometry.tiles import Tiling, patch_selection, taper_profile, tile_grid, tiling_for
 
 __all__ = [
     "Tiling",
@@ -26,6 +26,7 @@ __all__ = [
     "fullsky_geometry",
     "is_fullsky",
     "patch_geometry",
+    "patch_selection",
     "row_dec",
     "row_pixel_area",
     "row_stretch",

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from pixell import enmap
 
 from mmdl.geometry.car import is_fullsky, row_stretch
 
@@ -115,3 +116,30 @@ def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20) -> Tiling:
     cap = min(nx / tile, dy / (dx * np.sin(np.radians((tile + 0.5) * dy))))
     stretch = row_stretch(shape, wcs, cap=cap)
     return Tiling((ny, nx), int(tile), int(overlap), rows, cols, periodic, stretch)
+
+
+def patch_selection(tiling: Tiling, shape, wcs, patch):
+    """The tiles and output pixels of an RA/Dec box ``patch`` = (ra0, ra1, dec0, dec1) [deg] on a
+    full-sky CAR map: (bands, cols, (y0, y1, xs, x_start)), with one band/tile of margin; ``xs``
+    are the box's columns in the map's own order (wrapping in RA), starting at ``x_start``."""
+    ra0, ra1, dec0, dec1 = patch
+    if not (-90 <= dec0 < dec1 <= 90):
+        raise ValueError(f"patch declinations must satisfy -90 <= dec0 < dec1 <= 90; got {dec0}, {dec1}")
+    ny, nx = shape
+    ys = enmap.sky2pix(shape, wcs, np.radians([[dec0, dec1], [ra0, ra0]]))[0]
+    y0 = int(np.clip(np.ceil(min(ys) - 0.5), 0, ny - 1))
+    y1 = int(np.clip(np.floor(max(ys) + 0.5), 0, ny - 1)) + 1
+    xa = enmap.sky2pix(shape, wcs, np.radians([[0.0, 0.0], [ra0, ra1]]))[1]
+    width = round(np.mod(ra1 - ra0, 360.0) / abs(wcs.wcs.cdelt[0]))
+    x_start = int(np.round(xa[1] if wcs.wcs.cdelt[0] < 0 else xa[0]))  # columns in the map's own order
+    xs = np.mod(x_start + np.arange(width + 1), nx)
+    s = tiling.stride
+    b_lo = max((y0 - tiling.tile) // s, 0)
+    b_hi = min(y1 // s + 1, tiling.rows - 1)
+    bands = list(range(b_lo, b_hi + 1))
+    smax = tiling.stretch[max(y0 - tiling.tile, 0):min(y1 + tiling.tile, ny)].max()
+    reach = (tiling.tile - 1) / 2 * smax + tiling.tile * smax
+    centres = tiling.centres()
+    d = np.abs(np.mod(centres[:, None] - xs[None, :] + nx / 2, nx) - nx / 2).min(axis=1)
+    cols = np.flatnonzero(d <= reach)
+    return bands, cols, (y0, y1, xs, x_start)

@@ -1,4 +1,4 @@
-"""Tile inference and stitching by bands of the tile grid.
+"""The bands and stitch stages: tile inference and stitching by bands of the tile grid.
 
 ``infer_band`` runs one band (extract kappa tiles, normalise, PIXGAN + VAEGAN, stitch the band's
 rows) and saves, for its rows: the final *core* rows no other band touches, and the numerator and
@@ -9,6 +9,7 @@ memory holds one band.
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -16,7 +17,74 @@ import numpy as np
 
 from mmdl import products
 from mmdl.geometry import Tiling, extract_band, stitch_band
+from mmdl.pipeline.model import load_model
+from mmdl.pipeline.process import worker_share
 from mmdl.sky.normalization import normalize
+
+ROW_BLOCK = 1080  # rows per block when the stitch stage restores the input kappa outside a patch
+
+
+@functools.lru_cache(maxsize=2)
+def cached_runner(model_path: str, threads: int | None, batch_size: int, skip_vaegan: bool):
+    """The model's tile-inference runner (``mmdl.nets.TileInference``), built once per process."""
+    run = load_model(model_path).runner(threads=threads, batch_size=batch_size)
+    if skip_vaegan:
+        run.vaegan = None
+    return run
+
+
+def todo_bands(real) -> list[int]:
+    """The bands of ``real`` whose files are not in its work directory yet."""
+    return [b for b in real.bands if not band_file(real.workdir.path, b).is_file()]
+
+
+def run_band(real, band: int, threads: int | None = None) -> dict:
+    """Infer, stitch and save one band of ``real`` (a no-op when saved before); a small record."""
+    kappa = np.load(real.workdir.kappa_path, mmap_mode="r")  # the band's rows only are read
+    threads = threads or worker_share()  # inside a dask worker: its share of the host's cores
+    run = cached_runner(str(real.model.path), threads, real.preset.batch_size, real.skip_vaegan)
+    return infer_band(real.workdir.path, kappa, real.tiling, band, run, real.preset.stitch_smooth, real.cols)
+
+
+def infer_bands(real, opts=None) -> None:
+    """The bands stage: every missing band, in this process or, given ``opts.client``, as dask
+    tasks (each ships the realization's spec, not its maps; see ``Realization.__reduce__``)."""
+    client = getattr(opts, "client", None)
+    progress = getattr(opts, "progress", None)
+    todo = todo_bands(real)
+    if client is None:
+        for b in todo:
+            real.run_band(b)
+            if progress:
+                progress(1)
+        return
+    from dask.distributed import as_completed  # noqa: PLC0415 - lazy: distributed only with a client
+
+    futures = [client.submit(real.run_band, b, pure=False, retries=2) for b in todo]
+    for _ in as_completed(futures):
+        if progress:
+            progress(1)
+    client.gather(futures)
+
+
+def assemble_raw(real, opts=None) -> None:
+    """The stitch stage: the saved bands -> the raw 5-channel work maps ``raw_<channel>``; outside a
+    patch the input kappa is kept, so that lensing sees a full-sky field."""
+    shape = real.shape
+    raw = real.workdir.channels("raw", shape, chunk_rows=real.tiling.stride)  # one chunk per band
+    assemble(real.workdir.path, real.tiling, real.bands, raw)
+    if not real.patch:
+        return
+    kappa = np.load(real.workdir.kappa_path, mmap_mode="r")
+    y0, y1, xs, _ = real.cut
+    inside = np.zeros(shape[1], bool)
+    inside[xs] = True
+    ik = products.NETWORK_CHANNELS.index("kappa")
+    for a in range(0, shape[0], ROW_BLOCK):
+        b = min(a + ROW_BLOCK, shape[0])
+        rows = np.arange(a, b)
+        keep = ((rows >= y0) & (rows < y1))[:, None] & inside[None, :]
+        raw[ik][a:b] = np.where(keep, raw[ik][a:b], kappa[a:b])
 
 
 def stitch_methods(smooth: str) -> list[str]:

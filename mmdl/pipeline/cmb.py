@@ -5,24 +5,35 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+from pixell import curvedsky, enmap, lensing
 
+from mmdl.geometry.harmonics import car_alm
 from mmdl.pipeline.seeds import rng_for
+from mmdl.sky import theory_spectra
+from mmdl.sky.spectra import white_alm
+
+LENS_BUDGET = 8e9  # [bytes] memory for one lensing band (``lens_band_rows``)
 
 
-def white_alm(rng: np.random.Generator, lmax: int) -> np.ndarray:
-    """Unit-variance complex alm (healpy layout; m = 0 real)."""
-    n = (lmax + 1) * (lmax + 2) // 2
-    a = (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / np.sqrt(2)
-    a[: lmax + 1] = rng.standard_normal(lmax + 1)
-    return a
+def lens_band_rows(nx: int, budget_bytes: float = LENS_BUDGET) -> int:
+    """Rows lensed per call: pixell's lensing holds ~150 bytes per output pixel (measured: 17.0 GB
+    peak for 2480 rows at 0.5'), kept within ``budget_bytes``. Each call also costs about one
+    full-sky transform at lmax, so fewer, larger bands are faster."""
+    return max(1, int(budget_bytes // (150 * nx)))
+
+
+def write_lensed_cmb(real, opts=None) -> None:
+    """The stage: lensed T, Q, U of ``real`` on its output rows (the patch's, or the full sky in
+    bands of ``lens_band_rows``), lensed by the corrected kappa -> the work array ``cmb``."""
+    shape, wcs, lmax = real.shape, real.wcs, real.preset.lmax_cmb
+    kalm = car_alm(real.workdir.channel("corrected", "kappa"), shape, wcs, lmax)
+    rows = (real.cut[0], real.cut[1]) if real.patch else (0, shape[0])
+    out = real.workdir.array("cmb", (3, rows[1] - rows[0], shape[1]))
+    lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=out, rows=rows, band_rows=lens_band_rows(shape[1]))
 
 
 def unlensed_teb(seed: int, lmax: int) -> np.ndarray:
     """(3, nalm) T, E, B alm [uK_CMB] with the TT/EE/TE/BB spectra of ``mmdl.sky.theory_spectra``."""
-    from pixell import curvedsky
-
-    from mmdl.sky import theory_spectra
-
     s = theory_spectra(lmax)
     rng = rng_for(seed, "cmb")
     g = [white_alm(rng, lmax) for _ in range(3)]
@@ -44,8 +55,6 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
     ``band_rows`` (default: all at once), each a separate ``pixell.lensing.lens_map_curved`` call on
     the band's geometry, so memory holds one band. ``out`` (3, y1 - y0, nx) receives the maps.
     """
-    from pixell import curvedsky, enmap, lensing
-
     ell = np.arange(lmax + 1.0)
     to_phi = np.zeros(lmax + 1)
     to_phi[1:] = 2.0 / (ell[1:] * (ell[1:] + 1))

@@ -1,34 +1,86 @@
-"""Post-network corrections: pixel tables and transfer functions (kappa, ksz, tsz), point-source
-recalibration and the kappa mixing.
+"""The corrections stage: which of a model's calibrated corrections apply, and how.
 
-Everything comes from the model's calibration (``mmdl.pipeline.model``). A smooth field may first
-get a monotone pixel table (its raw values onto the reference's quantiles). The transfer
-functions are a separable 2-D Fourier filter outer(py, px) and a 1-D harmonic filter on C_ell
-scale (applied as almxfl). Each is the identity when absent. Point sources (cib, radio) at 148 GHz are corrected in mJy per pixel
-(``mmdl.sky.sources``, or the model's own quantile tables, optionally after collapsing the
-network's source blobs to single pixels) and cut at the preset's flux cut. A model may also carry,
-per foreground X, a harmonic mixing X' = X + synth((beta_l - 1) X_lm + alpha_l kappa_lm) fitted
-(``mmdl.train.transfer.kappa_mixing``) so that X has the reference's auto spectrum and its cross
-spectrum with the corrected kappa.
+Everything comes from the model's :class:`~mmdl.pipeline.calibration.Calibration`; each
+correction is the identity when absent. In order, streaming through the work arrays:
+
+1. smooth fields (kappa, ksz, tsz): a monotone pixel table (raw values onto the reference's
+   quantiles), then a separable 2-D Fourier filter outer(py, px), then a 1-D harmonic filter on
+   C_ell (almxfl) unless a kappa mixing replaces it;
+2. point sources (cib, radio) at 148 GHz in mJy per pixel: the model's quantile tables (after
+   collapsing the network's blobs to single pixels where the table says so) or the paper's fixed
+   corrections (``mmdl.sky.sources``), then the preset's flux cut;
+3. the kappa mixing X' = X + synth((beta_l - 1) X_lm + alpha_l kappa_lm) of each foreground that
+   has one, with the corrected kappa (``mmdl.train.calibrate.kappa_mixing`` fits it).
+
+Only the 2-D Fourier filter holds a whole map (and its FFT) in memory.
 """
 
 from __future__ import annotations
 
 import os
 
+import ducc0
 import numpy as np
+from pixell import curvedsky
 
+from mmdl.geometry import row_pixel_area
 from mmdl.geometry.harmonics import car_alm, synthesize_into
+from mmdl.pipeline.calibration import Calibration
+from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SMOOTH_FIELDS, SOURCE_MAPS
 from mmdl.sky import apply_flux_cut, cib_flux_correction, mjy_to_uk, radio_flux_correction, uk_to_mjy
 from mmdl.sky.sources import collapse_peaks, map_fluxes
 
-REFERENCE_GHZ = 148
+BLOCK_ROWS = 1080  # rows per streamed block
+PAPER_SOURCE_CORRECTIONS = {"cib": cib_flux_correction, "radio": radio_flux_correction}
+
+
+def correct_maps(real, opts=None) -> None:
+    """The stage: work arrays ``raw_<channel>`` -> ``corrected_<channel>`` of realization ``real``."""
+    shape, wcs, lmax = real.shape, real.wcs, real.preset.lmax
+    cal = real.model.calibration
+    raw = real.workdir.channels("raw")
+    out = real.workdir.channels("corrected", shape)
+    for name in SMOOTH_FIELDS:
+        c = NETWORK_CHANNELS.index(name)
+        correct_smooth_field(raw[c], out[c], shape, wcs, lmax, cal, name)
+    ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
+
+    def area(a, b):
+        return row_pixel_area(shape, wcs, np.arange(a, b))[:, None]
+
+    for y0 in range(0, shape[0], BLOCK_ROWS):
+        y1 = min(y0 + BLOCK_ROWS, shape[0])
+        out[ic][y0:y1], out[ir][y0:y1] = correct_source_rows(raw[ic], raw[ir], y0, y1, area,
+                                                             real.preset.flux_cut_mjy, cal)
+    mixed = [name for name in NETWORK_CHANNELS if name in cal.mixing]
+    if mixed:
+        kalm = car_alm(out[NETWORK_CHANNELS.index("kappa")], shape, wcs, lmax)
+        for name in mixed:
+            c = NETWORK_CHANNELS.index(name)
+            alpha, beta = cal.mixing[name]
+            apply_kappa_mixing(out[c], kalm, shape, wcs, alpha, beta, lmax, out=out[c])
+
+
+def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name: str) -> None:
+    """Pixel table, 2-D and 1-D transfer functions of one smooth field, ``raw`` -> ``out`` (ny, nx)."""
+    has2d, has1d = name in cal.transfer_2d, cal.transfer_1d_applies(name)
+    src = raw
+    if name in cal.pixel_tables:  # the pixel table first, as it was fitted on the raw maps
+        table_in, table_out = cal.pixel_tables[name]
+        for y0 in range(0, shape[0], BLOCK_ROWS):
+            out[y0:y0 + BLOCK_ROWS] = apply_pixel_table(raw[y0:y0 + BLOCK_ROWS], table_in, table_out)
+        src = out
+    if has2d:
+        out[:] = apply_transfer_2d(np.asarray(src[:]), *cal.transfer_2d[name])
+    if has1d:  # the analysis completes before the synthesis writes, so in place is safe
+        apply_transfer_1d(out if has2d else src, shape, wcs, cal.transfer_1d[name], lmax, out=out)
+    if src is raw and not (has1d or has2d):
+        for y0 in range(0, shape[0], BLOCK_ROWS):
+            out[y0:y0 + BLOCK_ROWS] = raw[y0:y0 + BLOCK_ROWS]
 
 
 def apply_transfer_2d(m: np.ndarray, py: np.ndarray, px: np.ndarray) -> np.ndarray:
     """Filter a CAR map (ny, nx) by outer(py, px) in 2-D Fourier space (numpy FFT order, symmetric)."""
-    import ducc0
-
     ny, nx = m.shape
     if py.shape != (ny,) or px.shape != (nx,):
         raise ValueError(f"2-D transfer function of shape ({py.size}, {px.size}) does not fit a ({ny}, {nx}) map")
@@ -39,65 +91,62 @@ def apply_transfer_2d(m: np.ndarray, py: np.ndarray, px: np.ndarray) -> np.ndarr
 
 
 def apply_pixel_table(m: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) -> np.ndarray:
-    """Monotone map of pixel values (``mmdl.train.transfer.pixel_table``): interpolated inside the
+    """Monotone map of pixel values (``mmdl.train.calibrate.pixel_table``): interpolated inside the
     table, scaled by the end ratio beyond it when the ends keep their sign (else held at the end)."""
     m = np.asarray(m, np.float64)
     out = np.interp(m, table_in, table_out)
-    for beyond, x0, y0 in ((m < table_in[0], table_in[0], table_out[0]), (m > table_in[-1], table_in[-1], table_out[-1])):
+    for beyond, x0, y0 in ((m < table_in[0], table_in[0], table_out[0]),
+                           (m > table_in[-1], table_in[-1], table_out[-1])):
         if x0 != 0 and y0 / x0 > 0:
             out[beyond] = m[beyond] * (y0 / x0)
     return out.astype(np.float32)
 
 
-def apply_transfer_1d(m, geometry, fl: np.ndarray, lmax: int, out=None) -> np.ndarray:
-    """Filter a full-sky CAR map (array or memmap) by the harmonic transfer function fl (ell = 0..)
-    up to lmax; analysis and synthesis go band by band, writing into ``out`` (default: new array)."""
-    from pixell import curvedsky
-
+def apply_transfer_1d(m, shape, wcs, fl: np.ndarray, lmax: int, out=None) -> np.ndarray:
+    """Filter a full-sky CAR map (ny, nx) (array, memmap or zarr) by the harmonic transfer function
+    fl (ell = 0..) up to lmax; analysis and synthesis go band by band, into ``out`` (default new)."""
     lmax = min(lmax, len(fl) - 1)
-    alm = curvedsky.almxfl(car_alm(m, geometry.shape, geometry.wcs, lmax), fl[: lmax + 1])
-    return synthesize_into(alm, lmax, geometry.shape, geometry.wcs, out)
+    alm = curvedsky.almxfl(car_alm(m, shape, wcs, lmax), fl[: lmax + 1])
+    return synthesize_into(alm, lmax, shape, wcs, out)
 
 
-def apply_kappa_mixing(m, kappa_alm: np.ndarray, geometry, alpha: np.ndarray, beta: np.ndarray, lmax: int,
+def apply_kappa_mixing(m, kappa_alm: np.ndarray, shape, wcs, alpha: np.ndarray, beta: np.ndarray, lmax: int,
                        out=None) -> np.ndarray:
     """m + synth((beta - 1) m_lm + alpha kappa_lm) for a full-sky CAR map ``m`` (ny, nx) and the alm
     of the corrected kappa at ``lmax`` (alpha, beta: ell = 0.., padded with the identity); band by
     band into ``out`` (may be ``m``: the analysis completes before the synthesis writes)."""
-    from pixell import curvedsky
-
     n = lmax + 1  # a mixing calibrated to a lower lmax is the identity above it
     a, b = np.zeros(n), np.ones(n)
     a[: min(n, len(alpha))] = alpha[:n]
     b[: min(n, len(beta))] = beta[:n]
-    delta = curvedsky.almxfl(car_alm(m, geometry.shape, geometry.wcs, lmax), b - 1.0) + curvedsky.almxfl(kappa_alm, a)
-    return synthesize_into(delta, lmax, geometry.shape, geometry.wcs, out, base=m)
+    delta = curvedsky.almxfl(car_alm(m, shape, wcs, lmax), b - 1.0) + curvedsky.almxfl(kappa_alm, a)
+    return synthesize_into(delta, lmax, shape, wcs, out, base=m)
 
 
 def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,
-                    calibration: dict | None = None):
+                    calibration: Calibration | None = None):
     """148 GHz source maps [uK_CMB] -> corrected and cut [uK_CMB]; ``pixel_area_sr`` broadcasts (rows, 1).
 
-    A model calibrated by ``mmdl.train.transfer`` carries quantile tables ``src_<comp>_in/_out``
-    [mJy], used instead of the paper's fixed corrections (which were fitted to the paper's networks),
-    and, where ``src_<comp>_peaks`` is set, applied to the network's blobs collapsed to single
-    pixels (:func:`mmdl.sky.sources.collapse_peaks`; pass whole rows, with one halo row above and
-    below a block of the map, as :func:`correct_source_rows` does)."""
-    cal = calibration or {}
-    fixed = {"cib": cib_flux_correction, "radio": radio_flux_correction}
+    A model calibrated by ``mmdl.train.calibrate`` carries quantile tables [mJy], used instead of
+    the paper's fixed corrections (which were fitted to the paper's networks), and, where the table
+    says so, applied to the network's blobs collapsed to single pixels
+    (:func:`mmdl.sky.sources.collapse_peaks`; pass whole rows, with one halo row above and below a
+    block of the map, as :func:`correct_source_rows` does)."""
+    tables = (calibration or Calibration()).source_tables
     out = []
-    for comp, m in (("cib", cib_uk), ("radio", radio_uk)):
-        mjy = uk_to_mjy(m, REFERENCE_GHZ, pixel_area_sr)
-        if f"src_{comp}_in" in cal:
-            if int(cal.get(f"src_{comp}_peaks", 0)):
+    for comp, m in zip(SOURCE_MAPS, (cib_uk, radio_uk)):
+        mjy = uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, pixel_area_sr)
+        if comp in tables:
+            table = tables[comp]
+            if table.peaks:
                 mjy = collapse_peaks(mjy)
-            mjy = map_fluxes(mjy, cal[f"src_{comp}_in"], cal[f"src_{comp}_out"])
+            mjy = map_fluxes(mjy, table.flux_in, table.flux_out)
         else:
-            mjy = fixed[comp](mjy)
+            mjy = PAPER_SOURCE_CORRECTIONS[comp](mjy)
         out.append(apply_flux_cut(mjy, flux_cut_mjy))
     cib, radio = out
-    return (mjy_to_uk(cib, REFERENCE_GHZ, pixel_area_sr).astype(np.float32),
-            mjy_to_uk(radio, REFERENCE_GHZ, pixel_area_sr).astype(np.float32))
+    return (mjy_to_uk(cib, REFERENCE_FREQUENCY_GHZ, pixel_area_sr).astype(np.float32),
+            mjy_to_uk(radio, REFERENCE_FREQUENCY_GHZ, pixel_area_sr).astype(np.float32))
 
 
 def correct_source_rows(cib, radio, y0: int, y1: int, area_of_rows, flux_cut_mjy: float, calibration=None):

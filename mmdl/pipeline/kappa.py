@@ -4,20 +4,31 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import healpy as hp
 import numpy as np
+from astropy.io import fits
+from pixell import curvedsky, enmap
 
 from mmdl.geometry import check_map
 from mmdl.pipeline.seeds import rng_for
+from mmdl.sky import theory_spectra
+from mmdl.sky.spectra import white_alm
+
+
+def write_kappa(real, opts=None) -> None:
+    """The stage: the input kappa of ``real`` (its user map, else a Gaussian draw) -> the work
+    directory's ``kappa.npy``, a memory map of which band tasks read only their rows."""
+    out = np.lib.format.open_memmap(real.workdir.kappa_path, mode="w+", dtype=np.float32, shape=real.shape)
+    if real.kappa_input is not None:
+        out[:] = real.kappa_input
+    else:
+        gaussian_kappa(real.seed, real.shape, real.wcs, real.preset.lmax, out=out)
+    out.flush()
 
 
 def gaussian_kappa(seed: int, shape, wcs, lmax: int, out=None) -> np.ndarray:
     """Gaussian kappa (ny, nx) float32 on a CAR geometry from the shipped C_L^kk, band-limited at
     lmax; synthesised into ``out`` (e.g. a memory map) when given."""
-    from pixell import curvedsky, enmap
-
-    from mmdl.sky import theory_spectra
-    from mmdl.sky.spectra import white_alm
-
     cl = theory_spectra(lmax)["kk"]
     alm = curvedsky.almxfl(white_alm(rng_for(seed, "kappa"), lmax), np.sqrt(cl))
     target = enmap.zeros(shape, wcs, dtype=np.float32) if out is None else enmap.ndmap(out, wcs)
@@ -28,21 +39,15 @@ def read_kappa(source, shape, wcs, lmax: int) -> np.ndarray:
     """A user kappa on the preset's CAR geometry: a CAR map (array or FITS, same geometry) or a
     HEALPix map (array or FITS, any nside; reprojected through alm at ``lmax``). Refuses NaN/inf
     and mismatched shapes before any work."""
-    import healpy as hp
-
     if isinstance(source, str | Path):
         path = Path(source)
         if not path.is_file():
             raise FileNotFoundError(f"kappa file not found: {path}")
-        from astropy.io import fits
-
         with fits.open(path) as hdul:
             healpix = any(h.header.get("PIXTYPE") == "HEALPIX" for h in hdul)
         if healpix:
             data = hp.read_map(str(path), nest=False, dtype=np.float64)
         else:
-            from pixell import enmap
-
             data = np.asarray(enmap.read_map(str(path)), dtype=np.float64)
     else:
         data = np.asarray(source, dtype=np.float64)
@@ -53,8 +58,6 @@ def read_kappa(source, shape, wcs, lmax: int) -> np.ndarray:
             raise ValueError(f"a 1-D kappa must be a full HEALPix map; {npix} pixels is not 12 nside^2")
         if not np.isfinite(data).all():
             raise ValueError("kappa map holds NaN or infinite values")
-        from pixell import curvedsky, enmap
-
         alm = hp.map2alm(data, lmax=min(lmax, 3 * nside - 1), iter=3)
         return np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs, dtype=np.float32)))
     return check_map(data, shape, name="kappa map").astype(np.float32)

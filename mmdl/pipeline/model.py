@@ -7,13 +7,8 @@ A model directory holds ``model.json``::
      "calibration": "calibration.npz",                        # optional: transfer functions
      "normalization": "normalization.json"}                   # optional: the network units
 
-``calibration.npz`` (optional) holds ``tf1d_<comp>`` (C_ell-domain filter, ell = 0..lmax) and
-``tf2d_<comp>_py`` / ``tf2d_<comp>_px`` (separable Fourier filters in numpy FFT order) for comp in
-kappa, ksz, tsz, ``src_<comp>_in`` / ``src_<comp>_out`` (quantile tables of 148 GHz pixel fluxes
-[mJy]) and ``src_<comp>_peaks`` (0/1: the table applies to collapsed peaks) for cib and radio, and
-``mix_<comp>_alpha`` / ``mix_<comp>_beta`` (kappa mixing, ell = 0..lmax; replaces ``tf1d_<comp>``)
-for ksz, tsz, cib, radio, and ``pix_<comp>_in`` / ``pix_<comp>_out`` (a monotone map of the raw
-pixel values, applied first) for ksz or tsz. Missing filters are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
+``calibration.npz`` (optional) holds the corrections fitted for the model, in the grammar of
+``mmdl.pipeline.calibration`` (read and validated there). Missing corrections are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
 gives the normalisation the networks were trained with; without it the paper's table is used.
 """
 
@@ -25,9 +20,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
-
-SMOOTH = ("kappa", "ksz", "tsz")
+from mmdl.pipeline.calibration import Calibration
 
 
 @dataclass(frozen=True)
@@ -39,13 +32,13 @@ class Model:
     pixgan: Path
     vaegan: Path | None
     format: str = "mmdl"
-    calibration: dict = field(default_factory=dict)
+    calibration: Calibration = field(default_factory=Calibration)
     normalization: dict | None = None  # component -> NormParams; None: the paper's table
 
     def record(self) -> dict:
         return {"name": self.name, "description": self.description, "trained_on": self.trained_on,
                 "path": str(self.path), "format": self.format,
-                "calibrated": sorted(self.calibration), "own_normalization": self.normalization is not None}
+                "calibrated": self.calibration.keys(), "own_normalization": self.normalization is not None}
 
     def runner(self, **kw):
         from mmdl.nets.checkpoint import load
@@ -92,10 +85,7 @@ def _read(path: Path) -> Model:
     for k, f in files.items():
         if not f.is_file():
             raise FileNotFoundError(f"model {meta['name']!r}: {k} file {f} is missing")
-    calibration = {}
-    if "calibration" in files:
-        with np.load(files["calibration"], allow_pickle=False) as f:
-            calibration = {k: np.asarray(f[k]) for k in f.files}
+    calibration = Calibration.read(files["calibration"]) if "calibration" in files else Calibration()
     normalization = None
     if "normalization" in files:
         from mmdl.sky.normalization import NormParams
@@ -109,7 +99,7 @@ def _read(path: Path) -> Model:
 
 
 def save_model_dir(path, pixgan, vaegan=None, name="model", description="", trained_on="", calibration=None) -> Path:
-    """Write a model directory from our modules (and optional calibration arrays)."""
+    """Write a model directory from our modules (and an optional :class:`Calibration` or its arrays)."""
     from mmdl.nets.checkpoint import save
 
     path = Path(path)
@@ -119,25 +109,10 @@ def save_model_dir(path, pixgan, vaegan=None, name="model", description="", trai
     if vaegan is not None:
         save(path / "vaegan.pt", vaegan)
         meta["vaegan"] = "vaegan.pt"
+    calibration = Calibration.coerce(calibration)
     if calibration:
-        np.savez(path / "calibration.npz", **calibration)
+        calibration.write(path / "calibration.npz")
         meta["calibration"] = "calibration.npz"
     (path / "model.json").write_text(json.dumps(meta, indent=1))
     return path
 
-
-def read_cosmikyu_transfer(path_1d=None, path_2d=None) -> dict:
-    """Calibration arrays from the reference files ``033021_mlsims_transf_1dspec_final.npz`` and
-    ``..._2dspec_final.npz`` (the latter stores pickled dicts: read only a copy you trust)."""
-    out = {}
-    if path_1d:
-        with np.load(path_1d, allow_pickle=False) as f:
-            for comp in SMOOTH:
-                out[f"tf1d_{comp}"] = np.asarray(f[comp], dtype=np.float64)
-    if path_2d:
-        with np.load(path_2d, allow_pickle=True) as f:
-            for comp in SMOOTH:
-                d = f[comp].item()
-                out[f"tf2d_{comp}_py"] = np.asarray(d["py"], np.float64)
-                out[f"tf2d_{comp}_px"] = np.asarray(d["px"], np.float64)
-    return out

@@ -1,0 +1,158 @@
+"""A model's calibrated corrections as one typed record, read, written and validated here only.
+
+``calibration.npz`` in a model directory holds flat arrays named by this grammar (``comp`` a
+network channel of ``mmdl.products``):
+
+==========================  ===============================================  ===================
+key                         meaning                                          components
+==========================  ===============================================  ===================
+``tf2d_<comp>_py``/``_px``  separable 2-D Fourier filter outer(py, px),      smooth fields
+                            numpy FFT order, (ny,) and (nx,)
+``tf1d_<comp>``             harmonic filter on C_ell, ell = 0..lmax          smooth fields
+``pix_<comp>_in``/``_out``  monotone map of raw pixel values (applied        smooth fields
+                            first), increasing ``_in``
+``src_<comp>_in``/``_out``  quantile table of 148 GHz pixel fluxes [mJy]     source maps
+``src_<comp>_peaks``        0/1: the table applies to collapsed peaks        source maps
+``mix_<comp>_alpha``/       kappa mixing X' = X + synth((beta - 1) X_lm +    foregrounds
+``_beta``                   alpha kappa_lm), ell = 0..lmax; replaces tf1d
+==========================  ===============================================  ===================
+
+Missing entries are the identity. ``mmdl.train.calibrate`` fits them; the corrections stage
+(``mmdl.pipeline.corrections``) applies them.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmdl.products import NETWORK_CHANNELS, SMOOTH_FIELDS, SOURCE_MAPS
+
+FOREGROUNDS = tuple(c for c in NETWORK_CHANNELS if c != "kappa")
+_KEY = re.compile(r"^(tf2d|tf1d|pix|src|mix)_([a-z]+)(?:_(py|px|in|out|peaks|alpha|beta))?$")
+_PARTS = {"tf2d": ("py", "px"), "tf1d": (None,), "pix": ("in", "out"), "src": ("in", "out", "peaks"),
+          "mix": ("alpha", "beta")}
+_ALLOWED = {"tf2d": SMOOTH_FIELDS, "tf1d": SMOOTH_FIELDS, "pix": SMOOTH_FIELDS, "src": SOURCE_MAPS,
+            "mix": FOREGROUNDS}
+
+
+@dataclass(frozen=True)
+class SourceTable:
+    """Pixel fluxes [mJy] at 148 GHz mapped from ``flux_in`` to ``flux_out`` (increasing tables);
+    ``peaks``: applied to the network's blobs collapsed to single pixels."""
+
+    flux_in: np.ndarray
+    flux_out: np.ndarray
+    peaks: bool = False
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Per component: ``transfer_2d`` (py, px), ``transfer_1d`` fl, ``pixel_tables`` (in, out),
+    ``source_tables`` :class:`SourceTable`, ``mixing`` (alpha, beta). Empty: no corrections."""
+
+    transfer_2d: dict = field(default_factory=dict)
+    transfer_1d: dict = field(default_factory=dict)
+    pixel_tables: dict = field(default_factory=dict)
+    source_tables: dict = field(default_factory=dict)
+    mixing: dict = field(default_factory=dict)
+
+    def __bool__(self) -> bool:
+        return any((self.transfer_2d, self.transfer_1d, self.pixel_tables, self.source_tables, self.mixing))
+
+    def transfer_1d_applies(self, comp: str) -> bool:
+        """The 1-D transfer function is used unless a kappa mixing replaces it."""
+        return comp in self.transfer_1d and comp not in self.mixing
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The flat arrays of ``calibration.npz`` (the grammar in the module doc)."""
+        out = {}
+        for comp, (py, px) in self.transfer_2d.items():
+            out[f"tf2d_{comp}_py"], out[f"tf2d_{comp}_px"] = py, px
+        for comp, fl in self.transfer_1d.items():
+            out[f"tf1d_{comp}"] = fl
+        for comp, (a, b) in self.pixel_tables.items():
+            out[f"pix_{comp}_in"], out[f"pix_{comp}_out"] = a, b
+        for comp, t in self.source_tables.items():
+            out[f"src_{comp}_in"], out[f"src_{comp}_out"] = t.flux_in, t.flux_out
+            out[f"src_{comp}_peaks"] = np.int64(bool(t.peaks))
+        for comp, (alpha, beta) in self.mixing.items():
+            out[f"mix_{comp}_alpha"], out[f"mix_{comp}_beta"] = alpha, beta
+        return out
+
+    def keys(self) -> list[str]:
+        return sorted(self.to_arrays())
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, source: str = "calibration") -> Calibration:
+        """Parse and validate flat arrays; unknown keys, components or incomplete pairs raise
+        ``ValueError`` naming ``source`` and the key."""
+        groups: dict[tuple[str, str], dict] = {}
+        for key, value in arrays.items():
+            m = _KEY.match(key)
+            if not m or m.group(3) not in _PARTS[m.group(1)]:
+                raise ValueError(f"{source}: unknown calibration key {key!r} (see mmdl.pipeline.calibration)")
+            kind, comp, part = m.groups()
+            if comp not in _ALLOWED[kind]:
+                raise ValueError(f"{source}: {key!r}: {kind} corrections apply to {', '.join(_ALLOWED[kind])}")
+            arr = np.asarray(value)
+            if part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
+                raise ValueError(f"{source}: {key!r} must be a finite 1-D array; got shape {arr.shape}")
+            groups.setdefault((kind, comp), {})[part] = arr
+        fields: dict[str, dict] = {"transfer_2d": {}, "transfer_1d": {}, "pixel_tables": {}, "source_tables": {},
+                                   "mixing": {}}
+        for (kind, comp), parts in groups.items():
+            need = [p for p in _PARTS[kind] if p != "peaks"]
+            missing = [p for p in need if p not in parts]
+            if missing:
+                raise ValueError(f"{source}: {kind}_{comp} lacks {', '.join(f'_{p}' for p in missing)}")
+            if kind == "tf2d":
+                fields["transfer_2d"][comp] = (parts["py"], parts["px"])
+            elif kind == "tf1d":
+                fields["transfer_1d"][comp] = parts[None]
+            elif kind == "pix":
+                fields["pixel_tables"][comp] = (parts["in"], parts["out"])
+            elif kind == "src":
+                peaks = bool(int(parts["peaks"])) if "peaks" in parts else False
+                fields["source_tables"][comp] = SourceTable(parts["in"], parts["out"], peaks)
+            else:
+                fields["mixing"][comp] = (parts["alpha"], parts["beta"])
+        for kind, comp in (("pix", c) for c in fields["pixel_tables"]):
+            if np.any(np.diff(fields["pixel_tables"][comp][0]) < 0):
+                raise ValueError(f"{source}: {kind}_{comp}_in must be increasing")
+        return cls(**fields)
+
+    @classmethod
+    def coerce(cls, value) -> Calibration:
+        """A :class:`Calibration` from itself, flat arrays, or None (empty)."""
+        if value is None:
+            return cls()
+        return value if isinstance(value, Calibration) else cls.from_arrays(value)
+
+    @classmethod
+    def read(cls, path) -> Calibration:
+        with np.load(path, allow_pickle=False) as f:
+            return cls.from_arrays({k: np.asarray(f[k]) for k in f.files}, source=str(path))
+
+    def write(self, path) -> Path:
+        np.savez(path, **self.to_arrays())
+        return Path(path)
+
+
+def read_cosmikyu_transfer(path_1d=None, path_2d=None) -> Calibration:
+    """The transfer functions of the reference files ``033021_mlsims_transf_1dspec_final.npz`` and
+    ``..._2dspec_final.npz`` (the latter stores pickled dicts: read only a copy you trust)."""
+    tf1d, tf2d = {}, {}
+    if path_1d:
+        with np.load(path_1d, allow_pickle=False) as f:
+            for comp in SMOOTH_FIELDS:
+                tf1d[comp] = np.asarray(f[comp], dtype=np.float64)
+    if path_2d:
+        with np.load(path_2d, allow_pickle=True) as f:
+            for comp in SMOOTH_FIELDS:
+                d = f[comp].item()
+                tf2d[comp] = (np.asarray(d["py"], np.float64), np.asarray(d["px"], np.float64))
+    return Calibration(transfer_2d=tf2d, transfer_1d=tf1d)

@@ -1,0 +1,100 @@
+"""A seed's work directory: the stages' intermediate arrays and ``state.json``, the record of
+which stages are done for which configuration (its *identity*).
+
+A rerun with the same identity resumes at the first stage not recorded as done; a work directory
+of another identity is discarded. Work arrays are uncompressed zarr in 1080-row chunks rather
+than memory maps, so maps pass through the page cache without being counted in (or pinned by)
+the process's resident memory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import zarr
+
+from mmdl.products import NETWORK_CHANNELS
+
+CHUNK_ROWS = 1080
+
+
+class WorkDir:
+    """The work directory ``path`` of one seed; ``stages``: all stage names, in order."""
+
+    def __init__(self, path: Path, identity: dict, stages: tuple[str, ...]):
+        self.path, self.identity, self.stages = Path(path), identity, tuple(stages)
+
+    # -- state
+    def state(self) -> dict:
+        """The recorded state ({"identity", "done"}); creates the directory (and discards one of
+        another configuration) when needed."""
+        path = self.path / "state.json"
+        if path.is_file():
+            state = json.loads(path.read_text())
+            if state.get("identity") == self.identity:
+                return state
+            shutil.rmtree(self.path)  # work of another configuration: start afresh
+        self.path.mkdir(parents=True, exist_ok=True)
+        state = {"identity": self.identity, "done": []}
+        self.save(state)
+        return state
+
+    def save(self, state: dict) -> None:
+        tmp = self.path / ".state.json.tmp"
+        tmp.write_text(json.dumps(state, indent=1))
+        os.replace(tmp, self.path / "state.json")
+
+    def pending(self) -> list[str]:
+        """Stages not yet recorded as done (all of them when there is no state of this identity)."""
+        path = self.path / "state.json"
+        if path.is_file():
+            state = json.loads(path.read_text())
+            if state.get("identity") == self.identity:
+                return [s for s in self.stages if s not in state["done"]]
+        return list(self.stages)
+
+    def mark_done(self, stage: str) -> None:
+        state = self.state()
+        if stage not in state["done"]:
+            state["done"].append(stage)
+            self.save(state)
+
+    def clean_partial(self) -> list[Path]:
+        """Remove files half-written by a killed process (temporary band and state files, zarr
+        ``.partial`` chunks); call only while holding the seed's lease."""
+        removed = []
+        if self.path.is_dir():
+            for p in self.path.rglob("*"):
+                if p.is_file() and (p.name.endswith(".partial") or ".tmp" in p.name):
+                    p.unlink(missing_ok=True)
+                    removed.append(p)
+        return removed
+
+    def remove(self) -> None:
+        shutil.rmtree(self.path, ignore_errors=True)
+
+    # -- arrays
+    def array(self, name: str, shape=None, chunk_rows: int = CHUNK_ROWS):
+        """The work array ``name`` (float32 zarr): read-only, or with ``shape`` created anew as zeros."""
+        path = str(self.path / f"{name}.zarr")
+        if shape is None:
+            return zarr.open_array(path, mode="r")
+        chunks = tuple(1 for _ in shape[:-2]) + (min(chunk_rows, shape[-2]), shape[-1])
+        return zarr.create_array(path, shape=shape, chunks=chunks, dtype="float32", compressors=None,
+                                 fill_value=0.0, overwrite=True)
+
+    def channels(self, prefix: str, shape=None, chunk_rows: int = CHUNK_ROWS) -> list:
+        """One work array per network channel (``NETWORK_CHANNELS`` order): ``<prefix>_<channel>``."""
+        return [self.array(f"{prefix}_{name}", shape, chunk_rows) for name in NETWORK_CHANNELS]
+
+    def channel(self, prefix: str, name: str):
+        """The read-only work array of one channel, ``<prefix>_<name>``."""
+        return self.array(f"{prefix}_{name}")
+
+    @property
+    def kappa_path(self) -> Path:
+        """The input kappa (a .npy memory map: band tasks read only their rows)."""
+        return self.path / "kappa.npy"
