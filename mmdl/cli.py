@@ -239,6 +239,7 @@ def _counts(text: str) -> dict:
 
 def _cmd_prepare(args) -> int:
     """S10 directory or mock seeds -> a primary patch dataset."""
+    from mmdl.s10_layout import S10Inputs
     from mmdl.train import s10
     from mmdl.train.patches import band_geometry, prepare_patches
 
@@ -249,7 +250,7 @@ def _cmd_prepare(args) -> int:
         raise ValueError("give one source: --s10 DIR (the Sehgal et al. files) or --mock-seeds LIST")
     rotations = s10.rotations()[: args.rotations]
     if args.s10:
-        inputs = s10.S10Inputs.open(args.s10, nside=args.nside, replicate_octants=not args.full_sky_catalogs)
+        inputs = S10Inputs.open(args.s10, nside=args.nside, replicate_octants=not args.full_sky_catalogs)
         alms = {}
         skies, source = rotations, f"S10 files in {args.s10}"
 

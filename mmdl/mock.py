@@ -15,8 +15,8 @@ must learn, on any CAR geometry (full sky or patch):
   tabulated means and covariances give the fluxes at all six frequencies.
 
 Maps are at 148 GHz in uK_CMB (kappa dimensionless); source maps are catalogue fluxes binned into
-the pixel holding each source. ``write_s10`` writes the sky in the S10 file layout (HEALPix Jy/sr
-maps, catalogue text files) that ``mmdl.train.s10`` reads.
+the pixel holding each source. ``write_s10`` writes the sky in the S10 file layout
+(:mod:`mmdl.s10_layout`: HEALPix Jy/sr maps, catalogue text files) that ``mmdl.train.s10`` reads.
 """
 
 from __future__ import annotations
@@ -26,9 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mmdl import products
-from mmdl.geometry import is_fullsky, row_dec, row_pixel_area
+from mmdl import products, s10_layout
+from mmdl.geometry import is_fullsky, row_pixel_area
 from mmdl.sky import draw_spectral_indices, mjy_to_uk, theory_spectra, tsz_spectral_function
+from mmdl.sky.sources import bin_sources, pixel_index
 from mmdl.sky.spectra import white_alm
 from mmdl.sky.spectral_index import SPECTRAL_INDEX_FREQUENCIES_GHZ
 from mmdl.sky.units import T_CMB_K
@@ -123,7 +124,7 @@ class MockSky:
         return _analyze(self.maps[component], self.shape, self.wcs, lmax or self.lmax)
 
     def sources(self, component: str):
-        """(ra, dec [deg], S_148 [mJy]) of 'cib' or 'radio' (the interface of ``train.s10.S10Inputs``)."""
+        """(ra, dec [deg], S_148 [mJy]) of 'cib' or 'radio' (the interface of ``mmdl.s10_layout.S10Inputs``)."""
         cat = self.catalogs[component]
         return cat.ra, cat.dec, cat.flux[:, I148]
 
@@ -209,29 +210,6 @@ def pixel_positions(iy: np.ndarray, ix: np.ndarray, shape, wcs, rng: np.random.G
     x = ix + rng.uniform(-0.5, 0.5, len(ix))
     dec, ra = enmap.pix2sky(shape, wcs, np.array([y, x]))
     return np.mod(np.degrees(ra), 360.0), np.degrees(dec)
-
-
-def pixel_index(ra_deg, dec_deg, shape, wcs) -> np.ndarray:
-    """Flat index of the nearest CAR pixel of each position (RA wrapped on full-sky maps); -1 off the map."""
-    from pixell import enmap
-
-    pix = enmap.sky2pix(shape, wcs, np.radians([np.asarray(dec_deg), np.asarray(ra_deg)]))
-    iy = np.rint(pix[0]).astype(np.int64)
-    ix = np.rint(pix[1]).astype(np.int64)
-    ny, nx = shape[-2:]
-    if is_fullsky(shape, wcs):
-        ix = np.mod(ix, nx)
-        iy = np.clip(iy, 0, ny - 1)
-    keep = (iy >= 0) & (iy < ny) & (ix >= 0) & (ix < nx)
-    return np.where(keep, iy * nx + ix, -1)
-
-
-def bin_sources(ra_deg, dec_deg, flux, shape, wcs) -> np.ndarray:
-    """Sum of ``flux`` per CAR pixel (nearest pixel centre), float64 (ny, nx)."""
-    pix = pixel_index(ra_deg, dec_deg, shape, wcs)
-    keep = pix >= 0
-    ny, nx = shape[-2:]
-    return np.bincount(pix[keep], weights=np.asarray(flux, float)[keep], minlength=ny * nx).reshape(ny, nx)
 
 
 def poisson_points(weight: np.ndarray, mean_per_pixel: np.ndarray, rng: np.random.Generator):
@@ -347,58 +325,27 @@ def fluxes_at_all_frequencies(s148: np.ndarray, alpha: np.ndarray) -> np.ndarray
     return out
 
 
-def equatorial_rows(shape, wcs, dec_max_deg: float) -> slice:
-    """Rows of a CAR geometry with |dec| < dec_max_deg."""
-    rows = np.flatnonzero(np.abs(np.degrees(row_dec(shape, wcs))) < dec_max_deg)
-    return slice(int(rows[0]), int(rows[-1]) + 1)
-
-
 # ----------------------------------------------------------------------------- S10 layout
 
 def write_s10(sky: MockSky, directory, nside: int | None = None) -> Path:
-    """Write ``sky`` (full sky) in the S10 layout of :mod:`mmdl.train.s10`: kappa, ksz, tsz at 148 GHz
-    as HEALPix RING maps (nside: the smallest power of 2 with lmax <= 1.5 nside, unless given; Jy/sr, tsz / 0.75) through alm at
-    ``sky.lmax``, and the catalogues as text (CIB fluxes / 0.75), so the S10 loader's conventions
+    """Write ``sky`` (full sky) in the S10 layout (:mod:`mmdl.s10_layout`): kappa, ksz, tsz at 148 GHz
+    as HEALPix RING maps through alm at ``sky.lmax`` (nside: the smallest power of 2 with
+    lmax <= 1.5 nside, unless given), and the catalogues as text, so the S10 loader's conventions
     give back the mock's own values."""
     import healpy
-
-    from mmdl.sky import uk_to_jysr
-    from mmdl.train import s10
 
     if not is_fullsky(sky.shape, sky.wcs):
         raise ValueError("write_s10 needs a full-sky mock (S10 files are full-sky HEALPix maps)")
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     nside = nside or 2 ** int(np.ceil(np.log2(max(sky.lmax / 1.5, 1))))  # lmax <= 1.5 nside
-    for comp in s10.SMOOTH_COMPONENTS:
+    for comp in products.SMOOTH_FIELDS:
         alm = _analyze(sky.maps[comp], sky.shape, sky.wcs, sky.lmax)
-        m = healpy.alm2map(alm, nside, lmax=sky.lmax)
-        unit = ""
-        if comp != "kappa":
-            m = m * uk_to_jysr(148) / s10.S10_RESCALE.get(comp, 1.0)
-            unit = "Jy/sr"
-        healpy.write_map(out / s10.map_file(comp), m.astype(np.float32), nest=False, column_units=unit,
-                         overwrite=True, dtype=np.float32)
-    header = f"id ra[deg] dec[deg] z S30 S90 S148 S219 S277 S350 [mJy] (mmdl mock sky, seed {sky.seed})"
-    radio = sky.catalogs["radio"]
-    _write_catalog(out / s10.RADIO_FILES[0], radio.ra, radio.dec, radio.flux, header)
-    cib = sky.catalogs["cib"]
-    flux = cib.flux / s10.S10_RESCALE["cib"]
-    s350 = flux[:, FREQUENCIES.index(350)]
-    smin, smax = 1e-2, 3e2  # LAMBDA's file split by 350 GHz flux: IRgal_S_1 brightest ... _10 faintest
-    number = np.clip(1 + (10 * np.log(np.maximum(s350, smin) / smax) / np.log(smin / smax)).astype(int), 1, 10)
-    blast = s350 > smax
-    _write_catalog(out / s10.CIB_FILES[0], cib.ra[blast], cib.dec[blast], flux[blast], header)
-    for i in range(1, 11):
-        sel = (number == i) & ~blast
-        _write_catalog(out / f"IRgal_S_{i}.dat", cib.ra[sel], cib.dec[sel], flux[sel], header)
+        s10_layout.write_map(out, comp, healpy.alm2map(alm, nside, lmax=sky.lmax))
+    for comp in products.SOURCE_MAPS:
+        cat = sky.catalogs[comp]
+        s10_layout.write_catalogs(out, comp, cat.ra, cat.dec, cat.flux, f"mmdl mock sky, seed {sky.seed}")
     return out
-
-
-def _write_catalog(path: Path, ra, dec, flux, header: str) -> None:
-    n = len(ra)
-    table = np.column_stack([np.arange(n), ra, dec, np.zeros(n), flux])
-    np.savetxt(path, table, fmt=["%d", "%.8f", "%.8f", "%.3f"] + ["%.7e"] * flux.shape[1], header=header)
 
 
 # ----------------------------------------------------------------------------- the store

@@ -1,4 +1,4 @@
-"""S10 loader (on mock S10 files), rotations, patch datasets and their torch Dataset."""
+"""The S10 layout and loader (on mock S10 files), rotations, patch datasets and their torch Dataset."""
 
 import healpy
 import numpy as np
@@ -6,6 +6,7 @@ import pytest
 import zarr
 from pixell import curvedsky, enmap
 
+from mmdl import s10_layout
 from mmdl.geometry import fullsky_geometry
 from mmdl.mock import MockConfig, SourceModel, mock_sky, write_s10
 from mmdl.sky import normalize
@@ -25,7 +26,7 @@ def mock(tmp_path_factory):
 
 def test_s10_files_round_trip_to_the_mocks_car_maps(mock):
     sky, d = mock
-    inputs = s10.S10Inputs.open(d, replicate_octants=False)
+    inputs = s10_layout.S10Inputs.open(d, replicate_octants=False)
     assert inputs.nside == 256
     got = s10.rotated_sky(inputs, 0, 0, sky.shape, sky.wcs, LMAX)
     want = sky.network_maps(flux_cut_mjy=7.0)
@@ -78,7 +79,7 @@ def test_rotation_preserves_the_power_spectrum(mock):
 
 def test_catalogue_sources_rotated_land_in_their_pixels(mock):
     sky, d = mock
-    inputs = s10.S10Inputs.open(d, replicate_octants=False)
+    inputs = s10_layout.S10Inputs.open(d, replicate_octants=False)
     ra, dec, s148 = inputs.sources("radio")
     from mmdl.geometry import row_pixel_area
     from mmdl.sky import uk_to_mjy
@@ -100,25 +101,25 @@ def test_bad_s10_inputs_are_named(tmp_path, mock):
         for f in d.iterdir():
             if f.name != "IRgal_S_3.dat":
                 (bad / f.name).symlink_to(f)
-        s10.S10Inputs.open(bad)
+        s10_layout.S10Inputs.open(bad)
     with pytest.raises(ValueError, match="nside 256, expected 8192"):
-        s10.S10Inputs.open(d, nside=8192)
+        s10_layout.S10Inputs.open(d, nside=8192)
     units = tmp_path / "units"
     units.mkdir()
     for f in d.iterdir():
         (units / f.name).symlink_to(f)
-    (units / s10.map_file("tsz")).unlink()
-    healpy.write_map(units / s10.map_file("tsz"), np.zeros(healpy.nside2npix(256), np.float32), column_units="uK")
+    (units / s10_layout.map_file("tsz")).unlink()
+    healpy.write_map(units / s10_layout.map_file("tsz"), np.zeros(healpy.nside2npix(256), np.float32), column_units="uK")
     with pytest.raises(ValueError, match="units 'uK', expected Jy/sr"):
-        s10.S10Inputs.open(units)
+        s10_layout.S10Inputs.open(units)
     cat = tmp_path / "radio.cat"
     cat.write_text("# header\n1 10.0 20.0 0.1 1 2 3 4 5 6\n2 10.0 twenty 0.1 1 2 3 4 5 6\n")
     with pytest.raises(ValueError, match="line 3"):
-        s10.read_catalog(cat)
+        s10_layout.read_catalog(cat)
 
 
 def test_octant_replication_covers_the_sky():
-    ra, dec, f = s10.replicate_octants(np.array([10.0]), np.array([30.0]), np.array([1.0]))
+    ra, dec, f = s10_layout.replicate_octants(np.array([10.0]), np.array([30.0]), np.array([1.0]))
     assert sorted(zip(np.round(ra), np.round(dec), strict=True)) == sorted(
         (r, s * 30.0) for r in (10.0, 100.0, 190.0, 280.0) for s in (1, -1))
     assert f.tolist() == [1.0] * 8

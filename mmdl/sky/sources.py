@@ -1,7 +1,8 @@
 """Post-processing of network point sources at 148 GHz, on fluxes in mJy per pixel (paper section 3.5).
 
 The network over-produces bright CIB sources and mis-shapes the radio counts; these empirical maps fix
-the counts, and the flux cut removes the bright sources a survey would mask.
+the counts, and the flux cut removes the bright sources a survey would mask. Catalogue sources are
+put onto CAR maps by :func:`bin_sources`.
 """
 
 import numpy as np
@@ -59,3 +60,28 @@ def collapse_peaks(flux: np.ndarray, wrap_x: bool = True) -> np.ndarray:
     peak = (flux >= ndimage.maximum_filter(flux, size=3, mode=mode)) & (flux > 0)
     total = ndimage.uniform_filter(np.maximum(flux, 0.0), size=3, mode=mode) * 9.0
     return np.where(peak, total, 0.0)
+
+
+def pixel_index(ra_deg, dec_deg, shape, wcs) -> np.ndarray:
+    """Flat index of the nearest CAR pixel of each position (RA wrapped on full-sky maps); -1 off the map."""
+    from pixell import enmap  # here, with mmdl.geometry (which loads pixell): mmdl.sky imports numpy only
+
+    from mmdl.geometry import is_fullsky
+
+    pix = enmap.sky2pix(shape, wcs, np.radians([np.asarray(dec_deg), np.asarray(ra_deg)]))
+    iy = np.rint(pix[0]).astype(np.int64)
+    ix = np.rint(pix[1]).astype(np.int64)
+    ny, nx = shape[-2:]
+    if is_fullsky(shape, wcs):
+        ix = np.mod(ix, nx)
+        iy = np.clip(iy, 0, ny - 1)
+    keep = (iy >= 0) & (iy < ny) & (ix >= 0) & (ix < nx)
+    return np.where(keep, iy * nx + ix, -1)
+
+
+def bin_sources(ra_deg, dec_deg, flux, shape, wcs) -> np.ndarray:
+    """Sum of ``flux`` per CAR pixel (nearest pixel centre), float64 (ny, nx)."""
+    pix = pixel_index(ra_deg, dec_deg, shape, wcs)
+    keep = pix >= 0
+    ny, nx = shape[-2:]
+    return np.bincount(pix[keep], weights=np.asarray(flux, float)[keep], minlength=ny * nx).reshape(ny, nx)

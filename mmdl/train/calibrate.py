@@ -276,11 +276,12 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
 
 
 def s10_reference(directory, res_arcmin: float, lmax: int, flux_cut_mjy: float = 7.0) -> np.ndarray:
-    """The S10 sky of an S10-layout directory (``mmdl.train.s10``) as a calibration reference:
+    """The S10 sky of an S10-layout directory (:mod:`mmdl.s10_layout`) as a calibration reference:
     (5, ny, nx) float32 on the full-sky CAR geometry at ``res_arcmin``, unrotated, band-limited at
     ``lmax`` for the smooth fields, sources binned into their pixels and cut at ``flux_cut_mjy``."""
     from mmdl.geometry import fullsky_geometry
-    from mmdl.train.s10 import S10Inputs, rotated_sky
+    from mmdl.s10_layout import S10Inputs
+    from mmdl.train.s10 import rotated_sky
 
     shape, wcs = fullsky_geometry(res_arcmin)
     return rotated_sky(S10Inputs.open(directory), 0.0, 0.0, shape, wcs, lmax, flux_cut_mjy=flux_cut_mjy)

@@ -25,14 +25,19 @@ from pathlib import Path
 import numpy as np
 
 from mmdl import __version__, products
-from mmdl.geometry import fullsky_geometry
-from mmdl.mock import equatorial_rows
+from mmdl.geometry import fullsky_geometry, row_dec
 from mmdl.sky.normalization import NormParams
 
 SPLITS = ("train", "validation", "test")
 PAPER_COUNTS = {"train": 200_000, "validation": 30_000, "test": 30_000}
 LOG_CHANNELS = ("tsz", "cib", "radio")
 CHANNELS = products.NETWORK_CHANNELS
+
+
+def equatorial_rows(shape, wcs, dec_max_deg: float) -> slice:
+    """Rows of a CAR geometry with |dec| < dec_max_deg."""
+    rows = np.flatnonzero(np.abs(np.degrees(row_dec(shape, wcs))) < dec_max_deg)
+    return slice(int(rows[0]), int(rows[-1]) + 1)
 
 
 def band_geometry(res_arcmin: float, dec_max_deg: float = 10.0):
