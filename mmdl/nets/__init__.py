@@ -9,7 +9,7 @@ from mmdl.nets.checkpoint import UnsafeCheckpointError, load, read_metadata, sav
 from mmdl.nets.cosmikyu import KINDS, cosmikyu_layout, from_cosmikyu_state_dict, to_cosmikyu_state_dict
 from mmdl.nets.critic import Critic
 from mmdl.nets.dcgan import DCGANGenerator
-from mmdl.nets.inference import TileInference, cached_runner
+from mmdl.nets.inference import TileInference
 from mmdl.nets.unet import UNetGenerator
 from mmdl.nets.vaegan import VAEGANGenerator
 
@@ -24,7 +24,6 @@ __all__ = [
     "UNetGenerator",
     "UnsafeCheckpointError",
     "VAEGANGenerator",
-    "cached_runner",
     "cosmikyu_layout",
     "count_parameters",
     "from_cosmikyu_state_dict",

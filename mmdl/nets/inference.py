@@ -7,8 +7,6 @@ when available (optionally in bf16/fp16 there), else on the CPU with an explicit
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import torch
 from torch import nn
@@ -111,13 +109,3 @@ class TileInference:
     def __call__(self, kappa: np.ndarray) -> np.ndarray:
         return self._run(kappa, physical=True)
 
-
-@functools.lru_cache(maxsize=2)
-def cached_runner(pixgan_path: str, vaegan_path: str | None, device: str | None = None,
-                  precision: str = "fp32", threads: int | None = None, batch_size: int = 32) -> TileInference:
-    """One runner per process and model files: loaded on first use, reused by later tasks."""
-    from mmdl.nets.checkpoint import load
-
-    vaegan = load(vaegan_path, kind="vaegan") if vaegan_path else None
-    return TileInference(load(pixgan_path, kind="pixgan"), vaegan, device=device, precision=precision,
-                         threads=threads, batch_size=batch_size)

@@ -226,7 +226,7 @@ class Recipe:
         G = self.make["dcgan"]()
 
         def metrics(tr):
-            z = torch.randn(len(val), G.config["latent"], generator=torch.Generator().manual_seed(1))
+            z = G.sample_latent(len(val), torch.Generator().manual_seed(1))
             return compare(val, tr.G(z.to(tr.device)).cpu().numpy())
 
         tr = self._trainer("1", "dcgan", G, data, metrics)
@@ -238,7 +238,7 @@ class Recipe:
         out = []
         with torch.no_grad():
             for a in range(0, self.cfg.ip1_count, 256):
-                z = torch.randn(min(256, self.cfg.ip1_count - a), G.config["latent"], generator=gen)
+                z = G.sample_latent(min(256, self.cfg.ip1_count - a), gen)
                 out.append(physical(G(z).numpy(), self.norm))
         _store(ip1, np.concatenate(out), {"made_by": "DCWGAN-GP samples (step 1)", "network": str(self._done("1"))})
         return ip1

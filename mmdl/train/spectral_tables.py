@@ -7,9 +7,6 @@ nu = 30, 90, 219, 277, 350 GHz.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 
 from mmdl.products import FREQUENCIES_GHZ as CATALOG_FREQUENCIES
@@ -35,13 +32,3 @@ def spectral_index_statistics(flux: np.ndarray, flux_cut_mjy: float = 7.0) -> tu
         raise ValueError(f"only {len(alpha)} sources with 0 < S_148 <= {flux_cut_mjy} mJy: too few for a covariance")
     return alpha.mean(axis=0), np.cov(alpha, rowvar=False), len(alpha)
 
-
-def write_spectral_index_table(path, tables: dict, description: str) -> Path:
-    """Write {'cib': (mean, cov, n), 'radio': ...} in the form of ``mmdl/data/spectral_indices.json``."""
-    out = {"description": description, "frequencies_ghz": list(SPECTRAL_INDEX_FREQUENCIES_GHZ),
-           "reference_frequency_ghz": 148}
-    for comp, (mean, cov, n) in tables.items():
-        out[comp] = {"mean": np.asarray(mean).tolist(), "cov": np.asarray(cov).tolist(), "n_sources": int(n)}
-    path = Path(path)
-    path.write_text(json.dumps(out, indent=1))
-    return path

@@ -115,7 +115,7 @@ class Trainer:
     # -- one batch
     def _real_fake(self, x: torch.Tensor):
         if self.kind == "dcgan":
-            z = torch.randn(x.shape[0], self.G.config["latent"], generator=self.gen).to(self.device)
+            z = self.G.sample_latent(x.shape[0], self.gen).to(self.device)
             return x, self.G(z)
         if self.kind == "pixgan":
             k = x[:, :1]
