@@ -42,7 +42,8 @@ def model_dir(work: Path) -> tuple[str, str]:
         torch.manual_seed(0)
         pix = nets.UNetGenerator(**DEMO_NETS["pixgan"]).eval()
         vae = nets.VAEGANGenerator(**DEMO_NETS["vaegan"]).eval()
-        path = save_model_dir(work / "model", pix, vae, name="random-demo-size", trained_on="nothing: random weights")
+        path = save_model_dir(work / "model", pix, vae, name="random-demo-size",
+                              trained_on="nothing: random weights")
         n = sum(p.numel() for p in pix.parameters()) + sum(p.numel() for p in vae.parameters())
         return str(path), f"a random-weight model of the demo's size ({n / 1e6:.2f} M parameters)"
 
@@ -51,7 +52,7 @@ CHILD = """
 import json, sys, time
 import numpy as np
 from mmdl.pipeline.model import load_model
-from mmdl.pipeline.run import set_threads, tune_allocator
+from mmdl.pipeline.process import set_threads, tune_allocator
 model, batch, threads, seconds = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
 tune_allocator()
 set_threads(threads)
@@ -121,8 +122,9 @@ def main() -> None:
             print(f"inference only (runner, batch {preset.batch_size}), {p} process(es) x {t} thread(s): "
                   f"{rate[w]:.1f} tiles/s (before, after: {', '.join(f'{r:.1f}' for r in inf[w])})")
         print()
-        print("| workers | job [s] | seeds/hour | scaling efficiency | tiles/s end to end | vs inference only "
-              "| tiles/s inside band tasks | vs inference only | median seed [s] | peak task RSS [GB] |")
+        print("| workers | job [s] | seeds/hour | scaling efficiency | tiles/s end to end "
+              "| vs inference only | tiles/s inside band tasks | vs inference only | median seed [s] "
+              "| peak task RSS [GB] |")
         print("|---|---|---|---|---|---|---|---|---|---|")
         base = None
         for r in runs:
@@ -131,12 +133,14 @@ def main() -> None:
             base = base or sph
             tps = r["tiles"] / r["seconds"]
             band = r["tiles"] / r["band_task_seconds"] * w  # all workers, were they all running band tasks
-            print(f"| {w} | {r['seconds']:.0f} | {sph:.1f} | {sph / (base * w):.0%} | {tps:.1f} | {tps / rate[w]:.0%} "
-                  f"| {band:.1f} | {band / rate[w]:.0%} | {r['seed_seconds']:.0f} | {r['peak_rss_gb']:.2f} |")
+            print(f"| {w} | {r['seconds']:.0f} | {sph:.1f} | {sph / (base * w):.0%} | {tps:.1f} "
+                  f"| {tps / rate[w]:.0%} | {band:.1f} | {band / rate[w]:.0%} | {r['seed_seconds']:.0f} "
+                  f"| {r['peak_rss_gb']:.2f} |")
         print()
         print("median task seconds per stage (per seed):")
         for r in runs:
-            print(f"  {r['workers']} worker(s): " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_median"].items()))
+            stages = ", ".join(f"{k} {v:.1f}" for k, v in r["stage_median"].items())
+            print(f"  {r['workers']} worker(s): {stages}")
         print(json.dumps({"inference_only": inf, "runs": runs}))
     finally:
         if args.workdir is None:

@@ -20,11 +20,12 @@ from skies import tiny_model_and_preset
 
 import mmdl
 from mmdl import products
+from mmdl.bulk import cluster
+from mmdl.bulk.jobs import run_job
+from mmdl.bulk.lease import Heartbeat, Lease, LeaseLost, lease_path
+from mmdl.bulk.log import read_log
 from mmdl.catalog import records
 from mmdl.cli import main
-from mmdl.pipeline import cluster
-from mmdl.pipeline.jobs import read_log, run_job
-from mmdl.pipeline.lease import Heartbeat, Lease, LeaseLost, lease_path
 from mmdl.store import group_path
 
 SEEDS = [0, 1, 2]
@@ -41,11 +42,14 @@ def ctx(tmp_path_factory):
     ref = base / "reference"
     # one by one, no cluster, with the library threads each worker of the cluster below uses (ducc0's
     # thread count changes lensed Q/U at float32 rounding level in a few pixels)
-    code = ("import sys; from mmdl.pipeline.run import generate, set_threads; set_threads(int(sys.argv[1]))\n"
+    code = ("import sys\n"
+            "from mmdl.pipeline.process import set_threads\n"
+            "from mmdl.pipeline.run import generate\n"
+            "set_threads(int(sys.argv[1]))\n"
             "for seed in map(int, sys.argv[5:]):\n"
             "    generate(seed, preset=sys.argv[2], root=sys.argv[3], model=sys.argv[4], progress=False)")
-    subprocess.run([sys.executable, "-c", code, str(THREADS), str(preset), str(ref), str(model), *map(str, SEEDS)],
-                   check=True, cwd=REPO)
+    subprocess.run([sys.executable, "-c", code, str(THREADS), str(preset), str(ref), str(model),
+                    *map(str, SEEDS)], check=True, cwd=REPO)
     with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as lc, \
             Client(lc, set_as_default=False) as client:
         yield {"base": base, "model": str(model), "preset": str(preset), "ref": ref, "client": client,
@@ -75,8 +79,8 @@ def _job(ctx, root, seeds, **kw):
 
 def _cli(ctx, root, seeds, *extra):
     return [sys.executable, "-m", "mmdl.cli", "generate", "--preset", ctx["preset"], "--model", ctx["model"],
-            "--seeds", seeds, "--root", str(root), "--dashboard", "none", "--no-progress", "--threads", str(THREADS),
-            *extra]
+            "--seeds", seeds, "--root", str(root), "--dashboard", "none", "--no-progress",
+            "--threads", str(THREADS), *extra]
 
 
 def test_three_seeds_on_a_local_cluster_equal_one_by_one(ctx, tmp_path):
@@ -260,7 +264,8 @@ def test_slurm_job_script_has_the_requested_resources(ctx, tmp_path, capsys):
     # the command line, options from a file overridden by flags
     cfg = tmp_path / "slurm.toml"
     cfg.write_text('[slurm]\naccount = "cosmo"\npartition = "cpu"\nwalltime = "1-00:00:00"\ncores = 32\n'
-                   'memory = "128GB"\njob_extra = ["--constraint=haswell"]\nprologue = ["module load python"]\n')
+                   'memory = "128GB"\njob_extra = ["--constraint=haswell"]\n'
+                   'prologue = ["module load python"]\n')
     rc = main(["generate", "--preset", ctx["preset"], "--seeds", "0-499", "--slurm-config", str(cfg),
                "--partition", "long", "--dry-run"])
     out = capsys.readouterr().out
@@ -273,7 +278,8 @@ def test_slurm_job_script_has_the_requested_resources(ctx, tmp_path, capsys):
 def test_slurm_without_dask_jobqueue_says_how_to_install_it(ctx):
     code = ("import sys; sys.modules['dask_jobqueue'] = None\n"
             "from mmdl.cli import main\n"
-            f"sys.exit(main(['generate', '--preset', {ctx['preset']!r}, '--seeds', '0-9', '--slurm', '--dry-run']))")
+            f"sys.exit(main(['generate', '--preset', {ctx['preset']!r}, '--seeds', '0-9', '--slurm', "
+            "'--dry-run']))")
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60,
                          check=False)
     assert out.returncode == 2 and "pip install 'mmdl[hpc]'" in out.stderr, out.stderr
@@ -304,6 +310,7 @@ def test_scheduler_file_joins_an_existing_cluster(ctx, tmp_path):
     path = tmp_path / "scheduler.json"
     path.write_text(json.dumps({"address": ctx["cluster"].scheduler_address}))
     with cluster.open_client(str(path)) as (client, desc):
-        assert len(client.scheduler_info(n_workers=-1)["workers"]) == 2 and ctx["cluster"].scheduler_address in desc
+        assert len(client.scheduler_info(n_workers=-1)["workers"]) == 2
+        assert ctx["cluster"].scheduler_address in desc
     with pytest.raises(cluster.ClusterError, match="neither a scheduler address"):
         cluster.connect(str(tmp_path / "missing.json"))

@@ -14,14 +14,22 @@ a SLURM cluster built with dask-jobqueue (the ``hpc`` extra).
 
 from __future__ import annotations
 
+import asyncio
 import concurrent.futures
+import importlib.util
 import json
-import os
 import re
 import tomllib
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import psutil
+from dask.utils import parse_bytes
+from distributed import Client, LocalCluster
+from distributed.comm import connect as comm_connect
+
+from mmdl.pipeline.process import host_cores, library_env
 
 HPC_HINT = "SLURM clusters need dask-jobqueue: pip install 'mmdl[hpc]' (or pip install dask-jobqueue)"
 SLURM_KEYS = ("account", "partition", "walltime", "cores", "memory", "gpus", "processes", "jobs",
@@ -31,18 +39,6 @@ SLURM_KEYS = ("account", "partition", "walltime", "cores", "memory", "gpus", "pr
 
 class ClusterError(ConnectionError):
     """A cluster could not be built or joined (the message says which and why)."""
-
-
-def host_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
-def library_env(threads: int) -> dict:
-    n = str(max(1, int(threads)))
-    return {"OMP_NUM_THREADS": n, "DUCC0_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n}
 
 
 # ----------------------------------------------------------------------------- local
@@ -56,16 +52,16 @@ class LocalPlan:
 
     def describe(self) -> str:
         return (f"LocalCluster: {self.workers} worker process(es) x {self.threads_per_worker} thread(s), "
-                f"{self.library_threads} torch/ducc0 thread(s) each, {self.memory_limit / 2**30:.1f} GiB per worker")
+                f"{self.library_threads} torch/ducc0 thread(s) each, "
+                f"{self.memory_limit / 2**30:.1f} GiB per worker")
 
 
 def local_plan(workers: int | None = None, threads_per_worker: int | None = None,
-               seed_memory: float | None = None, cores: int | None = None, memory: float | None = None) -> LocalPlan:
+               seed_memory: float | None = None, cores: int | None = None,
+               memory: float | None = None) -> LocalPlan:
     """Size a LocalCluster: by default one single-threaded worker process per core, fewer when
     ``seed_memory`` (bytes of one seed's heaviest task) times the processes would exceed 80 % of the
     memory; each process's torch/ducc0 threads are its share of the cores."""
-    import psutil
-
     cores = cores or host_cores()
     memory = memory or psutil.virtual_memory().total
     tpw = max(1, int(threads_per_worker or 1))
@@ -78,10 +74,9 @@ def local_plan(workers: int | None = None, threads_per_worker: int | None = None
 
 
 def local_cluster(plan: LocalPlan, dashboard_address: str | None = ":8787", processes: bool = True):
-    from distributed import LocalCluster
-
-    return LocalCluster(n_workers=plan.workers, threads_per_worker=plan.threads_per_worker, processes=processes,
-                        memory_limit=plan.memory_limit, dashboard_address=dashboard_address,
+    return LocalCluster(n_workers=plan.workers, threads_per_worker=plan.threads_per_worker,
+                        processes=processes, memory_limit=plan.memory_limit,
+                        dashboard_address=dashboard_address,
                         env=library_env(plan.library_threads) if processes else None)
 
 
@@ -91,8 +86,6 @@ def connect(address: str, timeout: float = 5.0):
     """A ``distributed.Client`` on an existing scheduler: ``tcp://host:port`` (any dask protocol) or
     the path of a scheduler file. Raises :class:`ClusterError` naming the address when no scheduler
     answers within ``timeout`` seconds."""
-    from distributed import Client
-
     text = str(address)
     is_address = "://" in text or re.fullmatch(r"[\w.\-]+:\d+", text) is not None
     if not is_address:
@@ -105,8 +98,8 @@ def connect(address: str, timeout: float = 5.0):
         kwargs = {"address": text}
     def unanswered(err):
         why = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
-        return ClusterError(f"no dask scheduler answered at {text} within {timeout:g} s ({why}); is the scheduler "
-                            f"running and reachable from here?")
+        return ClusterError(f"no dask scheduler answered at {text} within {timeout:g} s ({why}); "
+                            f"is the scheduler running and reachable from here?")
 
     try:
         target = kwargs.get("address") or json.loads(Path(kwargs["scheduler_file"]).read_text())["address"]
@@ -126,9 +119,6 @@ def _probe(address: str, timeout: float) -> None:
     beside a running event loop (notebooks)."""
     if not (address.startswith("tcp://") or "://" not in address):
         return
-    import asyncio
-
-    from distributed.comm import connect as comm_connect
 
     async def go():
         comm = await asyncio.wait_for(comm_connect(address, timeout=timeout), timeout)
@@ -194,7 +184,8 @@ class SlurmOptions:
             raw = raw.get("slurm", raw)
             unknown = set(raw) - set(SLURM_KEYS)
             if unknown:
-                raise ValueError(f"{config}: unknown SLURM keys {sorted(unknown)}; valid: {', '.join(SLURM_KEYS)}")
+                raise ValueError(f"{config}: unknown SLURM keys {sorted(unknown)}; "
+                                 f"valid: {', '.join(SLURM_KEYS)}")
             values.update(raw)
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
@@ -205,8 +196,6 @@ class SlurmOptions:
         that one seed's CPU stages overlap another's inference)."""
         if self.processes:
             return int(self.processes)
-        from dask.utils import parse_bytes
-
         cores = int(self.cores)
         fit = int(0.8 * parse_bytes(str(self.memory)) // seed_memory) if seed_memory else cores
         procs = max(1, min(cores, fit))
@@ -218,7 +207,7 @@ def slurm_cluster(opts: SlurmOptions, seed_memory: float | None = None, **kwargs
     cores and runs single-threaded worker processes, each with its share of the cores for torch and
     ducc0; workers retire before the walltime. ``kwargs`` go to ``SLURMCluster`` as they are."""
     try:
-        from dask_jobqueue import SLURMCluster
+        from dask_jobqueue import SLURMCluster  # noqa: PLC0415 - lazy: the optional hpc extra
     except ImportError:
         raise ClusterError(HPC_HINT) from None
     procs = opts.worker_processes(seed_memory)
@@ -230,8 +219,8 @@ def slurm_cluster(opts: SlurmOptions, seed_memory: float | None = None, **kwargs
     env = [f"export {k}={v}" for k, v in library_env(lib).items()]
     # cores=procs gives every worker process one dask thread; job_cpu books the job's cores
     kw = {"queue": opts.partition, "account": opts.account, "walltime": opts.walltime, "cores": procs,
-          "job_cpu": int(opts.cores), "processes": procs, "memory": opts.memory, "job_extra_directives": extra,
-          "job_script_prologue": list(opts.prologue) + env,
+          "job_cpu": int(opts.cores), "processes": procs, "memory": opts.memory,
+          "job_extra_directives": extra, "job_script_prologue": list(opts.prologue) + env,
           "worker_extra_args": ["--lifetime", opts.lifetime or lifetime,
                                 "--lifetime-stagger", opts.lifetime_stagger or stagger],
           "scheduler_options": {"dashboard_address": ":8787"}}
@@ -263,16 +252,14 @@ def worker_threads(client) -> dict:
     per_host: dict[str, int] = {}
     for w in workers.values():
         per_host[w["host"]] = per_host.get(w["host"], 0) + int(w["nthreads"])
-    return {addr: max(1, int(cores.get(addr, 1)) // max(1, per_host[w["host"]])) for addr, w in workers.items()}
+    return {addr: max(1, int(cores.get(addr, 1)) // max(1, per_host[w["host"]]))
+            for addr, w in workers.items()}
 
 
 def dashboard_link(client) -> str | None:
     """The dask dashboard address when the scheduler runs one (it needs bokeh), else None."""
-    import importlib.util
-
-    from distributed import LocalCluster
-
-    if isinstance(getattr(client, "cluster", None), LocalCluster) and importlib.util.find_spec("bokeh") is None:
+    local = isinstance(getattr(client, "cluster", None), LocalCluster)
+    if local and importlib.util.find_spec("bokeh") is None:
         return None  # the local scheduler serves no dashboard pages without bokeh
     try:
         services = client.scheduler_info(n_workers=0).get("services", {})
@@ -282,13 +269,12 @@ def dashboard_link(client) -> str | None:
 
 
 @contextmanager
-def open_client(scheduler: str | None = None, slurm: SlurmOptions | None = None, plan: LocalPlan | None = None,
-                dashboard_address: str | None = ":8787", timeout: float = 5.0, seed_memory: float | None = None):
+def open_client(scheduler: str | None = None, slurm: SlurmOptions | None = None,
+                plan: LocalPlan | None = None, dashboard_address: str | None = ":8787", timeout: float = 5.0,
+                seed_memory: float | None = None):
     """Yield ``(client, description)`` for a job: the scheduler at ``scheduler``, a SLURM cluster
     kept at ``slurm.jobs`` jobs (workers retiring before the walltime are replaced), or a
     LocalCluster from ``plan``. Clusters built here are closed on exit."""
-    from distributed import Client
-
     if scheduler:
         client = connect(scheduler, timeout)
         try:
@@ -299,8 +285,9 @@ def open_client(scheduler: str | None = None, slurm: SlurmOptions | None = None,
     if slurm is not None:
         cluster = slurm_cluster(slurm, seed_memory)
         cluster.adapt(minimum_jobs=int(slurm.jobs), maximum_jobs=int(slurm.jobs))
-        desc = (f"SLURMCluster: {slurm.jobs} job(s) of {slurm.cores} cores, {slurm.memory}, {slurm.gpus} GPU(s), "
-                f"{slurm.worker_processes(seed_memory)} worker process(es) each, walltime {slurm.walltime}")
+        desc = (f"SLURMCluster: {slurm.jobs} job(s) of {slurm.cores} cores, {slurm.memory}, "
+                f"{slurm.gpus} GPU(s), {slurm.worker_processes(seed_memory)} worker process(es) each, "
+                f"walltime {slurm.walltime}")
     else:
         plan = plan or local_plan()
         cluster = local_cluster(plan, dashboard_address)
