@@ -14,7 +14,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mmdl.nets.cosmikyu import KINDS, from_cosmikyu_state_dict
+from mmdl.nets.cosmikyu import from_cosmikyu_state_dict
+from mmdl.nets.kinds import KINDS, build, kind_of
 
 FORMAT = "mmdl-checkpoint"
 VERSION = 1
@@ -36,13 +37,6 @@ def read_checkpoint_file(path) -> object:
             f"refused to load {path}: it needs arbitrary unpickling (objects beyond plain tensors and "
             f"containers), which could run code. Re-save it as a plain state dict. ({err.__class__.__name__})"
         ) from None
-
-
-def kind_of(module: nn.Module) -> str:
-    for kind, cls in KINDS.items():
-        if type(module) is cls:
-            return kind
-    raise ValueError(f"{type(module).__name__} is not one of the mmdl networks ({', '.join(KINDS)})")
 
 
 def save(path, module: nn.Module, metadata: dict | None = None) -> Path:
@@ -75,7 +69,7 @@ def load(path, kind: str | None = None) -> nn.Module:
             raise ValueError(f"{path}: unknown network kind {found!r}")
         if kind is not None and found != kind:
             raise ValueError(f"{path} holds a {found} network, not a {kind}")
-        module = KINDS[found](**obj["config"])
+        module = build(found, **obj["config"])
         module.load_state_dict(obj["state_dict"], strict=True)
         return module.eval()
     if kind is None:

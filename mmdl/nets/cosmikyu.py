@@ -13,12 +13,7 @@ from collections import OrderedDict
 import torch
 from torch import nn
 
-from mmdl.nets.critic import Critic
-from mmdl.nets.dcgan import DCGANGenerator
-from mmdl.nets.unet import UNetGenerator
-from mmdl.nets.vaegan import VAEGANGenerator
-
-KINDS = {"pixgan": UNetGenerator, "vaegan": VAEGANGenerator, "dcgan": DCGANGenerator, "critic": Critic}
+from mmdl.nets.kinds import KINDS, build
 
 
 def _bn_shapes(prefix: str, n: int) -> list[tuple[str, tuple[int, ...]]]:
@@ -80,14 +75,8 @@ def _key_map(kind: str, module: nn.Module) -> list[tuple[str, str | None, tuple[
 
 def cosmikyu_layout(kind: str, **config) -> list[tuple[str, tuple[int, ...]]]:
     """Keys and shapes, in order, of a reference-code state dict of network ``kind`` (``KINDS``)."""
-    module = _build(kind, config)
+    module = build(kind, **config)
     return [(ref, shape) for ref, _, shape in _key_map(kind, module)]
-
-
-def _build(kind: str, config: dict) -> nn.Module:
-    if kind not in KINDS:
-        raise ValueError(f"unknown network kind {kind!r}; valid: {', '.join(KINDS)}")
-    return KINDS[kind](**config)
 
 
 def from_cosmikyu_state_dict(state_dict, kind: str, **config) -> nn.Module:
@@ -97,7 +86,7 @@ def from_cosmikyu_state_dict(state_dict, kind: str, **config) -> nn.Module:
     Every reference key must be present with its shape, unused modules included; a missing,
     unexpected or mis-shaped key raises ``KeyError``/``ValueError`` naming it.
     """
-    module = _build(kind, config)
+    module = build(kind, **config)
     keymap = _key_map(kind, module)
     state = OrderedDict(state_dict)
     if state and all(k.startswith("module.") for k in state):

@@ -19,10 +19,12 @@ from __future__ import annotations
 import json
 import tomllib
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
+from mmdl.nets.kinds import build
 from mmdl.products import NETWORK_CHANNELS
 from mmdl.sky import normalize, unnormalize
 
@@ -82,17 +84,18 @@ class RecipeConfig:
         return asdict(self)
 
 
-def _networks(sizes: NetSizes):
-    from mmdl import nets
-
+def _networks(sizes: NetSizes) -> dict:
+    """{kind: a function building a new network of that kind at ``sizes``}."""
     t = sizes.tile
-    return {
-        "dcgan": lambda: nets.DCGANGenerator(latent=sizes.latent, base=sizes.dcgan_base, depth=sizes.dcgan_depth, tile=t),
-        "pixgan": lambda: nets.UNetGenerator(base=sizes.unet_base, depth=sizes.unet_depth,
-                                             max_width=sizes.unet_max_width, tile=t),
-        "vaegan": lambda: nets.VAEGANGenerator(base=sizes.vaegan_base, depth=sizes.vaegan_depth, tile=t),
-        "critic": lambda: nets.Critic(5, base=sizes.critic_base, depth=sizes.critic_depth, tile=t),
+    configs = {
+        "dcgan": {"latent": sizes.latent, "base": sizes.dcgan_base, "depth": sizes.dcgan_depth, "tile": t},
+        "pixgan": {"base": sizes.unet_base, "depth": sizes.unet_depth, "max_width": sizes.unet_max_width,
+                   "tile": t},
+        "vaegan": {"base": sizes.vaegan_base, "depth": sizes.vaegan_depth, "tile": t},
+        "critic": {"in_channels": len(NETWORK_CHANNELS), "base": sizes.critic_base,
+                   "depth": sizes.critic_depth, "tile": t},
     }
+    return {kind: partial(build, kind, **config) for kind, config in configs.items()}
 
 
 def normalized(x: np.ndarray, table) -> np.ndarray:
