@@ -4,12 +4,13 @@
 stored realizations; ``mmdl.cutout`` cuts a lazy product. Importing mmdl is light and never imports
 torch: submodules load on first use. Modules: ``products`` (the 29-product spec), ``sky`` (units,
 frequency scaling, normalisation, spectra), ``geometry`` (CAR geometry, tile engine), ``nets`` (the
-networks; torch), ``store``, ``catalog``, ``convert``, ``cutouts``.
+networks; torch), ``store``, ``catalog`` (the index), ``readers`` (opening products), ``convert``,
+``cutouts``.
 """
 
 __version__ = "0.1.0"
 
-_LAZY = {"open_catalog": "mmdl.catalog", "open_product": "mmdl.catalog", "cutout": "mmdl.cutouts"}
+_LAZY = {"open_catalog": "mmdl.catalog", "open_product": "mmdl.readers.api", "cutout": "mmdl.cutouts"}
 
 
 def __getattr__(name):

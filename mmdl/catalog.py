@@ -1,5 +1,6 @@
 """The catalogue: an append-only manifest of committed product sets, the intake 2 catalogue
-generated from it, and the lookup API (``open_catalog``, ``open_product``, cutouts).
+generated from it, and the lookup of product rows (``open_catalog``). Opening products is
+:mod:`mmdl.readers`.
 
 ``catalog/manifest/`` holds one JSON record per committed (release, seed, pixelization) group,
 written atomically under its own name, so concurrent committers of different seeds never touch the
@@ -21,11 +22,14 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
+from intake.readers.datatypes import Zarr
+from intake.readers.entry import Catalog
+from intake.readers.readers import XArrayDatasetReader
+from intake.readers.user_parameters import SimpleUserParameter
 
 from mmdl import __version__, products
-from mmdl.store import DEFAULT_RELEASE, PIXELIZATIONS, component_axis, group_path, root_dir
+from mmdl.store import DEFAULT_RELEASE, component_axis, group_path, root_dir
 
 NONE = "none"
 FACETS = ("release", "seed", "component", "frequency", "stokes", "pixelization")
@@ -35,7 +39,8 @@ def catalog_dir(root=None) -> Path:
     return root_dir(root) / "catalog"
 
 
-def _record_path(root, release: str, seed: int, pixelization: str) -> Path:
+def record_path(root, release: str, seed: int, pixelization: str) -> Path:
+    """The manifest record of one committed (release, seed, pixelization) group."""
     return catalog_dir(root) / "manifest" / f"{release}__{int(seed):05d}__{pixelization}.json"
 
 
@@ -91,7 +96,7 @@ def commit(root, release: str, seed: int, pixelization: str, components=None, pr
         "provenance": dict(provenance or {}),
         "mmdl_version": __version__,
     }
-    rec_path = _record_path(root, release, seed, pixelization)
+    rec_path = record_path(root, release, seed, pixelization)
     previous = json.loads(rec_path.read_text()) if rec_path.is_file() else None
     if previous is None or {k: v for k, v in previous.items() if k != "committed_at"} != record:
         record["committed_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
@@ -111,7 +116,7 @@ def commit_reference(root, release: str, seed: int, pixelization: str, geometry,
               "files": dict(sorted(files.items())), "geometry": geometry.attrs(), "components": comps,
               "provenance": {"ingested_by_reference": True}, "mmdl_version": __version__,
               "committed_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    rec_path = _record_path(root, release, seed, pixelization)
+    rec_path = record_path(root, release, seed, pixelization)
     _atomic_write(rec_path, json.dumps(record, indent=1, sort_keys=True))
     with _lock(root):
         write_intake_catalog(root)
@@ -138,7 +143,8 @@ def table(root=None) -> pd.DataFrame:
         for row in product_rows(rec["release"], rec["seed"], rec["pixelization"], rec["components"]):
             row["store"] = rec["store"]
             if files:
-                key = products.product(row["component"], None if row["frequency"] == NONE else row["frequency"],
+                key = products.product(row["component"],
+                                       None if row["frequency"] == NONE else row["frequency"],
                                        None if row["stokes"] == NONE else row["stokes"]).key
                 row["file"] = files[key]
                 row["geometry"] = json.dumps(rec["geometry"])
@@ -154,18 +160,13 @@ def write_intake_catalog(root=None) -> Path:
     """Regenerate ``catalog/mmdl.yaml``: one entry ``<product key>_<pixelization>`` per product and
     release, reading the group of a ``seed`` parameter through intake's xarray reader (only that
     component's array; the entry metadata says which frequency/stokes to select)."""
-    from intake.readers.datatypes import Zarr
-    from intake.readers.entry import Catalog
-    from intake.readers.readers import XArrayDatasetReader
-    from intake.readers.user_parameters import SimpleUserParameter
-
     df = table(root)
     df = df[df["store"].notna()] if len(df) else df  # FITS-by-reference products are not in the YAML
     cat = Catalog(metadata={"description": "mmdl realizations", "mmdl_version": __version__})
     for (release, pix), sub in df.groupby(["release", "pixelization"]) if len(df) else []:
         seeds = sorted(sub["seed"].unique().tolist())
         seed_up = SimpleUserParameter(dtype=int, default=int(seeds[0]),
-                                      description=f"realization seed; committed: {_ranges(seeds)}")
+                                      description=f"realization seed; committed: {seed_ranges(seeds)}")
         arrays = sorted(sub["array"].unique())
         for (comp, freq, stokes), _ in sub.groupby(["component", "frequency", "stokes"], sort=False):
             key = products.product(comp, None if freq == NONE else int(freq),
@@ -177,7 +178,7 @@ def write_intake_catalog(root=None) -> Path:
                 Zarr(url=url), chunks={}, drop_variables=[a for a in arrays if a != comp],
                 metadata={"component": comp, "frequency": freq, "stokes": stokes, "pixelization": pix,
                           "release": release, "variable": comp, "select": select,
-                          "units": products.component(comp).units, "seeds": _ranges(seeds)},
+                          "units": products.component(comp).units, "seeds": seed_ranges(seeds)},
             )
             cat.add_entry(reader, name=name)
             cat.entries[name].user_parameters["seed"] = seed_up
@@ -191,7 +192,8 @@ def write_intake_catalog(root=None) -> Path:
     return path
 
 
-def _ranges(seeds) -> str:
+def seed_ranges(seeds) -> str:
+    """Seeds as ranges: [0, 1, 2, 5] -> '0-2,5'."""
     out, seeds = [], sorted(int(s) for s in seeds)
     start = prev = None
     for s in seeds + [None]:
@@ -247,77 +249,3 @@ def _normalise_facet(name: str, value):
 def open_catalog(root=None) -> CatalogView:
     """The catalogue under ``root`` (default: current directory, or $MMDL_ROOT)."""
     return CatalogView(root)
-
-
-def open_product(seed, component: str, frequency=None, pixelization: str = "car", stokes=None,
-                 root=None, release: str | None = None):
-    """Lazy (dask-backed) ``xarray.DataArray`` of one product; ``seed`` may be a list, which
-    stacks the realizations along a new ``seed`` dimension without reading them.
-
-    A pixelization that is not stored is converted lazily (see :mod:`mmdl.convert`).
-    """
-    import xarray as xr
-
-    products.product(component, frequency, stokes)  # validates, naming the valid values
-    if pixelization not in PIXELIZATIONS:
-        raise ValueError(f"unknown pixelization {pixelization!r}; valid: {', '.join(PIXELIZATIONS)}")
-    release = release or DEFAULT_RELEASE
-    seeds = list(seed) if isinstance(seed, list | tuple | range | np.ndarray) else [seed]
-    view = open_catalog(root)
-    arrays = []
-    for s in seeds:
-        rows = view.df[(view.df.release == release) & (view.df.seed == int(s)) & (view.df.component == component)]
-        if not len(rows):
-            known = sorted(view.df[view.df.release == release].seed.unique().tolist())
-            raise ValueError(f"seed {s} of release {release!r} is not in the catalogue; committed seeds: {_ranges(known)}")
-        stored = rows[rows.pixelization == pixelization]
-        if len(stored) and isinstance(stored.iloc[0]["store"], str):
-            arrays.append(_open_stored(view.root, stored.iloc[0]["store"], component, frequency, stokes))
-        elif len(stored):
-            arrays.append(_open_fits(stored, component, frequency, stokes))
-        else:
-            from mmdl.convert import converted_product
-
-            arrays.append(converted_product(view.root, release, int(s), component, frequency, stokes,
-                                            source=rows.iloc[0]["pixelization"], target=pixelization))
-    if len(arrays) == 1 and not isinstance(seed, list | tuple | range | np.ndarray):
-        return arrays[0]
-    return xr.concat(arrays, dim=pd.Index([int(s) for s in seeds], name="seed"))
-
-
-def _open_fits(rows, component: str, frequency, stokes):
-    import dask.array as dsa
-    import xarray as xr
-
-    from mmdl.interchange import FitsMapArray
-    from mmdl.store import MapGeometry
-
-    freq = NONE if frequency is None else int(frequency)
-    row = rows[(rows.frequency == freq) & (rows.stokes == (stokes or NONE))].iloc[0]
-    geom_attrs = json.loads(row["geometry"])
-    geom = MapGeometry.from_attrs(geom_attrs)
-    data = dsa.from_array(FitsMapArray(row["file"], geom.pixelization, geom.shape), chunks=geom.chunks())
-    coords = geom.coords()
-    spec = products.component(component)
-    attrs = {"units": spec.units, "long_name": spec.description, "component": component, "geometry": geom_attrs,
-             "seed": int(row["seed"]), "release": row["release"], "file": row["file"]}
-    return xr.DataArray(data, dims=geom.dims, coords=coords, attrs=attrs, name=component)
-
-
-def _open_stored(root: Path, store: str, component: str, frequency, stokes):
-    import xarray as xr
-
-    ds = xr.open_zarr(root / store, chunks={}, consolidated=True)
-    da = ds[component]
-    axis, labels = component_axis(component)
-    if axis == "freq":
-        da = da.sel(freq=int(frequency))
-    elif axis == "stokes":
-        da = da.isel(stokes=labels.index(stokes)).assign_coords(stokes=stokes)
-    da.attrs.pop("shard_crc32", None)
-    da.attrs.pop("stokes", None)
-    da.attrs.update({"geometry": ds.attrs["geometry"], "seed": ds.attrs["seed"], "release": ds.attrs["release"]})
-    for key in ("model", "seed_layout", "preset", "mmdl_version", "frame"):
-        if key in ds.attrs:
-            da.attrs[key] = ds.attrs[key]
-    return da

@@ -91,10 +91,10 @@ def _cmd_ls(args) -> int:
         print(df[["release", "seed", "component", "frequency", "stokes", "pixelization", "units"]].to_string(index=False))
     else:
         groups = df.groupby(["release", "pixelization"])["seed"].unique()
-        from mmdl.catalog import _ranges
+        from mmdl.catalog import seed_ranges
 
         for (release, pix), seeds in groups.items():
-            print(f"{release:<12} {pix:<8} {len(seeds):>5} seeds: {_ranges(seeds)}")
+            print(f"{release:<12} {pix:<8} {len(seeds):>5} seeds: {seed_ranges(seeds)}")
     print(f"{len(df)} product maps")
     return 0
 

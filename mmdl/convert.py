@@ -1,4 +1,6 @@
-"""Lazy HEALPix <-> CAR conversion of stored products.
+"""HEALPix <-> CAR conversion of stored products: the geometry rules, the two routes, the alm cache,
+``Conversion`` (a product's target computed block by block) and ``persist``. The lazy converted
+array is :mod:`mmdl.readers.converted`.
 
 Two routes, chosen per component by the product spec (``conversion``):
 
@@ -13,6 +15,7 @@ Two routes, chosen per component by the product spec (``conversion``):
 - total: the sum of its converted parts.
 
 Geometry rules: CAR at res r arcmin <-> HEALPix nside = 8192 * 0.5 / r (a power of two).
+Sources are read as stored (:mod:`mmdl.readers.stored`), never through a conversion.
 """
 
 from __future__ import annotations
@@ -24,11 +27,14 @@ import uuid
 from pathlib import Path
 
 import dask
-import dask.array as dsa
+import healpy as hp
 import numpy as np
+import zarr
+from pixell import enmap
 
 from mmdl import products
-from mmdl.geometry import col_ra, row_dec, row_pixel_area
+from mmdl.catalog import commit, open_catalog
+from mmdl.geometry import col_ra, fullsky_geometry, row_dec, row_pixel_area
 from mmdl.geometry.harmonics import (
     car_map2alm_bands,
     healpix_map2alm,
@@ -37,6 +43,7 @@ from mmdl.geometry.harmonics import (
     synthesize_healpix_block,
     synthesize_healpix_ranges,
 )
+from mmdl.readers.stored import open_stored
 from mmdl.store import DEFAULT_RELEASE, GroupWriter, MapGeometry, component_axis, group_path, root_dir
 
 REFERENCE_RES_ARCMIN = 0.5
@@ -47,7 +54,8 @@ def nside_for_res(res_arcmin: float) -> int:
     nside = REFERENCE_NSIDE * REFERENCE_RES_ARCMIN / res_arcmin
     n = 2 ** round(math.log2(nside))
     if abs(n - nside) > 1e-6 * nside:
-        raise ValueError(f"no HEALPix nside matches CAR resolution {res_arcmin}' (8192 * 0.5 / res = {nside:g})")
+        raise ValueError(f"no HEALPix nside matches CAR resolution {res_arcmin}' "
+                         f"(8192 * 0.5 / res = {nside:g})")
     return n
 
 
@@ -62,15 +70,12 @@ def lmax_for(component: str, geometry: MapGeometry) -> int:
 
 
 def target_geometry(source: MapGeometry, target: str) -> MapGeometry:
+    """The geometry ``source`` converts to: HEALPix of the matching nside, or the full-sky CAR."""
     if target == "healpix":
         return MapGeometry.healpix(nside_for_res(source.resolution_arcmin()))
-    from mmdl.geometry import fullsky_geometry
-
     shape, wcs = fullsky_geometry(res_for_nside(source.nside))
     return MapGeometry.car(shape, wcs)
 
-
-# ----------------------------------------------------------------------------- harmonic route
 
 # ----------------------------------------------------------------------------- pixel route
 
@@ -80,9 +85,6 @@ def car_to_healpix_pixels(read_rows, source: MapGeometry, nside: int, p0: int, p
     read_rows(y0, y1) -> the CAR rows (y1 - y0, nx). Each CAR pixel's flux goes to the HEALPix pixel
     containing its centre; returns value = flux / HEALPix pixel area, float64 (p1 - p0,).
     """
-    import healpy as hp
-    from pixell import enmap
-
     theta, _, _, start = healpix_rings(nside)
     r0 = int(np.searchsorted(start, p0, side="right") - 1)
     r1 = int(np.searchsorted(start, p1 - 1, side="right"))
@@ -94,7 +96,8 @@ def car_to_healpix_pixels(read_rows, source: MapGeometry, nside: int, p0: int, p
     rows = np.arange(y0, y1)
     vals = np.asarray(read_rows(y0, y1), dtype=np.float64)
     dec, ra = row_dec(source.shape, source.wcs, rows), col_ra(source.shape, source.wcs)
-    ipix = hp.ang2pix(nside, (np.pi / 2 - dec)[:, None] * np.ones((1, nx)), np.mod(ra, 2 * np.pi)[None, :] * np.ones((len(rows), 1)))
+    ipix = hp.ang2pix(nside, (np.pi / 2 - dec)[:, None] * np.ones((1, nx)),
+                      np.mod(ra, 2 * np.pi)[None, :] * np.ones((len(rows), 1)))
     flux = vals * row_pixel_area(source.shape, source.wcs, rows)[:, None]
     keep = (ipix >= p0) & (ipix < p1)
     out = np.bincount(ipix[keep] - p0, flux[keep], minlength=p1 - p0)
@@ -106,9 +109,6 @@ def healpix_to_car_pixels(read_pixels, nside: int, target: MapGeometry, y0: int,
 
     read_pixels(p0, p1) -> the HEALPix values of pixels [p0, p1).
     """
-    import healpy as hp
-    from pixell import enmap
-
     _ny, nx = target.shape
     dec_edges = enmap.pix2sky(target.shape, target.wcs, [np.array([y0 - 0.5, y1 - 0.5]), np.zeros(2)])[0]
     th_lo = np.pi / 2 - dec_edges.max() - 2 * np.pi / (4 * nside)
@@ -129,18 +129,18 @@ def healpix_to_car_pixels(read_pixels, nside: int, target: MapGeometry, y0: int,
     return out / row_pixel_area(target.shape, target.wcs, np.arange(y0, y1))[:, None]
 
 
-# ----------------------------------------------------------------------------- lazy products
+# ----------------------------------------------------------------------------- alm cache
 
 def _alm_cache(root: Path, release: str, seed: int, source: str, key: str) -> Path:
     return group_path(root, release, seed, source).parent / "alm" / f"{source}-{key}.zarr"
 
 
-def cached_alm(root, release: str, seed: int, component: str, source: str, stokes=None, frequency=None) -> tuple[np.ndarray, int, int]:
-    """(alm, lmax, spin) of a stored product, computed on first use and cached in the store."""
-    import zarr
+def cached_alm(root, release: str, seed: int, component: str, source: str, stokes=None,
+               frequency=None) -> tuple[np.ndarray, int, int]:
+    """(alm, lmax, spin) of a stored product, computed on first use and cached in the store.
 
-    from mmdl.catalog import open_product
-
+    alm: complex64, healpy triangular layout; (nalm,) for spin 0, (2, nalm) E/B of cmb Q, U.
+    """
     root = root_dir(root)
     spin = 2 if component == "cmb" and stokes in ("Q", "U") else 0
     key = products.product(component, frequency, stokes).key if spin == 0 else "cmb_QU"
@@ -149,9 +149,9 @@ def cached_alm(root, release: str, seed: int, component: str, source: str, stoke
         arr = zarr.open_array(str(path), mode="r")
         return np.asarray(arr[:]), int(arr.attrs["lmax"]), spin
     if spin:
-        maps = [open_product(seed, "cmb", stokes=s, pixelization=source, root=root, release=release) for s in "QU"]
+        maps = [open_stored(root, release, seed, "cmb", None, s, source) for s in "QU"]
     else:
-        maps = [open_product(seed, component, frequency, pixelization=source, stokes=stokes, root=root, release=release)]
+        maps = [open_stored(root, release, seed, component, frequency, stokes, source)]
     geometry = MapGeometry.from_attrs(maps[0].attrs["geometry"])
     lmax = lmax_for(component, geometry)
     if geometry.pixelization == "car":
@@ -174,83 +174,76 @@ def cached_alm(root, release: str, seed: int, component: str, source: str, stoke
     return alm, lmax, spin
 
 
-def _lazy(shape, chunk_axis0: int, block, *shared, dtype=np.float32):
-    """A dask array of ``shape`` split along axis 0 every ``chunk_axis0``; block(a, b, *shared)
-    computes rows [a:b]. ``shared`` delayed values are computed once per graph."""
-    n = shape[0]
-    parts = []
-    for a in range(0, n, chunk_axis0):
-        b = min(a + chunk_axis0, n)
-        node = dask.delayed(block, pure=True)(a, b, *shared)
-        parts.append(dsa.from_delayed(node, shape=(b - a,) + tuple(shape[1:]), dtype=dtype))
-    return dsa.concatenate(parts, axis=0)
+# ----------------------------------------------------------------------------- conversion
 
+class Conversion:
+    """One stored product converted from the ``source`` to the ``target`` pixelization, block by block.
 
-def converted_product(root, release: str, seed: int, component: str, frequency=None, stokes=None,
-                      source: str = "car", target: str = "healpix", method: str | None = None,
-                      block: int | None = None):
-    """Lazy ``xarray.DataArray`` of a stored product converted from ``source`` to ``target``.
-
-    ``block``: pixels (HEALPix) or rows (CAR) computed per task; default the target's chunk size
-    (the cutout read unit). Persisting uses whole shards, which repeats fewer boundary rings.
+    ``method``: harmonic, pixel or sum (default: the product spec's ``conversion``). ``geometry``: the
+    target's; ``source_array``: the lazy stored source (None for a sum, whose ``parts`` are the
+    Conversions of its components). ``rows(a, b)``: target rows (CAR) or RING pixels (HEALPix) [a, b).
     """
-    import xarray as xr
 
-    from mmdl.catalog import open_product
-
-    if source == target:
-        raise ValueError(f"product is already stored as {target}")
-    block_size = block
-    spec = products.component(component)
-    method = method or spec.conversion
-    if method not in ("harmonic", "pixel", "sum"):
-        raise ValueError(f"unknown conversion method {method!r}; valid: harmonic, pixel")
-    if method == "sum":
-        parts = []
-        for comp in spec.sum_of:
-            axis, _ = component_axis(comp)
-            parts.append(converted_product(root, release, seed, comp, frequency if axis == "freq" else None,
-                                           "T" if axis == "stokes" else None, source, target, block=block))
-        total = parts[0].drop_vars([c for c in parts[0].coords if c in ("stokes", "freq")])
-        for p in parts[1:]:
-            total = total + p.drop_vars([c for c in p.coords if c in ("stokes", "freq")])
-        total.attrs = dict(parts[0].attrs, units=spec.units, long_name=spec.description, component=component)
-        return total.rename(component)
-    src = open_product(seed, component, frequency, pixelization=source, stokes=stokes, root=root, release=release)
-    sgeom = MapGeometry.from_attrs(src.attrs["geometry"])
-    tgeom = target_geometry(sgeom, target)
-    shared = ()
-    if method == "harmonic":
-        shared = (dask.delayed(cached_alm, pure=True)(str(root_dir(root)), release, int(seed), component, source,
-                                                       stokes, frequency),)
-        comp_index = {"Q": 0, "U": 1}.get(stokes, 0) if component == "cmb" else 0
-        if target == "healpix":
-            def compute_block(a, b, alm_info):
-                alm, lmax, spin = alm_info
-                return synthesize_healpix_block(alm, lmax, tgeom.nside, a, b, spin)[comp_index].astype(np.float32)
+    def __init__(self, root, release: str, seed: int, component: str, frequency=None, stokes=None,
+                 source: str = "car", target: str = "healpix", method: str | None = None):
+        if source == target:
+            raise ValueError(f"product is already stored as {target}")
+        spec = products.component(component)
+        method = method or spec.conversion
+        if method not in ("harmonic", "pixel", "sum"):
+            raise ValueError(f"unknown conversion method {method!r}; valid: harmonic, pixel")
+        self.root, self.release, self.seed = root, release, seed
+        self.component, self.frequency, self.stokes = component, frequency, stokes
+        self.source, self.target, self.method = source, target, method
+        self.parts: list[Conversion] = []
+        self.source_array = None
+        if method == "sum":
+            for comp in spec.sum_of:
+                axis, _ = component_axis(comp)
+                self.parts.append(Conversion(root, release, seed, comp, frequency if axis == "freq" else None,
+                                             "T" if axis == "stokes" else None, source, target))
+            self.geometry = self.parts[0].geometry
         else:
-            def compute_block(a, b, alm_info):
-                alm, lmax, spin = alm_info
-                return synthesize_car_rows(alm, lmax, tgeom.shape, tgeom.wcs, a, b, spin)[comp_index].astype(np.float32)
-    else:
-        if target == "healpix":
-            def compute_block(a, b):
-                return car_to_healpix_pixels(lambda y0, y1: src[y0:y1].values, sgeom, tgeom.nside, a, b).astype(np.float32)
+            self.source_array = open_stored(root, release, seed, component, frequency, stokes, source)
+            self.source_geometry = MapGeometry.from_attrs(self.source_array.attrs["geometry"])
+            self.geometry = target_geometry(self.source_geometry, target)
+
+    def __dask_tokenize__(self):
+        return ("mmdl.convert.Conversion", str(root_dir(self.root)), self.release, int(self.seed),
+                self.component, self.frequency, self.stokes, self.source, self.target, self.method)
+
+    def alm(self) -> tuple[np.ndarray, int, int]:
+        """(alm, lmax, spin) of the source (harmonic route), from the store's cache."""
+        return cached_alm(self.root, self.release, self.seed, self.component, self.source, self.stokes,
+                          self.frequency)
+
+    def rows(self, a: int, b: int, alm_info=None) -> np.ndarray:
+        """Target rows [a, b) (CAR, (b - a, nx)) or RING pixels [a, b) (HEALPix), float32; ``alm_info``
+        is ``alm()``, computed here if not given."""
+        if self.method == "sum":
+            total = self.parts[0].rows(a, b)
+            for part in self.parts[1:]:
+                total = total + part.rows(a, b)
+            return total
+        tgeom, sgeom, src = self.geometry, self.source_geometry, self.source_array
+        if self.method == "harmonic":
+            alm, lmax, spin = alm_info if alm_info is not None else self.alm()
+            index = {"Q": 0, "U": 1}.get(self.stokes, 0) if self.component == "cmb" else 0
+            if self.target == "healpix":
+                maps = synthesize_healpix_block(alm, lmax, tgeom.nside, a, b, spin)
+            else:
+                maps = synthesize_car_rows(alm, lmax, tgeom.shape, tgeom.wcs, a, b, spin)
+            return maps[index].astype(np.float32)
+        if self.target == "healpix":
+            out = car_to_healpix_pixels(lambda y0, y1: src[y0:y1].values, sgeom, tgeom.nside, a, b)
         else:
-            def compute_block(a, b):
-                return healpix_to_car_pixels(lambda p0, p1: src[p0:p1].values, sgeom.nside, tgeom, a, b).astype(np.float32)
-    data = _lazy(tgeom.shape, block_size or tgeom.chunks()[0], compute_block, *shared)
-    if target == "car":
-        data = data.rechunk(tgeom.chunks())
-    coords = {k: v for k, v in src.coords.items() if k in ("freq", "stokes")} | tgeom.coords()
-    attrs = dict(src.attrs, geometry=tgeom.attrs(), converted_from=source, conversion=method)
-    return xr.DataArray(data, dims=tgeom.dims, coords=coords, attrs=attrs, name=component)
+            out = healpix_to_car_pixels(lambda p0, p1: src[p0:p1].values, sgeom.nside, tgeom, a, b)
+        return out.astype(np.float32)
 
 
-def persist(root, release: str, seed: int, target: str, source: str | None = None, force: bool = False) -> Path:
+def persist(root, release: str, seed: int, target: str, source: str | None = None,
+            force: bool = False) -> Path:
     """Convert every product of a seed into ``target`` and commit it to the store and catalogue."""
-    from mmdl.catalog import commit, open_catalog
-
     release = release or DEFAULT_RELEASE
     view = open_catalog(root)
     rows = view.df[(view.df.release == release) & (view.df.seed == int(seed))]
@@ -259,9 +252,10 @@ def persist(root, release: str, seed: int, target: str, source: str | None = Non
         raise ValueError(f"seed {seed} of release {release!r} is not in the catalogue")
     source = source or next(p for p in have if p != target)
     comps = list(dict.fromkeys(rows[rows.pixelization == source].component))
-    first = converted_product(root, release, seed, comps[0], *_first_labels(comps[0]), source=source, target=target)
-    geom = MapGeometry.from_attrs(first.attrs["geometry"])
-    writer = GroupWriter(root, release, seed, geom, attrs={"converted_from": source}, components=comps, overwrite=force)
+    geom = Conversion(root, release, seed, comps[0], *_first_labels(comps[0]), source=source,
+                      target=target).geometry
+    writer = GroupWriter(root, release, seed, geom, attrs={"converted_from": source}, components=comps,
+                         overwrite=force)
     try:
         for comp in comps:
             axis, labels = component_axis(comp)
@@ -273,11 +267,11 @@ def persist(root, release: str, seed: int, target: str, source: str | None = Non
                 if method == "harmonic" and target == "healpix":
                     _write_healpix_harmonic(writer, root, release, seed, comp, freq, stokes, index, source)
                     continue
-                da = converted_product(root, release, seed, comp, freq, stokes, source=source, target=target,
-                                       block=geom.shards()[0])
-                with dask.config.set(scheduler="synchronous"):  # ducc0 threads use the cores
+                conv = Conversion(root, release, seed, comp, freq, stokes, source=source, target=target)
+                # source reads in this thread; ducc0 threads use the cores
+                with dask.config.set(scheduler="synchronous"):
                     for sl in geom.shard_slices():
-                        writer.write(comp, np.asarray(da[sl[0]].values), index=index, rows=sl[0])
+                        writer.write(comp, conv.rows(sl[0].start, sl[0].stop), index=index, rows=sl[0])
         path = writer.commit()
     except BaseException:
         writer.abort()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import healpy as hp
 import numpy as np
+import xarray as xr
 
 
 def _car_box(da, dec0, dec1, ra0, ra1):
@@ -29,8 +30,6 @@ def _car_box(da, dec0, dec1, ra0, ra1):
     parts = [sub.isel(ra=slice(a, b)) for a, b in zip(starts, stops)]
     if len(parts) == 1:
         return parts[0]
-    import xarray as xr
-
     # order the pieces along increasing RA distance from ra0
     order = np.argsort([np.mod(np.mod(p["ra"].values[0], 360) - lo, 360) for p in parts])
     return xr.concat([parts[i] for i in order], dim="ra")
@@ -44,7 +43,8 @@ def cutout(da, box=None, disc=None):
     along ``pix`` with a ``pix`` coordinate of their RING indices.
     """
     if (box is None) == (disc is None):
-        raise ValueError("give exactly one of box=((dec0, ra0), (dec1, ra1)) or disc=(ra, dec, radius) [degrees]")
+        raise ValueError("give exactly one of box=((dec0, ra0), (dec1, ra1)) or disc=(ra, dec, radius) "
+                         "[degrees]")
     geom = da.attrs.get("geometry", {})
     pix = geom.get("pixelization")
     if pix == "car":
@@ -53,7 +53,8 @@ def cutout(da, box=None, disc=None):
         else:
             ra, dec, r = disc
             dec0, dec1 = max(dec - r, -90.0), min(dec + r, 90.0)
-            half = 180.0 if max(abs(dec0), abs(dec1)) >= 90 else r / np.cos(np.radians(max(abs(dec0), abs(dec1))))
+            edge = max(abs(dec0), abs(dec1))
+            half = 180.0 if edge >= 90 else r / np.cos(np.radians(edge))
             ra0, ra1 = (0.0, 359.999999) if half >= 180 else (ra - half, ra + half)
         return _car_box(da, dec0, dec1, ra0, ra1)
     if pix == "healpix":

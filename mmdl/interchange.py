@@ -3,9 +3,9 @@
 ``export_seed`` writes a stored realization as FITS in the reference file names (CAR via
 ``pixell.enmap.write_map``, HEALPix via ``healpy.write_map``, float32, BUNIT set). ``ingest_tree``
 registers such a tree (e.g. the public MillimeterDL release): by reference (lazy reads from the
-FITS files, nothing copied) or by copying into Zarr. The WCS of every CAR file is taken from its
-header. Ingest never follows a symlink or a path out of the given tree, and never replaces a
-committed product without ``force``.
+FITS files through :mod:`mmdl.readers.fits`, nothing copied) or by copying into Zarr. The WCS of
+every CAR file is taken from its header. Ingest never follows a symlink or a path out of the given
+tree, and never replaces a committed product without ``force``.
 """
 
 from __future__ import annotations
@@ -14,9 +14,15 @@ import os
 import re
 from pathlib import Path
 
+import healpy as hp
 import numpy as np
+from astropy.io import fits
+from pixell import enmap
 
 from mmdl import products
+from mmdl.catalog import commit, commit_reference, records
+from mmdl.readers.api import open_product
+from mmdl.readers.fits import find_map_hdu, geometry_of, read_fits_map
 from mmdl.store import GroupWriter, MapGeometry, component_axis, root_dir
 
 SEED_DIR = re.compile(r"^\d{5}$")
@@ -44,11 +50,6 @@ def parse_reference_name(name: str):
 def export_seed(root, seed: int, out_dir, pixelization: str = "car", release: str | None = None,
                 overwrite: bool = False) -> list[Path]:
     """Write the 29 maps of one stored seed as FITS under ``out_dir/{seed:05d}/``."""
-    import healpy as hp
-    from pixell import enmap
-
-    from mmdl.catalog import open_product
-
     folder = Path(out_dir) / f"{int(seed):05d}"
     folder.mkdir(parents=True, exist_ok=True)
     written = []
@@ -62,7 +63,8 @@ def export_seed(root, seed: int, out_dir, pixelization: str = "car", release: st
         tmp = path.with_name(f".{path.name}.tmp")
         if pixelization == "car":
             geom = MapGeometry.from_attrs(da.attrs["geometry"])
-            enmap.write_map(str(tmp), enmap.ndmap(data, geom.wcs), fmt="fits", extra={"BUNIT": FITS_UNITS[p.units]})
+            enmap.write_map(str(tmp), enmap.ndmap(data, geom.wcs), fmt="fits",
+                            extra={"BUNIT": FITS_UNITS[p.units]})
         else:
             hp.write_map(str(tmp), data, nest=False, coord="C", column_units=FITS_UNITS[p.units] or None,
                          dtype=np.float32, overwrite=True, extra_header=[("BUNIT", FITS_UNITS[p.units])])
@@ -84,8 +86,6 @@ def scan_tree(directory) -> dict[tuple[int, str], dict]:
 
     Symlinks and anything resolving outside the tree are refused with ``ValueError``.
     """
-    from astropy.io import fits
-
     top = Path(directory).resolve()
     if not top.is_dir():
         raise FileNotFoundError(f"not a directory: {directory}")
@@ -105,7 +105,7 @@ def scan_tree(directory) -> dict[tuple[int, str], dict]:
             if seed != int(sub.name):
                 raise ValueError(f"{f}: file seed {seed:05d} is not its folder's {sub.name}")
             with fits.open(f, memmap=True) as hdul:
-                hdu, pix = _find_map_hdu(hdul, f)
+                hdu, pix = find_map_hdu(hdul, f)
                 header = dict(hdu.header)
             units = header.get("BUNIT", header.get("TUNIT1"))
             spec_units = products.component(comp).units
@@ -116,72 +116,13 @@ def scan_tree(directory) -> dict[tuple[int, str], dict]:
     return found
 
 
-def _find_map_hdu(hdul, path):
-    for hdu in hdul:
-        h = hdu.header
-        if h.get("PIXTYPE") == "HEALPIX":
-            return hdu, "healpix"
-        if hdu.data is not None and getattr(hdu.data, "ndim", 0) >= 2 and "CTYPE1" in h:
-            if not (str(h["CTYPE1"]).endswith("CAR") and str(h.get("CTYPE2", "")).endswith("CAR")):
-                raise ValueError(f"{path}: projection {h['CTYPE1']}/{h.get('CTYPE2')} is not CAR")
-            return hdu, "car"
-    raise ValueError(f"{path}: no CAR image with a WCS header and no HEALPix table found")
-
-
-def _geometry_of(header: dict, pix: str, path) -> MapGeometry:
-    if pix == "healpix":
-        return MapGeometry.healpix(int(header["NSIDE"]))
-    from astropy.wcs import WCS
-
-    wcs = WCS({k: v for k, v in header.items() if k not in ("COMMENT", "HISTORY", "")}, naxis=2)
-    shape = (int(header["NAXIS2"]), int(header["NAXIS1"]))
-    return MapGeometry.car(shape, wcs)
-
-
-class FitsMapArray:
-    """Array-like view of the map in a FITS file that reads only the rows asked for (memmap);
-    wrap it with ``dask.array.from_array`` for lazy loading."""
-
-    def __init__(self, path, pix: str, shape):
-        self.path, self.pix, self.shape, self.dtype, self.ndim = str(path), pix, tuple(shape), np.dtype(np.float32), len(shape)
-
-    def __getitem__(self, item):
-        from astropy.io import fits
-
-        with fits.open(self.path, memmap=True) as hdul:
-            hdu, _ = _find_map_hdu(hdul, self.path)
-            if self.pix == "car":
-                data = hdu.data.reshape(hdu.data.shape[-2:])
-                return np.asarray(data[item], dtype=np.float32)
-            col = hdu.data.field(0)
-            flat = col.reshape(-1)
-            if hdu.header.get("ORDERING", "RING").upper().startswith("NEST"):
-                raise ValueError(f"{self.path}: NESTED HEALPix files are read by copy (ingest --copy)")
-            return np.asarray(flat[item], dtype=np.float32)
-
-
-def read_fits_map(path, pix: str) -> np.ndarray:
-    """The map of a reference FITS file as float32 (RING order for HEALPix)."""
-    if pix == "healpix":
-        import healpy as hp
-
-        return np.asarray(hp.read_map(str(path), nest=False, dtype=np.float32))
-    from astropy.io import fits
-
-    with fits.open(path, memmap=True) as hdul:
-        hdu, _ = _find_map_hdu(hdul, path)
-        data = np.asarray(hdu.data, dtype=np.float32)
-    return data.reshape(data.shape[-2:])
-
-
-def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = False, force: bool = False) -> list[dict]:
+def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = False,
+                force: bool = False) -> list[dict]:
     """Register a reference-layout tree; returns one small record per (seed, pixelization).
 
     By reference (default), the catalogue records each product's FITS path; ``copy=True`` writes a
     Zarr group instead. Every file is checked (names, units, WCS) before anything is written.
     """
-    from mmdl.catalog import commit, commit_reference, records
-
     root = root_dir(root)
     found = scan_tree(directory)
     if not found:
@@ -190,8 +131,9 @@ def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = Fa
     plans = []
     for (seed, pix), files in sorted(found.items()):
         if (release, seed, pix) in committed and not force:
-            raise FileExistsError(f"seed {seed} ({pix}) of release {release!r} is already committed; use --force")
-        geoms = {key: _geometry_of(h, pix, path) for key, (path, h) in files.items()}
+            raise FileExistsError(f"seed {seed} ({pix}) of release {release!r} is already committed; "
+                                  "use --force")
+        geoms = {key: geometry_of(h, pix, path) for key, (path, h) in files.items()}
         first = next(iter(geoms.values()))
         for key, g in geoms.items():
             if g != first:
@@ -203,13 +145,14 @@ def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = Fa
         complete = set(files)
         for comp in comps:
             axis, labels = component_axis(comp)
-            need = {products.product(comp, lab if axis == "freq" else None, lab if axis == "stokes" else None).key
-                    for lab in (labels or [None])}
+            need = {products.product(comp, lab if axis == "freq" else None,
+                                     lab if axis == "stokes" else None).key for lab in (labels or [None])}
             if not need <= complete:
                 raise ValueError(f"seed {seed}: {comp} lacks {sorted(need - complete)}")
         if copy:
-            writer = GroupWriter(root, release, seed, geom, attrs={"ingested_from": str(Path(directory).resolve())},
-                                 components=comps, overwrite=force)
+            provenance = {"ingested_from": str(Path(directory).resolve())}
+            writer = GroupWriter(root, release, seed, geom, attrs=provenance, components=comps,
+                                 overwrite=force)
             try:
                 for key, (path, _) in files.items():
                     p = products.by_key(key)
@@ -223,8 +166,9 @@ def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = Fa
             except BaseException:
                 writer.abort()
                 raise
-            commit(root, release, seed, pix, components=comps, provenance={"ingested_from": str(Path(directory).resolve())})
+            commit(root, release, seed, pix, components=comps, provenance=provenance)
         else:
             commit_reference(root, release, seed, pix, geom, {k: str(p) for k, (p, _) in files.items()})
-        out.append({"release": release, "seed": seed, "pixelization": pix, "products": len(files), "copied": copy})
+        out.append({"release": release, "seed": seed, "pixelization": pix, "products": len(files),
+                    "copied": copy})
     return out

@@ -59,8 +59,8 @@ def load_dataset(seed: int, release: str | None = None, root=None, frequency: in
     """Read the CAR maps of a realization (components with a frequency axis at ``frequency`` GHz)."""
     from pixell import enmap
 
-    from mmdl.catalog import open_product
     from mmdl.products import component as spec
+    from mmdl.readers.api import open_product
     from mmdl.store import DEFAULT_RELEASE
 
     release = release or DEFAULT_RELEASE
@@ -238,8 +238,8 @@ def scatter_statistics(seeds, release=None, root=None, components=SCATTER_COMPON
                        reference_cl: dict | None = None, lmax=None) -> dict:
     """Power-spectrum variance over ``seeds`` against Knox (with the reference's C_l when given,
     else the realizations' mean), per component."""
-    from mmdl.catalog import open_product
     from mmdl.products import component as spec
+    from mmdl.readers.api import open_product
 
     out = {}
     for comp in components:

@@ -1,4 +1,3 @@
-import dask.array as dsa
 import numpy as np
 import pytest
 import yaml
@@ -6,6 +5,7 @@ from skies import write_realization
 
 import mmdl
 from mmdl import products
+from mmdl.catalog import record_path, seed_ranges
 
 
 @pytest.fixture(scope="module")
@@ -39,20 +39,12 @@ def test_unknown_facets_and_values_list_the_valid_ones(two_seeds):
         cat.search(component="dust")
     with pytest.raises(ValueError, match=r"no seed 9 .* valid values: \[0, 1\]"):
         cat.search(seed=9)
-    with pytest.raises(ValueError, match="committed seeds: 0-1"):
-        mmdl.open_product(5, "kappa", root=root)
-    with pytest.raises(ValueError, match=r"one of \[30, 90, 148, 219, 277, 350\]"):
-        mmdl.open_product(0, "tsz", 100, root=root)
 
 
-def test_open_product_is_lazy_and_stacks_seeds(two_seeds):
-    root, maps = two_seeds
-    da = mmdl.open_product([0, 1], "cib", 277, root=root)
-    assert isinstance(da.data, dsa.Array)
-    assert da.dims == ("seed", "dec", "ra") and list(da.seed.values) == [0, 1]
-    np.testing.assert_array_equal(da.sel(seed=1).values, maps[1]["cib_277"])
-    q = mmdl.open_product(0, "cmb", stokes="Q", root=root)
-    np.testing.assert_array_equal(q.values, maps[0]["cmb_Q"])
+def test_seed_ranges_and_record_paths(tmp_path):
+    assert seed_ranges([5, 0, 1, 2, 7, 8]) == "0-2,5,7-8" and seed_ranges([]) == ""
+    expected = tmp_path.resolve() / "catalog" / "manifest" / "mmdl__00042__car.json"
+    assert record_path(tmp_path, "mmdl", 42, "car") == expected
 
 
 def test_car_cutouts_read_only_touched_chunks(two_seeds):

@@ -6,7 +6,8 @@ from skies import write_maps, write_realization
 
 import mmdl
 from mmdl import products
-from mmdl.convert import converted_product, healpix_to_car_pixels, nside_for_res, persist
+from mmdl.convert import healpix_to_car_pixels, nside_for_res, persist
+from mmdl.readers.converted import converted_product
 from mmdl.store import MapGeometry, group_path
 
 
@@ -89,7 +90,8 @@ def test_persist_writes_store_and_catalogue(sky):
     stored = mmdl.open_product(4, "ksz", pixelization="healpix", root=root)
     assert "conversion" not in stored.attrs
     lazy = converted_product(root, "mmdl", 4, "ksz", source="car", target="healpix")
-    np.testing.assert_allclose(stored.values, lazy.values, rtol=1e-5, atol=1e-6 * float(np.abs(lazy.values).max()))
+    np.testing.assert_allclose(stored.values, lazy.values, rtol=1e-5,
+                               atol=1e-6 * float(np.abs(lazy.values).max()))
 
 
 def test_pixel_assignment_into_car_conserves_flux():

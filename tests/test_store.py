@@ -11,7 +11,8 @@ import zarr
 from skies import realization_maps, write_realization
 
 from mmdl import products
-from mmdl.catalog import commit, open_catalog, open_product, records
+from mmdl.catalog import commit, open_catalog, records
+from mmdl.readers.api import open_product
 from mmdl.store import GroupWriter, MapGeometry, clean_staging, group_path, verify_group
 
 HERE = os.path.dirname(__file__)
@@ -120,7 +121,8 @@ WRITER = textwrap.dedent("""
     for comp in products.COMPONENTS:
         axis, labels = component_axis(comp)
         for i, label in enumerate(labels or [None]):
-            key = products.product(comp, label if axis == "freq" else None, label if axis == "stokes" else None).key
+            key = products.product(comp, label if axis == "freq" else None,
+                                   label if axis == "stokes" else None).key
             w.write(comp, maps[key], index=i if axis else None)
             print("shard", flush=True)
             time.sleep(delay)
@@ -163,4 +165,4 @@ def test_concurrent_commits_lose_no_record(tmp_path):
     import intake
 
     ycat = intake.from_yaml_file(str(tmp_path / "catalog" / "mmdl.yaml"))
-    assert "seeds" in ycat.entries["kappa_car"].metadata and ycat.entries["kappa_car"].metadata["seeds"] == "11-13"
+    assert ycat.entries["kappa_car"].metadata.get("seeds") == "11-13"
