@@ -132,7 +132,7 @@ class MockSky:
         """(5, ny, nx) float32 in the network channel order, sources cut at ``flux_cut_mjy`` (148 GHz)."""
         out = np.empty((5,) + tuple(self.shape), np.float32)
         for c, name in enumerate(products.NETWORK_CHANNELS):
-            out[c] = self.source_map(name, 148, flux_cut_mjy) if name in ("cib", "radio") else self.maps[name]
+            out[c] = self.source_map(name, 148, flux_cut_mjy) if name in products.SOURCE_MAPS else self.maps[name]
         return out
 
 
@@ -299,7 +299,7 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
     ksz = _synthesize(ksz_alm, shape, wcs) + ksz_clusters
 
     catalogs = {}
-    for comp in ("cib", "radio"):
+    for comp in products.SOURCE_MAPS:
         model = getattr(cfg, comp)
         rs = rng(comp)
         iy, ix = poisson_points(_tracer_weight(g, var_g, model.bias), model.density_deg2 * area_deg2, rs)
@@ -312,7 +312,7 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
     sky = MockSky(seed=int(seed), shape=shape, wcs=wcs, lmax=int(lmax), maps=maps, catalogs=catalogs,
                   haloes={"ra": np.concatenate(halo_ra), "dec": np.concatenate(halo_dec),
                           "mass": np.concatenate(halo_m)}, config=cfg)
-    for comp in ("cib", "radio"):
+    for comp in products.SOURCE_MAPS:
         maps[comp] = sky.source_map(comp)  # 148 GHz, no cut
     return sky
 
@@ -351,7 +351,7 @@ def write_s10(sky: MockSky, directory, nside: int | None = None) -> Path:
 # ----------------------------------------------------------------------------- the store
 
 MOCK_RELEASE = "mock"
-MOCK_COMPONENTS = ("kappa", "ksz", "tsz", "cib", "radio")
+MOCK_COMPONENTS = products.NETWORK_CHANNELS  # the training sky's components
 
 
 def store_mock(sky: MockSky, root=None, release: str = MOCK_RELEASE, flux_cut_mjy: float = 7.0,
@@ -370,14 +370,14 @@ def store_mock(sky: MockSky, root=None, release: str = MOCK_RELEASE, flux_cut_mj
              "model": {"name": "mock sky", "trained_on": "none: mmdl.mock, not a network"}}
     writer = GroupWriter(root, release, sky.seed, geom, attrs=attrs, components=MOCK_COMPONENTS, overwrite=force)
     try:
-        sources = {c: sky.source_maps(c, flux_cut_mjy) for c in ("cib", "radio")}
+        sources = {c: sky.source_maps(c, flux_cut_mjy) for c in products.SOURCE_MAPS}
         for sl in geom.shard_slices():
             rows = sl[0]
             writer.write("kappa", sky.maps["kappa"][rows], rows=rows)
             writer.write("ksz", sky.maps["ksz"][rows], rows=rows)
             for i, nu in enumerate(FREQUENCIES):
                 writer.write("tsz", sky.maps["tsz"][rows] * np.float32(tsz_ratio(nu)), index=i, rows=rows)
-                for c in ("cib", "radio"):
+                for c in products.SOURCE_MAPS:
                     writer.write(c, sources[c][i][rows], index=i, rows=rows)
         path = writer.commit()
     except BaseException:

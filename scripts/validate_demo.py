@@ -27,7 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-COMPONENTS = ("kappa", "ksz", "tsz", "cib", "radio")
+from mmdl import products
+
+COMPONENTS = products.NETWORK_CHANNELS
+
+
+def frequency(component: str) -> int | None:
+    """The frequency [GHz] a component is compared at: the networks' (148), or None (no frequency axis)."""
+    return products.REFERENCE_FREQUENCY_GHZ if products.component(component).frequency_axis else None
 
 
 def spectra(maps: dict, wcs, lmax: int) -> dict:
@@ -79,9 +86,9 @@ def validate_pair(seed: int, mock_seed: int, root: Path, model=None) -> dict:
     generate(seed, preset="demo", root=root, model=model, progress=False)
     if not group_path(root, "mock", mock_seed, "car").exists():
         store_mock(mock_sky(mock_seed, shape, wcs, lmax), root)
-    net = {c: np.asarray(mmdl.open_product(seed, c, None if c in ("kappa", "ksz") else 148, root=root).values)
+    net = {c: np.asarray(mmdl.open_product(seed, c, frequency(c), root=root).values)
            for c in COMPONENTS}
-    ref = {c: np.asarray(mmdl.open_product(mock_seed, c, None if c in ("kappa", "ksz") else 148, root=root,
+    ref = {c: np.asarray(mmdl.open_product(mock_seed, c, frequency(c), root=root,
                                            release="mock").values) for c in COMPONENTS}
     edges = np.unique(np.geomspace(42, lmax + 1, 13).astype(int))
     s_net, s_ref = spectra(net, wcs, lmax), spectra(ref, wcs, lmax)
@@ -99,7 +106,7 @@ def validate_pair(seed: int, mock_seed: int, root: Path, model=None) -> dict:
                           "max_abs_diff": float(np.max(np.abs(rn - rr)))}
     area = row_pixel_area(shape, wcs)[:, None] * np.ones((1, shape[1]))
     fedges = np.geomspace(0.1, 7.0, 15)
-    for c in ("cib", "radio"):
+    for c in products.SOURCE_MAPS:
         cn, cr = counts(net[c], area, fedges), counts(ref[c], area, fedges)
         ok = cr > 0
         record["counts"][c] = {"flux_edges_mjy": np.round(fedges, 3).tolist(),

@@ -9,6 +9,7 @@ from scipy.stats import skew
 
 from mmdl.geometry import fullsky_geometry
 from mmdl.mock import MockConfig, SourceModel, mock_sky, power_law_fluxes
+from mmdl.products import SOURCE_MAPS
 from mmdl.sky import spectral_index_table, theory_spectra
 from mmdl.train import spectral_tables
 
@@ -80,7 +81,7 @@ def test_power_law_counts():
 
 
 def test_spectral_tables_recover_the_index_distribution_the_mock_drew_from(sky):
-    for comp in ("cib", "radio"):
+    for comp in SOURCE_MAPS:
         mean, cov, n = spectral_tables.spectral_index_statistics(sky.catalogs[comp].flux, flux_cut_mjy=7.0)
         true_mean, true_cov = spectral_index_table(comp)
         assert n > 1000

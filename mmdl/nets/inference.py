@@ -11,11 +11,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from mmdl.products import NETWORK_CHANNELS
+from mmdl.products import NETWORK_CHANNELS, SOURCE_MAPS
 from mmdl.sky.normalization import NORMALIZATION
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-SOURCE_CHANNELS = ("cib", "radio")
 
 
 class TileInference:
@@ -80,7 +79,7 @@ class TileInference:
             v = y[:, c].mul_(p.std).add_(p.mean)
             if p.log_scale is not None:
                 v.copy_(torch.sign(v) * p.log_scale * torch.expm1(v.abs()))
-            if self.clip_sources and name in SOURCE_CHANNELS:
+            if self.clip_sources and name in SOURCE_MAPS:
                 v.clamp_(min=0)
         return y
 

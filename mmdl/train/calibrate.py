@@ -20,10 +20,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mmdl.products import NETWORK_CHANNELS
+from mmdl.products import NETWORK_CHANNELS, SMOOTH_FIELDS, SOURCE_MAPS
 
-SMOOTH = ("kappa", "ksz", "tsz")
-SOURCES = ("cib", "radio")
+SMOOTH_FOREGROUNDS = tuple(c for c in SMOOTH_FIELDS if c != "kappa")  # kappa is the networks' input
 SIGMA_L = 10.0
 
 
@@ -203,7 +202,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     shape, wcs = fullsky_geometry(res_arcmin)
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
-    if set(pixel_tables) - {"ksz", "tsz"}:
+    if set(pixel_tables) - set(SMOOTH_FOREGROUNDS):
         raise ValueError(f"pixel tables are for ksz and tsz (kappa is the networks' input); got {list(pixel_tables)}")
     cut = load_preset(preset).flux_cut_mjy
     if references is None:
@@ -236,7 +235,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         report[c]["median_mix_beta_l50+"] = float(np.median(beta[50:]))
         report[c]["median_mix_alpha_l50+"] = float(np.median(alpha[50:]))
 
-    for c in SMOOTH[1:]:
+    for c in SMOOTH_FOREGROUNDS:
         i = NETWORK_CHANNELS.index(c)
         maps = [n[i] for n in nets]
         report[c] = {}
@@ -253,7 +252,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
             fit = fit_smooth_transfer(maps, [r[i] for r in refs], wcs, lmax, sigma_l)
             cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"], cal[f"tf1d_{c}"] = fit["py"], fit["px"], fit["tf1d"]
             report[c]["median_tf1d_l50+"] = float(np.median(fit["tf1d"][50:]))
-    for c in SOURCES:
+    for c in SOURCE_MAPS:
         i = NETWORK_CHANNELS.index(c)
         net = [uk_to_mjy(n[i], 148, area) for n in nets]
         ref = [uk_to_mjy(r[i], 148, area) for r in refs]
