@@ -24,15 +24,20 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import healpy
 import numpy as np
+from pixell import curvedsky, enmap
+from scipy.special import roots_legendre  # numpy's leggauss is O(n^3): hours at lmax 10000
 
 from mmdl import products, s10_layout
+from mmdl.catalog import commit
 from mmdl.geometry import is_fullsky, row_pixel_area
-from mmdl.sky import draw_spectral_indices, mjy_to_uk, theory_spectra, tsz_spectral_function
+from mmdl.sky import draw_spectral_indices, mjy_to_uk, theory_spectra, tsz_ratio, tsz_spectral_function
 from mmdl.sky.sources import bin_sources, pixel_index
 from mmdl.sky.spectra import white_alm
 from mmdl.sky.spectral_index import SPECTRAL_INDEX_FREQUENCIES_GHZ
 from mmdl.sky.units import T_CMB_K
+from mmdl.store import GroupWriter, MapGeometry
 
 FREQUENCIES = products.FREQUENCIES_GHZ  # catalogue flux columns, GHz
 I148 = FREQUENCIES.index(148)
@@ -155,8 +160,6 @@ def lognormal_gaussian_cl(cl: np.ndarray, shift: float) -> np.ndarray:
     xi(theta) = sum (2l+1)/(4 pi) C_l P_l; xi_g = ln(1 + xi / lam^2); C_l^g = 2 pi int xi_g P_l dmu,
     by Gauss-Legendre quadrature with 2 lmax + 2 nodes. Negative C_l^g (none for CMB-lensing-like
     spectra) are clipped to zero."""
-    from scipy.special import roots_legendre  # numpy's leggauss is O(n^3): hours at lmax 10000
-
     lmax = len(cl) - 1
     mu, w = roots_legendre(2 * lmax + 2)
     xi = np.zeros_like(mu)
@@ -171,14 +174,10 @@ def lognormal_gaussian_cl(cl: np.ndarray, shift: float) -> np.ndarray:
 
 
 def _synthesize(alm, shape, wcs) -> np.ndarray:
-    from pixell import curvedsky, enmap
-
     return np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs, np.float64)))
 
 
 def _analyze(m, shape, wcs, lmax) -> np.ndarray:
-    from pixell import curvedsky, enmap
-
     return curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax)
 
 
@@ -190,8 +189,6 @@ def gaussian_beam(fwhm_arcmin: float, lmax: int) -> np.ndarray:
 
 def _filter(m: np.ndarray, fl: np.ndarray, shape, wcs, lmax: int) -> np.ndarray:
     """m convolved with the isotropic filter fl(l): harmonic on the full sky, flat FFT on a patch."""
-    from pixell import curvedsky, enmap
-
     if is_fullsky(shape, wcs):
         return _synthesize(curvedsky.almxfl(_analyze(m, shape, wcs, lmax), fl), shape, wcs)
     em = enmap.ndmap(np.asarray(m, np.float64), wcs)
@@ -204,8 +201,6 @@ def _filter(m: np.ndarray, fl: np.ndarray, shape, wcs, lmax: int) -> np.ndarray:
 
 def pixel_positions(iy: np.ndarray, ix: np.ndarray, shape, wcs, rng: np.random.Generator):
     """(ra, dec) [deg] uniform within CAR pixels (iy, ix)."""
-    from pixell import enmap
-
     y = iy + rng.uniform(-0.5, 0.5, len(iy))
     x = ix + rng.uniform(-0.5, 0.5, len(ix))
     dec, ra = enmap.pix2sky(shape, wcs, np.array([y, x]))
@@ -239,8 +234,6 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
 
     Every piece has its own stream, ``SeedSequence([seed, code])``, so e.g. the CIB of a seed does
     not change when the halo model does."""
-    from pixell import curvedsky
-
     cfg = config or MockConfig()
     shape = tuple(shape[-2:])
 
@@ -332,8 +325,6 @@ def write_s10(sky: MockSky, directory, nside: int | None = None) -> Path:
     as HEALPix RING maps through alm at ``sky.lmax`` (nside: the smallest power of 2 with
     lmax <= 1.5 nside, unless given), and the catalogues as text, so the S10 loader's conventions
     give back the mock's own values."""
-    import healpy
-
     if not is_fullsky(sky.shape, sky.wcs):
         raise ValueError("write_s10 needs a full-sky mock (S10 files are full-sky HEALPix maps)")
     out = Path(directory)
@@ -360,10 +351,6 @@ def store_mock(sky: MockSky, root=None, release: str = MOCK_RELEASE, flux_cut_mj
     at the six frequencies, tsz (f(nu) scaling), cib and radio (catalogue fluxes, pixels above
     ``flux_cut_mjy`` at 148 GHz zeroed at every frequency), staged, verified and catalogued like
     ``mmdl generate``'s products, so every reader (``open_product``, ``mmdl report``) takes it."""
-    from mmdl.catalog import commit
-    from mmdl.sky import tsz_ratio
-    from mmdl.store import GroupWriter, MapGeometry
-
     geom = MapGeometry.car(sky.shape, sky.wcs)
     attrs = {"mock": {"seed": sky.seed, "lmax": sky.lmax, "config": sky.config.record(),
                       "flux_cut_mjy_148": flux_cut_mjy},

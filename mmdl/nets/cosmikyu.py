@@ -105,7 +105,7 @@ def from_cosmikyu_state_dict(state_dict, kind: str, **config) -> nn.Module:
     for ref, mine, shape in keymap:
         tensor = state[ref]
         if not isinstance(tensor, torch.Tensor):
-            raise ValueError(f"key {ref!r} holds a {type(tensor).__name__}, not a tensor")  # noqa: TRY004 -- bad file content
+            raise ValueError(f"key {ref!r} holds a {type(tensor).__name__}, not a tensor")  # bad file content
         if tuple(tensor.shape) != shape:
             raise ValueError(f"key {ref!r} has shape {tuple(tensor.shape)}; a {kind} needs {shape}")
         if mine is not None:

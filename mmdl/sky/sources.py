@@ -64,9 +64,9 @@ def collapse_peaks(flux: np.ndarray, wrap_x: bool = True) -> np.ndarray:
 
 def pixel_index(ra_deg, dec_deg, shape, wcs) -> np.ndarray:
     """Flat index of the nearest CAR pixel of each position (RA wrapped on full-sky maps); -1 off the map."""
-    from pixell import enmap  # here, with mmdl.geometry (which loads pixell): mmdl.sky imports numpy only
+    from pixell import enmap  # noqa: PLC0415 -- mmdl.sky imports numpy only
 
-    from mmdl.geometry import is_fullsky
+    from mmdl.geometry import is_fullsky  # noqa: PLC0415 -- it loads pixell
 
     pix = enmap.sky2pix(shape, wcs, np.radians([np.asarray(dec_deg), np.asarray(ra_deg)]))
     iy = np.rint(pix[0]).astype(np.int64)

@@ -19,8 +19,21 @@ saved as the arrays ``mmdl.pipeline.model`` reads (``calibration.npz``).
 from __future__ import annotations
 
 import numpy as np
+from pixell import curvedsky, enmap
+from scipy.ndimage import gaussian_filter1d
 
+from mmdl.geometry import fullsky_geometry, row_pixel_area
+from mmdl.geometry.harmonics import car_alm
+from mmdl.mock import mock_sky
+from mmdl.pipeline.corrections import apply_pixel_table, apply_transfer_1d, apply_transfer_2d, correct_sources
+from mmdl.pipeline.presets import load_preset
+from mmdl.pipeline.run import Realization
 from mmdl.products import NETWORK_CHANNELS, SMOOTH_FIELDS, SOURCE_MAPS
+from mmdl.s10_layout import S10Inputs
+from mmdl.sky import uk_to_mjy
+from mmdl.sky.sources import collapse_peaks
+from mmdl.store import MapGeometry
+from mmdl.train.s10 import rotated_sky
 
 SMOOTH_FOREGROUNDS = tuple(c for c in SMOOTH_FIELDS if c != "kappa")  # kappa is the networks' input
 SIGMA_L = 10.0
@@ -52,8 +65,6 @@ def transfer_1d(cl_ref: np.ndarray, cl_net: np.ndarray, sigma_l: float = SIGMA_L
     """sqrt(C_ref / C_net), Gaussian-smoothed in ell for ell >= 2; the monopole and dipole are the
     unsmoothed ratios (so a network offset the reference lacks is removed: kappa and kSZ average
     to zero, tSZ keeps its decrement); 1 where either spectrum vanishes."""
-    from scipy.ndimage import gaussian_filter1d
-
     tf = np.ones(len(cl_ref))
     ok = (cl_net > 0) & (cl_ref >= 0)
     tf[ok] = np.sqrt(cl_ref[ok] / cl_net[ok])
@@ -73,8 +84,6 @@ def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L):
     calibrated, a_net = a_ref). Spectra are Gaussian-smoothed with sigma_l for ell >= 2; the
     monopole and dipole get beta = sqrt(C^XX_ref / C^XX_net), alpha = 0.
     Returns (alpha, beta), each (lmax + 1,)."""
-    from scipy.ndimage import gaussian_filter1d
-
     def factors(cl):
         kk, kx, xx = (np.asarray(v, np.float64).copy() for v in cl)
         for v in (kk, kx, xx):
@@ -133,10 +142,6 @@ def fit_transfer_2d(nets, refs) -> tuple[np.ndarray, np.ndarray]:
 def fit_smooth_transfer(nets, refs, wcs, lmax: int, sigma_l: float = SIGMA_L) -> dict:
     """2-D then 1-D transfer functions taking maps ``nets`` to the power of ``refs`` (lists of
     full-sky CAR maps (ny, nx), one per realization): {"py", "px", "tf1d"}."""
-    from pixell import curvedsky, enmap
-
-    from mmdl.pipeline.corrections import apply_transfer_2d
-
     py, px = fit_transfer_2d(nets, refs)
 
     def cl(m):
@@ -149,8 +154,6 @@ def fit_smooth_transfer(nets, refs, wcs, lmax: int, sigma_l: float = SIGMA_L) ->
 
 def pair_spectra(kappa_alms, x_alms) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(C^kk, C^kX, C^XX) averaged over realizations (lists of alm of equal lmax)."""
-    from pixell import curvedsky
-
     n = len(kappa_alms)
     kk = sum(curvedsky.alm2cl(k) for k in kappa_alms) / n
     kx = sum(curvedsky.alm2cl(k, x) for k, x in zip(kappa_alms, x_alms, strict=True)) / n
@@ -184,21 +187,6 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     network's collapsed peaks where the network has at least as many peaks as the reference has
     occupied pixels (else to its pixels), then (``mixing``) the kappa mixing.
     Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper."""
-    from mmdl.geometry import fullsky_geometry, row_pixel_area
-    from mmdl.geometry.harmonics import car_alm
-    from mmdl.mock import mock_sky
-    from mmdl.pipeline.corrections import (
-        apply_pixel_table,
-        apply_transfer_1d,
-        apply_transfer_2d,
-        correct_sources,
-    )
-    from mmdl.pipeline.presets import load_preset
-    from mmdl.pipeline.run import Realization
-    from mmdl.sky import uk_to_mjy
-    from mmdl.sky.sources import collapse_peaks
-    from mmdl.store import MapGeometry
-
     shape, wcs = fullsky_geometry(res_arcmin)
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
@@ -278,9 +266,5 @@ def s10_reference(directory, res_arcmin: float, lmax: int, flux_cut_mjy: float =
     """The S10 sky of an S10-layout directory (:mod:`mmdl.s10_layout`) as a calibration reference:
     (5, ny, nx) float32 on the full-sky CAR geometry at ``res_arcmin``, unrotated, band-limited at
     ``lmax`` for the smooth fields, sources binned into their pixels and cut at ``flux_cut_mjy``."""
-    from mmdl.geometry import fullsky_geometry
-    from mmdl.s10_layout import S10Inputs
-    from mmdl.train.s10 import rotated_sky
-
     shape, wcs = fullsky_geometry(res_arcmin)
     return rotated_sky(S10Inputs.open(directory), 0.0, 0.0, shape, wcs, lmax, flux_cut_mjy=flux_cut_mjy)

@@ -23,9 +23,12 @@ import os
 from pathlib import Path
 
 import numpy as np
+import zarr
+from tqdm import tqdm
 
 from mmdl import __version__, products
 from mmdl.geometry import fullsky_geometry, row_dec
+from mmdl.sky import normalize
 from mmdl.sky.normalization import NormParams
 
 SPLITS = ("train", "validation", "test")
@@ -91,8 +94,6 @@ def prepare_patches(out, sky_for, skies, counts=None, tile: int = 128, res_arcmi
     ``sky_for(*key) -> (5, rows, nx)`` gives the band of one training sky, for each key of ``skies``:
     (psi, theta) rotations of S10 (see :func:`mmdl.train.s10.rotated_sky`), or e.g. (seed, psi, theta)
     of mock skies; ``counts`` the patches per split (all skies together, spread evenly)."""
-    import zarr
-
     counts = dict(PAPER_COUNTS if counts is None else counts)
     unknown = set(counts) - set(SPLITS)
     if unknown:
@@ -126,8 +127,6 @@ def prepare_patches(out, sky_for, skies, counts=None, tile: int = 128, res_arcmi
     done = int(group.attrs["done_skies"])
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(skies), initial=done, desc="skies", unit="sky")
     offsets = {s: sum(per_rot[s][:done]) for s in SPLITS}
     for r in range(done, len(skies)):
@@ -187,8 +186,6 @@ def normalization_stats(patches, block: int = 1024) -> dict[str, NormParams]:
 
 def dataset_normalization(path) -> dict[str, NormParams]:
     """The normalisation table stored with a patch dataset."""
-    import zarr
-
     group = zarr.open_group(str(path), mode="r")
     if "normalization" not in group.attrs:
         raise ValueError(f"{path} has no normalisation statistics (it was made without a validation split)")
@@ -212,8 +209,6 @@ class PatchDataset:
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
         self.path, self.split, self.flips = str(path), split, flips
-        import zarr
-
         group = zarr.open_group(self.path, mode="r")
         if not group.attrs.get("complete"):
             raise ValueError(f"{path} is not a complete patch dataset")
@@ -230,13 +225,9 @@ class PatchDataset:
         return state
 
     def __getitem__(self, i):
-        import torch
-
-        from mmdl.sky import normalize
+        import torch  # noqa: PLC0415 -- only the torch Dataset needs torch; mmdl prepare never loads it
 
         if self._array is None:
-            import zarr
-
             self._array = zarr.open_array(f"{self.path}/{self.split}", mode="r")
         x = np.asarray(self._array[int(i)])
         x = np.stack([normalize(x[c], name, self.normalization) for c, name in enumerate(CHANNELS)])

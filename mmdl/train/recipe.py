@@ -23,10 +23,18 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
+import torch
+import zarr
 
+from mmdl.nets.checkpoint import load, save
 from mmdl.nets.kinds import build
+from mmdl.pipeline.kappa import gaussian_kappa
+from mmdl.pipeline.model import save_model_dir
 from mmdl.products import NETWORK_CHANNELS
 from mmdl.sky import normalize, unnormalize
+from mmdl.train.metrics import compare
+from mmdl.train.patches import band_geometry, dataset_normalization, write_normalization
+from mmdl.train.wgan import Trainer, WGANConfig
 
 
 @dataclass
@@ -134,9 +142,6 @@ def gaussian_kappa_patches(n: int, tile: int, res_arcmin: float, lmax: int, seed
                            dec_max_deg: float = 10.0) -> np.ndarray:
     """n non-overlapping (N, T, T) kappa patches from the |dec| < dec_max band of full-sky Gaussian
     kappa maps (C_L^kk, band-limited at lmax), as many maps as needed (seeds ``seed``, ``seed + 1``...)."""
-    from mmdl.pipeline.kappa import gaussian_kappa
-    from mmdl.train.patches import band_geometry
-
     shape, wcs = band_geometry(res_arcmin, dec_max_deg)
     ny, nx = shape[0] // tile, shape[1] // tile
     out, m = [], 0
@@ -149,8 +154,6 @@ def gaussian_kappa_patches(n: int, tile: int, res_arcmin: float, lmax: int, seed
 
 
 def _store(path: Path, x: np.ndarray, attrs: dict) -> None:
-    import zarr
-
     tmp = path.with_name(path.name + ".partial")
     g = zarr.open_group(str(tmp), mode="w")
     a = g.create_array("train", shape=x.shape, chunks=(min(len(x), 64),) + x.shape[1:], dtype="float32")
@@ -160,8 +163,6 @@ def _store(path: Path, x: np.ndarray, attrs: dict) -> None:
 
 
 def _load(path) -> np.ndarray:
-    import zarr
-
     return np.asarray(zarr.open_array(f"{path}/train", mode="r")[:])
 
 
@@ -169,8 +170,6 @@ class Recipe:
     """The three steps in a directory; ``run(step)`` with step in 1, 2, 3 or 'all'."""
 
     def __init__(self, directory, config: RecipeConfig, progress: bool = True):
-        from mmdl.train.patches import dataset_normalization
-
         self.dir, self.cfg, self.progress = Path(directory), config, progress
         self.dir.mkdir(parents=True, exist_ok=True)
         saved = self.dir / "config.json"
@@ -183,13 +182,9 @@ class Recipe:
 
     # -- helpers
     def _primary(self, split="train") -> np.ndarray:
-        import zarr
-
         return np.asarray(zarr.open_array(f"{self.cfg.primary}/{split}", mode="r")[:])
 
     def _trainer(self, step: str, kind: str, generator, data, metrics):
-        from mmdl.train.wgan import Trainer, WGANConfig
-
         wc = WGANConfig(variance_penalty=float(self.cfg.variance_penalty[step]), seed=self.cfg.seed + int(step),
                         **self.cfg.wgan)
         return Trainer(kind, generator, self.make["critic"](), data, wc, workdir=self.dir / f"step{step}",
@@ -199,8 +194,6 @@ class Recipe:
         return self.dir / f"step{step}" / "generator.pt"
 
     def _finish(self, step: str, trainer) -> None:
-        from mmdl.nets.checkpoint import save
-
         save(self._done(step), trainer.G.cpu().eval(), metadata={"step": step, "samples": trainer.samples})
 
     def _val(self, n=None) -> np.ndarray:
@@ -213,17 +206,11 @@ class Recipe:
         if ip1.exists():
             return ip1
         if self.cfg.step1 == "fresh":
-            import zarr
-
             src = zarr.open_array(f"{self.cfg.fresh_patches}/train", mode="r")
             x = np.asarray(src[: self.cfg.ip1_count])
             _store(ip1, x, {"made_by": "fresh draws of the training sky (step1 = 'fresh')",
                             "source": str(self.cfg.fresh_patches)})
             return ip1
-        import torch
-
-        from mmdl.train.metrics import compare
-
         data = normalized(self._primary(), self.norm)
         val = self._val()
         G = self.make["dcgan"]()
@@ -247,10 +234,6 @@ class Recipe:
         return ip1
 
     def step2(self) -> Path:
-        import torch
-
-        from mmdl.train.metrics import compare
-
         ip2 = self.dir / "ip2.zarr"
         if ip2.exists():
             return ip2
@@ -280,10 +263,6 @@ class Recipe:
         return ip2
 
     def step3(self) -> Path:
-        import torch
-
-        from mmdl.train.metrics import compare
-
         if self._done("3").is_file():
             return self._done("3")
         inputs = normalized(_load(self.step2()), self.norm)
@@ -327,9 +306,6 @@ class Recipe:
 
     def save_model(self, path, name: str, description: str, trained_on: str, calibration=None) -> Path:
         """A model directory (``mmdl.pipeline.model``) from steps 2 and 3, with the normalisation."""
-        from mmdl.pipeline.model import save_model_dir
-        from mmdl.train.patches import write_normalization
-
         path = save_model_dir(path, _load_net(self._done("2")), _load_net(self._done("3")), name=name,
                               description=description, trained_on=trained_on, calibration=calibration)
         write_normalization(path / "normalization.json", self.norm,
@@ -341,6 +317,4 @@ class Recipe:
 
 
 def _load_net(path):
-    from mmdl.nets.checkpoint import load
-
     return load(path).eval()

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
 KINDS = ("dcgan", "pixgan", "vaegan")
 
@@ -206,8 +207,6 @@ class Trainer:
         records, running, t0 = [], {}, time.perf_counter()
         bar = None
         if progress:
-            from tqdm import tqdm
-
             bar = tqdm(total=total, initial=self.batch, desc=f"train {self.kind}", unit="batch")
         B = self.cfg.batch_size
         while self.batch < total:
