@@ -26,7 +26,7 @@ def write_lensed_cmb(real, opts=None) -> None:
     """The stage: lensed T, Q, U of ``real`` on its output rows (the patch's, or the full sky in
     bands of ``lens_band_rows``), lensed by the corrected kappa -> the work array ``cmb``."""
     shape, wcs, lmax = real.shape, real.wcs, real.preset.lmax_cmb
-    kalm = car_alm(real.workdir.channel("corrected", "kappa"), shape, wcs, lmax)
+    kalm = car_alm(real.workdir.channel("corrected", "kappa"), shape, real.stored_wcs, lmax)
     rows = (real.cut[0], real.cut[1]) if real.patch else (0, shape[0])
     out = real.workdir.array("cmb", (3, rows[1] - rows[0], shape[1]))
     lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=out, rows=rows, band_rows=lens_band_rows(shape[1]))

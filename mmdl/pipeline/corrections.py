@@ -36,7 +36,7 @@ PAPER_SOURCE_CORRECTIONS = {"cib": cib_flux_correction, "radio": radio_flux_corr
 
 def correct_maps(real, opts=None) -> None:
     """The stage: work arrays ``raw_<channel>`` -> ``corrected_<channel>`` of realization ``real``."""
-    shape, wcs, lmax = real.shape, real.wcs, real.preset.lmax
+    shape, wcs, lmax = real.shape, real.stored_wcs, real.preset.lmax
     cal = real.model.calibration
     raw = real.workdir.channels("raw")
     out = real.workdir.channels("corrected", shape)
@@ -46,7 +46,7 @@ def correct_maps(real, opts=None) -> None:
     ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
 
     def area(a, b):
-        return row_pixel_area(shape, wcs, np.arange(a, b))[:, None]
+        return row_pixel_area(shape, real.wcs, np.arange(a, b))[:, None]
 
     for y0 in range(0, shape[0], BLOCK_ROWS):
         y1 = min(y0 + BLOCK_ROWS, shape[0])

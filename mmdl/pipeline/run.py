@@ -43,7 +43,7 @@ from mmdl.pipeline.presets import Preset, load_preset
 from mmdl.pipeline.process import peak_rss_gb
 from mmdl.pipeline.products import write_products
 from mmdl.pipeline.workdir import WorkDir
-from mmdl.store import DEFAULT_RELEASE, STAGING, group_path, root_dir
+from mmdl.store import DEFAULT_RELEASE, STAGING, MapGeometry, group_path, root_dir
 
 STAGE_TABLE = (
     ("kappa", write_kappa),
@@ -112,6 +112,9 @@ class Realization:
         self._kappa_source = str(Path(kappa).resolve()) if isinstance(kappa, str | Path) else None
         self.root, self.release = root_dir(root), release
         self.shape, self.wcs = fullsky_geometry(self.preset.res_arcmin)
+        # the WCS as the store records it (rebuilt from its FITS header): the harmonic analyses of
+        # the corrections and the lensing use it, so that they equal those of the stored maps
+        self.stored_wcs = MapGeometry.car(self.shape, self.wcs).wcs
         self.tiling = tiling_for(self.shape, self.wcs, self.preset.tile, self.preset.overlap)
         self.kappa_input = None if kappa is None else read_kappa(kappa, self.shape, self.wcs, self.preset.lmax)
         self.patch = tuple(float(v) for v in patch) if patch is not None else None
