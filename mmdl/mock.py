@@ -43,7 +43,8 @@ FREQUENCIES = products.FREQUENCIES_GHZ  # catalogue flux columns, GHz
 I148 = FREQUENCIES.index(148)
 ARCMIN = np.pi / 180 / 60
 DEG2_PER_SR = (180 / np.pi) ** 2
-SEED_CODES = {"kappa": 11, "haloes": 12, "ksz": 13, "cib": 14, "radio": 15, "cib_index": 16, "radio_index": 17}
+SEED_CODES = {"kappa": 11, "haloes": 12, "ksz": 13, "cib": 14, "radio": 15,
+              "cib_index": 16, "radio_index": 17}
 
 
 @dataclass(frozen=True)
@@ -113,7 +114,8 @@ class MockSky:
         cat = self.catalogs[component]
         pix = pixel_index(cat.ra, cat.dec, self.shape, self.wcs)
         n = self.shape[0] * self.shape[1]
-        mjy = np.stack([np.bincount(pix, weights=cat.flux[:, i], minlength=n) for i in range(len(FREQUENCIES))])
+        mjy = np.stack([np.bincount(pix, weights=cat.flux[:, i], minlength=n)
+                        for i in range(len(FREQUENCIES))])
         mjy = mjy.reshape((len(FREQUENCIES),) + tuple(self.shape))
         if flux_cut_mjy is not None:
             mjy[:, mjy[I148] > flux_cut_mjy] = 0.0
@@ -129,7 +131,8 @@ class MockSky:
         return _analyze(self.maps[component], self.shape, self.wcs, lmax or self.lmax)
 
     def sources(self, component: str):
-        """(ra, dec [deg], S_148 [mJy]) of 'cib' or 'radio' (the interface of ``mmdl.s10_layout.S10Inputs``)."""
+        """(ra, dec [deg], S_148 [mJy]) of 'cib' or 'radio' (the interface of
+        ``mmdl.s10_layout.S10Inputs``)."""
         cat = self.catalogs[component]
         return cat.ra, cat.dec, cat.flux[:, I148]
 
@@ -137,7 +140,10 @@ class MockSky:
         """(5, ny, nx) float32 in the network channel order, sources cut at ``flux_cut_mjy`` (148 GHz)."""
         out = np.empty((5,) + tuple(self.shape), np.float32)
         for c, name in enumerate(products.NETWORK_CHANNELS):
-            out[c] = self.source_map(name, 148, flux_cut_mjy) if name in products.SOURCE_MAPS else self.maps[name]
+            if name in products.SOURCE_MAPS:
+                out[c] = self.source_map(name, 148, flux_cut_mjy)
+            else:
+                out[c] = self.maps[name]
         return out
 
 
@@ -265,7 +271,8 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
     for b in range(cfg.mass_bins):
         m_mid = np.sqrt(edges[b] * edges[b + 1])
         bias = cfg.halo_bias_1e14 * (m_mid / 1e14) ** 0.3
-        iy, ix = poisson_points(_tracer_weight(g, var_g, bias), cfg.halo_density_deg2 * frac[b] * area_deg2, r)
+        iy, ix = poisson_points(_tracer_weight(g, var_g, bias), cfg.halo_density_deg2 * frac[b] * area_deg2,
+                                r)
         n = len(iy)
         u = r.uniform(size=n)
         lo, hi = edges[b] ** a, edges[b + 1] ** a
@@ -314,7 +321,8 @@ def fluxes_at_all_frequencies(s148: np.ndarray, alpha: np.ndarray) -> np.ndarray
     """(n, 6) fluxes at ``FREQUENCIES`` from 148 GHz fluxes and index vectors (n, 5) [same unit]."""
     out = np.empty((len(s148), len(FREQUENCIES)), np.float64)
     for i, nu in enumerate(FREQUENCIES):
-        out[:, i] = s148 if nu == 148 else s148 * (nu / 148) ** alpha[:, SPECTRAL_INDEX_FREQUENCIES_GHZ.index(nu)]
+        out[:, i] = (s148 if nu == 148
+                     else s148 * (nu / 148) ** alpha[:, SPECTRAL_INDEX_FREQUENCIES_GHZ.index(nu)])
     return out
 
 
@@ -355,7 +363,8 @@ def store_mock(sky: MockSky, root=None, release: str = MOCK_RELEASE, flux_cut_mj
     attrs = {"mock": {"seed": sky.seed, "lmax": sky.lmax, "config": sky.config.record(),
                       "flux_cut_mjy_148": flux_cut_mjy},
              "model": {"name": "mock sky", "trained_on": "none: mmdl.mock, not a network"}}
-    writer = GroupWriter(root, release, sky.seed, geom, attrs=attrs, components=MOCK_COMPONENTS, overwrite=force)
+    writer = GroupWriter(root, release, sky.seed, geom, attrs=attrs, components=MOCK_COMPONENTS,
+                         overwrite=force)
     try:
         sources = {c: sky.source_maps(c, flux_cut_mjy) for c in products.SOURCE_MAPS}
         for sl in geom.shard_slices():

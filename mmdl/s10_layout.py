@@ -115,10 +115,11 @@ class S10Inputs:
         if not d.is_dir():
             raise FileNotFoundError(f"S10 directory {d} does not exist")
         missing = [map_file(c) for c in components if c in SMOOTH_FIELDS and not (d / map_file(c)).is_file()]
-        missing += [f for c in components if c in SOURCE_MAPS for f in catalog_files(c) if not (d / f).is_file()]
+        missing += [f for c in components if c in SOURCE_MAPS for f in catalog_files(c)
+                    if not (d / f).is_file()]
         if missing:
-            raise FileNotFoundError(f"S10 directory {d} lacks {', '.join(missing)} (expected the LAMBDA layout; "
-                                    f"see mmdl.s10_layout)")
+            raise FileNotFoundError(f"S10 directory {d} lacks {', '.join(missing)} "
+                                    f"(expected the LAMBDA layout; see mmdl.s10_layout)")
         found = set()
         for c in components:
             if c not in SMOOTH_FIELDS:
@@ -129,7 +130,8 @@ class S10Inputs:
             unit = str(header.get("TUNIT1", "")).strip()
             want = "" if c == "kappa" else "Jy/sr"
             if unit and c != "kappa" and unit.replace(" ", "").lower() not in ("jy/sr", "jy/steradian"):
-                raise ValueError(f"{d / map_file(c)}: units {unit!r}, expected {want} (S10 HEALPix maps are Jy/sr)")
+                raise ValueError(f"{d / map_file(c)}: units {unit!r}, expected {want} "
+                                 f"(S10 HEALPix maps are Jy/sr)")
             if order != "RING":
                 raise ValueError(f"{d / map_file(c)}: ordering {order}, expected RING")
             if nside is not None and ns != nside:
@@ -172,7 +174,8 @@ def write_map(directory, component: str, m: np.ndarray) -> Path:
         m = m * uk_to_jysr(148) / S10_RESCALE.get(component, 1.0)
         unit = "Jy/sr"
     path = Path(directory) / map_file(component)
-    healpy.write_map(path, m.astype(np.float32), nest=False, column_units=unit, overwrite=True, dtype=np.float32)
+    healpy.write_map(path, m.astype(np.float32), nest=False, column_units=unit, overwrite=True,
+                     dtype=np.float32)
     return path
 
 
@@ -190,7 +193,8 @@ def write_catalogs(directory, component: str, ra, dec, flux: np.ndarray, note: s
     flux = flux / S10_RESCALE[component]
     s350 = flux[:, CATALOG_FREQUENCIES.index(350)]
     smin, smax = CIB_SPLIT_MJY
-    number = np.clip(1 + (10 * np.log(np.maximum(s350, smin) / smax) / np.log(smin / smax)).astype(int), 1, 10)
+    decade = 10 * np.log(np.maximum(s350, smin) / smax) / np.log(smin / smax)
+    number = np.clip(1 + decade.astype(int), 1, 10)
     blast = s350 > smax
     _write_catalog(d / CIB_FILES[0], ra[blast], dec[blast], flux[blast], header)
     for i in range(1, 11):

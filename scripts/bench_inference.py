@@ -120,7 +120,8 @@ def main() -> None:
         print("| batch | runner tiles/s | raw forward [s] | runner [s] | overhead | projected 80,000 tiles |")
         print("|---|---|---|---|---|---|")
         for b, rate, t_raw, t_run, over, proj in bench_device(device, args.batches, args.repeat, precision):
-            print(f"| {b} | {rate:.2f} | {t_raw:.3f} | {t_run:.3f} | {over:+.1f} % | {proj / 3600:.2f} h |", flush=True)
+            print(f"| {b} | {rate:.2f} | {t_raw:.3f} | {t_run:.3f} | {over:+.1f} % | {proj / 3600:.2f} h |",
+                  flush=True)
         print()
 
 

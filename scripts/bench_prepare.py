@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     import healpy
 
     from mmdl.mock import mock_sky
-    from mmdl.pipeline.run import peak_rss_gb as rss_gb
+    from mmdl.pipeline.process import peak_rss_gb as rss_gb
     from mmdl.train import s10
     from mmdl.train.patches import band_geometry, prepare_patches
 
@@ -54,7 +54,8 @@ def main(argv=None) -> int:
     rows = []
     t0 = time.perf_counter()
     sky = mock_sky(0, shape, wcs, lmax)
-    rows.append(("mock band (measured)", time.perf_counter() - t0, rss_gb(), f"{shape[0]} x {shape[1]} px, lmax {lmax}"))
+    rows.append(("mock band (measured)", time.perf_counter() - t0, rss_gb(),
+                 f"{shape[0]} x {shape[1]} px, lmax {lmax}"))
     band = sky.network_maps()
     del sky
     tmp = Path(tempfile.mkdtemp())
@@ -64,7 +65,8 @@ def main(argv=None) -> int:
         prepare_patches(tmp / "p.zarr", lambda band=band: band, [()], share,
                         tile=128, res_arcmin=args.res, dec_max_deg=args.dec_max, progress=False)
         t_patch = (time.perf_counter() - t0) * scale
-        rows.append(("patches (1 rotation)", t_patch, rss_gb(), f"{sum(share.values())} patches of 128 px, Zarr, x {scale:g}"))
+        rows.append(("patches (1 rotation)", t_patch, rss_gb(),
+                     f"{sum(share.values())} patches of 128 px, Zarr, x {scale:g}"))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     del band
@@ -83,7 +85,8 @@ def main(argv=None) -> int:
         probes.append((lp, time.perf_counter() - t0))
     t_rot = np.median([t * (lmax / lp) ** 3 for lp, t in probes])
     rows.append(("rotation (1 component)", t_rot, rss_gb(),
-                 "rotate_alm " + ", ".join(f"{t:.1f} s at {lp}" for lp, t in probes) + f", x (l/lp)^3 to {lmax}"))
+                 "rotate_alm " + ", ".join(f"{t:.1f} s at {lp}" for lp, t in probes)
+                 + f", x (l/lp)^3 to {lmax}"))
     ra, dec = rng.uniform(0, 360, args.sources), np.degrees(np.arcsin(rng.uniform(-1, 1, args.sources)))
     flux = rng.pareto(1.5, args.sources)
     t0 = time.perf_counter()

@@ -35,8 +35,8 @@ def main(argv=None) -> int:
             "vaegan": (nets.VAEGANGenerator(tile=t), 10)}
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     print(f"device {device}, torch threads {torch.get_num_threads()}, batch 32, tile {t}")
-    print(f"{'network':<8} {'G fwd [s]':>10} {'critic batch [s]':>17} {'G batch [s]':>12} {'train batch [s]':>16} "
-          f"{'paper samples':>14} {'projected [h]':>14}")
+    print(f"{'network':<8} {'G fwd [s]':>10} {'critic batch [s]':>17} {'G batch [s]':>12} "
+          f"{'train batch [s]':>16} {'paper samples':>14} {'projected [h]':>14}")
     total = 0.0
     for kind, (G, channels) in gens.items():
         data = np.random.default_rng(0).standard_normal((64, channels, t, t)).astype(np.float32)
@@ -61,7 +61,8 @@ def main(argv=None) -> int:
         t_train = t_c + t_g / tr.cfg.n_critic
         hours = PAPER_SAMPLES[kind] / 32 * t_train / 3600
         total += hours
-        print(f"{kind:<8} {t_fwd:10.2f} {t_c:17.2f} {t_g:12.2f} {t_train:16.2f} {PAPER_SAMPLES[kind]:14,d} {hours:14.0f}")
+        print(f"{kind:<8} {t_fwd:10.2f} {t_c:17.2f} {t_g:12.2f} {t_train:16.2f} {PAPER_SAMPLES[kind]:14,d} "
+              f"{hours:14.0f}")
     print(f"projected recipe (three steps) on this device: {total:.0f} h = {total / 24:.1f} days")
     return 0
 

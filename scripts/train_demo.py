@@ -24,7 +24,8 @@ from pathlib import Path
 
 DEMO = {
     "res": 4.0, "lmax": 1250, "tile": 64,
-    "primary_skies": [(s, psi, theta) for s in (100, 101, 102) for psi, theta in ((0, 0), (45, 40), (30, 80), (75, 60))],
+    "primary_skies": [(s, psi, theta) for s in (100, 101, 102)
+                      for psi, theta in ((0, 0), (45, 40), (30, 80), (75, 60))],
     "fresh_skies": [(s, psi, theta) for s in (200, 201) for psi, theta in ((0, 0), (45, 40), (30, 80))],
     "counts": {"train": 12000, "validation": 1200, "test": 1200},
     "fresh_counts": {"train": 12000},
@@ -53,8 +54,9 @@ unet_max_width = 64
 vaegan_base = 8
 vaegan_depth = 4
 """
-TRAINED_ON = ("the mmdl mock sky (mmdl.mock at 4 arcmin: seeds 100-102 x 4 rotations for the primary patches, "
-              "seeds 200-201 x 3 rotations for step 1's fresh draws), NOT the Sehgal et al. 2010 simulation")
+TRAINED_ON = ("the mmdl mock sky (mmdl.mock at 4 arcmin: seeds 100-102 x 4 rotations for the primary "
+              "patches, seeds 200-201 x 3 rotations for step 1's fresh draws), NOT the Sehgal et al. 2010 "
+              "simulation")
 
 
 def make_data(work: Path) -> tuple[Path, Path]:
@@ -90,7 +92,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "mmdl/data/models/demo")
     p.add_argument("--phase", choices=("data", "train", "calibrate", "all"), default="all")
     p.add_argument("--samples", type=int, nargs=2, default=(160000, 160000), metavar=("STEP2", "STEP3"))
-    p.add_argument("--threads", type=int, help="torch threads (default: torch's choice; 1 on a shared machine)")
+    p.add_argument("--threads", type=int,
+                   help="torch threads (default: torch's choice; 1 on a shared machine)")
     args = p.parse_args(argv)
     if args.threads:
         import torch
@@ -120,10 +123,12 @@ def main(argv=None) -> int:
 
         t = time.perf_counter()
         calibration, report = calibrate_model(args.work / "uncalibrated", args.work / "calibration",
-                                              res_arcmin=DEMO["res"], lmax=DEMO["lmax"], seeds=(300, 301, 302))
+                                              res_arcmin=DEMO["res"], lmax=DEMO["lmax"],
+                                              seeds=(300, 301, 302))
         times["calibrate"] = time.perf_counter() - t
         recipe.save_model(args.out, name="demo",
-                          description="demo model: small PIXGAN + VAEGAN for 64-px tiles at 4 arcmin (preset 'demo')",
+                          description="demo model: small PIXGAN + VAEGAN for 64-px tiles at 4 arcmin "
+                                      "(preset 'demo')",
                           trained_on=TRAINED_ON, calibration=calibration)
         (args.out / "calibration_report.json").write_text(json.dumps(report, indent=1))
         for f in ("step2/metrics.jsonl", "step3/metrics.jsonl", "step3/all/metrics.jsonl"):

@@ -1,6 +1,7 @@
 """Validate the shipped demo model against a fresh mock sky (issue acceptance; docs/validation.md).
 
-    python scripts/validate_demo.py --root /tmp/demo-val [--seed 1000] [--mock-seed 2000] [--pairs N] [--report DIR]
+    python scripts/validate_demo.py --root /tmp/demo-val [--seed 1000] [--mock-seed 2000]
+                                    [--pairs N] [--report DIR]
 
 Generates one realization with the demo preset (the shipped, calibrated demo model) and stores a
 fresh mock sky at the same resolution, then compares, over the multipoles between a tile
@@ -40,7 +41,8 @@ def frequency(component: str) -> int | None:
 def spectra(maps: dict, wcs, lmax: int) -> dict:
     from pixell import curvedsky, enmap
 
-    alms = {c: curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax) for c, m in maps.items()}
+    alms = {c: curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax)
+            for c, m in maps.items()}
     out = {c: curvedsky.alm2cl(a) for c, a in alms.items()}
     for c in COMPONENTS[1:]:
         out[f"kappa x {c}"] = curvedsky.alm2cl(alms["kappa"], alms[c])
@@ -97,11 +99,12 @@ def validate_pair(seed: int, mock_seed: int, root: Path, model=None) -> dict:
               "mock_auto": {c: binned(s_ref[c], edges).tolist() for c in COMPONENTS}}
     for c in COMPONENTS:
         ratio = binned(s_net[c], edges) / binned(s_ref[c], edges)
-        record["auto"][c] = {"ratio": np.round(ratio, 3).tolist(), "max_abs_dev": float(np.max(np.abs(ratio - 1)))}
+        record["auto"][c] = {"ratio": np.round(ratio, 3).tolist(),
+                             "max_abs_dev": float(np.max(np.abs(ratio - 1)))}
         record["pdf_distance"][c] = pdf_distance(net[c].ravel(), ref[c].ravel())
     for c in COMPONENTS[1:]:
-        rn = binned(s_net[f"kappa x {c}"], edges) / np.sqrt(binned(s_net["kappa"], edges) * binned(s_net[c], edges))
-        rr = binned(s_ref[f"kappa x {c}"], edges) / np.sqrt(binned(s_ref["kappa"], edges) * binned(s_ref[c], edges))
+        rn, rr = (binned(s[f"kappa x {c}"], edges) / np.sqrt(binned(s["kappa"], edges) * binned(s[c], edges))
+                  for s in (s_net, s_ref))
         record["r"][c] = {"net": np.round(rn, 3).tolist(), "mock": np.round(rr, 3).tolist(),
                           "max_abs_diff": float(np.max(np.abs(rn - rr)))}
     area = row_pixel_area(shape, wcs)[:, None] * np.ones((1, shape[1]))
@@ -111,19 +114,22 @@ def validate_pair(seed: int, mock_seed: int, root: Path, model=None) -> dict:
         ok = cr > 0
         record["counts"][c] = {"flux_edges_mjy": np.round(fedges, 3).tolist(),
                                "ratio": np.round(np.where(ok, cn / np.where(ok, cr, 1), np.nan), 3).tolist(),
-                               "median_abs_log10_ratio": float(np.median(np.abs(np.log10(np.maximum(cn[ok], 1e-12) / cr[ok]))))}
+                               "median_abs_log10_ratio":
+                                   float(np.median(np.abs(np.log10(np.maximum(cn[ok], 1e-12) / cr[ok]))))}
     return record
 
 
 def summarize(records: list[dict]) -> dict:
     """Over several pairs: the mean auto ratio and mean r difference per bin (their max abs), and
     the largest pairwise deviation between the mock skies' own spectra (the realization floor)."""
-    out = {"pairs": len(records), "mean_auto_max_abs_dev": {}, "mean_r_max_abs_diff": {}, "mock_vs_mock_max_dev": {}}
+    out = {"pairs": len(records), "mean_auto_max_abs_dev": {}, "mean_r_max_abs_diff": {},
+           "mock_vs_mock_max_dev": {}}
     for c in COMPONENTS:
         mean = np.mean([r["auto"][c]["ratio"] for r in records], axis=0)
         out["mean_auto_max_abs_dev"][c] = float(np.max(np.abs(mean - 1)))
         mocks = np.array([r["mock_auto"][c] for r in records])
-        out["mock_vs_mock_max_dev"][c] = float(np.max(np.abs(mocks[:, None] / mocks[None] - 1))) if len(records) > 1 else None
+        out["mock_vs_mock_max_dev"][c] = (float(np.max(np.abs(mocks[:, None] / mocks[None] - 1)))
+                                          if len(records) > 1 else None)
     for c in COMPONENTS[1:]:
         diff = np.mean([np.subtract(r["r"][c]["net"], r["r"][c]["mock"]) for r in records], axis=0)
         out["mean_r_max_abs_diff"][c] = float(np.max(np.abs(diff)))
@@ -137,14 +143,16 @@ def main(argv=None) -> int:
     p.add_argument("--mock-seed", type=int, default=2000)
     p.add_argument("--pairs", type=int, default=1,
                    help="validate seeds seed.. seed+N-1 against mock-seed.. mock-seed+N-1, and summarize")
-    p.add_argument("--model", default=None, help="model directory (default: the preset's, i.e. the shipped demo)")
+    p.add_argument("--model", default=None,
+                   help="model directory (default: the preset's, i.e. the shipped demo)")
     p.add_argument("--json", type=Path)
     p.add_argument("--report", type=Path)
     args = p.parse_args(argv)
     if args.pairs < 1:
         p.error(f"--pairs must be at least 1; got {args.pairs}")
 
-    records = [validate_pair(args.seed + k, args.mock_seed + k, args.root, args.model) for k in range(args.pairs)]
+    records = [validate_pair(args.seed + k, args.mock_seed + k, args.root, args.model)
+               for k in range(args.pairs)]
     result = records[0] if args.pairs == 1 else {"pairs": records, "summary": summarize(records)}
     text = json.dumps(result, indent=1)
     print(text)

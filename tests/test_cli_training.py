@@ -34,20 +34,22 @@ vaegan_depth = 3
 
 def test_mock_prepare_train(tmp_path, capsys):
     root = tmp_path / "root"
-    assert main(["mock", "--seeds", "1", "--res", "30", "--root", str(root), "--source-scale", "0.05", "--s10", str(tmp_path / "s10")]) == 0
+    assert main(["mock", "--seeds", "1", "--res", "30", "--root", str(root), "--source-scale", "0.05",
+                 "--s10", str(tmp_path / "s10")]) == 0
     da = mmdl.open_product(1, "tsz", 148, root=root, release="mock")
     assert da.shape == (360, 720) and float(da.min()) < 0  # tSZ is a decrement at 148 GHz
-    assert (tmp_path / "s10" / "148_tsz_healpix.fits").is_file() and (tmp_path / "s10" / "radio.cat").is_file()
+    assert (tmp_path / "s10" / "148_tsz_healpix.fits").is_file()
+    assert (tmp_path / "s10" / "radio.cat").is_file()
     # the S10 files written by the mock go through prepare like the real ones
     out = tmp_path / "p.zarr"
-    assert main(["prepare", "--s10", str(tmp_path / "s10"), "--full-sky-catalogs", "--res", "30", "--tile", "16",
-                 "--rotations", "2", "--counts", "24,8,4", "--out", str(out)]) == 0
+    assert main(["prepare", "--s10", str(tmp_path / "s10"), "--full-sky-catalogs", "--res", "30",
+                 "--tile", "16", "--rotations", "2", "--counts", "24,8,4", "--out", str(out)]) == 0
     g = zarr.open_group(str(out), mode="r")
     assert g["train"].shape == (24, 5, 16, 16) and g.attrs["complete"]
     cfg = tmp_path / "recipe.toml"
     cfg.write_text(RECIPE.format(primary=out))
-    assert main(["train", "--config", str(cfg), "--dir", str(tmp_path / "recipe"), "--model", str(tmp_path / "model"),
-                 "--trained-on", "the mock sky (test)"]) == 0
+    assert main(["train", "--config", str(cfg), "--dir", str(tmp_path / "recipe"),
+                 "--model", str(tmp_path / "model"), "--trained-on", "the mock sky (test)"]) == 0
     meta = json.loads((tmp_path / "model" / "model.json").read_text())
     assert meta["normalization"] == "normalization.json" and meta["trained_on"] == "the mock sky (test)"
     lines = (tmp_path / "recipe" / "step2" / "metrics.jsonl").read_text().splitlines()
@@ -73,7 +75,8 @@ def _r_and_power(maps, lmax, lo=30, hi=250):
     geom = MapGeometry.car(*fullsky_geometry(16.0))
     alms = [car_alm(np.asarray(m, np.float32), geom.shape, geom.wcs, lmax) for m in maps]
     cl = [curvedsky.alm2cl(a)[lo:hi].sum() for a in alms]
-    r = [curvedsky.alm2cl(alms[0], a)[lo:hi].sum() / np.sqrt(cl[0] * c) for a, c in zip(alms, cl, strict=True)]
+    r = [curvedsky.alm2cl(alms[0], a)[lo:hi].sum() / np.sqrt(cl[0] * c)
+         for a, c in zip(alms, cl, strict=True)]
     return np.array(r[1:]), np.array(cl)
 
 
@@ -100,7 +103,8 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     # pipeline must give the references' mean spectra exactly if it applies what was fitted
     cal, report = calibrate_model(model, tmp_path / "work", 16.0, 312, seeds=(0, 1), preset=str(preset),
                                   references=refs, sigma_l=1e-3)
-    assert {"tf1d_kappa", "mix_ksz_beta", "mix_radio_alpha", "src_cib_in", "src_radio_peaks", "pix_tsz_in"} <= set(cal)
+    assert {"tf1d_kappa", "mix_ksz_beta", "mix_radio_alpha", "src_cib_in", "src_radio_peaks",
+            "pix_tsz_in"} <= set(cal)
     assert "tf1d_ksz" not in cal and report["radio"]["ref_nonzero_fraction"] > 0
     # the pipeline, run with the calibration, gives the calibration seeds the references' r and power
     calibrated = tmp_path / "calibrated"

@@ -49,7 +49,8 @@ def test_pixel_statistics_are_s10_like(sky):
     assert np.median(radio.flux[:, 2]) > 1.5 * np.median(cib.flux[:, 2])
 
     def smooth(x):
-        return np.asarray(enmap.smooth_gauss(enmap.ndmap(np.asarray(x, float), sky.wcs), np.radians(1.0))).ravel()
+        smoothed = enmap.smooth_gauss(enmap.ndmap(np.asarray(x, float), sky.wcs), np.radians(1.0))
+        return np.asarray(smoothed).ravel()
 
     k = smooth(m[0])
     assert np.corrcoef(k, smooth(np.abs(m[2])))[0, 1] > 0.15  # haloes trace kappa

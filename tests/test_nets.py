@@ -40,7 +40,8 @@ def test_output_shapes_paper_and_small():
         assert nets.DCGANGenerator().eval()(torch.randn(2, 256)).shape == (2, 5, 128, 128)
         assert nets.Critic()(torch.randn(2, 5, 128, 128)).shape == (2, 1)
         assert nets.UNetGenerator(**small("pixgan")).eval()(torch.randn(3, 1, 32, 32)).shape == (3, 4, 32, 32)
-        assert nets.VAEGANGenerator(**small("vaegan")).eval()(torch.randn(3, 5, 32, 32)).shape == (3, 5, 32, 32)
+        vaegan = nets.VAEGANGenerator(**small("vaegan")).eval()
+        assert vaegan(torch.randn(3, 5, 32, 32)).shape == (3, 5, 32, 32)
         assert nets.DCGANGenerator(**small("dcgan")).eval()(torch.randn(3, 16)).shape == (3, 5, 32, 32)
         assert nets.Critic(**small("critic"))(torch.randn(3, 5, 32, 32)).shape == (3, 1)
     with pytest.raises(ValueError, match="divisible by 2\\^depth"):
@@ -54,7 +55,8 @@ def test_scaled_tanh_range_slope_and_inverse():
     assert y.abs().max() <= 15 and y.max() > 14.99
     assert st.a == 15 and st.b == pytest.approx(2 / 15)
     eps = 1e-6
-    slope = (st(torch.tensor(eps, dtype=torch.float64)) - st(torch.tensor(-eps, dtype=torch.float64))) / (2 * eps)
+    e = torch.tensor(eps, dtype=torch.float64)
+    slope = (st(e) - st(-e)) / (2 * eps)
     assert slope.item() == pytest.approx(2.0, rel=1e-9)
     z = torch.linspace(-14.9, 14.9, 101, dtype=torch.float64)
     torch.testing.assert_close(st(inv(z)), z, rtol=1e-12, atol=1e-12)
@@ -135,12 +137,13 @@ def test_reference_weights_drive_the_forward():
     with torch.inference_mode():
         y = net(x)
     # the first convolution holds the reference's weights: check one activation by hand
-    conv = torch.nn.functional.conv2d(x, sd["model_dict.down0.model.0.weight"], sd["model_dict.down0.model.0.bias"],
-                                      stride=2, padding=1)
+    conv = torch.nn.functional.conv2d(x, sd["model_dict.down0.model.0.weight"],
+                                      sd["model_dict.down0.model.0.bias"], stride=2, padding=1)
     torch.testing.assert_close(net.down[0].conv(x), conv)
     # the output layer is Linear Channel then Scaled Tanh with the reference's LC weights
     pre = net.output(torch.zeros(1, 128, 64, 64))
-    lc = sd["model_dict.final.0.weight"][None, :, None, None] * pre + sd["model_dict.final.0.bias"][None, :, None, None]
+    weight, bias = sd["model_dict.final.0.weight"], sd["model_dict.final.0.bias"]
+    lc = weight[None, :, None, None] * pre + bias[None, :, None, None]
     torch.testing.assert_close(net.squash(net.head(pre)), 15 * torch.tanh(2 / 15 * lc))
     assert y.shape == (2, 4, 128, 128)
 

@@ -23,7 +23,8 @@ def _pixgan_trainer(data, workdir=None, seed=0, **kw):
     torch.manual_seed(seed)
     G = nets.UNetGenerator(base=4, depth=4, max_width=16, tile=T)
     D = nets.Critic(5, base=4, depth=3, tile=T)
-    cfg = WGANConfig(batch_size=8, variance_penalty=100.0, seed=3, checkpoint_every=16, metrics_every=16, **kw)
+    cfg = WGANConfig(batch_size=8, variance_penalty=100.0, seed=3, checkpoint_every=16, metrics_every=16,
+                     **kw)
     return Trainer("pixgan", G, D, data, cfg, workdir=workdir)
 
 
@@ -135,13 +136,15 @@ def test_calibration_restores_a_known_power_suppression():
     for s in range(6):
         alm = curvedsky.rand_alm(cl, lmax=lmax, seed=s)
         refs.append(np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs))))
-        nets_.append(np.asarray(curvedsky.alm2map(curvedsky.almxfl(alm, suppression), enmap.zeros(shape, wcs))))
+        suppressed = curvedsky.almxfl(alm, suppression)
+        nets_.append(np.asarray(curvedsky.alm2map(suppressed, enmap.zeros(shape, wcs))))
     # alone, the 1-D transfer function is sqrt(C_ref / C_net) = 1 / suppression (smoothed, sigma_l = 10)
     from scipy.ndimage import gaussian_filter1d
 
     tf = calibrate.transfer_1d(cl, cl * suppression**2)
     ok = (ell >= 20) & (ell <= 60)
-    np.testing.assert_allclose(tf[ok], gaussian_filter1d(1 / suppression[2:], 10, mode="nearest")[ok[2:]], rtol=1e-3)
+    want = gaussian_filter1d(1 / suppression[2:], 10, mode="nearest")[ok[2:]]
+    np.testing.assert_allclose(tf[ok], want, rtol=1e-3)
     # a monopole the reference lacks is removed; one it has is rescaled
     offset = calibrate.transfer_1d(np.r_[0.0, 0.0, cl[2:]], np.r_[4.0, 1.0, cl[2:]])
     assert offset[0] == 0 and offset[1] == 0
@@ -151,7 +154,8 @@ def test_calibration_restores_a_known_power_suppression():
     geom = MapGeometry.car(shape, wcs)
     alm = curvedsky.rand_alm(cl, lmax=lmax, seed=100)  # a new realization
     m = np.asarray(curvedsky.alm2map(curvedsky.almxfl(alm, suppression), enmap.zeros(shape, wcs)))
-    fixed = apply_transfer_1d(apply_transfer_2d(m.astype(np.float32), fit["py"], fit["px"]), geom, fit["tf1d"], lmax)
+    filtered = apply_transfer_2d(m.astype(np.float32), fit["py"], fit["px"])
+    fixed = apply_transfer_1d(filtered, geom.shape, geom.wcs, fit["tf1d"], lmax)
     got = curvedsky.alm2cl(curvedsky.map2alm(enmap.ndmap(fixed.astype(float), wcs), lmax=lmax))
     want = curvedsky.alm2cl(alm)
     for lo, hi in ((10, 30), (30, 50), (50, 70)):
@@ -185,12 +189,14 @@ def test_recipe_step1_trains_a_dcgan_and_writes_intermediate_product_1(tmp_path)
         x[3:] = np.abs(x[3:]) * 5
         return x
 
-    primary = prepare_patches(tmp_path / "p.zarr", sky, [(0,), (1,)], {"train": 16, "validation": 8, "test": 0},
-                              tile=16, res_arcmin=16.0, progress=False)
+    counts = {"train": 16, "validation": 8, "test": 0}
+    primary = prepare_patches(tmp_path / "p.zarr", sky, [(0,), (1,)], counts, tile=16, res_arcmin=16.0,
+                              progress=False)
     cfg = tmp_path / "r.toml"
     cfg.write_text(f'primary = "{primary}"\nip1_count = 20\nmetrics_batch = 8\n'
                    'samples = {"1" = 16, "2" = 0, "3" = 0}\nwgan = {batch_size = 8, metrics_every = 8}\n'
-                   "[nets]\ntile = 16\nlatent = 8\ndcgan_base = 4\ndcgan_depth = 3\ncritic_base = 4\ncritic_depth = 3\n")
+                   "[nets]\ntile = 16\nlatent = 8\ndcgan_base = 4\ndcgan_depth = 3\n"
+                   "critic_base = 4\ncritic_depth = 3\n")
     recipe = Recipe(tmp_path / "recipe", RecipeConfig.from_toml(cfg), progress=False)
     ip1 = recipe.step1()
     x = zarr.open_array(f"{ip1}/train", mode="r")[:]
@@ -228,19 +234,22 @@ def test_kappa_mixing_fitted_on_maps_restores_r_on_a_new_realization():
     def sky(seed, r, amp):  # (kappa, X) with correlation r and C^XX = amp^2 C^kk
         rng_alm = [curvedsky.rand_alm(ckk, lmax=lmax, seed=seed + k) for k in (0, 1000)]
         x = amp * (r * rng_alm[0] + np.sqrt(1 - r * r) * rng_alm[1])
-        return [np.asarray(curvedsky.alm2map(a, enmap.zeros(shape, wcs))).astype(np.float32) for a in (rng_alm[0], x)]
+        return [np.asarray(curvedsky.alm2map(a, enmap.zeros(shape, wcs))).astype(np.float32)
+                for a in (rng_alm[0], x)]
 
     nets_ = [sky(s, -0.2, 3.0) for s in range(4)]
     refs = [sky(50 + s, 0.6, 2.0) for s in range(4)]
-    spectra = [calibrate.pair_spectra([car_alm(k, geom.shape, geom.wcs, lmax) for k, _ in pairs], [car_alm(x, geom.shape, geom.wcs, lmax) for _, x in pairs])
+    spectra = [calibrate.pair_spectra([car_alm(k, geom.shape, geom.wcs, lmax) for k, _ in pairs],
+                                      [car_alm(x, geom.shape, geom.wcs, lmax) for _, x in pairs])
                for pairs in (nets_, refs)]
     alpha, beta = calibrate.kappa_mixing(*spectra)
     k, x = sky(500, -0.2, 3.0)  # a new network realization
     kalm = car_alm(k, geom.shape, geom.wcs, lmax)
-    fixed = apply_kappa_mixing(x, kalm, geom, alpha, beta, lmax)
+    fixed = apply_kappa_mixing(x, kalm, geom.shape, geom.wcs, alpha, beta, lmax)
     xalm = car_alm(fixed, geom.shape, geom.wcs, lmax)
     sl = slice(10, 70)
-    cxx, ckx, ckk_ = curvedsky.alm2cl(xalm)[sl].sum(), curvedsky.alm2cl(kalm, xalm)[sl].sum(), curvedsky.alm2cl(kalm)[sl].sum()
+    cxx, ckx = curvedsky.alm2cl(xalm)[sl].sum(), curvedsky.alm2cl(kalm, xalm)[sl].sum()
+    ckk_ = curvedsky.alm2cl(kalm)[sl].sum()
     assert ckx / np.sqrt(cxx * ckk_) == pytest.approx(0.6, abs=0.04)  # 3 sigma for 4800 modes
     assert cxx / ckk_ == pytest.approx(4.0, rel=0.06)
 

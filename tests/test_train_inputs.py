@@ -109,7 +109,8 @@ def test_bad_s10_inputs_are_named(tmp_path, mock):
     for f in d.iterdir():
         (units / f.name).symlink_to(f)
     (units / s10_layout.map_file("tsz")).unlink()
-    healpy.write_map(units / s10_layout.map_file("tsz"), np.zeros(healpy.nside2npix(256), np.float32), column_units="uK")
+    healpy.write_map(units / s10_layout.map_file("tsz"), np.zeros(healpy.nside2npix(256), np.float32),
+                     column_units="uK")
     with pytest.raises(ValueError, match="units 'uK', expected Jy/sr"):
         s10_layout.S10Inputs.open(units)
     cat = tmp_path / "radio.cat"
@@ -129,7 +130,8 @@ def test_octant_replication_covers_the_sky():
 
 def _skies(seed=0):
     """A sky per rotation on the 16' |dec| < 10 band: the mock rotated (smooth maps and sources)."""
-    sky = mock_sky(seed, *fullsky_geometry(RES), LMAX, MockConfig(cib=SourceModel(15.0, 0.05, 300.0, 2.5, 1.5)))
+    config = MockConfig(cib=SourceModel(15.0, 0.05, 300.0, 2.5, 1.5))
+    sky = mock_sky(seed, *fullsky_geometry(RES), LMAX, config)
     shape, wcs = patches.band_geometry(RES, 10.0)
     alms, bands = {}, {}
 
@@ -165,7 +167,8 @@ def test_patch_dataset_counts_splits_and_provenance(dataset):
     # a patch is exactly its rotation's band at the recorded corner
     r, y, x = g["test_index"][0]
     band = dataset["sky"](*dataset["rots"][r])
-    np.testing.assert_array_equal(g["test"][0], band[:, y:y + 32][:, :, np.arange(x, x + 32) % band.shape[-1]])
+    cols = np.arange(x, x + 32) % band.shape[-1]
+    np.testing.assert_array_equal(g["test"][0], band[:, y:y + 32][:, :, cols])
 
 
 def test_patches_are_reproducible_by_seed(dataset, tmp_path):

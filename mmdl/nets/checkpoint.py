@@ -63,7 +63,8 @@ def load(path, kind: str | None = None) -> nn.Module:
     obj = read_checkpoint_file(path)
     if isinstance(obj, dict) and obj.get("format") == FORMAT:
         if obj.get("version") != VERSION:
-            raise ValueError(f"{path}: checkpoint version {obj.get('version')} is not supported (need {VERSION})")
+            raise ValueError(f"{path}: checkpoint version {obj.get('version')} is not supported "
+                             f"(need {VERSION})")
         found = obj["kind"]
         if found not in KINDS:
             raise ValueError(f"{path}: unknown network kind {found!r}")
@@ -74,7 +75,8 @@ def load(path, kind: str | None = None) -> nn.Module:
         return module.eval()
     if kind is None:
         raise ValueError(
-            f"{path} is not an mmdl checkpoint; if it is a reference-code state dict, pass kind= one of {', '.join(KINDS)}"
+            f"{path} is not an mmdl checkpoint; if it is a reference-code state dict, pass kind= one of "
+            f"{', '.join(KINDS)}"
         )
     return from_cosmikyu_state_dict(obj, kind)
 

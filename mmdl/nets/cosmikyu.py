@@ -23,9 +23,8 @@ def _bn_shapes(prefix: str, n: int) -> list[tuple[str, tuple[int, ...]]]:
 
 
 def _unused_upconv(prefix: str, cin: int, cout: int) -> list[tuple[str, tuple[int, ...]]]:
-    return [(f"{prefix}.model.0.weight", (cin, cout, 4, 4)), (f"{prefix}.model.0.bias", (cout,))] + _bn_shapes(
-        f"{prefix}.model.1", cout
-    )
+    conv = [(f"{prefix}.model.0.weight", (cin, cout, 4, 4)), (f"{prefix}.model.0.bias", (cout,))]
+    return conv + _bn_shapes(f"{prefix}.model.1", cout)
 
 
 def _prefix_map(kind: str, module: nn.Module) -> list[tuple[str, str | list]]:
@@ -35,9 +34,11 @@ def _prefix_map(kind: str, module: nn.Module) -> list[tuple[str, str | list]]:
         d = cfg["depth"]
         pairs = []
         for i in range(d):
-            pairs += [(f"model_dict.down{i}.model.0", f"down.{i}.conv"), (f"model_dict.down{i}.model.1", f"down.{i}.norm")]
+            pairs += [(f"model_dict.down{i}.model.0", f"down.{i}.conv"),
+                      (f"model_dict.down{i}.model.1", f"down.{i}.norm")]
         for i in range(d - 1):
-            pairs += [(f"model_dict.up{i}.model.0", f"up.{i}.conv"), (f"model_dict.up{i}.model.1", f"up.{i}.norm")]
+            pairs += [(f"model_dict.up{i}.model.0", f"up.{i}.conv"),
+                      (f"model_dict.up{i}.model.1", f"up.{i}.norm")]
         pairs.append((f"model_dict.up{d - 1}.model.0", "output.conv"))
         if kind == "pixgan":
             pairs.append((None, _unused_upconv(f"model_dict.up{d}", cfg["base"], cfg["base"] // 4)))
@@ -50,7 +51,8 @@ def _prefix_map(kind: str, module: nn.Module) -> list[tuple[str, str | list]]:
         d = cfg["depth"]
         pairs = [("model.0", "project"), ("model.2", "project_norm")]
         for i in range(d - 1):
-            pairs += [(f"model.{4 + 3 * i}", f"decoder.{i}.conv"), (f"model.{5 + 3 * i}", f"decoder.{i}.norm")]
+            pairs += [(f"model.{4 + 3 * i}", f"decoder.{i}.conv"),
+                      (f"model.{5 + 3 * i}", f"decoder.{i}.norm")]
         pairs += [(f"model.{4 + 3 * (d - 1)}", "output.conv"), (f"model.{5 + 3 * (d - 1)}", "head")]
         return pairs
     if kind == "critic":
@@ -97,15 +99,17 @@ def from_cosmikyu_state_dict(state_dict, kind: str, **config) -> nn.Module:
     if missing or unexpected:
         detail = []
         if missing:
-            detail.append(f"missing key {missing[0]!r}" + (f" (+{len(missing) - 1} more)" if len(missing) > 1 else ""))
+            more = f" (+{len(missing) - 1} more)" if len(missing) > 1 else ""
+            detail.append(f"missing key {missing[0]!r}{more}")
         if unexpected:
-            detail.append(f"unexpected key {unexpected[0]!r}" + (f" (+{len(unexpected) - 1} more)" if len(unexpected) > 1 else ""))
+            more = f" (+{len(unexpected) - 1} more)" if len(unexpected) > 1 else ""
+            detail.append(f"unexpected key {unexpected[0]!r}{more}")
         raise KeyError(f"not a cosmikyu {kind} state dict: {'; '.join(detail)}")
     ours = OrderedDict()
     for ref, mine, shape in keymap:
         tensor = state[ref]
         if not isinstance(tensor, torch.Tensor):
-            raise ValueError(f"key {ref!r} holds a {type(tensor).__name__}, not a tensor")  # bad file content
+            raise ValueError(f"key {ref!r} holds a {type(tensor).__name__}, not a tensor")  # noqa: TRY004 -- bad file content
         if tuple(tensor.shape) != shape:
             raise ValueError(f"key {ref!r} has shape {tuple(tensor.shape)}; a {kind} needs {shape}")
         if mine is not None:
@@ -120,5 +124,8 @@ def to_cosmikyu_state_dict(module: nn.Module, kind: str) -> OrderedDict:
     ours = module.state_dict()
     out = OrderedDict()
     for ref, mine, shape in _key_map(kind, module):
-        out[ref] = ours[mine].clone() if mine is not None else torch.zeros(shape, dtype=torch.long if shape == () else torch.float32)
+        if mine is not None:
+            out[ref] = ours[mine].clone()
+        else:
+            out[ref] = torch.zeros(shape, dtype=torch.long if shape == () else torch.float32)
     return out

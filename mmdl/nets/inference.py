@@ -41,8 +41,10 @@ class TileInference:
         cfg = pixgan.config
         if cfg["in_channels"] != 1 or cfg["out_channels"] != len(NETWORK_CHANNELS) - 1:
             raise ValueError(f"PIXGAN must map 1 channel to {len(NETWORK_CHANNELS) - 1}; got {cfg}")
-        if vaegan is not None and (vaegan.config["channels"] != len(NETWORK_CHANNELS) or vaegan.config["tile"] != cfg["tile"]):
-            raise ValueError(f"VAEGAN must map {len(NETWORK_CHANNELS)} channels on {cfg['tile']}-pixel tiles; got {vaegan.config}")
+        if vaegan is not None and (vaegan.config["channels"] != len(NETWORK_CHANNELS)
+                                   or vaegan.config["tile"] != cfg["tile"]):
+            raise ValueError(f"VAEGAN must map {len(NETWORK_CHANNELS)} channels on {cfg['tile']}-pixel "
+                             f"tiles; got {vaegan.config}")
         self.tile = cfg["tile"]
         self.pixgan = pixgan.to(self.device).eval()
         self.vaegan = vaegan.to(self.device).eval() if vaegan is not None else None
@@ -62,7 +64,8 @@ class TileInference:
         if not np.isfinite(kappa).all():
             raise ValueError("kappa tiles hold NaN or infinite values")
         if np.abs(kappa).max(initial=0) >= 15:
-            raise ValueError("normalised kappa tiles reach |kappa| >= 15, outside the networks' range (-15, 15)")
+            raise ValueError("normalised kappa tiles reach |kappa| >= 15, "
+                             "outside the networks' range (-15, 15)")
         return np.ascontiguousarray(kappa, dtype=np.float32)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

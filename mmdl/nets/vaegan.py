@@ -52,4 +52,5 @@ class VAEGANGenerator(nn.Module):
     def check_input(self, x: torch.Tensor) -> None:
         check_tile_batch(x, self.config["channels"], self.config["tile"], "VAEGANGenerator")
         if (x.abs() >= self.squash.a).any():
-            raise ValueError(f"VAEGANGenerator input must lie strictly inside (-{self.squash.a}, {self.squash.a})")
+            raise ValueError(f"VAEGANGenerator input must lie strictly inside "
+                             f"(-{self.squash.a}, {self.squash.a})")

@@ -39,7 +39,8 @@ SMOOTH_FOREGROUNDS = tuple(c for c in SMOOTH_FIELDS if c != "kappa")  # kappa is
 SIGMA_L = 10.0
 
 
-def separable_fit(ratio: np.ndarray, weight: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def separable_fit(ratio: np.ndarray, weight: np.ndarray, iterations: int = 20
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """outer(a, b) ~ ratio by weighted least squares in log space, on (ny, nx//2+1) rfft2 bins
     (weights: e.g. the reference power, so empty bins do not count); returns (py (ny,), px_half)."""
     w = np.where(np.isfinite(ratio) & (ratio > 0), weight, 0.0)
@@ -191,7 +192,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
     if set(pixel_tables) - set(SMOOTH_FOREGROUNDS):
-        raise ValueError(f"pixel tables are for ksz and tsz (kappa is the networks' input); got {list(pixel_tables)}")
+        raise ValueError(f"pixel tables are for ksz and tsz (kappa is the networks' input); "
+                         f"got {list(pixel_tables)}")
     cut = load_preset(preset).flux_cut_mjy
     if references is None:
         mock_seeds = mock_seeds or tuple(10_000 + s for s in seeds)
@@ -210,8 +212,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax, sigma_l)
     cal["tf2d_kappa_py"], cal["tf2d_kappa_px"], cal["tf1d_kappa"] = fit["py"], fit["px"], fit["tf1d"]
     report["kappa"] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
-    kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom, fit["tf1d"], lmax)
-             for n in nets]
+    kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom.shape, geom.wcs,
+                               fit["tf1d"], lmax) for n in nets]
     k_net = [car_alm(k, geom.shape, geom.wcs, lmax) for k in kappa]
     k_ref = [car_alm(r[ik], geom.shape, geom.wcs, lmax) for r in refs]
 
@@ -253,7 +255,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         report[c] = {"net_nonzero_fraction": float(np.mean([np.mean(m > 0) for m in net])),
                      "net_peak_fraction": net_peaks, "ref_nonzero_fraction": ref_occupied,
                      "collapse_peaks": bool(collapse),
-                     "net_p99_mjy": float(np.quantile(net[0], 0.99)), "ref_p99_mjy": float(np.quantile(ref[0], 0.99))}
+                     "net_p99_mjy": float(np.quantile(net[0], 0.99)),
+                     "ref_p99_mjy": float(np.quantile(ref[0], 0.99))}
     if mixing:
         ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
         corrected = [correct_sources(n[ic], n[ir], area, cut, cal) for n in nets]

@@ -88,7 +88,8 @@ def cut_patches(band: np.ndarray, corners: np.ndarray, tile: int) -> np.ndarray:
 
 
 def prepare_patches(out, sky_for, skies, counts=None, tile: int = 128, res_arcmin: float = 0.5,
-                    dec_max_deg: float = 10.0, seed: int = 0, source: str = "", progress: bool = True) -> Path:
+                    dec_max_deg: float = 10.0, seed: int = 0, source: str = "", progress: bool = True
+                    ) -> Path:
     """Write a patch dataset to ``out`` (a ``.zarr`` path).
 
     ``sky_for(*key) -> (5, rows, nx)`` gives the band of one training sky, for each key of ``skies``:
@@ -122,7 +123,8 @@ def prepare_patches(out, sky_for, skies, counts=None, tile: int = 128, res_arcmi
             n = counts.get(s, 0)
             group.create_array(s, shape=(n, 5, tile, tile), chunks=(max(1, min(n, 32)), 5, tile, tile),
                                dtype="float32", fill_value=np.nan)
-            group.create_array(f"{s}_index", shape=(n, 3), chunks=(max(1, n), 3), dtype="int32", fill_value=-1)
+            group.create_array(f"{s}_index", shape=(n, 3), chunks=(max(1, n), 3), dtype="int32",
+                               fill_value=-1)
         group.attrs.update({"provenance": provenance, "done_skies": 0, "complete": False})
     done = int(group.attrs["done_skies"])
     bar = None
@@ -148,7 +150,8 @@ def prepare_patches(out, sky_for, skies, counts=None, tile: int = 128, res_arcmi
     if bar:
         bar.close()
     if counts.get("validation", 0):
-        group.attrs["normalization"] = {k: vars(v) for k, v in normalization_stats(group["validation"]).items()}
+        table = normalization_stats(group["validation"])
+        group.attrs["normalization"] = {k: vars(v) for k, v in table.items()}
     group.attrs["complete"] = True
     os.replace(partial, out)
     return out
@@ -195,7 +198,8 @@ def dataset_normalization(path) -> dict[str, NormParams]:
 def write_normalization(path, table: dict[str, NormParams], description: str) -> Path:
     """A normalisation table as JSON in the form of ``mmdl/data/normalization.json``."""
     path = Path(path)
-    path.write_text(json.dumps({"description": description, **{k: vars(v) for k, v in table.items()}}, indent=1))
+    record = {"description": description, **{k: vars(v) for k, v in table.items()}}
+    path.write_text(json.dumps(record, indent=1))
     return path
 
 

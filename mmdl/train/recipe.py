@@ -108,11 +108,13 @@ def _networks(sizes: NetSizes) -> dict:
 
 def normalized(x: np.ndarray, table) -> np.ndarray:
     """Physical patches (N, 5, T, T) -> network units, per channel."""
-    return np.stack([normalize(x[:, c], n, table) for c, n in enumerate(NETWORK_CHANNELS)], axis=1).astype(np.float32)
+    z = np.stack([normalize(x[:, c], n, table) for c, n in enumerate(NETWORK_CHANNELS)], axis=1)
+    return z.astype(np.float32)
 
 
 def physical(z: np.ndarray, table) -> np.ndarray:
-    return np.stack([unnormalize(z[:, c], n, table) for c, n in enumerate(NETWORK_CHANNELS)], axis=1).astype(np.float32)
+    x = np.stack([unnormalize(z[:, c], n, table) for c, n in enumerate(NETWORK_CHANNELS)], axis=1)
+    return x.astype(np.float32)
 
 
 def tsz_curriculum(patches: np.ndarray, fraction: float) -> np.ndarray:
@@ -148,7 +150,8 @@ def gaussian_kappa_patches(n: int, tile: int, res_arcmin: float, lmax: int, seed
     while sum(len(o) for o in out) < n:
         band = gaussian_kappa(int(seed) + m, shape, wcs, lmax)  # synthesised on the band rows only
         m += 1
-        tiles = band[: ny * tile, : nx * tile].reshape(ny, tile, nx, tile).transpose(0, 2, 1, 3).reshape(-1, tile, tile)
+        tiles = band[: ny * tile, : nx * tile].reshape(ny, tile, nx, tile).transpose(0, 2, 1, 3)
+        tiles = tiles.reshape(-1, tile, tile)
         out.append(tiles)
     return np.concatenate(out)[:n]
 
@@ -175,7 +178,8 @@ class Recipe:
         saved = self.dir / "config.json"
         rec = json.loads(json.dumps(config.record()))
         if saved.is_file() and json.loads(saved.read_text()) != rec:
-            raise ValueError(f"{self.dir} was started with another configuration ({saved}); use a new directory")
+            raise ValueError(f"{self.dir} was started with another configuration ({saved}); "
+                             f"use a new directory")
         saved.write_text(json.dumps(rec, indent=1))
         self.norm = dataset_normalization(config.primary)
         self.make = _networks(config.nets)
@@ -185,8 +189,8 @@ class Recipe:
         return np.asarray(zarr.open_array(f"{self.cfg.primary}/{split}", mode="r")[:])
 
     def _trainer(self, step: str, kind: str, generator, data, metrics):
-        wc = WGANConfig(variance_penalty=float(self.cfg.variance_penalty[step]), seed=self.cfg.seed + int(step),
-                        **self.cfg.wgan)
+        wc = WGANConfig(variance_penalty=float(self.cfg.variance_penalty[step]),
+                        seed=self.cfg.seed + int(step), **self.cfg.wgan)
         return Trainer(kind, generator, self.make["critic"](), data, wc, workdir=self.dir / f"step{step}",
                        metrics=metrics)
 
@@ -230,7 +234,8 @@ class Recipe:
             for a in range(0, self.cfg.ip1_count, 256):
                 z = G.sample_latent(min(256, self.cfg.ip1_count - a), gen)
                 out.append(physical(G(z).numpy(), self.norm))
-        _store(ip1, np.concatenate(out), {"made_by": "DCWGAN-GP samples (step 1)", "network": str(self._done("1"))})
+        _store(ip1, np.concatenate(out), {"made_by": "DCWGAN-GP samples (step 1)",
+                                          "network": str(self._done("1"))})
         return ip1
 
     def step2(self) -> Path:
@@ -309,7 +314,8 @@ class Recipe:
         path = save_model_dir(path, _load_net(self._done("2")), _load_net(self._done("3")), name=name,
                               description=description, trained_on=trained_on, calibration=calibration)
         write_normalization(path / "normalization.json", self.norm,
-                            f"network normalisation of model {name!r}: statistics of the validation patches of {trained_on}")
+                            f"network normalisation of model {name!r}: statistics of the validation "
+                            f"patches of {trained_on}")
         meta = json.loads((path / "model.json").read_text())
         meta["normalization"] = "normalization.json"
         (path / "model.json").write_text(json.dumps(meta, indent=1))

@@ -68,7 +68,8 @@ def rotate_alm(alm: np.ndarray, psi_deg: float, theta_deg: float) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- CAR skies
 
-def place_sources(ra_deg, dec_deg, flux_mjy, shape, wcs, flux_cut_mjy: float | None = FLUX_CUT_MJY) -> np.ndarray:
+def place_sources(ra_deg, dec_deg, flux_mjy, shape, wcs, flux_cut_mjy: float | None = FLUX_CUT_MJY
+                  ) -> np.ndarray:
     """Sources summed into their nearest CAR pixel, pixels above ``flux_cut_mjy`` zeroed, in uK_CMB
     at 148 GHz (ny, nx) float32."""
     mjy = bin_sources(ra_deg, dec_deg, flux_mjy, shape, wcs)
@@ -87,9 +88,9 @@ def rotated_sky(inputs, psi: float, theta: float, shape, wcs, lmax: int, alms: d
     """The 5-channel training sky [kappa, ksz, tsz, cib, radio] at 148 GHz (uK_CMB; kappa
     dimensionless) for one rotation, on ``shape, wcs`` (e.g. the |dec| < 10 deg band).
 
-    ``inputs`` is an :class:`mmdl.s10_layout.S10Inputs` (or anything with its ``alm`` and ``sources``); ``alms``
-    caches the unrotated alm per component across rotations. One component is in memory at a time
-    besides the cache."""
+    ``inputs`` is an :class:`mmdl.s10_layout.S10Inputs` (or anything with its ``alm`` and
+    ``sources``); ``alms`` caches the unrotated alm per component across rotations. One component is
+    in memory at a time besides the cache."""
     alms = {} if alms is None else alms
     out = np.empty((len(NETWORK_CHANNELS),) + tuple(shape[-2:]), np.float32)
     for comp in SMOOTH_FIELDS:

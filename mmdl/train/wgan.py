@@ -46,7 +46,8 @@ class WGANConfig:
     device: str | None = None
 
 
-def gradient_penalty(critic: nn.Module, real: torch.Tensor, fake: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+def gradient_penalty(critic: nn.Module, real: torch.Tensor, fake: torch.Tensor, eps: torch.Tensor
+                     ) -> torch.Tensor:
     """E[(|grad_x D(x_hat)|_2 - 1)^2] with x_hat = eps real + (1 - eps) fake; eps (N, 1, 1, 1)."""
     x_hat = (eps * real + (1 - eps) * fake).requires_grad_(True)
     (grad,) = torch.autograd.grad(critic(x_hat).sum(), x_hat, create_graph=True)
@@ -89,8 +90,8 @@ class Trainer:
     """Trains ``generator`` against ``critic`` on ``data`` (an array-like (N, C, T, T) in normalised
     units, read by index: numpy, zarr, or anything with ``__getitem__`` on sorted index arrays)."""
 
-    def __init__(self, kind: str, generator: nn.Module, critic: nn.Module, data, config: WGANConfig | None = None,
-                 workdir=None, metrics=None):
+    def __init__(self, kind: str, generator: nn.Module, critic: nn.Module, data,
+                 config: WGANConfig | None = None, workdir=None, metrics=None):
         if kind not in KINDS:
             raise ValueError(f"unknown network kind {kind!r}; valid: {', '.join(KINDS)}")
         self.kind, self.cfg = kind, config or WGANConfig()
@@ -148,7 +149,10 @@ class Trainer:
         out = {"critic": loss_d.item(), "wasserstein": -w.item(), "gp": gp.item()}
         if self.batch % self.cfg.n_critic == 0:
             adv = -self.D(fake).mean()
-            var = variance_loss(real, fake) if self.cfg.variance_penalty else torch.zeros((), device=self.device)
+            if self.cfg.variance_penalty:
+                var = variance_loss(real, fake)
+            else:
+                var = torch.zeros((), device=self.device)
             loss_g = adv + self.cfg.variance_penalty * var
             self.opt_g.zero_grad(set_to_none=True)
             loss_g.backward()
@@ -162,7 +166,8 @@ class Trainer:
         return {"kind": self.kind, "generator": self.G.state_dict(), "critic": self.D.state_dict(),
                 "opt_g": self.opt_g.state_dict(), "opt_d": self.opt_d.state_dict(),
                 "rng": self.gen.get_state(), "batch": self.batch, "lr": self.lr,
-                "best": [float(self.best[0]), self.best[1]], "config": json.dumps(asdict(self.cfg), default=list)}
+                "best": [float(self.best[0]), self.best[1]],
+                "config": json.dumps(asdict(self.cfg), default=list)}
 
     def save(self, path) -> Path:
         path = Path(path)
