@@ -117,7 +117,7 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     for seed in (0, 1):
         real = Realization(seed, preset=str(preset), root=tmp_path / "run", model=str(calibrated))
         real.run(stop_after="corrections", progress=False)
-        got.append(_r_and_power([a[:] for a in real._channels("corrected")], 312))
+        got.append(_r_and_power([a[:] for a in real.workdir.channels("corrected")], 312))
     want = [_r_and_power(r, 312) for r in refs]
     r_got, r_want = np.mean([g[0] for g in got], 0), np.mean([w[0] for w in want], 0)
     p_got, p_want = np.mean([g[1] for g in got], 0), np.mean([w[1] for w in want], 0)
@@ -135,7 +135,7 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     for seed in (0, 1):
         real = Realization(seed, preset=str(preset), root=tmp_path / "run-s10", model=str(calibrated))
         real.run(stop_after="corrections", progress=False)
-        got.append(_r_and_power([a[:] for a in real._channels("corrected")], 312))
+        got.append(_r_and_power([a[:] for a in real.workdir.channels("corrected")], 312))
     r_s10, p_s10 = _r_and_power(refs[0], 312)
     assert np.mean([g[1][0] for g in got]) / p_s10[0] == pytest.approx(1.0, abs=0.05)
     # (sigma_l = 10 over a random network's tile harmonics leaves ~10 %; a units slip would be 1e2+)
