@@ -143,8 +143,8 @@ def _cmd_generate(args) -> int:
 
 def _generate_job(args) -> int:
     """``mmdl generate`` over many seeds on a dask cluster (local, existing scheduler, or SLURM)."""
-    from mmdl.pipeline import cluster
-    from mmdl.pipeline.jobs import run_job
+    from mmdl.bulk import cluster
+    from mmdl.bulk.jobs import run_job
     from mmdl.pipeline.run import Realization, memory_estimate
 
     seeds = _seeds(args.seeds if args.seeds is not None else str(args.seed))
@@ -294,8 +294,7 @@ def _cmd_train(args) -> int:
 def _cmd_calibrate(args) -> int:
     import json
 
-    import numpy as np
-
+    from mmdl.pipeline.calibration import Calibration
     from mmdl.pipeline.model import load_model
     from mmdl.pipeline.presets import load_preset
     from mmdl.train.calibrate import calibrate_model, s10_reference
@@ -308,7 +307,7 @@ def _cmd_calibrate(args) -> int:
     cal, report = calibrate_model(model.path, args.work, res_arcmin=preset.res_arcmin, lmax=preset.lmax,
                                   seeds=tuple(_seeds(args.seeds)), preset=args.preset, mixing=not args.no_mixing,
                                   pixel_tables=() if args.no_mixing else ("tsz",), references=refs, progress=True)
-    np.savez(model.path / "calibration.npz", **cal)
+    Calibration.coerce(cal).write(model.path / "calibration.npz")
     meta = json.loads((model.path / "model.json").read_text())
     meta["calibration"] = "calibration.npz"
     (model.path / "model.json").write_text(json.dumps(meta, indent=1))

@@ -25,6 +25,7 @@ CHILD = """
 import json, sys, time, torch
 from mmdl import nets
 from mmdl.pipeline.model import save_model_dir
+from mmdl.pipeline.cmb import lens_band_rows
 from mmdl.pipeline.run import Realization
 cfg = json.loads(sys.argv[1])
 torch.manual_seed(0)
@@ -35,7 +36,7 @@ real = Realization(0, cfg["preset"], cfg["work"] + "/root", str(model), patch=cf
 t0 = time.perf_counter()
 s = real.run(progress=False)
 print(json.dumps({"stages": s.stages, "total": time.perf_counter() - t0, "bands": len(real.bands),
-                  "lens_calls": -(-real.shape[0] // real.lens_band_rows()),
+                  "lens_calls": -(-real.shape[0] // lens_band_rows(real.shape[1])),
                   "rows": real.tiling.rows, "tiles": len(real.bands) * (len(real.cols) if real.cols is not None else real.tiling.cols),
                   "cut_rows": (real.cut[1] - real.cut[0]) if real.cut else real.shape[0], "ny": real.shape[0]}))
 """

@@ -103,13 +103,13 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     # pipeline must give the references' mean spectra exactly if it applies what was fitted
     cal, report = calibrate_model(model, tmp_path / "work", 16.0, 312, seeds=(0, 1), preset=str(preset),
                                   references=refs, sigma_l=1e-3)
-    assert {"tf1d_kappa", "mix_ksz_beta", "mix_radio_alpha", "src_cib_in", "src_radio_peaks",
-            "pix_tsz_in"} <= set(cal)
-    assert "tf1d_ksz" not in cal and report["radio"]["ref_nonzero_fraction"] > 0
+    assert "kappa" in cal.transfer_1d and {"ksz", "radio"} <= set(cal.mixing)
+    assert {"cib", "radio"} <= set(cal.source_tables) and "tsz" in cal.pixel_tables
+    assert not cal.transfer_1d_applies("ksz") and report["radio"]["ref_nonzero_fraction"] > 0
     # the pipeline, run with the calibration, gives the calibration seeds the references' r and power
     calibrated = tmp_path / "calibrated"
     shutil.copytree(model, calibrated)
-    np.savez(calibrated / "calibration.npz", **cal)
+    cal.write(calibrated / "calibration.npz")
     meta = json.loads((calibrated / "model.json").read_text())
     meta["calibration"] = "calibration.npz"
     (calibrated / "model.json").write_text(json.dumps(meta))
@@ -128,7 +128,7 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     assert main(["calibrate", "--model", str(calibrated), "--preset", str(preset), "--seeds", "0-1",
                  "--work", str(tmp_path / "work"), "--s10", str(tmp_path / "s10")]) == 0
     with np.load(calibrated / "calibration.npz") as f:
-        assert "mix_tsz_alpha" in f.files and not np.allclose(f["mix_tsz_beta"], cal["mix_tsz_beta"])
+        assert "mix_tsz_alpha" in f.files and not np.allclose(f["mix_tsz_beta"], cal.mixing["tsz"][1])
     # now the seeds carry the S10 sky's kappa and ksz power (its Jy/sr read back in uK) and its
     # kappa-ksz correlation (sigma_l = 10 here)
     got = []

@@ -12,8 +12,9 @@ and for cib and radio the source-count correction: the monotone map of network p
 the network's collapsed peaks) onto the reference's at equal quantiles (mJy at 148 GHz), applied
 before the flux cut. Beyond the paper, the kappa mixing (:func:`kappa_mixing`) gives ksz, tsz, cib
 and radio the reference's cross spectrum with kappa as well as its auto spectrum, and a pixel
-table (:func:`pixel_table`) maps the raw tSZ values onto the reference's before the filters. Everything is
-saved as the arrays ``mmdl.pipeline.model`` reads (``calibration.npz``).
+table (:func:`pixel_table`) maps the raw tSZ values onto the reference's before the filters.
+Everything is returned as a :class:`mmdl.pipeline.calibration.Calibration`, the record a model
+directory's ``calibration.npz`` holds.
 """
 
 from __future__ import annotations
@@ -25,10 +26,11 @@ from scipy.ndimage import gaussian_filter1d
 from mmdl.geometry import fullsky_geometry, row_pixel_area
 from mmdl.geometry.harmonics import car_alm
 from mmdl.mock import mock_sky
+from mmdl.pipeline.calibration import Calibration, SourceTable
 from mmdl.pipeline.corrections import apply_pixel_table, apply_transfer_1d, apply_transfer_2d, correct_sources
 from mmdl.pipeline.presets import load_preset
 from mmdl.pipeline.run import Realization
-from mmdl.products import NETWORK_CHANNELS, SMOOTH_FIELDS, SOURCE_MAPS
+from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SMOOTH_FIELDS, SOURCE_MAPS
 from mmdl.s10_layout import S10Inputs
 from mmdl.sky import uk_to_mjy
 from mmdl.sky.sources import collapse_peaks
@@ -171,9 +173,9 @@ def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
 def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 301, 302),
                     mock_seeds=None, preset="demo", mixing: bool = True, references=None,
                     sigma_l: float = SIGMA_L, pixel_tables=("tsz",), progress: bool = False
-                    ) -> tuple[dict, dict]:
+                    ) -> tuple[Calibration, dict]:
     """Corrections for the model in ``model_dir`` from full-sky pipeline runs of ``seeds`` at the
-    preset's resolution against reference skies; returns (calibration arrays, a report).
+    preset's resolution against reference skies; returns (the calibration, a report).
 
     ``references``: the reference skies, each (5, ny, nx) in the network channel order at 148 GHz
     (uK_CMB, kappa dimensionless; sources cut at the preset's flux cut) on the preset's full-sky
@@ -206,11 +208,11 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     for seed in seeds:
         real = Realization(seed, preset=preset, root=work, model=str(model_dir))
         real.run(stop_after="stitch", progress=progress)
-        nets.append(np.stack([np.asarray(a[:]) for a in real._channels("raw")]))
-    cal, report = {}, {}
+        nets.append(np.stack([np.asarray(a[:]) for a in real.workdir.channels("raw")]))
+    tf2d, tf1d, pix, src, mixes, report = {}, {}, {}, {}, {}, {}
     ik = NETWORK_CHANNELS.index("kappa")
     fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax, sigma_l)
-    cal["tf2d_kappa_py"], cal["tf2d_kappa_px"], cal["tf1d_kappa"] = fit["py"], fit["px"], fit["tf1d"]
+    tf2d["kappa"], tf1d["kappa"] = (fit["py"], fit["px"]), fit["tf1d"]
     report["kappa"] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
     kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom.shape, geom.wcs,
                                fit["tf1d"], lmax) for n in nets]
@@ -221,7 +223,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         x_net = [car_alm(m, geom.shape, geom.wcs, lmax) for m in corrected]
         x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom.shape, geom.wcs, lmax) for r in refs]
         alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l)
-        cal[f"mix_{c}_alpha"], cal[f"mix_{c}_beta"] = alpha, beta
+        mixes[c] = (alpha, beta)
         report[c]["median_mix_beta_l50+"] = float(np.median(beta[50:]))
         report[c]["median_mix_alpha_l50+"] = float(np.median(alpha[50:]))
 
@@ -232,26 +234,25 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         if c in pixel_tables:
             tin, tout = pixel_table(np.concatenate([m.ravel() for m in maps]),
                                     np.concatenate([r[i].ravel() for r in refs]))
-            cal[f"pix_{c}_in"], cal[f"pix_{c}_out"] = tin, tout
+            pix[c] = (tin, tout)
             maps = [apply_pixel_table(m, tin, tout) for m in maps]
         if mixing:
             py, px = fit_transfer_2d(maps, [r[i] for r in refs])
-            cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"] = py, px
+            tf2d[c] = (py, px)
             mix(c, [apply_transfer_2d(m, py, px) for m in maps])
         else:
             fit = fit_smooth_transfer(maps, [r[i] for r in refs], wcs, lmax, sigma_l)
-            cal[f"tf2d_{c}_py"], cal[f"tf2d_{c}_px"], cal[f"tf1d_{c}"] = fit["py"], fit["px"], fit["tf1d"]
+            tf2d[c], tf1d[c] = (fit["py"], fit["px"]), fit["tf1d"]
             report[c]["median_tf1d_l50+"] = float(np.median(fit["tf1d"][50:]))
     for c in SOURCE_MAPS:
         i = NETWORK_CHANNELS.index(c)
-        net = [uk_to_mjy(n[i], 148, area) for n in nets]
-        ref = [uk_to_mjy(r[i], 148, area) for r in refs]
+        net = [uk_to_mjy(n[i], REFERENCE_FREQUENCY_GHZ, area) for n in nets]
+        ref = [uk_to_mjy(r[i], REFERENCE_FREQUENCY_GHZ, area) for r in refs]
         peaks = [collapse_peaks(m) for m in net]
         ref_occupied = float(np.mean([np.mean(m > 0) for m in ref]))
         net_peaks = float(np.mean([np.mean(m > 0) for m in peaks]))
         collapse = net_peaks >= ref_occupied
-        cal[f"src_{c}_in"], cal[f"src_{c}_out"] = source_table(peaks if collapse else net, ref)
-        cal[f"src_{c}_peaks"] = np.array(int(collapse))
+        src[c] = SourceTable(*source_table(peaks if collapse else net, ref), peaks=bool(collapse))
         report[c] = {"net_nonzero_fraction": float(np.mean([np.mean(m > 0) for m in net])),
                      "net_peak_fraction": net_peaks, "ref_nonzero_fraction": ref_occupied,
                      "collapse_peaks": bool(collapse),
@@ -259,9 +260,11 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                      "ref_p99_mjy": float(np.quantile(ref[0], 0.99))}
     if mixing:
         ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
-        corrected = [correct_sources(n[ic], n[ir], area, cut, cal) for n in nets]
+        tables = Calibration(source_tables=src)
+        corrected = [correct_sources(n[ic], n[ir], area, cut, tables) for n in nets]
         mix("cib", [c[0] for c in corrected])
         mix("radio", [c[1] for c in corrected])
+    cal = Calibration(transfer_2d=tf2d, transfer_1d=tf1d, pixel_tables=pix, source_tables=src, mixing=mixes)
     return cal, report
 
 
