@@ -121,12 +121,14 @@ def by_key(key: str) -> Product:
 
 
 def product(name: str, frequency: int | None = None, stokes: str | None = None) -> Product:
-    """Look up one product; missing or invalid frequency/stokes raise ``ValueError`` naming the valid values."""
+    """Look up one product; a missing or invalid frequency or stokes raises ``ValueError`` naming
+    the valid values."""
     comp = component(name)
     if comp.frequency_axis:
         if frequency is None or int(frequency) not in FREQUENCIES_GHZ:
             raise ValueError(
-                f"component {name!r} needs a frequency in GHz, one of {list(FREQUENCIES_GHZ)}; got {frequency!r}"
+                f"component {name!r} needs a frequency in GHz, one of {list(FREQUENCIES_GHZ)}; "
+                f"got {frequency!r}"
             )
         frequency = int(frequency)
     elif frequency is not None:

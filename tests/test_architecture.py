@@ -122,7 +122,8 @@ def test_data_layers_never_reach_torch(prefix):
 
 def test_pipeline_never_imports_training_mock_statistics_report_or_bulk_jobs():
     for m in (m for m in MODULES if in_(m, "mmdl.pipeline")):
-        bad = [d for d in closure(m) if in_(d, "mmdl.train", "mmdl.mock", "mmdl.stats", "mmdl.report", "mmdl.bulk")]
+        bad = [d for d in closure(m)
+               if in_(d, "mmdl.train", "mmdl.mock", "mmdl.stats", "mmdl.report", "mmdl.bulk")]
         assert not bad, f"{m} reaches {bad}"
 
 

@@ -53,10 +53,12 @@ def col_ra(shape, wcs) -> np.ndarray:
 
 
 def row_pixel_area(shape, wcs, rows=None) -> np.ndarray:
-    """Solid angle [sr] of one pixel in each CAR row ``rows`` (default: all): |dRA| (sin dec_hi - sin dec_lo)."""
+    """Solid angle [sr] of one pixel in each CAR row ``rows`` (default: all):
+    |dRA| (sin dec_hi - sin dec_lo)."""
     dec = row_dec(shape, wcs, rows)
     dra, ddec = np.radians(abs(wcs.wcs.cdelt[0])), np.radians(abs(wcs.wcs.cdelt[1]))
-    return dra * (np.sin(np.minimum(dec + ddec / 2, np.pi / 2)) - np.sin(np.maximum(dec - ddec / 2, -np.pi / 2)))
+    hi, lo = np.minimum(dec + ddec / 2, np.pi / 2), np.maximum(dec - ddec / 2, -np.pi / 2)
+    return dra * (np.sin(hi) - np.sin(lo))
 
 
 def row_stretch(shape, wcs, cap: float | None = None) -> np.ndarray:
@@ -74,7 +76,8 @@ def check_map(m, shape, name: str = "map") -> np.ndarray:
     """Return ``m`` as an array after checking its last two axes equal ``shape`` and it is all finite."""
     m = np.asarray(m)
     if m.ndim < 2 or tuple(m.shape[-2:]) != tuple(shape[-2:]):
-        raise ValueError(f"{name} has shape {m.shape}, but its geometry needs (..., {shape[-2]}, {shape[-1]})")
+        raise ValueError(f"{name} has shape {m.shape}, "
+                         f"but its geometry needs (..., {shape[-2]}, {shape[-1]})")
     if not np.isfinite(m).all():
         bad = int(np.size(m) - np.count_nonzero(np.isfinite(m)))
         raise ValueError(f"{name} holds {bad} NaN or infinite pixel(s)")

@@ -57,7 +57,8 @@ def _sample_band(rows: np.ndarray, tiling: Tiling, band: int, method: str) -> np
     coef = coef.reshape(rows.shape[0], -1)
     i0 = np.floor(base).astype(np.int64)
     f = (base - i0)[:, None, :]
-    weights = ((1 - f) ** 3 / 6, (3 * f**3 - 6 * f**2 + 4) / 6, (-3 * f**3 + 3 * f**2 + 3 * f + 1) / 6, f**3 / 6)
+    weights = ((1 - f) ** 3 / 6, (3 * f**3 - 6 * f**2 + 4) / 6, (-3 * f**3 + 3 * f**2 + 3 * f + 1) / 6,
+               f**3 / 6)
     out = np.zeros((rows.shape[0], t, cols, t), np.float64)
     for offset, w in zip((-1, 0, 1, 2), weights):
         idx = flat + _wrap(i0[:, None, :] + offset + shift, nx, tiling.periodic)
@@ -67,7 +68,8 @@ def _sample_band(rows: np.ndarray, tiling: Tiling, band: int, method: str) -> np
 
 def _area_rows(rows: np.ndarray, tiling: Tiling, band: int) -> np.ndarray:
     """Mean of the pixels each tile sample stands for (those whose nearest sample it is, the same
-    cells 'nearest' stitching fills): rows (C, T, nx) -> (C, T, cols * T). Empty cells take the nearest pixel."""
+    cells 'nearest' stitching fills): rows (C, T, nx) -> (C, T, cols * T). Empty cells take the
+    nearest pixel."""
     t, cols, nx = tiling.tile, tiling.cols, tiling.shape[1]
     offsets = tiling.stride * np.arange(cols)
     out = np.empty(rows.shape[:2] + (cols * t,))
@@ -99,7 +101,8 @@ def extract_band(m, tiling: Tiling, band: int, method: str = "cubic", polefix: b
         raise ValueError(f"unknown extraction method {method!r}; valid: {', '.join(EXTRACT_METHODS)}")
     m = np.asarray(m)
     if m.ndim not in (2, 3) or tuple(m.shape[-2:]) != tiling.shape:
-        raise ValueError(f"map has shape {m.shape}, but its geometry needs (..., {tiling.shape[0]}, {tiling.shape[1]})")
+        raise ValueError(f"map has shape {m.shape}, "
+                         f"but its geometry needs (..., {tiling.shape[0]}, {tiling.shape[1]})")
     tiling.check_band(band)
     polefix = tiling.periodic if polefix is None else polefix
     if polefix and tiling.rows >= 3 and band in (0, tiling.rows - 1):

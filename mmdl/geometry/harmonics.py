@@ -78,7 +78,8 @@ def car_alm(m, shape, wcs, lmax: int) -> np.ndarray:
     return car_map2alm_bands(lambda a, b: np.asarray(m[a:b])[None], shape, wcs, lmax)[0]
 
 
-def synthesize_car_rows(alm: np.ndarray, lmax: int, shape, wcs, y0: int, y1: int, spin: int = 0) -> np.ndarray:
+def synthesize_car_rows(alm: np.ndarray, lmax: int, shape, wcs, y0: int, y1: int,
+                        spin: int = 0) -> np.ndarray:
     """Rows [y0, y1) of the CAR map of ``alm`` (ncomp, nalm): (ncomp, y1 - y0, nx) float64."""
     bshape, bwcs = enmap.slice_geometry(shape, wcs, (slice(y0, y1), slice(None)))
     band = enmap.zeros((alm.shape[0],) + tuple(bshape[-2:]), bwcs, dtype=np.float64)
@@ -101,7 +102,8 @@ def healpix_map2alm(m: np.ndarray, lmax: int, spin: int = 0) -> np.ndarray:
     """alm (ncomp, nalm) of a RING HEALPix map (spin 0: (npix,); spin 2: (2, npix) Q, U),
     by healpy with 3 Jacobi iterations."""
     if spin == 0:
-        return np.atleast_2d(hp.map2alm(np.asarray(m, np.float64), lmax=lmax, iter=3, use_pixel_weights=False))
+        alm = hp.map2alm(np.asarray(m, np.float64), lmax=lmax, iter=3, use_pixel_weights=False)
+        return np.atleast_2d(alm)
     qu = np.asarray(m, np.float64)
     teb = hp.map2alm([np.zeros_like(qu[0]), qu[0], qu[1]], lmax=lmax, iter=3, pol=True)
     return np.asarray(teb[1:])
@@ -113,7 +115,8 @@ def healpix_rings(nside: int):
     return info["theta"], info["nphi"], info["phi0"], info["ringstart"]
 
 
-def synthesize_healpix_ranges(alm: np.ndarray, lmax: int, nside: int, ranges, spin: int = 0) -> list[np.ndarray]:
+def synthesize_healpix_ranges(alm: np.ndarray, lmax: int, nside: int, ranges,
+                              spin: int = 0) -> list[np.ndarray]:
     """RING HEALPix pixels of several ranges [(p0, p1), ...] of the map of ``alm`` in one ducc0
     call over the union of their rings: [(ncomp, p1 - p0) float64, ...]. Passing a range with its
     mirror (npix - p1, npix - p0) lets ducc0 pair the rings."""
@@ -126,7 +129,8 @@ def synthesize_healpix_ranges(alm: np.ndarray, lmax: int, nside: int, ranges, sp
     rings = np.array(sorted(rings))
     rs = np.concatenate([[0], np.cumsum(nphi[rings])[:-1]]).astype(np.uint64)
     out = ducc0.sht.synthesis(alm=np.ascontiguousarray(alm), theta=theta[rings], lmax=lmax, mmax=lmax,
-                              nphi=nphi[rings], phi0=phi0[rings], ringstart=rs, spin=spin, nthreads=sht_threads())
+                              nphi=nphi[rings], phi0=phi0[rings], ringstart=rs, spin=spin,
+                              nthreads=sht_threads())
     pos = {int(r): int(o) for r, o in zip(rings, rs)}
     result = []
     for p0, p1 in ranges:
@@ -136,6 +140,7 @@ def synthesize_healpix_ranges(alm: np.ndarray, lmax: int, nside: int, ranges, sp
     return result
 
 
-def synthesize_healpix_block(alm: np.ndarray, lmax: int, nside: int, p0: int, p1: int, spin: int = 0) -> np.ndarray:
+def synthesize_healpix_block(alm: np.ndarray, lmax: int, nside: int, p0: int, p1: int,
+                             spin: int = 0) -> np.ndarray:
     """Pixels [p0, p1) of the RING-ordered HEALPix map of ``alm``: (ncomp, p1 - p0) float64."""
     return synthesize_healpix_ranges(alm, lmax, nside, [(p0, p1)], spin)[0]

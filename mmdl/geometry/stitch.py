@@ -2,9 +2,9 @@
 
 Within a band, every tile row j maps onto one CAR row; its samples (at the stretched positions of
 :mod:`mmdl.geometry.extract`) are interpolated onto the integer pixels they span, linearly (smooth
-fields; 'cubic' is a sharper option) or by nearest sample (point sources), after multiplying by the 2-D cosine taper. The map is
-the sum of these contributions divided by the sum of the interpolated tapers; weights are computed on
-the fly, per band.
+fields; 'cubic' is a sharper option) or by nearest sample (point sources), after multiplying by the
+2-D cosine taper. The map is the sum of these contributions divided by the sum of the interpolated
+tapers; weights are computed on the fly, per band.
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ def stitch_band(tiles, tiling: Tiling, band: int, methods) -> tuple[np.ndarray, 
     nch = tiles.shape[1]
     methods = [methods] * nch if isinstance(methods, str) else list(methods)
     if len(methods) != nch or any(mt not in STITCH_METHODS for mt in methods):
-        raise ValueError(f"need one method per channel from {STITCH_METHODS}; got {methods} for {nch} channels")
+        raise ValueError(f"need one method per channel from {STITCH_METHODS}; "
+                         f"got {methods} for {nch} channels")
     tiling.check_band(band)
     nx = tiling.shape[1]
     taper = tiling.taper()

@@ -56,7 +56,8 @@ class Tiling:
 
     shape: (ny, nx) of the map; rows, cols: grid size; stride = tile - overlap; periodic: the map wraps
     in RA (full sky); stretch: (ny,) x-step between tile samples on each CAR row [pixels].
-    Tile (r, c), row j, column k samples CAR row ``stride*r + j`` at x = ``centre(c) + (k - (tile-1)/2) * stretch``.
+    Tile (r, c), row j, column k samples CAR row ``stride*r + j`` at
+    x = ``centre(c) + (k - (tile-1)/2) * stretch``.
     """
 
     shape: tuple[int, int]

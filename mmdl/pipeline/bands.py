@@ -106,7 +106,7 @@ def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner,
     z = normalize(tiles_k, "kappa", getattr(runner, "normalization", None))
     out = np.zeros((tiling.cols, len(products.NETWORK_CHANNELS), tiling.tile, tiling.tile), np.float32)
     sel = np.arange(tiling.cols) if cols is None else np.asarray(cols)
-    out[sel] = runner(z[sel])  # tiles outside ``cols`` stay 0: a patch run is exact one tile inside its margin
+    out[sel] = runner(z[sel])  # tiles outside ``cols`` stay 0: a patch is exact one tile inside its margin
     num, den = stitch_band(out, tiling, band, stitch_methods(smooth))
     ov, t = tiling.overlap, tiling.tile
     core = np.zeros_like(num[:, ov:t - ov])

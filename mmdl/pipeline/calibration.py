@@ -97,13 +97,13 @@ class Calibration:
                 raise ValueError(f"{source}: unknown calibration key {key!r} (see mmdl.pipeline.calibration)")
             kind, comp, part = m.groups()
             if comp not in _ALLOWED[kind]:
-                raise ValueError(f"{source}: {key!r}: {kind} corrections apply to {', '.join(_ALLOWED[kind])}")
+                valid = ", ".join(_ALLOWED[kind])
+                raise ValueError(f"{source}: {key!r}: {kind} corrections apply to {valid}")
             arr = np.asarray(value)
             if part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
                 raise ValueError(f"{source}: {key!r} must be a finite 1-D array; got shape {arr.shape}")
             groups.setdefault((kind, comp), {})[part] = arr
-        fields: dict[str, dict] = {"transfer_2d": {}, "transfer_1d": {}, "pixel_tables": {}, "source_tables": {},
-                                   "mixing": {}}
+        fields: dict[str, dict] = {name: {} for name in cls.__dataclass_fields__}
         for (kind, comp), parts in groups.items():
             need = [p for p in _PARTS[kind] if p != "peaks"]
             missing = [p for p in need if p not in parts]

@@ -83,7 +83,8 @@ def apply_transfer_2d(m: np.ndarray, py: np.ndarray, px: np.ndarray) -> np.ndarr
     """Filter a CAR map (ny, nx) by outer(py, px) in 2-D Fourier space (numpy FFT order, symmetric)."""
     ny, nx = m.shape
     if py.shape != (ny,) or px.shape != (nx,):
-        raise ValueError(f"2-D transfer function of shape ({py.size}, {px.size}) does not fit a ({ny}, {nx}) map")
+        raise ValueError(f"2-D transfer function of shape ({py.size}, {px.size}) "
+                         f"does not fit a ({ny}, {nx}) map")
     threads = max(1, int(os.environ.get("DUCC0_NUM_THREADS", "1") or 1))  # set per worker (set_threads)
     f = ducc0.fft.r2c(np.ascontiguousarray(m, np.float32), axes=(0, 1), nthreads=threads)
     f *= (py[:, None] * px[None, : nx // 2 + 1]).astype(np.float32)

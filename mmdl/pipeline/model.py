@@ -8,7 +8,8 @@ A model directory holds ``model.json``::
      "normalization": "normalization.json"}                   # optional: the network units
 
 ``calibration.npz`` (optional) holds the corrections fitted for the model, in the grammar of
-``mmdl.pipeline.calibration`` (read and validated there). Missing corrections are the identity. ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
+``mmdl.pipeline.calibration`` (read and validated there). Missing corrections are the identity.
+``normalization.json`` (the form of ``mmdl/data/normalization.json``)
 gives the normalisation the networks were trained with; without it the paper's table is used.
 """
 
@@ -21,6 +22,7 @@ from importlib import resources
 from pathlib import Path
 
 from mmdl.pipeline.calibration import Calibration
+from mmdl.sky.normalization import NormParams
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,10 @@ class Model:
                 "calibrated": self.calibration.keys(), "own_normalization": self.normalization is not None}
 
     def runner(self, **kw):
-        from mmdl.nets.checkpoint import load
-        from mmdl.nets.inference import TileInference
+        """The tile-inference runner (``mmdl.nets.TileInference``) of these weights."""
+        # lazy: torch loads only where a network runs (not in the corrections or products tasks)
+        from mmdl.nets.checkpoint import load  # noqa: PLC0415
+        from mmdl.nets.inference import TileInference  # noqa: PLC0415
 
         pix = load(self.pixgan, kind="pixgan")
         vae = load(self.vaegan, kind="vaegan") if self.vaegan else None
@@ -73,7 +77,8 @@ def load_model(name_or_path) -> Model:
         if (path / "model.json").is_file():
             return _read(path)
     hint = HOW_TO_GET.get(str(name_or_path), "pass --model DIR pointing at a directory with model.json")
-    raise FileNotFoundError(f"model {name_or_path!r} not found (looked in {', '.join(map(str, candidates))}): {hint}")
+    looked = ", ".join(map(str, candidates))
+    raise FileNotFoundError(f"model {name_or_path!r} not found (looked in {looked}): {hint}")
 
 
 def _read(path: Path) -> Model:
@@ -88,8 +93,6 @@ def _read(path: Path) -> Model:
     calibration = Calibration.read(files["calibration"]) if "calibration" in files else Calibration()
     normalization = None
     if "normalization" in files:
-        from mmdl.sky.normalization import NormParams
-
         raw = json.loads(files["normalization"].read_text())
         normalization = {k: NormParams(**v) for k, v in raw.items() if k != "description"}
     return Model(path=path, name=meta["name"], description=meta.get("description", ""),
@@ -98,9 +101,10 @@ def _read(path: Path) -> Model:
                  normalization=normalization)
 
 
-def save_model_dir(path, pixgan, vaegan=None, name="model", description="", trained_on="", calibration=None) -> Path:
+def save_model_dir(path, pixgan, vaegan=None, name="model", description="", trained_on="",
+                   calibration=None) -> Path:
     """Write a model directory from our modules (and an optional :class:`Calibration` or its arrays)."""
-    from mmdl.nets.checkpoint import save
+    from mmdl.nets.checkpoint import save  # noqa: PLC0415 - lazy: torch only where networks are saved
 
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)

@@ -40,9 +40,11 @@ def load_preset(name_or_path) -> Preset:
     elif str(name_or_path) in PRESETS:
         raw = tomllib.loads(resources.files("mmdl.data").joinpath(f"presets/{name_or_path}.toml").read_text())
     else:
-        raise ValueError(f"unknown preset {name_or_path!r}; shipped presets: {', '.join(PRESETS)} (or a .toml file)")
+        raise ValueError(f"unknown preset {name_or_path!r}; "
+                         f"shipped presets: {', '.join(PRESETS)} (or a .toml file)")
     fields = set(Preset.__dataclass_fields__)
     unknown, missing = set(raw) - fields, fields - set(raw)
     if unknown or missing:
-        raise ValueError(f"preset {name_or_path}: unknown keys {sorted(unknown)}, missing keys {sorted(missing)}")
+        raise ValueError(f"preset {name_or_path}: "
+                         f"unknown keys {sorted(unknown)}, missing keys {sorted(missing)}")
     return Preset(**raw)

@@ -116,7 +116,9 @@ class Realization:
         # the corrections and the lensing use it, so that they equal those of the stored maps
         self.stored_wcs = MapGeometry.car(self.shape, self.wcs).wcs
         self.tiling = tiling_for(self.shape, self.wcs, self.preset.tile, self.preset.overlap)
-        self.kappa_input = None if kappa is None else read_kappa(kappa, self.shape, self.wcs, self.preset.lmax)
+        self.kappa_input = None
+        if kappa is not None:
+            self.kappa_input = read_kappa(kappa, self.shape, self.wcs, self.preset.lmax)
         self.patch = tuple(float(v) for v in patch) if patch is not None else None
         self.skip_vaegan = bool(skip_vaegan)
         self.threads = threads

@@ -6,6 +6,10 @@ put onto CAR maps by :func:`bin_sources`.
 """
 
 import numpy as np
+from pixell import enmap
+from scipy import ndimage
+
+from mmdl.geometry import is_fullsky
 
 CIB_GAIN = 1.1
 CIB_KNEE_MJY = 1.0
@@ -53,8 +57,6 @@ def collapse_peaks(flux: np.ndarray, wrap_x: bool = True) -> np.ndarray:
     every other pixel is zero. The networks draw a source as a blob of a few pixels; the
     training sky's sources are single pixels. ``wrap_x``: the columns close on themselves (full-sky
     CAR); rows are edge-padded."""
-    from scipy import ndimage
-
     flux = np.asarray(flux, np.float64)
     mode = ("nearest", "wrap" if wrap_x else "nearest")
     peak = (flux >= ndimage.maximum_filter(flux, size=3, mode=mode)) & (flux > 0)
@@ -64,9 +66,7 @@ def collapse_peaks(flux: np.ndarray, wrap_x: bool = True) -> np.ndarray:
 
 def pixel_index(ra_deg, dec_deg, shape, wcs) -> np.ndarray:
     """Flat index of the nearest CAR pixel of each position (RA wrapped on full-sky maps); -1 off the map."""
-    from pixell import enmap  # noqa: PLC0415 -- mmdl.sky imports numpy only
 
-    from mmdl.geometry import is_fullsky  # noqa: PLC0415 -- it loads pixell
 
     pix = enmap.sky2pix(shape, wcs, np.radians([np.asarray(dec_deg), np.asarray(ra_deg)]))
     iy = np.rint(pix[0]).astype(np.int64)

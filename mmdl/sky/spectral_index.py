@@ -30,7 +30,8 @@ def spectral_index_table(component: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_cosmikyu_spectral_index(path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a reference-code table (``cib_spectra_indexv3.npz``, ``radio_spectra_indexv2.npz``): (mean, cov)."""
+    """Read a reference-code table (``cib_spectra_indexv3.npz``, ``radio_spectra_indexv2.npz``):
+    (mean, cov)."""
     with np.load(path, allow_pickle=False) as f:
         mean, cov = np.asarray(f["mean"], float), np.asarray(f["cov"], float)
     if mean.shape != (5,) or cov.shape != (5, 5):
