@@ -13,7 +13,8 @@ def _cmd_products(args) -> int:
     print(f"{'key':<12} {'component':<10} {'freq [GHz]':>10} {'stokes':>6}  units    reference file (seed 0)")
     for p in PRODUCTS:
         freq = "-" if p.frequency is None else str(p.frequency)
-        print(f"{p.key:<12} {p.component:<10} {freq:>10} {p.stokes or '-':>6}  {p.units:<8} {p.reference_filename(0)}")
+        print(f"{p.key:<12} {p.component:<10} {freq:>10} {p.stokes or '-':>6}  "
+              f"{p.units:<8} {p.reference_filename(0)}")
     print(f"{len(PRODUCTS)} products")
     return 0
 
@@ -32,7 +33,8 @@ def _cmd_roundtrip(args) -> int:
     print(f"full sky {shape[0]} x {shape[1]} at {args.res}', tile grid {tiling.rows} x {tiling.cols} "
           f"({tiling.n_tiles} tiles of {args.tile} px, overlap {args.overlap})")
     cl = theory_spectra(lmax)["kk"]
-    kappa = np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=args.seed), enmap.zeros(shape, wcs)))
+    kappa = np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=args.seed),
+                                         enmap.zeros(shape, wcs)))
     rng = np.random.default_rng(args.seed)
     sources = np.zeros(shape)
     n = tiling.n_tiles * 2
@@ -45,10 +47,12 @@ def _cmd_roundtrip(args) -> int:
              ("point sources", sources, "radio", radio_spec.extract, radio_spec.stitch))
     for name, m, comp, extract, stitch in cases:
         t0 = time.perf_counter()
-        bands = ((b, geometry.extract_band(m, tiling, b, method=extract)[:, None]) for b in range(tiling.rows))
+        bands = ((b, geometry.extract_band(m, tiling, b, method=extract)[:, None])
+                 for b in range(tiling.rows))
         out = geometry.stitch_map(bands, tiling, stitch)[0]
         dt = time.perf_counter() - t0
-        print(f"\n{name}: extract '{extract}' + stitch '{stitch}', {dt:.1f} s ({tiling.n_tiles / dt:.0f} tiles/s)")
+        print(f"\n{name}: extract '{extract}' + stitch '{stitch}', "
+              f"{dt:.1f} s ({tiling.n_tiles / dt:.0f} tiles/s)")
         for lo, hi in ((0, 30), (30, 60), (60, 80)):
             sel = (dec >= lo) & (dec < hi)
             if comp == "kappa":
@@ -80,7 +84,8 @@ def _cmd_ls(args) -> int:
 
     cat = open_catalog(args.root)
     facets = {k: v for k, v in (("release", args.release), ("component", args.component),
-                                ("frequency", args.frequency), ("pixelization", args.pixelization)) if v is not None}
+                                ("frequency", args.frequency), ("pixelization", args.pixelization))
+              if v is not None}
     if args.seeds is not None:
         facets["seed"] = _seeds(args.seeds)
     if not len(cat):
@@ -88,7 +93,8 @@ def _cmd_ls(args) -> int:
         return 0
     df = cat.search(**facets)
     if args.products:
-        print(df[["release", "seed", "component", "frequency", "stokes", "pixelization", "units"]].to_string(index=False))
+        print(df[["release", "seed", "component", "frequency", "stokes", "pixelization", "units"]]
+              .to_string(index=False))
     else:
         groups = df.groupby(["release", "pixelization"])["seed"].unique()
         from mmdl.catalog import seed_ranges
@@ -112,7 +118,8 @@ def _cmd_export(args) -> int:
 def _cmd_ingest(args) -> int:
     from mmdl.interchange import ingest_tree
 
-    for rec in ingest_tree(args.directory, root=args.root, release=args.release, copy=args.copy, force=args.force):
+    for rec in ingest_tree(args.directory, root=args.root, release=args.release, copy=args.copy,
+                           force=args.force):
         how = "copied into Zarr" if rec["copied"] else "registered by reference"
         print(f"{rec['release']} seed {rec['seed']} {rec['pixelization']}: {rec['products']} products {how}")
     return 0
@@ -135,7 +142,8 @@ def _cmd_generate(args) -> int:
         from mmdl.pipeline.run import generate
 
         summary = generate(args.seed, preset=args.preset, root=args.root, model=args.model, kappa=args.kappa,
-                           patch=args.patch, skip_vaegan=args.skip_vaegan, force=args.force, threads=args.threads)
+                           patch=args.patch, skip_vaegan=args.skip_vaegan, force=args.force,
+                           threads=args.threads)
         print(summary.table())
         return 0
     return _generate_job(args)
@@ -191,13 +199,14 @@ def _generate_job(args) -> int:
 
 
 def _run_generate_job(args, cluster, run_job, seeds, slurm, plan, dashboard, seed_memory):
-    with cluster.open_client(args.scheduler, slurm, plan, dashboard_address=dashboard, timeout=args.connect_timeout,
-                             seed_memory=seed_memory) as (client, desc):
+    with cluster.open_client(args.scheduler, slurm, plan, dashboard_address=dashboard,
+                             timeout=args.connect_timeout, seed_memory=seed_memory) as (client, desc):
         print(desc, file=sys.stderr)
         return run_job(seeds, args.preset, args.root, args.model, client, kappa=args.kappa, patch=args.patch,
-                       skip_vaegan=args.skip_vaegan, threads=args.threads, force=args.force, retries=args.retries,
-                       seed_memory=seed_memory, max_in_flight=args.max_seeds, lease_timeout=args.lease_timeout,
-                       log=args.log or True, progress=not args.no_progress, cluster=desc)
+                       skip_vaegan=args.skip_vaegan, threads=args.threads, force=args.force,
+                       retries=args.retries, seed_memory=seed_memory, max_in_flight=args.max_seeds,
+                       lease_timeout=args.lease_timeout, log=args.log or True,
+                       progress=not args.no_progress, cluster=desc)
 
 
 def _cmd_mock(args) -> int:
@@ -222,10 +231,12 @@ def _cmd_mock(args) -> int:
         if not args.no_store:
             done.append(str(store_mock(sky, args.root, release=args.release, force=args.force)))
         if args.s10:
-            done.append(str(write_s10(sky, args.s10 if len(_seeds(args.seeds)) == 1 else f"{args.s10}/{seed:05d}")))
+            done.append(str(write_s10(sky, args.s10 if len(_seeds(args.seeds)) == 1
+                                      else f"{args.s10}/{seed:05d}")))
         n = {c: len(v) for c, v in sky.catalogs.items()}
-        print(f"mock seed {seed}: {shape[0]} x {shape[1]} at {args.res}', lmax {lmax}, {len(sky.haloes['mass'])} haloes, "
-              f"{n['cib']} CIB and {n['radio']} radio sources, {time.perf_counter() - t0:.1f} s -> {', '.join(done)}")
+        print(f"mock seed {seed}: {shape[0]} x {shape[1]} at {args.res}', lmax {lmax}, "
+              f"{len(sky.haloes['mass'])} haloes, {n['cib']} CIB and {n['radio']} radio sources, "
+              f"{time.perf_counter() - t0:.1f} s -> {', '.join(done)}")
     return 0
 
 
@@ -233,7 +244,8 @@ def _counts(text: str) -> dict:
     try:
         train, val, test = (int(v) for v in text.split(","))
     except ValueError:
-        raise ValueError(f"--counts takes TRAIN,VALIDATION,TEST (e.g. 200000,30000,30000); got {text!r}") from None
+        raise ValueError("--counts takes TRAIN,VALIDATION,TEST (e.g. 200000,30000,30000); "
+                         f"got {text!r}") from None
     return {"train": train, "validation": val, "test": test}
 
 
@@ -285,7 +297,8 @@ def _cmd_train(args) -> int:
     if args.model:
         if args.step not in ("3", "all"):
             raise ValueError("--model needs steps 2 and 3 trained (--step 3 or all)")
-        path = recipe.save_model(args.model, name=args.name, description=f"trained by mmdl train ({args.config})",
+        path = recipe.save_model(args.model, name=args.name,
+                                 description=f"trained by mmdl train ({args.config})",
                                  trained_on=args.trained_on)
         print(f"model directory {path} (uncalibrated: run mmdl calibrate)")
     return 0
@@ -305,8 +318,9 @@ def _cmd_calibrate(args) -> int:
     if args.s10:
         refs = [s10_reference(args.s10, preset.res_arcmin, preset.lmax, preset.flux_cut_mjy)]
     cal, report = calibrate_model(model.path, args.work, res_arcmin=preset.res_arcmin, lmax=preset.lmax,
-                                  seeds=tuple(_seeds(args.seeds)), preset=args.preset, mixing=not args.no_mixing,
-                                  pixel_tables=() if args.no_mixing else ("tsz",), references=refs, progress=True)
+                                  seeds=tuple(_seeds(args.seeds)), preset=args.preset,
+                                  mixing=not args.no_mixing, pixel_tables=() if args.no_mixing else ("tsz",),
+                                  references=refs, progress=True)
     Calibration.coerce(cal).write(model.path / "calibration.npz")
     meta = json.loads((model.path / "model.json").read_text())
     meta["calibration"] = "calibration.npz"
@@ -331,7 +345,8 @@ def _cmd_report(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="mmdl", description="Deep-learning simulations of the millimetre-wave sky.")
+    ap = argparse.ArgumentParser(prog="mmdl",
+                                 description="Deep-learning simulations of the millimetre-wave sky.")
     ap.add_argument("--version", action="version", version=f"mmdl {__import__('mmdl').__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -339,7 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_products)
 
     p = sub.add_parser("roundtrip", help="tile a Gaussian and a point-source sky and stitch them back")
-    p.add_argument("--res", type=float, default=4.0, help="resolution [arcmin] (default 4; the paper uses 0.5)")
+    p.add_argument("--res", type=float, default=4.0,
+                   help="resolution [arcmin] (default 4; the paper uses 0.5)")
     p.add_argument("--tile", type=int, default=128, help="tile size [pixels]")
     p.add_argument("--overlap", type=int, default=20, help="tile overlap and taper width [pixels]")
     p.add_argument("--seed", type=int, default=0)
@@ -354,29 +370,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seeds", help="several seeds, e.g. 0-9 (overrides --seed)")
     p.add_argument("--model", help="model directory (default: the preset's model)")
-    p.add_argument("--kappa", help="input kappa map (FITS, CAR on the preset grid or HEALPix) instead of a Gaussian draw")
-    p.add_argument("--skip-vaegan", action="store_true", help="PIXGAN only (for already non-Gaussian input kappa)")
+    p.add_argument("--kappa",
+                   help="input kappa map (FITS, CAR on the preset grid or HEALPix) "
+                        "instead of a Gaussian draw")
+    p.add_argument("--skip-vaegan", action="store_true",
+                   help="PIXGAN only (for already non-Gaussian input kappa)")
     p.add_argument("--patch", nargs=4, type=float, metavar=("RA0", "RA1", "DEC0", "DEC1"),
                    help="only this RA/Dec box [degrees]")
-    p.add_argument("--threads", type=int, help="torch/ducc0 threads per worker (default: its share of the cores)")
+    p.add_argument("--threads", type=int,
+                   help="torch/ducc0 threads per worker (default: its share of the cores)")
     p.add_argument("--force", action="store_true", help="regenerate committed seeds")
     g = p.add_argument_group("bulk jobs (--seeds, or any option below: a dask cluster; docs/hpc.md)")
-    g.add_argument("--workers", type=int, help="LocalCluster worker processes (default: sized to cores and memory)")
+    g.add_argument("--workers", type=int,
+                   help="LocalCluster worker processes (default: sized to cores and memory)")
     g.add_argument("--threads-per-worker", type=int, help="dask threads per LocalCluster worker (default 1)")
-    g.add_argument("--scheduler", metavar="ADDRESS", help="join a dask scheduler: tcp://host:port or a scheduler file")
-    g.add_argument("--connect-timeout", type=float, default=5.0, help="seconds to wait for --scheduler (default 5)")
-    g.add_argument("--dashboard", default=":8787", help="LocalCluster dashboard address, or 'none' (default :8787)")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="join a dask scheduler: tcp://host:port or a scheduler file")
+    g.add_argument("--connect-timeout", type=float, default=5.0,
+                   help="seconds to wait for --scheduler (default 5)")
+    g.add_argument("--dashboard", default=":8787",
+                   help="LocalCluster dashboard address, or 'none' (default :8787)")
     g.add_argument("--retries", type=int, default=2, help="retries of a failed task (default 2)")
-    g.add_argument("--max-seeds", type=int, help="seeds in flight at most (default: worker threads and memory)")
-    g.add_argument("--seed-memory", type=float, help="GB of one seed's heaviest task (default: estimated from the preset)")
+    g.add_argument("--max-seeds", type=int,
+                   help="seeds in flight at most (default: worker threads and memory)")
+    g.add_argument("--seed-memory", type=float,
+                   help="GB of one seed's heaviest task (default: estimated from the preset)")
     g.add_argument("--lease-timeout", type=float, default=120.0,
-                   help="seconds without heartbeat after which another job's seed lease is stale (default 120)")
-    g.add_argument("--log", help="job log, JSON lines (default: <root>/logs/generate-<time>-<host>-<pid>.jsonl)")
+                   help="seconds without heartbeat after which another job's seed lease is stale "
+                        "(default 120)")
+    g.add_argument("--log",
+                   help="job log, JSON lines (default: <root>/logs/generate-<time>-<host>-<pid>.jsonl)")
     g.add_argument("--no-progress", action="store_true", help="no live progress display")
-    g.add_argument("--dry-run", action="store_true", help="print the SLURM job script (with --slurm) or the plan")
+    g.add_argument("--dry-run", action="store_true",
+                   help="print the SLURM job script (with --slurm) or the plan")
     g = p.add_argument_group("SLURM (dask-jobqueue: pip install 'mmdl[hpc]')")
     g.add_argument("--slurm", action="store_true", help="run on SLURM jobs built with dask-jobqueue")
-    g.add_argument("--slurm-config", metavar="TOML", help="SLURM options from a file ([slurm] table; flags override)")
+    g.add_argument("--slurm-config", metavar="TOML",
+                   help="SLURM options from a file ([slurm] table; flags override)")
     g.add_argument("--account")
     g.add_argument("--partition")
     g.add_argument("--walltime", help="per job, HH:MM:SS (workers retire before it)")
@@ -407,7 +437,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = rooted(sub.add_parser("ingest", help="register a reference-layout FITS tree"))
     p.add_argument("directory")
     p.add_argument("--release", default="ingested")
-    p.add_argument("--copy", action="store_true", help="copy into Zarr instead of reading the FITS files in place")
+    p.add_argument("--copy", action="store_true",
+                   help="copy into Zarr instead of reading the FITS files in place")
     p.add_argument("--force", action="store_true", help="replace already committed products")
     p.set_defaults(func=_cmd_ingest)
 
@@ -418,7 +449,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=_cmd_convert)
 
-    p = rooted(sub.add_parser("mock", help="draw mock S10-like skies into the store (release 'mock') or S10 files"))
+    p = rooted(sub.add_parser("mock",
+                              help="draw mock S10-like skies into the store (release 'mock') or S10 files"))
     p.add_argument("--seeds", default="0", help="seeds: 0-9 or 1,5,7 (default 0)")
     p.add_argument("--res", type=float, default=4.0, help="CAR resolution [arcmin] (default 4)")
     p.add_argument("--lmax", type=int, help="band limit of the smooth maps (default 5000 / res)")
@@ -455,7 +487,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trained-on", default="unspecified", help="what the training sky was (recorded)")
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("calibrate", help="transfer functions and source tables of a model (into its directory)")
+    p = sub.add_parser("calibrate",
+                       help="transfer functions and source tables of a model (into its directory)")
     p.add_argument("--model", required=True, help="model directory or name")
     p.add_argument("--preset", default="demo", help="the preset whose geometry the model runs at")
     p.add_argument("--seeds", default="300-302", help="calibration realizations (default 300-302)")
@@ -463,19 +496,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--s10", metavar="DIR",
                    help="calibrate against the S10 sky in this directory (default: fresh mock skies)")
     p.add_argument("--no-mixing", action="store_true",
-                   help="only the paper's corrections (1-D transfer functions for ksz and tsz; no kappa mixing, "
-                        "no tSZ pixel table)")
+                   help="only the paper's corrections (1-D transfer functions for ksz and tsz; "
+                        "no kappa mixing, no tSZ pixel table)")
     p.set_defaults(func=_cmd_calibrate)
 
-    p = rooted(sub.add_parser("report", help="validation figures and HTML page of a realization against a reference"))
+    p = rooted(sub.add_parser("report",
+                              help="validation figures and HTML page of a realization against a reference"))
     p.add_argument("--seed", type=int, default=0, help="the realization to validate")
     p.add_argument("--release", default=None, help="its release (default mmdl)")
     p.add_argument("--reference", help="RELEASE:SEED to compare with, e.g. mock:0 (default: none)")
     p.add_argument("--seeds", help="seeds for the realization-scatter figure, e.g. 0-19")
     p.add_argument("--out", default=None, help="output directory (default report-<release>-<seed>)")
-    p.add_argument("--frequency", type=int, default=148, help="frequency of tsz/cib/radio [GHz] (default 148)")
+    p.add_argument("--frequency", type=int, default=148,
+                   help="frequency of tsz/cib/radio [GHz] (default 148)")
     p.add_argument("--lmax", type=int, help="spectra band limit (default: 1250 at 4', 10000 at 0.5')")
-    p.add_argument("--bispectrum-lmax", type=int, default=1000, help="band limit of the bispectra (default 1000)")
+    p.add_argument("--bispectrum-lmax", type=int, default=1000,
+                   help="band limit of the bispectra (default 1000)")
     p.set_defaults(func=_cmd_report)
     return ap
 

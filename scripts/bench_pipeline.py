@@ -31,22 +31,27 @@ cfg = json.loads(sys.argv[1])
 torch.manual_seed(0)
 pix = nets.UNetGenerator(**cfg["pixgan"]).eval()
 vae = nets.VAEGANGenerator(**cfg["vaegan"]).eval()
-model = save_model_dir(cfg["work"] + "/model", pix, vae, name="random-" + cfg["preset"], trained_on="nothing: random weights")
+model = save_model_dir(cfg["work"] + "/model", pix, vae, name="random-" + cfg["preset"],
+                       trained_on="nothing: random weights")
 real = Realization(0, cfg["preset"], cfg["work"] + "/root", str(model), patch=cfg.get("patch"))
 t0 = time.perf_counter()
 s = real.run(progress=False)
 print(json.dumps({"stages": s.stages, "total": time.perf_counter() - t0, "bands": len(real.bands),
                   "lens_calls": -(-real.shape[0] // lens_band_rows(real.shape[1])),
-                  "rows": real.tiling.rows, "tiles": len(real.bands) * (len(real.cols) if real.cols is not None else real.tiling.cols),
-                  "cut_rows": (real.cut[1] - real.cut[0]) if real.cut else real.shape[0], "ny": real.shape[0]}))
+                  "rows": real.tiling.rows,
+                  "tiles": len(real.bands) * (len(real.cols) if real.cols is not None else real.tiling.cols),
+                  "cut_rows": (real.cut[1] - real.cut[0]) if real.cut else real.shape[0],
+                  "ny": real.shape[0]}))
 """
 
-DEMO_NETS = {"pixgan": {"base": 16, "depth": 6, "max_width": 128, "tile": 64}, "vaegan": {"base": 16, "depth": 4, "tile": 64}}
+DEMO_NETS = {"pixgan": {"base": 16, "depth": 6, "max_width": 128, "tile": 64},
+             "vaegan": {"base": 16, "depth": 4, "tile": 64}}
 PAPER_NETS = {"pixgan": {}, "vaegan": {}}
 
 
 def run(cfg):
-    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], capture_output=True, text=True, check=False)
+    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], capture_output=True, text=True,
+                         check=False)
     if out.returncode:
         raise RuntimeError(out.stderr[-3000:])
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -79,7 +84,8 @@ def main() -> None:
         table(demo, f"demo preset (4', {demo['tiles']} tiles of 64 px, random-weight demo-size model), CPU")
         if not args.skip_paper:
             d = args.band_deg
-            paper = run({"preset": "paper", "work": str(work / "paper"), "patch": [0.0, 359.99, -d, d], **PAPER_NETS})
+            paper = run({"preset": "paper", "work": str(work / "paper"), "patch": [0.0, 359.99, -d, d],
+                         **PAPER_NETS})
             scale_bands = paper["rows"] / paper["bands"]
             scale_rows = paper["ny"] / paper["cut_rows"]
 
@@ -92,7 +98,8 @@ def main() -> None:
                     return sec * paper["lens_calls"]
                 return sec
 
-            table(paper, f"paper preset on |dec| < {d} deg of the 0.5' sky ({paper['bands']} of {paper['rows']} bands, "
+            table(paper, f"paper preset on |dec| < {d} deg of the 0.5' sky "
+                         f"({paper['bands']} of {paper['rows']} bands, "
                          f"{paper['tiles']} tiles, paper-size random-weight networks), CPU", project)
     finally:
         if args.workdir is None:

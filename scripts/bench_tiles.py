@@ -70,7 +70,8 @@ def main() -> None:
             r = r[r < shape[0]]
             sky[r] = rng.standard_normal((len(r), shape[1]), dtype=np.float32)
         ext_t[b], tiles = timed(lambda b=b: geometry.extract_band(sky, tiling, b)[:, None], args.repeat)
-        st_t[b], _ = timed(lambda b=b, tiles=tiles: geometry.stitch_band(tiles, tiling, b, "linear"), args.repeat)
+        st_t[b], _ = timed(lambda b=b, tiles=tiles: geometry.stitch_band(tiles, tiling, b, "linear"),
+                           args.repeat)
         print(f"band {b:4d}: extract {ext_t[b]:.3f} s, stitch {st_t[b]:.3f} s", flush=True)
 
     eq = tiling.rows // 2
@@ -82,7 +83,8 @@ def main() -> None:
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     tiles5 = np.repeat(tiles, 5, axis=1)
-    st5, _ = timed(lambda: geometry.stitch_band(tiles5, tiling, eq, ["linear"] * 3 + ["nearest"] * 2), args.repeat)
+    st5, _ = timed(lambda: geometry.stitch_band(tiles5, tiling, eq, ["linear"] * 3 + ["nearest"] * 2),
+                   args.repeat)
 
     nb = args.baseline_tiles
     base_t, (bnum, bden) = timed(lambda: interp1d_stitch(tiles[:, 0], tiling, eq, nb), 1)
@@ -93,7 +95,8 @@ def main() -> None:
     # our weights include every tile of the band (the last one wraps onto columns < overlap):
     # compare them where only the first nb tiles reach
     only = slice(tiling.overlap, tiling.stride * (nb - 1))
-    ok = np.allclose(ours_num[0], bnum, atol=1e-4) and np.allclose(ours_den[0][:, only], bden[:, only], atol=1e-5)
+    ok = (np.allclose(ours_num[0], bnum, atol=1e-4)
+          and np.allclose(ours_den[0][:, only], bden[:, only], atol=1e-5))
 
     n_band = tiling.cols
     ext_eq_t, _ = timed(lambda: geometry.extract_band(sky, tiling, eq), args.repeat)
@@ -111,7 +114,8 @@ def main() -> None:
     print(f"| stitching, equatorial band (1 channel, linear) | {ours_rate:.0f} tiles/s |")
     print(f"| stitching, equatorial band (5 channels, 3 linear + 2 nearest) | {n_band / st5:.0f} tiles/s |")
     print(f"| baseline: per-row interp1d stitching, same band (1 channel) | {base_rate:.1f} tiles/s |")
-    print(f"| speed-up of stitching over the interp1d loop | {ours_rate / base_rate:.0f}x (results agree: {ok}) |")
+    print(f"| speed-up of stitching over the interp1d loop | "
+          f"{ours_rate / base_rate:.0f}x (results agree: {ok}) |")
     print(f"| peak traced memory, extract + stitch of one band (1 channel) | {peak / 2**20:.0f} MiB |")
     print(f"| projected full sky, extraction (1 channel, {len(sample)} sampled bands) | {proj_ext:.0f} s |")
     print(f"| projected full sky, stitching (1 channel) | {proj_st:.0f} s |")

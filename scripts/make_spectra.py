@@ -2,7 +2,8 @@
 
 Cosmology: the WMAP5-like model of the Sehgal et al. (2010) simulation that the MillimeterDL
 networks were trained on (Omega_m h^2 and Omega_b h^2 from Omega_m = 0.264, Omega_b = 0.044,
-h = 0.71; n_s = 0.96; sigma_8 = 0.80; tau = 0.088; Y_He = 0.24). A_s is tuned so that sigma_8 comes out at 0.80.
+h = 0.71; n_s = 0.96; sigma_8 = 0.80; tau = 0.088; Y_He = 0.24). A_s is tuned so that sigma_8
+comes out at 0.80.
 
 Output (all C_ell, not D_ell; uK_CMB^2 for the CMB; dimensionless for kappa), ell = 0..LMAX:
 ``ell``, ``unlensed_{tt,ee,bb,te}``, ``lensed_{tt,ee,bb,te}``, ``kk`` (= [L(L+1)]^2 C_L^phiphi / 4).
@@ -17,7 +18,8 @@ import numpy as np
 
 LMAX = 10000
 
-COSMOLOGY = {"h": 0.71, "omega_m": 0.264, "omega_b": 0.044, "ns": 0.96, "sigma8": 0.80, "tau": 0.088, "yhe": 0.24}
+COSMOLOGY = {"h": 0.71, "omega_m": 0.264, "omega_b": 0.044, "ns": 0.96, "sigma8": 0.80, "tau": 0.088,
+             "yhe": 0.24}
 # The reference spectra (2008-era CAMB) match best with the original Smith et al. (2003) halofit.
 HALOFIT = "original"
 

@@ -15,7 +15,8 @@ def smooth_map(shape, wcs, seed, lmax=LMAX):
     ell = np.arange(lmax + 1.0)
     cl = np.zeros(lmax + 1)
     cl[2:] = ell[2:] ** -2.0
-    return np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed), enmap.zeros(shape, wcs)))
+    return np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed),
+                                        enmap.zeros(shape, wcs)))
 
 
 def source_map(shape, seed, density=1e-3):
@@ -43,7 +44,8 @@ def write_maps(root, seed, maps, geom, release="mmdl", pixelization="car"):
     for comp in products.COMPONENTS:
         axis, labels = component_axis(comp)
         for i, label in enumerate(labels or [None]):
-            key = products.product(comp, label if axis == "freq" else None, label if axis == "stokes" else None).key
+            key = products.product(comp, label if axis == "freq" else None,
+                                   label if axis == "stokes" else None).key
             writer.write(comp, maps[key], index=i if axis else None)
     writer.commit()
     commit(root, release, seed, pixelization)

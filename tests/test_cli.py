@@ -9,8 +9,8 @@ from mmdl.cli import _seeds, main
 
 
 def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "mmdl.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=600,
-                          check=False)
+    return subprocess.run([sys.executable, "-m", "mmdl.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=600, check=False)
 
 
 def test_seed_ranges():
@@ -45,7 +45,8 @@ def test_reading_never_imports_torch(tmp_path):
         "cat = mmdl.open_catalog(sys.argv[1]); import json; "
         "print(json.dumps({'torch': 'torch' in sys.modules, 'n': len(cat.df)}))"
     )
-    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True,
+                         check=True)
     assert json.loads(out.stdout) == {"torch": False, "n": 29}
     r = run("ls", "--root", str(tmp_path))
     assert r.returncode == 0 and "1 seeds" in r.stdout

@@ -11,7 +11,8 @@ from mmdl.store import MapGeometry
 def _band_limited(shape, wcs, lmax=200, seed=0):
     cl = np.zeros(lmax + 1)
     cl[2:] = np.arange(2, lmax + 1.0) ** -2
-    return np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed), enmap.zeros(shape, wcs)))
+    return np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed),
+                                        enmap.zeros(shape, wcs)))
 
 
 def test_harmonic_transfer_function_scales_each_multipole():
@@ -28,7 +29,8 @@ def test_harmonic_transfer_function_scales_each_multipole():
 
 def test_fourier_transfer_function_is_a_separable_filter():
     m = np.random.default_rng(0).standard_normal((60, 80)).astype(np.float32)
-    np.testing.assert_allclose(apply_transfer_2d(m, np.full(60, 2.0), np.full(80, 1.5)), 3.0 * m, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(apply_transfer_2d(m, np.full(60, 2.0), np.full(80, 1.5)), 3.0 * m,
+                               rtol=1e-5, atol=1e-5)
     py = np.zeros(60)
     py[0] = 1.0
     px = np.zeros(80)
@@ -58,7 +60,8 @@ def test_collapse_peaks_leaves_one_pixel_per_blob_with_its_flux():
     m[19:22, [59, 0, 1]] = 3 * blob  # straddles the column wrap of a full-sky map
     out = collapse_peaks(m)
     assert np.count_nonzero(out) == 3
-    assert out[10, 20] == pytest.approx(2.6) and out[30, 5] == pytest.approx(5.2) and out[20, 0] == pytest.approx(7.8)
+    assert (out[10, 20] == pytest.approx(2.6) and out[30, 5] == pytest.approx(5.2)
+            and out[20, 0] == pytest.approx(7.8))
     assert out.sum() == pytest.approx(m.sum())
     # without the wrap, the straddling blob's halves each peak at the edges
     assert np.count_nonzero(collapse_peaks(m, wrap_x=False)) == 4
@@ -76,7 +79,8 @@ def test_source_rows_with_a_halo_equal_the_whole_map():
            "src_radio_in": np.array([0.01, 1.0, 10.0]), "src_radio_out": np.array([0.01, 0.8, 9.0]),
            "src_cib_peaks": np.array(0), "src_radio_peaks": np.array(1)}
     whole = correct_sources(uk, uk, area, 7.0, cal)
-    rows = [correct_source_rows(uk, uk, y0, min(y0 + 7, 50), lambda a, b: area[a:b], 7.0, cal) for y0 in range(0, 50, 7)]
+    rows = [correct_source_rows(uk, uk, y0, min(y0 + 7, 50), lambda a, b: area[a:b], 7.0, cal)
+            for y0 in range(0, 50, 7)]
     for k in range(2):
         np.testing.assert_allclose(np.concatenate([r[k] for r in rows]), whole[k], rtol=1e-6)
 
@@ -89,7 +93,9 @@ def test_kappa_mixing_shorter_than_lmax_is_the_identity_above_it():
     geom = MapGeometry.car(shape, wcs)
     k = _band_limited(shape, wcs, seed=1).astype(np.float32)
     x = _band_limited(shape, wcs, seed=2).astype(np.float32)
-    out = apply_kappa_mixing(x, car_alm(k, geom.shape, geom.wcs, 200), geom, np.zeros(101), np.full(101, 2.0), 200)
-    ratio = curvedsky.alm2cl(car_alm(out, geom.shape, geom.wcs, 200)) / curvedsky.alm2cl(car_alm(x, geom.shape, geom.wcs, 200))
+    out = apply_kappa_mixing(x, car_alm(k, geom.shape, geom.wcs, 200), geom, np.zeros(101), np.full(101, 2.0),
+                             200)
+    ratio = (curvedsky.alm2cl(car_alm(out, geom.shape, geom.wcs, 200))
+             / curvedsky.alm2cl(car_alm(x, geom.shape, geom.wcs, 200)))
     np.testing.assert_allclose(ratio[10:101], 4.0, rtol=1e-3)
     np.testing.assert_allclose(ratio[101:200], 1.0, rtol=1e-3)

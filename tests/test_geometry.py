@@ -17,7 +17,8 @@ def sky4():
 
 def _gaussian_map(shape, wcs, cl, seed):
     lmax = len(cl) - 1
-    return np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed), enmap.zeros(shape, wcs)))
+    return np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed),
+                                        enmap.zeros(shape, wcs)))
 
 
 def _roundtrip(m, tiling, extract, stitch):

@@ -42,7 +42,8 @@ def test_physics_of_the_products(setup):
     assert np.abs(maps["tsz_219"]).max() <= 0.03 * np.abs(maps["tsz_148"]).max()
     # total = lensed T + ksz + tsz + cib + radio, exactly (float32, same order)
     for nu in products.FREQUENCIES_GHZ:
-        parts = maps["cmb_T"] + maps["ksz"] + maps[f"tsz_{nu:03d}"] + maps[f"cib_{nu:03d}"] + maps[f"radio_{nu:03d}"]
+        parts = (maps["cmb_T"] + maps["ksz"] + maps[f"tsz_{nu:03d}"] + maps[f"cib_{nu:03d}"]
+                 + maps[f"radio_{nu:03d}"])
         np.testing.assert_array_equal(maps[f"total_{nu:03d}"], parts)
     # no 148 GHz source pixel above the 7 mJy cut
     from mmdl.geometry import fullsky_geometry
@@ -80,7 +81,8 @@ def test_same_seed_same_arrays_other_seed_differs(setup, tmp_path):
 
 
 def test_resume_after_interruption_gives_identical_arrays(setup, tmp_path):
-    s = generate(1, preset=setup["preset"], root=tmp_path, model=setup["model"], stop_after="stitch", progress=False)
+    s = generate(1, preset=setup["preset"], root=tmp_path, model=setup["model"], stop_after="stitch",
+                 progress=False)
     assert set(s.stages) == {"kappa", "bands", "stitch"}
     assert records(tmp_path) == []  # nothing visible yet
     s = generate(1, preset=setup["preset"], root=tmp_path, model=setup["model"], progress=False)
@@ -94,8 +96,8 @@ def test_resume_after_interruption_gives_identical_arrays(setup, tmp_path):
 def test_bands_on_a_dask_cluster_equal_the_serial_run(setup, tmp_path):
     from dask.distributed import Client, LocalCluster
 
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+    with (LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster,
+          Client(cluster) as client):
         real = Realization(1, setup["preset"], tmp_path, setup["model"])
         real.run(client=client, progress=False)
     np.testing.assert_array_equal(_maps(tmp_path, 1)["radio_090"], _maps(setup["root"], 1)["radio_090"])
@@ -120,7 +122,8 @@ def test_bad_input_fails_before_work(setup, tmp_path):
     with pytest.raises(ValueError, match="NaN"):
         generate(0, preset=setup["preset"], root=tmp_path, model=setup["model"], kappa=kappa, progress=False)
     with pytest.raises(ValueError, match=r"kappa map has shape \(10, 10\)"):
-        generate(0, preset=setup["preset"], root=tmp_path, model=setup["model"], kappa=np.zeros((10, 10)), progress=False)
+        generate(0, preset=setup["preset"], root=tmp_path, model=setup["model"], kappa=np.zeros((10, 10)),
+                 progress=False)
     with pytest.raises(FileNotFoundError, match="model 'paper' not found.*generator_6.pt"):
         generate(0, preset="paper", root=tmp_path, progress=False)
     from mmdl.pipeline.model import load_model

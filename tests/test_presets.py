@@ -8,7 +8,8 @@ from mmdl.pipeline.model import load_model
 
 def test_shipped_presets():
     paper = load_preset("paper")
-    assert (paper.res_arcmin, paper.tile, paper.overlap, paper.lmax, paper.flux_cut_mjy) == (0.5, 128, 20, 10000, 7.0)
+    assert ((paper.res_arcmin, paper.tile, paper.overlap, paper.lmax, paper.flux_cut_mjy)
+            == (0.5, 128, 20, 10000, 7.0))
     demo = load_preset("demo")
     assert demo.res_arcmin == 4.0 and demo.tile == 64
     assert set(PRESETS) == {"demo", "paper"}

@@ -108,8 +108,8 @@ def test_point_source_post_processing_reference_examples():
 
 
 def test_normalization_defaults_are_the_paper_table():
-    paper = {"kappa": (None, 5.342e-19, 0.081), "ksz": (None, 5.173e-17, 2.347), "tsz": (3.6809, -0.629, 0.286),
-             "cib": (17.134, 0.605, 0.349), "radio": (6.392, 0.199, 0.421)}
+    paper = {"kappa": (None, 5.342e-19, 0.081), "ksz": (None, 5.173e-17, 2.347),
+             "tsz": (3.6809, -0.629, 0.286), "cib": (17.134, 0.605, 0.349), "radio": (6.392, 0.199, 0.421)}
     for comp, (s, mu, sig) in paper.items():
         p = sky.NORMALIZATION[comp]
         assert (p.log_scale is None) == (s is None)
@@ -120,7 +120,8 @@ def test_normalization_defaults_are_the_paper_table():
 
 
 def test_normalization_reader_matches_shipped(resources_dir):
-    ref = normalization.read_cosmikyu_normalization(resources_dir / "281220_logz_normalization_info_validation.npz")
+    ref = normalization.read_cosmikyu_normalization(
+        resources_dir / "281220_logz_normalization_info_validation.npz")
     assert ref == sky.NORMALIZATION
 
 
