@@ -3,9 +3,9 @@ import pytest
 from pixell import curvedsky, enmap
 
 from mmdl.geometry import fullsky_geometry
+from mmdl.pipeline.calibration import Calibration
 from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d, correct_sources
 from mmdl.sky import mjy_to_uk
-from mmdl.store import MapGeometry
 
 
 def _band_limited(shape, wcs, lmax=200, seed=0):
@@ -19,7 +19,7 @@ def test_harmonic_transfer_function_scales_each_multipole():
     shape, wcs = fullsky_geometry(16.0)
     m = _band_limited(shape, wcs).astype(np.float32)
     fl = np.where(np.arange(301) < 100, 1.0, 0.5)
-    out = apply_transfer_1d(m, MapGeometry.car(shape, wcs), fl, 300)
+    out = apply_transfer_1d(m, shape, wcs, fl, 300)
     a_in = curvedsky.map2alm(enmap.ndmap(m.astype(float), wcs), lmax=200)
     a_out = curvedsky.map2alm(enmap.ndmap(out.astype(float), wcs), lmax=200)
     ratio = curvedsky.alm2cl(a_out) / curvedsky.alm2cl(a_in)
@@ -75,9 +75,11 @@ def test_source_rows_with_a_halo_equal_the_whole_map():
     area = np.full((shape[0], 1), 3e-7)
     flux = np.where(rng.uniform(size=shape) < 0.3, rng.pareto(2.0, shape) * 0.5, 0.0)
     uk = mjy_to_uk(flux, 148, area)
-    cal = {"src_cib_in": np.array([0.01, 1.0, 10.0]), "src_cib_out": np.array([0.02, 1.5, 12.0]),
-           "src_radio_in": np.array([0.01, 1.0, 10.0]), "src_radio_out": np.array([0.01, 0.8, 9.0]),
-           "src_cib_peaks": np.array(0), "src_radio_peaks": np.array(1)}
+    cal = Calibration.from_arrays({
+        "src_cib_in": np.array([0.01, 1.0, 10.0]), "src_cib_out": np.array([0.02, 1.5, 12.0]),
+        "src_radio_in": np.array([0.01, 1.0, 10.0]), "src_radio_out": np.array([0.01, 0.8, 9.0]),
+        "src_cib_peaks": np.array(0), "src_radio_peaks": np.array(1)})
+    assert cal.source_tables["radio"].peaks and not cal.source_tables["cib"].peaks
     whole = correct_sources(uk, uk, area, 7.0, cal)
     rows = [correct_source_rows(uk, uk, y0, min(y0 + 7, 50), lambda a, b: area[a:b], 7.0, cal)
             for y0 in range(0, 50, 7)]
@@ -90,12 +92,9 @@ def test_kappa_mixing_shorter_than_lmax_is_the_identity_above_it():
     from mmdl.pipeline.corrections import apply_kappa_mixing
 
     shape, wcs = fullsky_geometry(16.0)
-    geom = MapGeometry.car(shape, wcs)
     k = _band_limited(shape, wcs, seed=1).astype(np.float32)
     x = _band_limited(shape, wcs, seed=2).astype(np.float32)
-    out = apply_kappa_mixing(x, car_alm(k, geom.shape, geom.wcs, 200), geom, np.zeros(101), np.full(101, 2.0),
-                             200)
-    ratio = (curvedsky.alm2cl(car_alm(out, geom.shape, geom.wcs, 200))
-             / curvedsky.alm2cl(car_alm(x, geom.shape, geom.wcs, 200)))
+    out = apply_kappa_mixing(x, car_alm(k, shape, wcs, 200), shape, wcs, np.zeros(101), np.full(101, 2.0), 200)
+    ratio = curvedsky.alm2cl(car_alm(out, shape, wcs, 200)) / curvedsky.alm2cl(car_alm(x, shape, wcs, 200))
     np.testing.assert_allclose(ratio[10:101], 4.0, rtol=1e-3)
     np.testing.assert_allclose(ratio[101:200], 1.0, rtol=1e-3)

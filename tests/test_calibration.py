@@ -1,0 +1,41 @@
+"""The calibration record: the key grammar read, written and refused in one place."""
+
+import numpy as np
+import pytest
+from skies import tiny_calibration
+
+from mmdl.pipeline.calibration import Calibration
+from mmdl.pipeline.model import load_model
+
+
+def test_the_shipped_demo_calibration_round_trips(tmp_path):
+    demo = load_model("demo").calibration
+    path = demo.write(tmp_path / "calibration.npz")
+    with np.load(path) as f, np.load(load_model("demo").path / "calibration.npz") as g:
+        assert sorted(f.files) == sorted(g.files) == demo.keys()
+        for key in g.files:
+            np.testing.assert_array_equal(f[key], g[key])
+    assert demo.source_tables["radio"].peaks and not demo.source_tables["cib"].peaks
+    assert not demo.transfer_1d_applies("ksz") and demo.transfer_1d_applies("kappa")
+
+
+def test_every_kind_of_correction_is_parsed():
+    cal = Calibration.from_arrays(tiny_calibration())
+    assert set(cal.transfer_2d) == {"kappa"} and set(cal.transfer_1d) == {"kappa", "tsz"}
+    assert set(cal.pixel_tables) == {"ksz"} and set(cal.mixing) == {"ksz", "radio"}
+    assert cal.to_arrays().keys() == tiny_calibration().keys()
+    assert not Calibration() and Calibration.coerce(None).keys() == []
+
+
+@pytest.mark.parametrize("arrays, message", [
+    ({"tf3d_kappa": np.ones(3)}, "unknown calibration key 'tf3d_kappa'"),
+    ({"tf1d_cib": np.ones(3)}, "tf1d corrections apply to kappa, ksz, tsz"),
+    ({"mix_kappa_alpha": np.ones(3), "mix_kappa_beta": np.ones(3)}, "mix corrections apply to ksz"),
+    ({"tf2d_tsz_py": np.ones(3)}, "tf2d_tsz lacks _px"),
+    ({"src_radio_in": np.ones(3), "src_radio_peaks": np.array(1)}, "src_radio lacks _out"),
+    ({"tf1d_ksz": np.array([1.0, np.nan])}, "must be a finite 1-D array"),
+    ({"pix_tsz_in": np.array([1.0, 0.0]), "pix_tsz_out": np.ones(2)}, "pix_tsz_in must be increasing"),
+])
+def test_bad_calibrations_are_refused_with_the_key_named(arrays, message):
+    with pytest.raises(ValueError, match=message):
+        Calibration.from_arrays(arrays, source="model x")
