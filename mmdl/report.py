@@ -17,9 +17,19 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import healpy as hp
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import NullFormatter
+from pixell import enmap
 
 from mmdl import stats as S
+from mmdl.products import component as spec
+from mmdl.readers.api import open_product
+from mmdl.sky import normalize, theory_spectra
+from mmdl.stats.lensing import PAPER
+from mmdl.store import DEFAULT_RELEASE
 
 COMPONENTS = ("kappa", "ksz", "tsz", "cib", "radio")
 LABELS = {"kappa": r"$\kappa$", "ksz": "kSZ", "tsz": "tSZ", "cib": "CIB", "radio": "Radio"}
@@ -57,12 +67,6 @@ def parse_reference(text: str | None, default_release: str = "mmdl"):
 def load_dataset(seed: int, release: str | None = None, root=None, frequency: int = 148,
                  components=COMPONENTS) -> Dataset:
     """Read the CAR maps of a realization (components with a frequency axis at ``frequency`` GHz)."""
-    from pixell import enmap
-
-    from mmdl.products import component as spec
-    from mmdl.readers.api import open_product
-    from mmdl.store import DEFAULT_RELEASE
-
     release = release or DEFAULT_RELEASE
     ds = Dataset(release, int(seed), f"{release}:{int(seed)}")
     for comp in components:
@@ -119,8 +123,6 @@ def _lmax(ds: Dataset, opts: Options) -> int:
 def compute_statistics(ds: Dataset, opts: Options | None = None, pdf_ranges: dict | None = None,
                        lmax: int | None = None, timings: dict | None = None) -> dict:
     """Every statistic of the report for one dataset (see the module docstring of :mod:`mmdl.stats`)."""
-    from mmdl.sky import normalize
-
     opts = opts or Options()
     lmax = _lmax(ds, opts) if lmax is None else lmax
     timings = {} if timings is None else timings
@@ -138,17 +140,19 @@ def compute_statistics(ds: Dataset, opts: Options | None = None, pdf_ranges: dic
     out["pdf"] = {}
     for c, m in ds.maps.items():
         lo, hi = (pdf_ranges or {}).get(c) or _pdf_range(m)
-        out["pdf"][c] = timed("pdf", lambda m=m, lo=lo, hi=hi: S.one_point_pdf(m, bins=np.linspace(lo, hi, opts.pdf_bins + 1)))
+        out["pdf"][c] = timed("pdf", lambda m=m, lo=lo, hi=hi: S.one_point_pdf(
+            m, bins=np.linspace(lo, hi, opts.pdf_bins + 1)))
     out["pdf_ranges"] = {c: _edges_range(out["pdf"][c][0]) for c in out["pdf"]}
     out["minkowski"] = {c: timed("minkowski", lambda c=c, m=m: S.minkowski_tiles(
-        m, opts.thresholds(), tile=opts.mf_tile, n_tiles=opts.mf_tiles, transform=lambda x, c=c: normalize(x, c)))
-        for c, m in ds.maps.items()}
-    out["counts"] = {c: timed("counts", lambda m=m: S.source_counts(m, opts.flux_edges(), nu_ghz=opts.frequency))
-                     for c, m in ds.maps.items() if c in SOURCES}
+        m, opts.thresholds(), tile=opts.mf_tile, n_tiles=opts.mf_tiles,
+        transform=lambda x, c=c: normalize(x, c))) for c, m in ds.maps.items()}
+    out["counts"] = {
+        c: timed("counts", lambda m=m: S.source_counts(m, opts.flux_edges(), nu_ghz=opts.frequency))
+        for c, m in ds.maps.items() if c in SOURCES}
     blmax = min(opts.bispectrum_lmax, lmax)
     edges = S.default_edges(blmax, opts.bispectrum_bins, lmin=20)
-    out["bispectrum"] = {c: timed("bispectrum", lambda a=a: S.bispectrum(None, edges, alm=_resize(a, lmax, blmax)))
-                         for c, a in alms.items()}
+    out["bispectrum"] = {c: timed("bispectrum", lambda a=a: S.bispectrum(
+        None, edges, alm=_resize(a, lmax, blmax))) for c, a in alms.items()}
     sq_edges = S.default_edges(blmax, opts.bispectrum_bins, lmin=100)
     out["squeezed"] = {c: timed("squeezed", lambda a=a: S.squeezed_bispectrum(
         None, l1_bin=opts.squeezed_l1, edges=sq_edges, alm=_resize(a, lmax, blmax))) for c, a in alms.items()}
@@ -170,13 +174,12 @@ def _pdf_range(m):
 
 
 def _resize(alm, lmax_in, lmax_out):
-    import healpy as hp
-
     return alm if lmax_in == lmax_out else hp.resize_alm(alm, lmax_in, lmax_in, lmax_out, lmax_out)
 
 
 def _equatorial_patch(m, size_deg):
-    """The ``size_deg`` x ``size_deg`` equatorial patch of a full-sky CAR ndmap (pixels square at the equator)."""
+    """The ``size_deg`` x ``size_deg`` equatorial patch of a full-sky CAR ndmap (pixels square at the
+    equator)."""
     res = abs(m.wcs.wcs.cdelt[1])
     n = round(size_deg / res)
     ny = m.shape[-2]
@@ -197,11 +200,6 @@ def lensing_statistics(ds: Dataset, opts: Options, lmax_kappa: int | None = None
     """Quadratic-estimator lensing on an apodized equatorial patch: a Gaussian unlensed CMB (fixed
     seed) lensed by the dataset's kappa, paper noise and beam; cross spectrum of the reconstruction
     with the input kappa, and the percent bias from adding each foreground (and all) at 148 GHz."""
-    from pixell import enmap
-
-    from mmdl.sky import theory_spectra
-    from mmdl.stats.lensing import PAPER
-
     kap = _equatorial_patch(ds.maps["kappa"], opts.lens_patch_deg)
     res_arcmin = abs(kap.wcs.wcs.cdelt[1]) * 60
     w = _apodization(kap.shape, opts.lens_apod_deg * 60 / res_arcmin)
@@ -218,14 +216,16 @@ def lensing_statistics(ds: Dataset, opts: Options, lmax_kappa: int | None = None
     def reconstruct(extra=None):
         sky = np.asarray(lensed) + (0 if extra is None else extra * w)
         obs = S.observe(enmap.ndmap(sky, kap.wcs), seed=opts.lens_seed + 1)
-        kh, norm = S.reconstruct_kappa(enmap.ndmap(obs, kap.wcs), th["lensed_tt"], lmax=lmax, norm=rec.get("norm"))
+        kh, norm = S.reconstruct_kappa(enmap.ndmap(obs, kap.wcs), th["lensed_tt"], lmax=lmax,
+                                       norm=rec.get("norm"))
         rec["norm"] = norm
         lc, cross, auto = S.reconstruction_cross(kh, kap_w, edges)
         return lc, cross, auto
 
     lc, cross, auto = reconstruct()
     rec.update({"L": lc, "cross": cross, "auto": auto, "bias": {}})
-    fgs = {c: np.asarray(_equatorial_patch(ds.maps[c], opts.lens_patch_deg)) for c in FOREGROUNDS if c in ds.maps}
+    fgs = {c: np.asarray(_equatorial_patch(ds.maps[c], opts.lens_patch_deg))
+           for c in FOREGROUNDS if c in ds.maps}
     for c, f in fgs.items():
         rec["bias"][c] = S.foreground_bias(reconstruct(f)[1], cross)
     if len(fgs) > 1:
@@ -238,15 +238,13 @@ def scatter_statistics(seeds, release=None, root=None, components=SCATTER_COMPON
                        reference_cl: dict | None = None, lmax=None) -> dict:
     """Power-spectrum variance over ``seeds`` against Knox (with the reference's C_l when given,
     else the realizations' mean), per component."""
-    from mmdl.products import component as spec
-    from mmdl.readers.api import open_product
-
     out = {}
     for comp in components:
         cls = []
         for s in seeds:
             try:
-                da = open_product(s, comp, frequency if spec(comp).frequency_axis else None, root=root, release=release)
+                da = open_product(s, comp, frequency if spec(comp).frequency_axis else None, root=root,
+                                  release=release)
             except ValueError:
                 cls = None
                 break
@@ -279,8 +277,10 @@ def distances(main: dict, ref: dict, lrange=None) -> list[dict]:
         edges = np.unique(np.round(np.geomspace(lo, hi + 1, 21)).astype(int))
         _, ab = S.bin_spectrum(a, edges)
         _, bb = S.bin_spectrum(b, edges)
-        add("power spectrum", c, np.nanmean(np.abs(ab / bb - 1)), f"mean |dC_l/C_l|, l in [{lo}, {hi}], 20 log bins")
-        d = S.pdf_distances(np.linspace(*main["pdf_ranges"][c], len(main["pdf"][c][0]) + 1), main["pdf"][c][1], ref["pdf"][c][1])
+        add("power spectrum", c, np.nanmean(np.abs(ab / bb - 1)),
+            f"mean |dC_l/C_l|, l in [{lo}, {hi}], 20 log bins")
+        d = S.pdf_distances(np.linspace(*main["pdf_ranges"][c], len(main["pdf"][c][0]) + 1),
+                            main["pdf"][c][1], ref["pdf"][c][1])
         add("one-point PDF", c, d["ks"], "KS distance (max |dCDF|)")
         add("one-point PDF", c, d["l1"], "L1 distance (int |dp| dx)")
         md = S.minkowski_distance(main["minkowski"][c], ref["minkowski"][c])
@@ -290,11 +290,13 @@ def distances(main: dict, ref: dict, lrange=None) -> list[dict]:
             na, nb = main["counts"][c][1], ref["counts"][c][1]
             ok = (main["counts"][c][3] >= 10) & (ref["counts"][c][3] >= 10)
             if ok.any():
-                add("source counts", c, np.mean(np.abs(np.log(na[ok] / nb[ok]))), "mean |ln(N/N_ref)|, bins with >= 10 sources")
+                add("source counts", c, np.mean(np.abs(np.log(na[ok] / nb[ok]))),
+                    "mean |ln(N/N_ref)|, bins with >= 10 sources")
         if c in main["bispectrum"] and c in ref["bispectrum"]:
-            add("bispectrum", c, S.bispectrum_distance(main["bispectrum"][c], ref["bispectrum"][c], main["cl"][f"{c}x{c}"],
-                                                       ref["cl"][f"{c}x{c}"]),
-                "rms of dB / sigma_B over bin triplets (Gaussian errors of both; ~1 for statistically equal skies)")
+            add("bispectrum", c, S.bispectrum_distance(main["bispectrum"][c], ref["bispectrum"][c],
+                                                       main["cl"][f"{c}x{c}"], ref["cl"][f"{c}x{c}"]),
+                "rms of dB / sigma_B over bin triplets (Gaussian errors of both; "
+                "~1 for statistically equal skies)")
     for c in main["components"]:
         if c == "kappa" or c not in ref["components"] or "kappa" not in ref["components"]:
             continue
@@ -303,32 +305,31 @@ def distances(main: dict, ref: dict, lrange=None) -> list[dict]:
         edges = np.unique(np.round(np.geomspace(lo, hi + 1, 21)).astype(int))
         _, ra_b = S.bin_spectrum(ra[: lmax + 1], edges)
         _, rb_b = S.bin_spectrum(rb[: lmax + 1], edges)
-        add("cross-correlation r_l", f"kappa x {c}", np.nanmax(np.abs(ra_b - rb_b)), f"max |dr_l|, l in [{lo}, {hi}], 20 log bins")
+        add("cross-correlation r_l", f"kappa x {c}", np.nanmax(np.abs(ra_b - rb_b)),
+            f"max |dr_l|, l in [{lo}, {hi}], 20 log bins")
     if "lensing" in main and "lensing" in ref:
         a, b = main["lensing"], ref["lensing"]
-        add("lensing reconstruction", "kappa", np.mean(np.abs(a["cross"] / b["cross"] - 1)), "mean |dC_L^(k_hat k) / C_L| over L bins")
+        add("lensing reconstruction", "kappa", np.mean(np.abs(a["cross"] / b["cross"] - 1)),
+            "mean |dC_L^(k_hat k) / C_L| over L bins")
         for c in a["bias"]:
             if c in b["bias"]:
-                add("lensing foreground bias", c, np.mean(np.abs(a["bias"][c] - b["bias"][c])), "mean |d bias| [percentage points]")
+                add("lensing foreground bias", c, np.mean(np.abs(a["bias"][c] - b["bias"][c])),
+                    "mean |d bias| [percentage points]")
     return rows
 
 
 # ----------------------------------------------------------------------------- figures
 
 def _plt():
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     return plt
 
 
 def _layout(fig, wspace=0.45, hspace=0.5):
     """Fixed margins sized for the labels (tight_layout costs more than the rest of the report)."""
     w, h = fig.get_size_inches()
-    fig.subplots_adjust(left=min(0.3, 0.75 / w), right=0.98, bottom=min(0.3, 0.55 / h), top=1 - min(0.2, 0.35 / h),
-                        wspace=wspace, hspace=hspace)
+    fig.subplots_adjust(left=min(0.3, 0.75 / w), right=0.98, bottom=min(0.3, 0.55 / h),
+                        top=1 - min(0.2, 0.35 / h), wspace=wspace, hspace=hspace)
 
 
 def _grid(n, ncols=5, size=(3.2, 2.8), rows=1, sharex=False):
@@ -349,8 +350,6 @@ def _downsample(m, factor):
 def mollweide_image(m, width: int = 800) -> np.ndarray:
     """Reproject a full-sky CAR ndmap onto a Mollweide image (``width`` x ``width``/2, RA increasing to the
     left, centred on RA = 0; NaN outside the ellipse), by nearest-pixel lookup of the inverse projection."""
-    from pixell import enmap
-
     h = width // 2
     x = (np.arange(width) + 0.5) / width * 4 * np.sqrt(2) - 2 * np.sqrt(2)
     y = (np.arange(h) + 0.5) / h * 2 * np.sqrt(2) - np.sqrt(2)
@@ -374,15 +373,13 @@ def _mollweide(ax, m, vmin, vmax, cmap):
     res = abs(m.wcs.wcs.cdelt[1])
     f = max(1, round(0.25 / res))
     if f > 1:
-        from pixell import enmap
-
         small = _downsample(m, f)
         sub = enmap.ndmap(small, m[..., ::f, ::f].wcs)
         # block means are centred half a block off the strided pixel centres
         sub.wcs.wcs.crpix -= 0.5 * (f - 1) / f
         m = sub
-    im = ax.imshow(mollweide_image(m), origin="lower", vmin=vmin, vmax=vmax, cmap=cmap, interpolation="nearest",
-                   extent=(2 * np.sqrt(2), -2 * np.sqrt(2), -np.sqrt(2), np.sqrt(2)))
+    im = ax.imshow(mollweide_image(m), origin="lower", vmin=vmin, vmax=vmax, cmap=cmap,
+                   interpolation="nearest", extent=(2 * np.sqrt(2), -2 * np.sqrt(2), -np.sqrt(2), np.sqrt(2)))
     t = np.linspace(0, 2 * np.pi, 200)
     ax.plot(2 * np.sqrt(2) * np.cos(t), np.sqrt(2) * np.sin(t), color="k", lw=0.6)
     ax.set_axis_off()
@@ -554,7 +551,8 @@ def plot_counts(main, ref, labels, frequency=148):
             if st is None or c not in st["counts"]:
                 continue
             s, _, per_bin, _ = st["counts"][c]
-            ax.loglog(s, np.where(per_bin > 0, per_bin, np.nan), label=lab, drawstyle="steps-mid", **STYLE[key])
+            ax.loglog(s, np.where(per_bin > 0, per_bin, np.nan), label=lab, drawstyle="steps-mid",
+                      **STYLE[key])
         ax.set_title(f"{LABELS[c]} sources, {frequency} GHz", fontsize=10)
         ax.set_xlabel("S [mJy]")
         ax.set_ylabel(r"N per deg$^2$ per flux bin")
@@ -588,7 +586,8 @@ def plot_bispectra(main, ref, labels, squeezed=False):
             ax.loglog(lc, np.where(y > 0, y, np.nan), marker="o", ms=3, label=lab, **STYLE[key])
         pre = {"tsz": r"$-B$", "ksz": r"$|B|$"}.get(c, r"$B$")
         ax.set_ylabel(pre + (f" [{UNITS[c]}$^3$ sr$^2$]" if UNITS[c] else r" [sr$^2$]"), fontsize=8)
-        ax.set_xlabel(r"$\ell_2 = \ell_3$" + f" ($\\ell_1$ = {main[key_stat][c]['l1']:.0f})" if squeezed and c in main[key_stat]
+        ax.set_xlabel(r"$\ell_2 = \ell_3$" + f" ($\\ell_1$ = {main[key_stat][c]['l1']:.0f})"
+                      if squeezed and c in main[key_stat]
                       else r"$\ell = \sqrt{\ell_1^2+\ell_2^2+\ell_3^2}$", fontsize=8)
         ax.set_title(LABELS[c], fontsize=10)
         ax.legend(fontsize=7)
@@ -598,8 +597,6 @@ def plot_bispectra(main, ref, labels, squeezed=False):
 
 def plot_lensing(main, ref, labels):
     """Left: C_L^{kappa_hat kappa} (no foregrounds) against C_L^kk; right: percent foreground bias."""
-    from mmdl.sky import theory_spectra
-
     plt = _plt()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.5, 3.4))
     lm, lr = _legend_labels(labels)
@@ -607,18 +604,19 @@ def plot_lensing(main, ref, labels):
         if st is None or "lensing" not in st:
             continue
         rec = st["lensing"]
-        a1.loglog(rec["L"], rec["cross"], marker="o", ms=3, label=f"{lab}: " + r"$C_L^{\hat\kappa\kappa}$", **STYLE[key])
-        a1.loglog(rec["L"], rec["auto"], alpha=0.5, label=f"{lab}: " + r"$C_L^{\kappa\kappa}$ (input)", **STYLE[key])
+        a1.loglog(rec["L"], rec["cross"], marker="o", ms=3, label=f"{lab}: " + r"$C_L^{\hat\kappa\kappa}$",
+                  **STYLE[key])
+        a1.loglog(rec["L"], rec["auto"], alpha=0.5, label=f"{lab}: " + r"$C_L^{\kappa\kappa}$ (input)",
+                  **STYLE[key])
         for c, b in rec["bias"].items():
-            a2.semilogx(rec["L"], b, label=f"{lab}: {LABELS.get(c, c)}", **(STYLE[key] | {"color": FG_COLORS[c]}))
+            a2.semilogx(rec["L"], b, label=f"{lab}: {LABELS.get(c, c)}",
+                        **(STYLE[key] | {"color": FG_COLORS[c]}))
     L = np.arange(2, 3001)
     a1.loglog(L, theory_spectra(3000)["kk"][2:], color="gray", lw=0.8, label=r"theory $C_L^{\kappa\kappa}$")
     a1.set_xlabel("L")
     a1.set_ylabel(r"$C_L$")
     a1.set_title("TT quadratic estimator x input kappa", fontsize=10)
     a1.legend(fontsize=6)
-    from matplotlib.ticker import NullFormatter
-
     for ax in (a1, a2):
         ax.xaxis.set_minor_formatter(NullFormatter())
     a2.axhline(0, color="gray", lw=0.6)
@@ -655,12 +653,13 @@ def plot_scatter(scatter: dict):
 # ----------------------------------------------------------------------------- the page
 
 FIGURES = (
-    ("maps.png", "Maps at 148 GHz: Mollweide views and 1x1 degree equatorial zooms (the paper's map figure)."),
+    ("maps.png", ("Maps at 148 GHz: Mollweide views and 1x1 degree equatorial zooms "
+                  "(the paper's map figure).")),
     ("power_spectra.png", "Auto power spectra and their ratio to the reference."),
     ("cross_correlation.png", "Cross-correlation coefficients of kappa with the foregrounds."),
     ("pdf.png", "One-point PDFs of the maps divided by their standard deviation."),
-    ("minkowski.png", ("Minkowski functionals F, U, chi of the network-normalised maps, averaged over 128-pixel "
-                      "tiles within 10 degrees of the equator.")),
+    ("minkowski.png", ("Minkowski functionals F, U, chi of the network-normalised maps, averaged over "
+                      "128-pixel tiles within 10 degrees of the equator.")),
     ("source_counts.png", "Source number counts per square degree per flux bin."),
     ("bispectrum.png", "Binned bispectra against l = sqrt(l1^2 + l2^2 + l3^2)."),
     ("bispectrum_squeezed.png", "Squeezed bispectra: l1 fixed, l2 = l3."),
@@ -670,13 +669,15 @@ FIGURES = (
 )
 
 
-def write_html(out: Path, title: str, rows: list[dict], figures: list[str], notes: list[str], meta: dict) -> Path:
+def write_html(out: Path, title: str, rows: list[dict], figures: list[str], notes: list[str],
+               meta: dict) -> Path:
     caption = dict(FIGURES)
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
              ("<style>body{font-family:sans-serif;max-width:1400px;margin:auto}table{border-collapse:collapse}"
              "td,th{border:1px solid #bbb;padding:2px 8px;font-size:90%}td.v{text-align:right}"
              "img{max-width:100%}</style></head><body>"), f"<h1>{html.escape(title)}</h1>"]
-    parts.append("<p>" + "<br>".join(f"<b>{html.escape(k)}</b>: {html.escape(str(v))}" for k, v in meta.items()) + "</p>")
+    parts.append("<p>" + "<br>".join(f"<b>{html.escape(k)}</b>: {html.escape(str(v))}"
+                                     for k, v in meta.items()) + "</p>")
     if notes:
         parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>")
     if rows:
@@ -688,7 +689,8 @@ def write_html(out: Path, title: str, rows: list[dict], figures: list[str], note
         parts.append("</table>")
     for f in figures:
         parts.append(f"<h2>{html.escape(f.removesuffix('.png'))}</h2><figure><img src='{html.escape(f)}' "
-                     f"alt='{html.escape(f)}'><figcaption>{html.escape(caption.get(f, ''))}</figcaption></figure>")
+                     f"alt='{html.escape(f)}'><figcaption>{html.escape(caption.get(f, ''))}</figcaption>"
+                     "</figure>")
     parts.append("</body></html>")
     path = out / "index.html"
     path.write_text("\n".join(parts))
@@ -708,7 +710,8 @@ def build_report(seed: int, reference=None, root=None, release: str | None = Non
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     main_ds = load_dataset(seed, release, root, opts.frequency)
-    ref_spec = parse_reference(reference) if isinstance(reference, str) or reference is None else tuple(reference)
+    ref_spec = (parse_reference(reference) if isinstance(reference, str) or reference is None
+                else tuple(reference))
     ref_ds = load_dataset(ref_spec[1], ref_spec[0], root, opts.frequency) if ref_spec else None
     labels = {"main": main_ds.label}
     notes = [f"{main_ds.label}: no {c} ({why})" for c, why in main_ds.missing.items()]
@@ -730,10 +733,11 @@ def build_report(seed: int, reference=None, root=None, release: str | None = Non
         lens = main["lensing"]
         notes.append(f"lensing: {lens['patch_deg']:.0f}x{lens['patch_deg']:.0f} degree equatorial patch, CMB "
                      f"multipoles [{lens['lmin_cmb']}, {lens['lmax_cmb']}]" +
-                     (" (the paper's 3000 is above this resolution's Nyquist limit)" if lens["lmax_cmb"] < 3000 else "")
+                     (" (the paper's 3000 is above this resolution's Nyquist limit)"
+                      if lens["lmax_cmb"] < 3000 else "")
                      + ", white noise 10 uK-arcmin, 1.3' beam; flat-sky Hu-Okamoto TT estimator."
-                     + (" At this resolution the reconstruction is noise-dominated: read its curves and distances"
-                        " as a smoke test." if lens["lmax_cmb"] < 1500 else ""))
+                     + (" At this resolution the reconstruction is noise-dominated: read its curves and"
+                        " distances as a smoke test." if lens["lmax_cmb"] < 1500 else ""))
     datasets = {"main": main_ds} | ({"ref": ref_ds} if ref_ds is not None else {})
     figures = []
 
@@ -770,9 +774,11 @@ def build_report(seed: int, reference=None, root=None, release: str | None = Non
         else:
             notes.append("scatter: skipped (fewer than two seeds hold kappa, ksz or cib)")
     rows = distances(main, ref) if ref is not None else []
-    (out / "summary.json").write_text(json.dumps({"rows": rows, "notes": notes, "timings_s": timings}, indent=1))
-    meta = {"realization": main_ds.label, "reference": labels.get("ref", "none"), "frequency": f"{opts.frequency} GHz",
-            "lmax": lmax, "generated": time.strftime("%Y-%m-%d %H:%M:%S"),
+    (out / "summary.json").write_text(json.dumps({"rows": rows, "notes": notes, "timings_s": timings},
+                                                 indent=1))
+    meta = {"realization": main_ds.label, "reference": labels.get("ref", "none"),
+            "frequency": f"{opts.frequency} GHz", "lmax": lmax,
+            "generated": time.strftime("%Y-%m-%d %H:%M:%S"),
             "compute time": f"{time.perf_counter() - t_start:.0f} s"}
     path = write_html(out, f"mmdl validation report: {main_ds.label}", rows, figures, notes, meta)
     log(f"wrote {path} ({len(figures)} figures)")

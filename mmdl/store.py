@@ -28,8 +28,10 @@ from pathlib import Path
 
 import numpy as np
 import zarr
+from astropy.wcs import WCS
 
 from mmdl import __version__, products
+from mmdl.geometry import col_ra, row_dec
 
 DEFAULT_RELEASE = "mmdl"
 PIXELIZATIONS = ("car", "healpix")
@@ -80,8 +82,6 @@ class MapGeometry:
 
     @property
     def wcs(self):
-        from astropy.wcs import WCS
-
         if self.wcs_header is None:
             raise ValueError("a HEALPix geometry has no WCS")
         return WCS(self.wcs_header)
@@ -94,8 +94,6 @@ class MapGeometry:
         """xarray coordinates of the map axes: CAR ``dec``, ``ra`` [deg]; none for HEALPix."""
         if self.pixelization != "car":
             return {}
-        from mmdl.geometry import col_ra, row_dec
-
         return {"dec": ("dec", np.degrees(row_dec(self.shape, self.wcs))),
                 "ra": ("ra", np.degrees(col_ra(self.shape, self.wcs)))}
 
@@ -135,7 +133,8 @@ class MapGeometry:
             # zarr dggs convention (full domain: no coordinate), CF grid mapping, FITS keys
             "dggs": {"name": "healpix", "refinement_level": level, "indexing_scheme": "ring",
                      "spatial_dimension": "pix"},
-            "grid_mapping": {"grid_mapping_name": "healpix", "refinement_level": level, "indexing_scheme": "ring"},
+            "grid_mapping": {"grid_mapping_name": "healpix", "refinement_level": level,
+                             "indexing_scheme": "ring"},
             "fits": {"PIXTYPE": "HEALPIX", "ORDERING": "RING", "NSIDE": self.nside, "INDXSCHM": "IMPLICIT",
                      "OBJECT": "FULLSKY", "COORDSYS": "C"},
         }
@@ -182,10 +181,12 @@ class GroupWriter:
         self.root, self.release, self.seed, self.geometry = root_dir(root), release, int(seed), geometry
         self.final = group_path(root, release, seed, geometry.pixelization)
         if self.final.exists() and not overwrite:
-            raise FileExistsError(f"{self.final} is already committed; pass overwrite=True (--force) to replace it")
+            raise FileExistsError(f"{self.final} is already committed; pass overwrite=True (--force) to "
+                                  "replace it")
         staging = self.root / "store" / STAGING
         staging.mkdir(parents=True, exist_ok=True)
-        self.path = staging / f"{release}-{self.seed:05d}-{geometry.pixelization}-{uuid.uuid4().hex[:12]}.zarr"
+        self.path = (staging
+                     / f"{release}-{self.seed:05d}-{geometry.pixelization}-{uuid.uuid4().hex[:12]}.zarr")
         self.components = list(components or products.COMPONENTS)
         self.checksums: dict[str, dict[str, str]] = {c: {} for c in self.components}
         self.group = zarr.open_group(str(self.path), mode="w", zarr_format=3)
@@ -222,9 +223,11 @@ class GroupWriter:
                           "stokes": labels if axis == "stokes" else None})
 
     def write(self, component: str, data, index: int | None = None, rows: slice | None = None) -> None:
-        """Write whole shards of one map (``index`` along its freq/stokes axis) and record their checksums."""
+        """Write whole shards of one map (``index`` along its freq/stokes axis) and record their
+        checksums."""
         if component not in self.checksums:
-            raise ValueError(f"component {component!r} is not part of this group ({', '.join(self.components)})")
+            raise ValueError(f"component {component!r} is not part of this group "
+                             f"({', '.join(self.components)})")
         g = self.geometry
         rows = rows or slice(0, g.shape[0])
         sh = g.shards()[0]
@@ -233,12 +236,14 @@ class GroupWriter:
         data = np.asarray(data, dtype=np.float32)
         want = (rows.stop - rows.start,) + g.shape[1:]
         if data.shape != want:
-            raise ValueError(f"{component}: data of shape {data.shape} for rows {rows.start}:{rows.stop}; need {want}")
+            raise ValueError(f"{component}: data of shape {data.shape} for rows {rows.start}:{rows.stop}; "
+                             f"need {want}")
         if not np.isfinite(data).all():
             raise ValueError(f"{component}: data holds NaN or infinite values")
         axis, labels = component_axis(component)
         if (axis is None) != (index is None) or (axis and not 0 <= index < len(labels)):
-            raise ValueError(f"{component}: index must be {'None' if axis is None else f'0..{len(labels) - 1}'}; got {index}")
+            raise ValueError(f"{component}: index must be "
+                             f"{'None' if axis is None else f'0..{len(labels) - 1}'}; got {index}")
         arr = self.group[component]
         sel = ((index,) if axis else ()) + (rows,)
         for r0 in range(rows.start, rows.stop, sh):

@@ -38,7 +38,8 @@ def main():
     shape, wcs = geometry.fullsky_geometry(args.res)
     lmax = S.default_lmax(S.as_map(enmap.zeros(shape, wcs)))
     th = theory_spectra(6000)
-    kappa = curvedsky.alm2map(curvedsky.rand_alm(th["kk"][: lmax + 1], lmax=lmax, seed=1), enmap.zeros(shape, wcs))
+    kappa = curvedsky.alm2map(curvedsky.rand_alm(th["kk"][: lmax + 1], lmax=lmax, seed=1),
+                              enmap.zeros(shape, wcs))
     rng = np.random.default_rng(0)
     src = enmap.ndmap((rng.random(shape) < 0.01) * rng.pareto(1.5, shape) * 20.0, wcs)
     alm = S.map2alm(kappa, lmax)
@@ -53,7 +54,8 @@ def main():
         ("bispectrum, lmax 1000, 10 bins (from alm)",
          lambda: S.bispectrum(None, S.default_edges(1000, 10), alm=_resize(alm, lmax, 1000))),
         ("squeezed bispectrum, lmax 1000 (from alm)",
-         lambda: S.squeezed_bispectrum(None, edges=S.default_edges(1000, 10, lmin=100), alm=_resize(alm, lmax, 1000))),
+         lambda: S.squeezed_bispectrum(None, edges=S.default_edges(1000, 10, lmin=100),
+                                       alm=_resize(alm, lmax, 1000))),
     ]
     for name, fn in cases:
         rows.append((label, name, *timeit(fn, args.repeat)))
@@ -68,10 +70,12 @@ def main():
         obs = S.observe(S.lens_patch(t, pk))
         return S.reconstruct_kappa(enmap.ndmap(obs, pk.wcs), th["lensed_tt"], lmax=lmax_cmb)
 
-    rows.append((label, f"lensing: lens + QE on the 20 deg patch {pk.shape[0]}^2, lmax {lmax_cmb}", *timeit(qe, args.repeat)))
+    rows.append((label, f"lensing: lens + QE on the 20 deg patch {pk.shape[0]}^2, lmax {lmax_cmb}",
+                 *timeit(qe, args.repeat)))
 
     # a 0.5' patch
-    pshape, pwcs = geometry.patch_geometry([[-args.patch_deg / 2, 0], [args.patch_deg / 2, args.patch_deg]], 0.5)
+    pshape, pwcs = geometry.patch_geometry([[-args.patch_deg / 2, 0], [args.patch_deg / 2, args.patch_deg]],
+                                           0.5)
     ell = np.arange(20001.0)
     ps = np.zeros_like(ell)
     ps[2:] = 1e-7 * (ell[2:] / 1000) ** -2
@@ -82,9 +86,11 @@ def main():
     pcases = [
         ("flat power spectrum", lambda: S.flat_power_spectrum(pm, edges=np.linspace(100, 20000, 60))),
         ("one-point PDF", lambda: S.one_point_pdf(pm)),
-        ("Minkowski, whole patch, 33 thresholds", lambda: S.minkowski_functionals(pm, np.linspace(-3, 5, 33), pixel_size=0.5)),
+        ("Minkowski, whole patch, 33 thresholds",
+         lambda: S.minkowski_functionals(pm, np.linspace(-3, 5, 33), pixel_size=0.5)),
         ("source counts", lambda: S.source_counts(psrc)),
-        ("flat bispectrum, 10 bins to l 10000", lambda: S.flat_bispectrum(pm, S.default_edges(10000, 10, lmin=100))),
+        ("flat bispectrum, 10 bins to l 10000",
+         lambda: S.flat_bispectrum(pm, S.default_edges(10000, 10, lmin=100))),
         ("lensing: lens + QE, lmax 3000", lambda: S.reconstruct_kappa(
             enmap.ndmap(S.observe(S.lens_patch(tcmb, pm)), pwcs), th["lensed_tt"])),
     ]

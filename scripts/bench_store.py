@@ -100,7 +100,8 @@ def peak_rss_gb():
 
 
 def run_child(code, *args):
-    out = subprocess.run([sys.executable, "-c", PEAK + code, *map(str, args)], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", PEAK + code, *map(str, args)], capture_output=True, text=True,
+                         check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -146,11 +147,12 @@ def main() -> None:
         print(f"| write one product into the store (staged, CRC-32 per shard, committed) | {t_store:.1f} s "
               f"({gb / t_store:.2f} GB/s) | - | {t_npy / t_store:.2f}x numpy.save speed |")
         print(f"| numpy.save of the same array (+ sync) | {t_npy:.1f} s ({gb / t_npy:.2f} GB/s) | - | 1 |")
-        print(f"| 1 deg cutout, mmdl.open_product + mmdl.cutout | {t_ours * 1e3:.0f} ms | {b_ours / 1e6:.1f} MB | 1 |")
+        print(f"| 1 deg cutout, mmdl.open_product + mmdl.cutout | {t_ours * 1e3:.0f} ms | "
+              f"{b_ours / 1e6:.1f} MB | 1 |")
         print(f"| same cutout, FITS read whole then cut | {t_whole:.2f} s | {b_whole / 1e6:.0f} MB | "
               f"{t_whole / t_ours:.0f}x slower |")
-        print(f"| same cutout, pixell read_map(box=...) on the FITS file | {t_box * 1e3:.0f} ms | {b_box / 1e6:.1f} MB | "
-              f"{t_box / t_ours:.1f}x |")
+        print(f"| same cutout, pixell read_map(box=...) on the FITS file | {t_box * 1e3:.0f} ms | "
+              f"{b_box / 1e6:.1f} MB | {t_box / t_ours:.1f}x |")
         del m
         if args.conversion_only or (not args.skip_conversion and args.res == 0.5):
             o = run_child(CONVERT_OURS, work)
@@ -158,9 +160,12 @@ def main() -> None:
             print()
             print("| CAR 0.5' -> HEALPix nside 8192, lmax 10000 | time | peak RSS |")
             print("|---|---|---|")
-            print(f"| mmdl (banded analysis, shard-wise synthesis into the store) | {o['time']:.0f} s | {o['peak_rss_gb']:.1f} GB |")
-            print(f"| pixell.reproject.map2healpix (in memory) | {p['time']:.0f} s | {p['peak_rss_gb']:.1f} GB |")
-            print(f"| ratio mmdl / pixell | {o['time'] / p['time']:.2f} | {o['peak_rss_gb'] / p['peak_rss_gb']:.2f} |")
+            print(f"| mmdl (banded analysis, shard-wise synthesis into the store) | {o['time']:.0f} s | "
+                  f"{o['peak_rss_gb']:.1f} GB |")
+            print(f"| pixell.reproject.map2healpix (in memory) | {p['time']:.0f} s | "
+                  f"{p['peak_rss_gb']:.1f} GB |")
+            print(f"| ratio mmdl / pixell | {o['time'] / p['time']:.2f} | "
+                  f"{o['peak_rss_gb'] / p['peak_rss_gb']:.2f} |")
             hp_ours = mmdl.open_product(0, "kappa", pixelization="healpix", root=work).values
             hp_pix = np.load(work / "pixell_hp.npy")
             rel = np.sqrt(np.mean((hp_ours - hp_pix) ** 2) / np.mean(hp_pix**2))

@@ -59,12 +59,14 @@ def test_report_renders_every_figure_and_notes_missing_components(store, tmp_pat
                  "--out", str(out), "--bispectrum-lmax", "150"]) == 0
     pngs = sorted(p.name for p in out.glob("*.png"))
     expected = {"maps.png", "power_spectra.png", "cross_correlation.png", "pdf.png", "minkowski.png",
-                "source_counts.png", "bispectrum.png", "bispectrum_squeezed.png", "lensing.png", "scatter.png"}
+                "source_counts.png", "bispectrum.png", "bispectrum_squeezed.png", "lensing.png",
+                "scatter.png"}
     assert expected <= set(pngs)
     page = (out / "index.html").read_text()
     assert set(re.findall(r"<img src='([^']+)'", page)) == set(pngs)
     assert "reference mock:0 has no radio" in page
-    # the table of distances: spectra, PDFs, Minkowski, counts, bispectra, r_l, lensing for the shared components
+    # the table of distances: spectra, PDFs, Minkowski, counts, bispectra, r_l, lensing for the shared
+    # components
     for stat in ("power spectrum", "one-point PDF", "Minkowski chi", "source counts", "bispectrum",
                  "cross-correlation r_l", "lensing reconstruction", "lensing foreground bias"):
         assert f"<td>{stat}</td>" in page, stat
@@ -87,12 +89,14 @@ def test_power_spectrum_figure_of_a_known_input_draws_its_cl(store):
     want = np.interp(lc, ell, ell * (ell + 1) * cl / (2 * np.pi))
     sel = lc > 30
     # log bins of relative width ~ 0.15: Knox error per bin <~ 25% at l = 30, falling with l
-    assert np.all(np.abs(dl[sel] / want[sel] - 1) < 4 * np.sqrt(2 / ((2 * lc[sel] + 1) * 0.15 * lc[sel])) + 0.02)
+    assert np.all(np.abs(dl[sel] / want[sel] - 1)
+                  < 4 * np.sqrt(2 / ((2 * lc[sel] + 1) * 0.15 * lc[sel])) + 0.02)
 
 
 def test_report_without_reference_and_bad_reference(store, tmp_path):
     root, _ = store
-    assert main(["report", "--root", str(root), "--seed", "0", "--reference", "mock", "--out", str(tmp_path / "x")]) == 2
+    assert main(["report", "--root", str(root), "--seed", "0", "--reference", "mock",
+                 "--out", str(tmp_path / "x")]) == 2
     assert main(["report", "--root", str(root), "--seed", "7", "--out", str(tmp_path / "y")]) == 2
 
 
@@ -111,7 +115,8 @@ def test_products_and_cutouts_carry_their_geometry_into_the_statistics(store):
     patch = S.as_map(cut)
     assert patch.kind == "patch" and patch.shape == cut.shape
     # the rebuilt WCS puts every pixel where the cutout's coordinates say
-    pos = np.degrees(enmap.pix2sky(patch.shape, patch.wcs, [[0, patch.shape[0] - 1], [0, patch.shape[1] - 1]]))
+    pos = np.degrees(enmap.pix2sky(patch.shape, patch.wcs,
+                                   [[0, patch.shape[0] - 1], [0, patch.shape[1] - 1]]))
     np.testing.assert_allclose(pos[0], cut["dec"].values[[0, -1]], atol=1e-6)
     np.testing.assert_allclose(np.mod(pos[1], 360), np.mod(cut["ra"].values[[0, -1]], 360), atol=1e-6)
     assert abs(patch.pixel_size[0] - RES) < 1e-9 and patch.pixel_size[1] < RES

@@ -59,7 +59,8 @@ def test_healpix_power_spectrum_and_cross_correlation():
     b = hp.synalm(cl, lmax=lmax)
     r_true = 0.6
     m1 = hp.alm2map(a, nside)
-    m2 = hp.alm2map(hp.almxfl(a, [r_true] * (lmax + 1)) + hp.almxfl(b, [np.sqrt(1 - r_true**2)] * (lmax + 1)), nside)
+    m2 = hp.alm2map(hp.almxfl(a, [r_true] * (lmax + 1)) + hp.almxfl(b, [np.sqrt(1 - r_true**2)] * (lmax + 1)),
+                    nside)
     out = S.all_spectra({"a": m1, "b": m2}, lmax=200)
     edges = np.arange(10, 201, 20)
     lc, gb = S.bin_spectrum(out[("a", "a")], edges)
@@ -91,7 +92,8 @@ def test_flat_power_spectrum_of_a_pixell_gaussian_patch():
     edges = np.linspace(300, 5000, 12)
     _lc, got, n = S.flat_power_spectrum(m, edges=edges)
     lmod = enmap.modlmap(shape, wcs)  # pixell's own |l| grid
-    want = np.array([np.interp(lmod[(lmod >= a) & (lmod < b)], ell, ps).mean() for a, b in itertools.pairwise(edges)])
+    want = np.array([np.interp(lmod[(lmod >= a) & (lmod < b)], ell, ps).mean()
+                     for a, b in itertools.pairwise(edges)])
     pull = (got - want) / (want * np.sqrt(2 / n))  # n counts both l and -l: conservative
     assert np.all(np.abs(pull) < 4)
 
@@ -236,10 +238,12 @@ def test_curved_bispectrum_gaussian_zero_and_local_type_amplitude():
         n = np.sum(wq * s0[a] * s0[b] * s0[c]) / (8 * np.pi)
         g = 6 if a == b == c else (2 if a == b or b == c else 1)
         v.append(g * np.sum(wq * s1[a] * s1[b] * s1[c]) / (8 * np.pi) / n**2)
-        tpl.append(2 * f * np.sum(wq * (s1[a] * s1[b] * s0[c] + s1[a] * s0[b] * s1[c] + s0[a] * s1[b] * s1[c]))
+        tpl.append(2 * f * np.sum(wq * (s1[a] * s1[b] * s0[c] + s1[a] * s0[b] * s1[c]
+                                        + s0[a] * s1[b] * s1[c]))
                    / (8 * np.pi) / n)
     tpl, v = np.array(tpl), np.array(v)
-    np.testing.assert_allclose(rg["N"], [np.sum(wq * s0[a] * s0[b] * s0[c]) / (8 * np.pi) for a, b, c in rg["bins"]],
+    np.testing.assert_allclose(rg["N"],
+                               [np.sum(wq * s0[a] * s0[b] * s0[c]) / (8 * np.pi) for a, b, c in rg["bins"]],
                                rtol=1e-6)
     np.testing.assert_allclose(S.bispectrum_variance(cl, rg), v, rtol=1e-6)
     chi2 = np.mean(rg["B"] ** 2 / v)
@@ -287,7 +291,8 @@ def test_flat_bispectrum_gaussian_zero_and_local_type_amplitude():
         ntri = np.sum(unit[a] * unit[b] * unit[c])
         g = 6 if a == b == c else (2 if a == b or b == c else 1)
         v.append(g * area * np.sum(wp[a] * wp[b] * wp[c]) / (n**4 * ntri**2))
-        tpl.append(2 * f * np.sum(wp[a] * wp[b] * unit[c] + wp[a] * unit[b] * wp[c] + unit[a] * wp[b] * wp[c]) / ntri)
+        tpl.append(2 * f * np.sum(wp[a] * wp[b] * unit[c] + wp[a] * unit[b] * wp[c] + unit[a] * wp[b] * wp[c])
+                   / ntri)
     tpl, v = np.array(tpl), np.array(v) / 2  # two realizations averaged
     chi2 = np.mean(np.mean([r["B"] for r in bg], 0) ** 2 / v)
     assert 0.5 < chi2 < 1.7, chi2
@@ -313,7 +318,8 @@ def test_quadratic_estimator_cross_spectrum_matches_input_kappa():
     for s in range(4):
         kap = enmap.rand_map(shape, wcs, th["kk"][None, None], seed=1 + s)
         lm = kap.modlmap()
-        phi = enmap.ifft(enmap.fft(kap) * np.where(lm > 0, 2 / np.maximum(lm, 1) ** 2, 0)).real  # kappa = -lap(phi)/2
+        # kappa = -lap(phi)/2
+        phi = enmap.ifft(enmap.fft(kap) * np.where(lm > 0, 2 / np.maximum(lm, 1) ** 2, 0)).real
         t = enmap.rand_map(shape, wcs, th["unlensed_tt"][None, None], seed=10 + s)
         obs = S.observe(lensing.lens_map(t, enmap.grad(phi), order=3), seed=s)
         kh, norm = S.reconstruct_kappa(enmap.ndmap(obs, wcs), th["lensed_tt"], norm=norm)
@@ -346,7 +352,8 @@ def test_knox_scatter_of_gaussian_realizations_matches_the_formula():
     lmax, nreal = 40, 120
     cl = theory(lmax)
     cls = np.array([S.power_spectrum(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=100 + i),
-                                                       enmap.zeros(shape, wcs)), lmax=lmax) for i in range(nreal)])
+                                                       enmap.zeros(shape, wcs)), lmax=lmax)
+                    for i in range(nreal)])
     err = np.sqrt(2 / (nreal - 1))  # sampling error of a variance from nreal realizations
     rel = cls.var(0, ddof=1)[2:] / S.knox_variance(cl)[2:]
     assert abs(rel.mean() - 1) < 3 * err / np.sqrt(len(rel))

@@ -9,6 +9,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pixell import enmap
+
+from mmdl.geometry import is_fullsky, row_dec, row_pixel_area
+from mmdl.store import MapGeometry
+
+try:
+    import xarray as xr
+except ImportError:  # pragma: no cover
+    xr = None
 
 ARCMIN = np.pi / 180 / 60
 
@@ -35,8 +44,6 @@ class SkyMap:
     def pixel_area(self) -> np.ndarray:
         """Solid angle [sr] of each pixel, broadcastable to ``data``: per row for CAR, a scalar otherwise."""
         if self.kind == "car":
-            from mmdl.geometry import row_pixel_area
-
             return row_pixel_area(self.shape, self.wcs)[:, None]
         if self.kind == "healpix":
             return np.asarray(4 * np.pi / (12 * self.nside**2))
@@ -49,16 +56,12 @@ class SkyMap:
 
     def enmap(self, data=None):
         """The data (or ``data``) as a pixell ndmap (CAR kinds with a WCS only)."""
-        from pixell import enmap
-
         if self.wcs is None:
             raise ValueError("this map has no WCS")
         return enmap.ndmap(np.asarray(self.data if data is None else data), self.wcs)
 
 
 def _patch_pixel_size(shape, wcs) -> tuple[float, float]:
-    from mmdl.geometry import row_dec
-
     dec = row_dec(shape, wcs)
     dy = abs(wcs.wcs.cdelt[1]) * 60
     dx = abs(wcs.wcs.cdelt[0]) * 60 * float(np.mean(np.cos(dec)))
@@ -71,10 +74,6 @@ def as_map(m, wcs=None, pixel_size=None, nside=None) -> SkyMap:
     from the length of a 1-D array."""
     if isinstance(m, SkyMap):
         return m
-    try:
-        import xarray as xr
-    except ImportError:  # pragma: no cover
-        xr = None
     if xr is not None and isinstance(m, xr.DataArray):
         return _from_dataarray(m)
     data = np.asarray(m, dtype=np.float64)
@@ -83,8 +82,6 @@ def as_map(m, wcs=None, pixel_size=None, nside=None) -> SkyMap:
         ps = np.broadcast_to(np.asarray(pixel_size, dtype=float), (2,))
         return SkyMap(data, "patch", wcs=wcs, pixel_size=(float(ps[0]), float(ps[1])))
     if wcs is not None:
-        from mmdl.geometry import is_fullsky
-
         if is_fullsky(data.shape, wcs):
             return SkyMap(data, "car", wcs=wcs)
         return SkyMap(data, "patch", wcs=wcs, pixel_size=_patch_pixel_size(data.shape, wcs))
@@ -98,27 +95,25 @@ def as_map(m, wcs=None, pixel_size=None, nside=None) -> SkyMap:
 
 
 def _from_dataarray(da) -> SkyMap:
-    from mmdl.store import MapGeometry
-
     geom = da.attrs.get("geometry")
     data = np.asarray(da.values, dtype=np.float64)
     if geom is None:
         if "dec" in da.coords and "ra" in da.coords:
             dy = abs(float(np.diff(da["dec"].values[:2])[0])) * 60
-            dx = abs(float(np.diff(da["ra"].values[:2])[0])) * 60 * float(np.cos(np.radians(da["dec"].values)).mean())
+            dx = (abs(float(np.diff(da["ra"].values[:2])[0])) * 60
+                  * float(np.cos(np.radians(da["dec"].values)).mean()))
             return SkyMap(data, "patch", pixel_size=(dy, dx))
         raise ValueError("the array carries no mmdl geometry attributes (open it with mmdl.open_product)")
     g = MapGeometry.from_attrs(geom)
     if g.pixelization == "healpix":
         if data.shape[-1] != g.shape[0]:
-            raise ValueError("a HEALPix cutout is not a full map; statistics need the whole sphere or a CAR patch")
+            raise ValueError("a HEALPix cutout is not a full map; statistics need the whole sphere or a "
+                             "CAR patch")
         return SkyMap(data, "healpix", nside=g.nside)
     wcs = g.wcs
     if tuple(data.shape[-2:]) == tuple(g.shape):
         return SkyMap(data, "car", wcs=wcs)
     # a cutout: rebuild its WCS from the full-sky one and the first pixel's position
-    from pixell import enmap
-
     dec0, ra0 = float(da["dec"].values[0]), float(da["ra"].values[0])
     full_shape = tuple(g.shape)
     y, x = enmap.sky2pix(full_shape, wcs, np.radians([dec0, ra0]))

@@ -21,7 +21,10 @@ from __future__ import annotations
 import functools
 import itertools
 
+import ducc0
+import healpy as hp
 import numpy as np
+from scipy.special import roots_legendre
 
 from mmdl.stats._maps import ARCMIN, as_map
 from mmdl.stats.spectra import flat_fft, flat_lgrid, map2alm, mask_correction
@@ -35,8 +38,6 @@ def default_edges(lmax: int, n: int = 12, lmin: int = 20) -> np.ndarray:
 @functools.lru_cache(maxsize=8)
 def _gauss_legendre(n: int):
     """Gauss-Legendre nodes and weights on [-1, 1] (scipy; numpy's leggauss is O(n^3))."""
-    from scipy.special import roots_legendre
-
     return roots_legendre(n)
 
 
@@ -77,14 +78,10 @@ def triangle_counts(edges, lmax: int | None = None, weights=None):
 def _gl_maps(alm, lmax, bins, nthreads=0):
     """Filtered maps (float32) of ``alm`` in each (lo, hi) of ``bins`` on the Gauss-Legendre grid that
     integrates triple products exactly, and the grid's quadrature weight per ring [sr per pixel]."""
-    import ducc0
-
     ntheta = int(3 * lmax // 2 + 2)
     nphi = 3 * lmax + 2
     wring = ducc0.sht.experimental.get_gridweights("GL", ntheta) / nphi
     ell = np.arange(lmax + 1)
-    import healpy as hp
-
     maps = []
     for lo, hi in bins:
         f = ((ell >= lo) & (ell < hi)).astype(float)
@@ -97,7 +94,8 @@ def _gl_maps(alm, lmax, bins, nthreads=0):
 
 def _triplets(nb, counts, rel=1e-9):
     top = counts.max()
-    return [(a, b, c) for a in range(nb) for b in range(a, nb) for c in range(b, nb) if counts[a, b, c] > rel * top]
+    return [(a, b, c) for a in range(nb) for b in range(a, nb) for c in range(b, nb)
+            if counts[a, b, c] > rel * top]
 
 
 def _integrals(maps, wring, triplets):
@@ -134,8 +132,6 @@ def bispectrum(m, edges=None, lmax: int | None = None, mask=None, alm=None, nthr
     """
     if alm is None:
         alm = map2alm(m, lmax, mask)
-    import healpy as hp
-
     lmax_a = hp.Alm.getlmax(len(alm))
     edges = default_edges(lmax_a) if edges is None else np.asarray(edges)
     lmax = int(min(lmax_a, edges[-1] - 1))
@@ -156,8 +152,6 @@ def squeezed_bispectrum(m, l1_bin=(30, 41), edges=None, lmax: int | None = None,
     """
     if alm is None:
         alm = map2alm(m, lmax, mask)
-    import healpy as hp
-
     lmax_a = hp.Alm.getlmax(len(alm))
     edges = default_edges(lmax_a, lmin=100) if edges is None else np.asarray(edges)
     lmax = int(min(lmax_a, edges[-1] - 1))
@@ -190,8 +184,6 @@ def triangle_counts_pairs(bins, lmax):
 def _truncate(alm, lmax_in, lmax_out):
     if lmax_in == lmax_out:
         return alm
-    import healpy as hp
-
     return hp.resize_alm(alm, lmax_in, lmax_in, lmax_out, lmax_out)
 
 
@@ -272,7 +264,8 @@ def bispectrum_distance(b1: dict, b2: dict, cl1=None, cl2=None) -> float:
     if cl1 is not None and cl2 is not None:
         var = bispectrum_variance(cl1, b1) + bispectrum_variance(cl2, b2)
         ok = var > 0
-        return float(np.sqrt(np.mean((b1["B"][ok] - b2["B"][ok]) ** 2 / var[ok]))) if ok.any() else float("nan")
+        return (float(np.sqrt(np.mean((b1["B"][ok] - b2["B"][ok]) ** 2 / var[ok]))) if ok.any()
+                else float("nan"))
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.abs(b1["B"] - b2["B"]) / np.abs(b2["B"])
     r = r[np.isfinite(r)]

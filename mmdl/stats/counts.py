@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mmdl.sky.units import uk_to_mjy
 from mmdl.stats._maps import as_map
 
 SQDEG_PER_SR = (180 / np.pi) ** 2
@@ -16,8 +17,6 @@ DEFAULT_FLUX_EDGES_MJY = np.geomspace(0.1, 10.0, 21)
 
 def pixel_fluxes(m, nu_ghz: float = 148.0, mask=None) -> np.ndarray:
     """Flux [mJy] of every pixel of a uK_CMB point-source map at ``nu_ghz`` [GHz] (inside ``mask > 0``)."""
-    from mmdl.sky.units import uk_to_mjy
-
     sm = as_map(m)
     flux = uk_to_mjy(sm.data, nu_ghz, sm.pixel_area())
     return flux if mask is None else flux[..., np.asarray(mask) > 0]

@@ -11,6 +11,7 @@ of filtered fields are formed on a 2x finer grid (Fourier zero-padding), so noth
 from __future__ import annotations
 
 import numpy as np
+from pixell import enmap, lensing
 
 from mmdl.stats._maps import ARCMIN, as_map
 from mmdl.stats.spectra import flat_lgrid, flat_power_spectrum
@@ -43,7 +44,8 @@ def observe(t, pixel_size=None, beam_fwhm_arcmin: float = PAPER["beam_fwhm_arcmi
 
 
 def _embed(x, shape2):
-    """Place a Fourier array (fft order) into a larger Fourier grid (zero-padding = band-limited upsampling)."""
+    """Place a Fourier array (fft order) into a larger Fourier grid (zero-padding = band-limited
+    upsampling)."""
     ny, nx = x.shape
     iy = np.fft.fftfreq(ny, 1 / ny).astype(int) % shape2[0]
     ix = np.fft.fftfreq(nx, 1 / nx).astype(int) % shape2[1]
@@ -72,7 +74,8 @@ def _filters(shape, pixel_size, cl_tt, cl_total, lmin, lmax):
     return ly, lx, lmod, c, inv
 
 
-def qe_normalization(shape, pixel_size, cl_tt, cl_total, lmin=PAPER["lmin"], lmax=PAPER["lmax"]) -> np.ndarray:
+def qe_normalization(shape, pixel_size, cl_tt, cl_total, lmin=PAPER["lmin"],
+                     lmax=PAPER["lmax"]) -> np.ndarray:
     """A(L) of the TT estimator for phi on the patch's Fourier grid [sr]; kappa noise N0 = L^4 A / 4."""
     ly, lx, _, c, inv = _filters(shape, pixel_size, cl_tt, cl_total, lmin, lmax)
     area = shape[0] * shape[1] * pixel_size[0] * pixel_size[1] * ARCMIN**2
@@ -129,15 +132,14 @@ def reconstruction_cross(kappa_hat, kappa_in, edges, pixel_size=None, window=Non
 
 
 def foreground_bias(cross_biased, cross_clean) -> np.ndarray:
-    """Percent bias 100 (C_L^{k_hat[T+fg] k} / C_L^{k_hat[T] k} - 1) of the reconstruction-input cross spectrum."""
+    """Percent bias 100 (C_L^{k_hat[T+fg] k} / C_L^{k_hat[T] k} - 1) of the reconstruction-input cross
+    spectrum."""
     return 100.0 * (np.asarray(cross_biased) / np.asarray(cross_clean) - 1.0)
 
 
 def lens_patch(t_unlensed, kappa, order: int = 3):
     """Lens a CAR patch (pixell ndmap, periodic) by a kappa patch on the same geometry:
     phi(L) = 2 kappa(L) / L^2, displacement grad phi, pixell ``lensing.lens_map``."""
-    from pixell import enmap, lensing
-
     sm = as_map(kappa)
     _, _, lmod = flat_lgrid(sm.shape, sm.pixel_size)
     kl = np.fft.fft2(sm.data)

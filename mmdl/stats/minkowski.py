@@ -17,6 +17,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import erfc
 
+from mmdl.geometry import row_dec
+from mmdl.stats._maps import as_map
+
 DEFAULT_THRESHOLDS = np.linspace(-4.0, 4.0, 41)
 
 
@@ -116,7 +119,8 @@ def minkowski_functionals(patch, thresholds=None, pixel_size=None, mask=None, pe
         dy, dx = (p / 60.0 for p in np.broadcast_to(np.asarray(pixel_size, float), (2,)))
     u = np.where(inside, u, -np.inf)
     corners = _corners(u, periodic)
-    cell_ok = np.ones(corners[0].shape, bool) if mask is None else np.logical_and.reduce(_corners(inside, periodic))
+    cell_ok = (np.ones(corners[0].shape, bool) if mask is None
+               else np.logical_and.reduce(_corners(inside, periodic)))
     area = cell_ok.sum() * dy * dx
     out = {"threshold": thresholds, "F": [], "U": [], "chi": []}
     for t in thresholds:
@@ -136,14 +140,10 @@ def minkowski_tiles(m, thresholds=None, tile: int = 128, n_tiles: int = 100, dec
     Returns the mean {"threshold", "F", "U", "chi"}, the per-tile standard error ("F_err", ...) and
     "n_tiles".
     """
-    from mmdl.stats._maps import as_map
-
     sm = as_map(m)
     if sm.kind == "healpix":
         raise ValueError("Minkowski tiles need a CAR map (open the product with pixelization='car')")
     data = sm.data if transform is None else np.asarray(transform(sm.data), dtype=float)
-    from mmdl.geometry import row_dec
-
     if sm.wcs is not None:
         dec = np.degrees(row_dec(sm.shape, sm.wcs))
         rows = np.flatnonzero(np.abs(dec) < dec_max)
@@ -162,13 +162,15 @@ def minkowski_tiles(m, thresholds=None, tile: int = 128, n_tiles: int = 100, dec
         raise ValueError("no tile fits the selected declination band")
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(starts), size=min(n_tiles, len(starts)), replace=False)
-    res = [minkowski_functionals(data[r:r + tile, c:c + tile], thresholds, pixel_size=pixel, normalise=normalise)
+    res = [minkowski_functionals(data[r:r + tile, c:c + tile], thresholds, pixel_size=pixel,
+                                 normalise=normalise)
            for r, c in (starts[i] for i in sorted(pick))]
     out = {"threshold": res[0]["threshold"], "n_tiles": len(res)}
     for k in ("F", "U", "chi"):
         stack = np.array([r[k] for r in res])
         out[k] = stack.mean(0)
-        out[k + "_err"] = stack.std(0, ddof=1) / np.sqrt(len(res)) if len(res) > 1 else np.zeros(stack.shape[1])
+        out[k + "_err"] = (stack.std(0, ddof=1) / np.sqrt(len(res)) if len(res) > 1
+                           else np.zeros(stack.shape[1]))
     return out
 
 

@@ -8,6 +8,8 @@ import itertools
 
 import numpy as np
 
+from mmdl.stats.spectra import bin_spectrum
+
 
 def knox_variance(cl, fsky: float = 1.0, delta_ell: float = 1.0, noise=0.0) -> np.ndarray:
     """Var(C_l) of a Gaussian field, ell = 0..lmax (per multipole, or for bins of width ``delta_ell``)."""
@@ -17,7 +19,8 @@ def knox_variance(cl, fsky: float = 1.0, delta_ell: float = 1.0, noise=0.0) -> n
 
 
 def knox_binned_variance(cl, edges, fsky: float = 1.0) -> np.ndarray:
-    """Var of the (2l+1)-weighted bin mean of C_l for a Gaussian field: 2 sum (2l+1) C_l^2 / (sum (2l+1))^2 / f_sky."""
+    """Var of the (2l+1)-weighted bin mean of C_l for a Gaussian field:
+    2 sum (2l+1) C_l^2 / (sum (2l+1))^2 / f_sky."""
     cl = np.asarray(cl, dtype=float)
     ell = np.arange(cl.shape[-1])
     out = []
@@ -40,8 +43,6 @@ def scatter_ratio(cls, edges, cl_theory=None, fsky: float = 1.0) -> dict:
     """Binned realization variance over the Knox expectation (from ``cl_theory``, default the mean of
     the realizations). Returns {"ell", "var", "knox", "ratio", "ratio_err"} with ratio_err the sampling
     error of a variance estimated from N realizations, sqrt(2 / (N - 1))."""
-    from mmdl.stats.spectra import bin_spectrum
-
     cls = np.asarray(cls, dtype=float)
     lc, binned = bin_spectrum(cls, edges)
     _, var = spectrum_scatter(binned)

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import itertools
 
+import healpy as hp
 import numpy as np
+from pixell import curvedsky
 
-from mmdl.stats._maps import ARCMIN, SkyMap, as_map, default_lmax
+from mmdl.stats._maps import ARCMIN, SkyMap, _patch_pixel_size, as_map, default_lmax
 
 
 def map2alm(m, lmax: int | None = None, mask=None, wcs=None) -> np.ndarray:
@@ -22,12 +24,8 @@ def map2alm(m, lmax: int | None = None, mask=None, wcs=None) -> np.ndarray:
     lmax = default_lmax(sm) if lmax is None else int(lmax)
     data = sm.data if mask is None else sm.data * np.asarray(mask)
     if sm.kind == "car":
-        from pixell import curvedsky
-
         return curvedsky.map2alm(sm.enmap(data), lmax=lmax)
     if sm.kind == "healpix":
-        import healpy as hp
-
         return hp.map2alm(data, lmax=lmax, iter=3)
     raise ValueError("map2alm needs a full-sky map (CAR or HEALPix); use flat_power_spectrum for patches")
 
@@ -44,8 +42,6 @@ def mask_correction(m, mask=None) -> float:
 
 def alm2cl(alm1, alm2=None) -> np.ndarray:
     """C_ell = sum_m Re(a1 a2*) / (2 ell + 1) for ell = 0..lmax."""
-    import healpy as hp
-
     return hp.alm2cl(alm1, alm2)
 
 
@@ -161,8 +157,6 @@ def flat_power_spectrum(m1, m2=None, edges=None, pixel_size=None, window=None):
 
 
 def _car_pixel_size(sm: SkyMap):
-    from mmdl.stats._maps import _patch_pixel_size
-
     return _patch_pixel_size(sm.shape, sm.wcs)
 
 
