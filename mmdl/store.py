@@ -28,10 +28,8 @@ from pathlib import Path
 
 import numpy as np
 import zarr
-from astropy.wcs import WCS
 
 from mmdl import __version__, products
-from mmdl.geometry import col_ra, row_dec
 
 DEFAULT_RELEASE = "mmdl"
 PIXELIZATIONS = ("car", "healpix")
@@ -84,6 +82,9 @@ class MapGeometry:
     def wcs(self):
         if self.wcs_header is None:
             raise ValueError("a HEALPix geometry has no WCS")
+        # lazy (astropy, pixell): the catalogue path (`mmdl ls`, open_catalog) imports this module
+        from astropy.wcs import WCS  # noqa: PLC0415
+
         return WCS(self.wcs_header)
 
     @property
@@ -94,6 +95,8 @@ class MapGeometry:
         """xarray coordinates of the map axes: CAR ``dec``, ``ra`` [deg]; none for HEALPix."""
         if self.pixelization != "car":
             return {}
+        from mmdl.geometry import col_ra, row_dec  # noqa: PLC0415 - lazy, as WCS above
+
         return {"dec": ("dec", np.degrees(row_dec(self.shape, self.wcs))),
                 "ra": ("ra", np.degrees(col_ra(self.shape, self.wcs)))}
 

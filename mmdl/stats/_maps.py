@@ -61,7 +61,7 @@ class SkyMap:
         return enmap.ndmap(np.asarray(self.data if data is None else data), self.wcs)
 
 
-def _patch_pixel_size(shape, wcs) -> tuple[float, float]:
+def patch_pixel_size(shape, wcs) -> tuple[float, float]:
     dec = row_dec(shape, wcs)
     dy = abs(wcs.wcs.cdelt[1]) * 60
     dx = abs(wcs.wcs.cdelt[0]) * 60 * float(np.mean(np.cos(dec)))
@@ -84,7 +84,7 @@ def as_map(m, wcs=None, pixel_size=None, nside=None) -> SkyMap:
     if wcs is not None:
         if is_fullsky(data.shape, wcs):
             return SkyMap(data, "car", wcs=wcs)
-        return SkyMap(data, "patch", wcs=wcs, pixel_size=_patch_pixel_size(data.shape, wcs))
+        return SkyMap(data, "patch", wcs=wcs, pixel_size=patch_pixel_size(data.shape, wcs))
     if data.ndim >= 1:
         npix = data.shape[-1]
         ns = nside or round(np.sqrt(npix / 12))
@@ -119,7 +119,7 @@ def _from_dataarray(da) -> SkyMap:
     y, x = enmap.sky2pix(full_shape, wcs, np.radians([dec0, ra0]))
     sub = wcs.deepcopy()
     sub.wcs.crpix -= [round(x), round(y)]
-    return SkyMap(data, "patch", wcs=sub, pixel_size=_patch_pixel_size(data.shape[-2:], sub))
+    return SkyMap(data, "patch", wcs=sub, pixel_size=patch_pixel_size(data.shape[-2:], sub))
 
 
 def default_lmax(sm: SkyMap) -> int:

@@ -14,7 +14,7 @@ import healpy as hp
 import numpy as np
 from pixell import curvedsky
 
-from mmdl.stats._maps import ARCMIN, SkyMap, _patch_pixel_size, as_map, default_lmax
+from mmdl.stats._maps import ARCMIN, SkyMap, as_map, default_lmax, patch_pixel_size
 
 
 def map2alm(m, lmax: int | None = None, mask=None, wcs=None) -> np.ndarray:
@@ -157,7 +157,7 @@ def flat_power_spectrum(m1, m2=None, edges=None, pixel_size=None, window=None):
 
 
 def _car_pixel_size(sm: SkyMap):
-    return _patch_pixel_size(sm.shape, sm.wcs)
+    return patch_pixel_size(sm.shape, sm.wcs)
 
 
 def binned_spectrum(m1, m2=None, edges=None, lmax: int | None = None, mask=None):
