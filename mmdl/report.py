@@ -24,6 +24,7 @@ import numpy as np
 from matplotlib.ticker import NullFormatter
 from pixell import enmap
 
+from mmdl import products
 from mmdl import stats as S
 from mmdl.products import component as spec
 from mmdl.readers.api import open_product
@@ -31,12 +32,12 @@ from mmdl.sky import normalize, theory_spectra
 from mmdl.stats.lensing import PAPER
 from mmdl.store import DEFAULT_RELEASE
 
-COMPONENTS = ("kappa", "ksz", "tsz", "cib", "radio")
+COMPONENTS = products.NETWORK_CHANNELS
 LABELS = {"kappa": r"$\kappa$", "ksz": "kSZ", "tsz": "tSZ", "cib": "CIB", "radio": "Radio"}
 UNITS = {"kappa": "", "ksz": r"$\mu$K", "tsz": r"$\mu$K", "cib": r"$\mu$K", "radio": r"$\mu$K"}
-SOURCES = ("cib", "radio")
-FOREGROUNDS = ("ksz", "tsz", "cib", "radio")
-SCATTER_COMPONENTS = ("kappa", "ksz", "cib")
+SOURCES = products.SOURCE_MAPS
+FOREGROUNDS = tuple(c for c in products.NETWORK_CHANNELS if c != "kappa")
+SCATTER_COMPONENTS = ("kappa", "ksz", "cib")  # the paper's figure of the realization scatter
 STYLE = {"main": {"ls": "-", "lw": 1.6, "color": "C0"}, "ref": {"ls": "--", "lw": 1.4, "color": "C1"}}
 FG_COLORS = {"ksz": "C2", "tsz": "C3", "cib": "C4", "radio": "C5", "all": "k"}
 
@@ -64,8 +65,8 @@ def parse_reference(text: str | None, default_release: str = "mmdl"):
         raise ValueError(f"--reference must look like RELEASE:SEED (e.g. mock:0); got {text!r}") from None
 
 
-def load_dataset(seed: int, release: str | None = None, root=None, frequency: int = 148,
-                 components=COMPONENTS) -> Dataset:
+def load_dataset(seed: int, release: str | None = None, root=None,
+                 frequency: int = products.REFERENCE_FREQUENCY_GHZ, components=COMPONENTS) -> Dataset:
     """Read the CAR maps of a realization (components with a frequency axis at ``frequency`` GHz)."""
     release = release or DEFAULT_RELEASE
     ds = Dataset(release, int(seed), f"{release}:{int(seed)}")
@@ -105,7 +106,7 @@ class Options:
     lens_apod_deg: float = 2.0
     lens_seed: int = 1234              # the unlensed CMB and noise (the same for both skies)
     pdf_bins: int = 80
-    frequency: int = 148
+    frequency: int = products.REFERENCE_FREQUENCY_GHZ
 
     def thresholds(self):
         a, b, n = self.mf_thresholds
@@ -234,8 +235,9 @@ def lensing_statistics(ds: Dataset, opts: Options, lmax_kappa: int | None = None
     return rec
 
 
-def scatter_statistics(seeds, release=None, root=None, components=SCATTER_COMPONENTS, frequency=148,
-                       reference_cl: dict | None = None, lmax=None) -> dict:
+def scatter_statistics(seeds, release=None, root=None, components=SCATTER_COMPONENTS,
+                       frequency=products.REFERENCE_FREQUENCY_GHZ, reference_cl: dict | None = None,
+                       lmax=None) -> dict:
     """Power-spectrum variance over ``seeds`` against Knox (with the reference's C_l when given,
     else the realizations' mean), per component."""
     out = {}
@@ -541,7 +543,7 @@ def plot_minkowski(main, ref, labels):
     return fig
 
 
-def plot_counts(main, ref, labels, frequency=148):
+def plot_counts(main, ref, labels, frequency=products.REFERENCE_FREQUENCY_GHZ):
     comps = [c for c in SOURCES if c in main["counts"]]
     fig, axes = _grid(max(1, len(comps)), size=(3.8, 3.0))
     lm, lr = _legend_labels(labels)

@@ -24,7 +24,13 @@ from pathlib import Path
 import healpy
 import numpy as np
 
-from mmdl.products import FREQUENCIES_GHZ, NETWORK_CHANNELS, SMOOTH_FIELDS, SOURCE_MAPS
+from mmdl.products import (
+    FREQUENCIES_GHZ,
+    NETWORK_CHANNELS,
+    REFERENCE_FREQUENCY_GHZ,
+    SMOOTH_FIELDS,
+    SOURCE_MAPS,
+)
 from mmdl.sky import jysr_to_uk, uk_to_jysr
 
 S10_RESCALE = {"tsz": 0.75, "cib": 0.75}
@@ -37,7 +43,7 @@ CATALOG_FREQUENCIES = FREQUENCIES_GHZ  # the six flux columns, GHz
 CIB_SPLIT_MJY = (1e-2, 3e2)  # LAMBDA's CIB files by 350 GHz flux: IRgal_S_1 brightest ... _10 faintest
 
 
-def map_file(component: str, nu_ghz: int = 148) -> str:
+def map_file(component: str, nu_ghz: int = REFERENCE_FREQUENCY_GHZ) -> str:
     """S10 file name of a component map ('kappa', 'tsz', 'ksz', 'cib', 'radio')."""
     if component == "kappa":
         return KAPPA_FILE
@@ -145,7 +151,7 @@ class S10Inputs:
         """alm (complex128) of a 148 GHz map in uK_CMB (kappa dimensionless), S10 rescaling applied."""
         m = healpy.read_map(self.directory / map_file(component), dtype=np.float64)
         if component != "kappa":
-            m *= S10_RESCALE.get(component, 1.0) * jysr_to_uk(148)
+            m *= S10_RESCALE.get(component, 1.0) * jysr_to_uk(REFERENCE_FREQUENCY_GHZ)
         return healpy.map2alm(m, lmax=lmax, iter=3)
 
     def sources(self, component: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -156,7 +162,7 @@ class S10Inputs:
         parts = [read_catalog(self.directory / f) for f in catalog_files(component)]
         ra = np.concatenate([p[0] for p in parts])
         dec = np.concatenate([p[1] for p in parts])
-        s148 = np.concatenate([p[2][:, CATALOG_FREQUENCIES.index(148)] for p in parts])
+        s148 = np.concatenate([p[2][:, CATALOG_FREQUENCIES.index(REFERENCE_FREQUENCY_GHZ)] for p in parts])
         s148 = s148 * S10_RESCALE.get(component, 1.0)
         if self.replicate:
             ra, dec, s148 = replicate_octants(ra, dec, s148)
@@ -171,7 +177,7 @@ def write_map(directory, component: str, m: np.ndarray) -> Path:
     it: Jy/sr with the S10 rescaling undone, float32, so :meth:`S10Inputs.alm` gives back ``m``."""
     unit = ""
     if component != "kappa":
-        m = m * uk_to_jysr(148) / S10_RESCALE.get(component, 1.0)
+        m = m * uk_to_jysr(REFERENCE_FREQUENCY_GHZ) / S10_RESCALE.get(component, 1.0)
         unit = "Jy/sr"
     path = Path(directory) / map_file(component)
     healpy.write_map(path, m.astype(np.float32), nest=False, column_units=unit, overwrite=True,

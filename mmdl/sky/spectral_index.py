@@ -13,18 +13,17 @@ from importlib import resources
 
 import numpy as np
 
-from mmdl.products import REFERENCE_FREQUENCY_GHZ
+from mmdl.products import REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
 from mmdl.sky.units import jysr_to_uk, uk_to_jysr
 
 _TABLE = json.loads(resources.files("mmdl.data").joinpath("spectral_indices.json").read_text())
 SPECTRAL_INDEX_FREQUENCIES_GHZ: tuple[int, ...] = tuple(_TABLE["frequencies_ghz"])
-SOURCE_COMPONENTS = ("cib", "radio")
 
 
 def spectral_index_table(component: str) -> tuple[np.ndarray, np.ndarray]:
     """(mean (5,), covariance (5, 5)) of the spectral index of ``component`` ('cib' or 'radio')."""
-    if component not in SOURCE_COMPONENTS:
-        raise ValueError(f"no spectral-index table for {component!r}; valid: {', '.join(SOURCE_COMPONENTS)}")
+    if component not in SOURCE_MAPS:
+        raise ValueError(f"no spectral-index table for {component!r}; valid: {', '.join(SOURCE_MAPS)}")
     t = _TABLE[component]
     return np.array(t["mean"], dtype=float), np.array(t["cov"], dtype=float)
 
