@@ -4,19 +4,28 @@ Not a simulation of the Universe: a seeded, cheap sky with the statistical trait
 must learn, on any CAR geometry (full sky or patch):
 
 - kappa: a lognormal field, kappa = lam (exp(g - var_g / 2) - 1), whose C_L equals the shipped
-  C_L^kk (the Gaussian g has the spectrum that the lognormal transform maps onto it);
+  C_L^kk (the Gaussian g has the spectrum that the lognormal transform maps onto it). kappa >= -lam
+  holds pixel by pixel before the full-sky projection back onto l <= lmax; after it the bound is no
+  longer exact (the projection moved pixels by <= 0.03 on a 4' sky, whose minimum was -0.54 lam);
 - haloes: Poisson draws in a few mass bins, dN/dM ~ M^-slope, tracing exp(b(M) g) with a bias that
   grows with mass;
-- tsz: a Gaussian profile per halo, FWHM theta(M) ~ M^(1/3), integrated Compton Y ~ M^(5/3), so
-  negative at 148 GHz and steeply rising with mass;
-- ksz: a Gaussian field correlated with kappa plus a random-sign term per halo (tau v ~ M);
+- tsz: per halo the line-of-sight projection of a beta-model pressure profile (beta = 1,
+  P ~ (1 + r^2 / r_c^2)^(-3/2), cut at r = 3 r_c; :func:`mmdl.sky.tsz.projected_beta_profile`)
+  with FWHM 2 theta_c = theta(M) ~ M^(1/3) (1.9 theta_c after the cut) and integrated Compton
+  Y ~ M^(5/3), painted in pixel space (:func:`paint_profiles`: each pixel its integral of the
+  profile, no band limit), so y >= 0 and the map <= 0 at 148 GHz everywhere;
+- ksz: a Gaussian field correlated with kappa plus a random-sign term per halo (tau v ~ M), painted
+  with the same profile as its tSZ;
 - cib / radio: point sources with power-law counts dN/dS ~ S^-gamma at 148 GHz, CIB many, faint and
   clustered (bias on g), radio rarer, brighter, weakly clustered; per-source spectral indices from the
   tabulated means and covariances give the fluxes at all six frequencies.
 
 Maps are at 148 GHz in uK_CMB (kappa dimensionless); source maps are catalogue fluxes binned into
-the pixel holding each source. ``write_s10`` writes the sky in the S10 file layout
-(:mod:`mmdl.s10_layout`: HEALPix Jy/sr maps, catalogue text files) that ``mmdl.train.s10`` reads.
+the pixel holding each source, so >= 0 at every frequency. The demo model was trained on the
+previous mock, whose halo profiles were Gaussians filtered in harmonic space at lmax (they rang
+to positive tSZ); it is retrained on this one separately. ``write_s10`` writes the sky in the S10
+file layout (:mod:`mmdl.s10_layout`: HEALPix Jy/sr maps, catalogue text files) that
+``mmdl.train.s10`` reads.
 """
 
 from __future__ import annotations
@@ -33,9 +42,10 @@ from mmdl import products, s10_layout
 from mmdl.catalog import commit
 from mmdl.geometry import is_fullsky, row_pixel_area
 from mmdl.sky import draw_spectral_indices, mjy_to_uk, theory_spectra, tsz_ratio, tsz_spectral_function
-from mmdl.sky.sources import bin_sources, pixel_index
+from mmdl.sky.sources import pixel_index
 from mmdl.sky.spectra import white_alm
 from mmdl.sky.spectral_index import SPECTRAL_INDEX_FREQUENCIES_GHZ
+from mmdl.sky.tsz import projected_beta_area, projected_beta_profile
 from mmdl.sky.units import T_CMB_K
 from mmdl.store import GroupWriter, MapGeometry
 
@@ -69,7 +79,8 @@ class MockConfig:
     mass_slope: float = 2.0  # dN/dM ~ M^-slope
     mass_bins: int = 4
     halo_bias_1e14: float = 6.0  # bias on g at 1e14 M_sun, scaling as (M / 1e14)^0.3
-    theta_1e14_arcmin: float = 2.0  # tsz/ksz profile FWHM at 1e14 M_sun, ~ M^(1/3)
+    theta_1e14_arcmin: float = 2.0  # tsz/ksz profile FWHM (2 core radii, uncut) at 1e14 M_sun, ~ M^(1/3)
+    profile_truncation: float = 3.0  # the profiles' pressure ends at r = 3 core radii
     y_1e14_arcmin2: float = 3e-5  # integrated Compton Y at 1e14 M_sun [arcmin^2], ~ M^(5/3)
     ksz_cluster_ratio: float = 0.25  # cluster |kSZ| / |tSZ_148| at 1e14 M_sun, ~ M^(-2/3)
     ksz_d3000_uk2: float = 1.5  # Gaussian kSZ D_l at l = 3000 [uK^2], D_l ~ (l / 3000)^0.3
@@ -187,20 +198,103 @@ def _analyze(m, shape, wcs, lmax) -> np.ndarray:
     return curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax)
 
 
-def gaussian_beam(fwhm_arcmin: float, lmax: int) -> np.ndarray:
-    sigma = fwhm_arcmin * ARCMIN / np.sqrt(8 * np.log(2))
-    ell = np.arange(lmax + 1)
-    return np.exp(-0.5 * ell * (ell + 1) * sigma**2)
+# ----------------------------------------------------------------------------- halo profiles
+
+SUBPIXEL_STEP = 0.3  # sub-sample spacing <= this many core radii (and <= half a pixel)
+STAMP_CHUNK = 1 << 22  # sub-samples evaluated at once
 
 
-def _filter(m: np.ndarray, fl: np.ndarray, shape, wcs, lmax: int) -> np.ndarray:
-    """m convolved with the isotropic filter fl(l): harmonic on the full sky, flat FFT on a patch."""
-    if is_fullsky(shape, wcs):
-        return _synthesize(curvedsky.almxfl(_analyze(m, shape, wcs, lmax), fl), shape, wcs)
-    em = enmap.ndmap(np.asarray(m, np.float64), wcs)
-    ell = enmap.modlmap(shape, wcs)
-    f = np.interp(ell, np.arange(len(fl)), fl, right=0.0)
-    return np.asarray(enmap.ifft(enmap.fft(em) * f).real)
+def _subsamples(shape, wcs, nsub: int):
+    """Centres of the CAR grid refined nsub times: dec [rad] (ny nsub,), ra [rad] (nx nsub,), and each
+    sub-row's area weight cos(dec) / its pixel row's mean cos(dec) (ny nsub,), so that the weights of a
+    pixel's nsub x nsub sub-samples sum to nsub^2."""
+    ny, nx = shape
+    y = (np.arange(ny * nsub) + 0.5) / nsub - 0.5
+    x = (np.arange(nx * nsub) + 0.5) / nsub - 0.5
+    dec = enmap.pix2sky(shape, wcs, [y, np.zeros(len(y))])[0]
+    ra = enmap.pix2sky(shape, wcs, [np.zeros(len(x)), x])[1]
+    cos = np.cos(dec).reshape(ny, nsub)
+    return dec, ra, (cos / cos.mean(axis=1, keepdims=True)).ravel()
+
+
+def paint_profiles(ra_deg, dec_deg, theta_c_arcmin, integrals, shape, wcs,
+                   x_max: float) -> np.ndarray:
+    """Maps (k, ny, nx) of n haloes at (ra, dec) [deg] (n,): each the projected beta profile
+    (:func:`mmdl.sky.tsz.projected_beta_profile`) of core radius theta_c [arcmin] (n,), truncated at
+    x_max core radii and scaled so that its integral over the sky is ``integrals`` (k, n) [map unit sr].
+
+    Pixel space, no band limit. A pixel holds its integral of the profile over its solid angle, divided
+    by that solid angle: the area-weighted (cos dec) mean of nsub x nsub sub-samples on the CAR grid
+    refined nsub times, nsub = ceil(pixel height / (SUBPIXEL_STEP theta_c)), at least 2 (doubled for
+    a disc over a pole), the profile taken at each sub-sample's true angular distance from the halo
+    (haversine). Only the sub-samples of the disc's bounding box are evaluated, so a halo costs
+    ~ (2 x_max / SUBPIXEL_STEP)^2 of them at any pixel size; haloes are vectorised per stamp size.
+    The flat-sky integral theta_c^2 :func:`projected_beta_area` normalises (the sphere's: < 1e-5 off
+    for discs under a degree). On the full sky RA wraps and a disc over a pole takes whole rings; on a
+    patch the part off the map is lost. (pixell's ``pointsrcs.sim_objects`` takes the profile at pixel
+    centres only, which misses a profile narrower than a pixel.)"""
+    shape = tuple(shape[-2:])
+    ny, nx = shape
+    full = is_fullsky(shape, wcs)
+    integrals = np.atleast_2d(np.asarray(integrals, np.float64))
+    ra, dec = np.radians(np.asarray(ra_deg, float)), np.radians(np.asarray(dec_deg, float))
+    theta_c = np.asarray(theta_c_arcmin, float) * ARCMIN
+    ddec, dra = np.radians(abs(wcs.wcs.cdelt[1])), np.radians(abs(wcs.wcs.cdelt[0]))
+    radius = x_max * theta_c
+    over_pole = np.abs(dec) + radius >= np.pi / 2  # the (dec, ra) grid is polar there: twice as fine
+    nsub = np.maximum(np.ceil(ddec / (SUBPIXEL_STEP * theta_c)), 2).astype(np.int64) * (1 + over_pole)
+    # halo in sub-sample coordinates; stamp half-sizes [sub-samples] that hold the disc of radius
+    # x_max theta_c: rows from the radius, columns from the cap's RA half-width asin(sin r / cos dec)
+    pix = enmap.sky2pix(shape, wcs, np.array([dec, ra]))
+    sy, sx = np.rint((pix + 0.5) * nsub - 0.5).astype(np.int64)
+    if full:
+        sx %= nx * nsub
+    ky = (radius * nsub // ddec).astype(np.int64) + 1
+    half_ra = np.arcsin(np.minimum(np.sin(radius) / np.maximum(np.cos(dec), 1e-300), 1.0))
+    kx = np.where(over_pole, nx * nsub, np.minimum(half_ra * nsub // dra + 1, nx * nsub)).astype(np.int64)
+    norm = 1.0 / (theta_c**2 * projected_beta_area(x_max))  # [sr^-1] per unit integral
+    flat, weight, owner = [], [], []
+    tables = {}
+    groups, inverse = np.unique(np.stack([nsub, ky, kx]), axis=1, return_inverse=True)
+    order = np.argsort(inverse.ravel(), kind="stable")
+    for (ns, gy, gx), members in zip(groups.T, np.split(order, np.cumsum(np.bincount(inverse.ravel()))[:-1]),
+                                     strict=True):
+        if ns not in tables:
+            tables[ns] = _subsamples(shape, wcs, int(ns))
+        dec_s, ra_s, w_s = tables[ns]
+        nys, nxs = ny * ns, nx * ns
+        dy = np.arange(-gy, gy + 1)
+        dx = np.arange(nxs) - nxs // 2 if full and 2 * gx + 1 >= nxs else np.arange(-gx, gx + 1)
+        chunks = min(len(members), -(-len(members) * len(dy) * len(dx) // STAMP_CHUNK))
+        for h in np.array_split(members, chunks):
+            rows, cols = sy[h, None] + dy, sx[h, None] + dx  # (m, Ry), (m, Rx) sub-sample indices
+            ok = ((rows >= 0) & (rows < nys))[:, :, None] & ((cols >= 0) & (cols < nxs) | full)[:, None, :]
+            wrapped = cols % nxs if full else np.clip(cols, 0, nxs - 1)
+            a = np.sin(0.5 * (dec_s[np.clip(rows, 0, nys - 1)] - dec[h, None])) ** 2
+            c = np.cos(dec_s[np.clip(rows, 0, nys - 1)]) * np.cos(dec[h, None])
+            b = np.sin(0.5 * (ra_s[wrapped] - ra[h, None])) ** 2
+            x = 2 * np.arcsin(np.sqrt(np.minimum(a[:, :, None] + c[:, :, None] * b[:, None], 1.0)))
+            f = projected_beta_profile(x / theta_c[h, None, None], x_max) * ok
+            f *= (w_s[np.clip(rows, 0, nys - 1)] * norm[h, None] / ns**2)[:, :, None]
+            # sum the sub-samples into the stamp's pixels, then place those on the map
+            py, px = rows // ns, cols // ns  # pixel rows, columns (unwrapped)
+            ly, lx = py - py[:, :1], px - px[:, :1]
+            npy, npx = int(ly.max()) + 1, int(lx.max()) + 1
+            local = (np.arange(len(h))[:, None, None] * npy + ly[:, :, None]) * npx + lx[:, None, :]
+            value = np.bincount(local.ravel(), f.ravel(), minlength=len(h) * npy * npx)
+            gy, gx = py[:, :1] + np.arange(npy), px[:, :1] + np.arange(npx)
+            gx = gx % nx if full else gx
+            keep = (value > 0).reshape(len(h), npy, npx)
+            flat.append((gy[:, :, None] * nx + gx[:, None, :])[keep])
+            weight.append(value[keep.ravel()])
+            owner.append(np.broadcast_to(h[:, None, None], keep.shape)[keep])
+    flat, owner = (np.concatenate(v).astype(np.int64) if v else np.zeros(0, np.int64) for v in (flat, owner))
+    weight = np.concatenate(weight) if weight else np.zeros(0)
+    pixels, index = np.unique(flat, return_inverse=True)
+    out = np.zeros((len(integrals), ny * nx))
+    for i, amp in enumerate(integrals):
+        out[i, pixels] = np.bincount(index, weights=weight * amp[owner], minlength=len(pixels))
+    return out.reshape((len(integrals),) + shape)
 
 
 # ----------------------------------------------------------------------------- point processes
@@ -236,7 +330,8 @@ def _tracer_weight(g: np.ndarray, var_g: float, bias: float) -> np.ndarray:
 # ----------------------------------------------------------------------------- the sky
 
 def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None) -> MockSky:
-    """Draw the mock sky for ``seed`` on a CAR geometry, band-limited at ``lmax`` (smooth fields).
+    """Draw the mock sky for ``seed`` on a CAR geometry: kappa and the Gaussian kSZ band-limited at
+    ``lmax``, the halo terms (tSZ, cluster kSZ) painted in pixel space, the sources binned.
 
     Every piece has its own stream, ``SeedSequence([seed, code])``, so e.g. the CIB of a seed does
     not change when the halo model does."""
@@ -265,30 +360,27 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
     edges = np.geomspace(cfg.m_min, cfg.m_max, cfg.mass_bins + 1)
     a = 1.0 - cfg.mass_slope
     frac = (edges[1:] ** a - edges[:-1] ** a) / (cfg.m_max**a - cfg.m_min**a)
-    halo_ra, halo_dec, halo_m = [], [], []
-    tsz = np.zeros(shape)
-    ksz_clusters = np.zeros(shape)
+    halo_ra, halo_dec, halo_m, halo_v = [], [], [], []
     for b in range(cfg.mass_bins):
         m_mid = np.sqrt(edges[b] * edges[b + 1])
         bias = cfg.halo_bias_1e14 * (m_mid / 1e14) ** 0.3
         iy, ix = poisson_points(_tracer_weight(g, var_g, bias), cfg.halo_density_deg2 * frac[b] * area_deg2,
                                 r)
-        n = len(iy)
-        u = r.uniform(size=n)
+        u = r.uniform(size=len(iy))
         lo, hi = edges[b] ** a, edges[b + 1] ** a
-        mass = (lo + u * (hi - lo)) ** (1.0 / a)
         ra, dec = pixel_positions(iy, ix, shape, wcs, r)
         halo_ra.append(ra)
         halo_dec.append(dec)
-        halo_m.append(mass)
-        # integrated signal per halo -> per-pixel surface brightness of a delta, then the profile
-        y_sr = cfg.y_1e14_arcmin2 * ARCMIN**2 * (mass / 1e14) ** (5 / 3)
-        t_int = float(tsz_spectral_function(148)) * T_CMB_K * 1e6 * y_sr  # uK sr
-        v = r.standard_normal(n)
-        k_int = cfg.ksz_cluster_ratio * np.abs(t_int) * (mass / 1e14) ** (-2 / 3) * v
-        beam = gaussian_beam(cfg.theta_1e14_arcmin * (m_mid / 1e14) ** (1 / 3), lmax)
-        tsz += _filter(bin_sources(ra, dec, t_int, shape, wcs) / area, beam, shape, wcs, lmax)
-        ksz_clusters += _filter(bin_sources(ra, dec, k_int, shape, wcs) / area, beam, shape, wcs, lmax)
+        halo_m.append((lo + u * (hi - lo)) ** (1.0 / a))
+        halo_v.append(r.standard_normal(len(iy)))
+    halo_ra, halo_dec, mass, v = (np.concatenate(x) for x in (halo_ra, halo_dec, halo_m, halo_v))
+    # integrated signal per halo [uK sr], painted with the projected beta profile in pixel space
+    y_sr = cfg.y_1e14_arcmin2 * ARCMIN**2 * (mass / 1e14) ** (5 / 3)
+    t_int = float(tsz_spectral_function(148)) * T_CMB_K * 1e6 * y_sr
+    k_int = cfg.ksz_cluster_ratio * np.abs(t_int) * (mass / 1e14) ** (-2 / 3) * v
+    theta_c = 0.5 * cfg.theta_1e14_arcmin * (mass / 1e14) ** (1 / 3)  # uncut FWHM = 2 core radii
+    tsz, ksz_clusters = paint_profiles(halo_ra, halo_dec, theta_c, [t_int, k_int], shape, wcs,
+                                       cfg.profile_truncation)
 
     # Gaussian kSZ, correlated with g per multipole
     d = cfg.ksz_d3000_uk2 * (np.maximum(ell, 1) / 3000.0) ** 0.3
@@ -310,8 +402,7 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
 
     maps = {"kappa": kappa.astype(np.float32), "ksz": ksz.astype(np.float32), "tsz": tsz.astype(np.float32)}
     sky = MockSky(seed=int(seed), shape=shape, wcs=wcs, lmax=int(lmax), maps=maps, catalogs=catalogs,
-                  haloes={"ra": np.concatenate(halo_ra), "dec": np.concatenate(halo_dec),
-                          "mass": np.concatenate(halo_m)}, config=cfg)
+                  haloes={"ra": halo_ra, "dec": halo_dec, "mass": mass}, config=cfg)
     for comp in products.SOURCE_MAPS:
         maps[comp] = sky.source_map(comp)  # 148 GHz, no cut
     return sky
@@ -332,7 +423,9 @@ def write_s10(sky: MockSky, directory, nside: int | None = None) -> Path:
     """Write ``sky`` (full sky) in the S10 layout (:mod:`mmdl.s10_layout`): kappa, ksz, tsz at 148 GHz
     as HEALPix RING maps through alm at ``sky.lmax`` (nside: the smallest power of 2 with
     lmax <= 1.5 nside, unless given), and the catalogues as text, so the S10 loader's conventions
-    give back the mock's own values."""
+    give back the mock's own values: the catalogues exactly, the smooth maps band-limited at lmax
+    (the halo terms too, which the mock paints in pixel space, so the files' tSZ rings above zero as
+    any alm round trip does)."""
     if not is_fullsky(sky.shape, sky.wcs):
         raise ValueError("write_s10 needs a full-sky mock (S10 files are full-sky HEALPix maps)")
     out = Path(directory)

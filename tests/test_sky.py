@@ -1,10 +1,11 @@
 import numpy as np
 import pytest
 from astropy import units as u
-from scipy import optimize
+from scipy import integrate, optimize
 
 from mmdl import sky
 from mmdl.sky import normalization, spectra, spectral_index, units
+from mmdl.sky.tsz import projected_beta_area, projected_beta_profile
 
 
 @pytest.mark.parametrize("nu", [30, 90, 148, 219, 277, 350, 545])
@@ -41,6 +42,24 @@ def test_tsz_null_and_values():
         assert sky.tsz_ratio(nu) == pytest.approx(ref_ratio[nu], abs=2e-3)
     # low-frequency (Rayleigh-Jeans) limit: f -> -2
     assert sky.tsz_spectral_function(0.1) == pytest.approx(-2.0, abs=1e-6)
+
+
+def test_projected_beta_profile_is_the_line_of_sight_integral_of_the_truncated_pressure():
+    x_max = 5.0
+
+    def pressure(r):
+        return (1 + r**2) ** -1.5
+
+    for x in (0.0, 0.3, 1.0, 2.5, 4.9):
+        los = 2 * integrate.quad(lambda l, x=x: pressure(np.hypot(x, l)), 0, np.sqrt(x_max**2 - x**2))[0]
+        assert projected_beta_profile(x, x_max) == pytest.approx(los, rel=1e-9)
+    assert projected_beta_profile(np.array([5.0, 6.0]), x_max).tolist() == [0.0, 0.0]
+    volume = integrate.quad(lambda r: 4 * np.pi * r**2 * pressure(r), 0, x_max)[0]
+    plane = integrate.quad(lambda x: 2 * np.pi * x * projected_beta_profile(x, x_max), 0, x_max)[0]
+    assert projected_beta_area(x_max) == pytest.approx(volume, rel=1e-9)
+    assert plane == pytest.approx(volume, rel=1e-6)
+    # untruncated: 2 / (1 + x^2), half maximum at one core radius
+    assert projected_beta_profile(1.0, 1e8) / projected_beta_profile(0.0, 1e8) == pytest.approx(0.5, rel=1e-6)
 
 
 def test_spectral_index_tables_equal_reference_files(resources_dir):
