@@ -6,7 +6,11 @@ table of summary distances.
 :func:`mmdl.open_product` (CAR; HEALPix-only products are converted lazily), computes every statistic
 of :mod:`mmdl.stats` the same way for both, and draws them side by side (solid: the realization,
 dashed: the reference). A reference lacking a component gets that panel skipped and a note on the
-page. ``seeds=[0, ..., 19]`` adds the realization-scatter figure. Matplotlib Agg; no torch.
+page. ``seeds=[0, ..., 19]`` adds the realization-scatter figure. Beyond the paper, three checks that
+the corrections cannot match by construction: the grid-axis power (stripes, tile seams), band moments
+against a Gaussian baseline with the reference's spectra, and the source-map pixel fractions (tables
+on the page, ``moments.png``), and a side-by-side cutouts figure (``cutouts.png``). Matplotlib Agg;
+no torch.
 """
 
 from __future__ import annotations
@@ -21,10 +25,11 @@ import healpy as hp
 import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.colors import TwoSlopeNorm
 from matplotlib.ticker import NullFormatter
 from pixell import enmap
 
-from mmdl import products
+from mmdl import geometry, products
 from mmdl import stats as S
 from mmdl.products import component as spec
 from mmdl.readers.api import open_product
@@ -107,6 +112,12 @@ class Options:
     lens_seed: int = 1234              # the unlensed CMB and noise (the same for both skies)
     pdf_bins: int = 80
     frequency: int = products.REFERENCE_FREQUENCY_GHZ
+    grid_patch: int = 256              # grid-axis power: square patches [px] within |dec| < grid_dec_max
+    grid_dec_max: float = 30.0
+    moment_bands: int = 4              # band moments: log bands from lmax / 30 to lmax
+    moment_seed: int = 4321            # the Gaussian baseline's draw
+    cutout_deg: float = 20.0           # side-by-side cutouts: size and centre declinations
+    cutout_decs: tuple = (0.0, -30.0, 60.0)
 
     def thresholds(self):
         a, b, n = self.mf_thresholds
@@ -157,9 +168,40 @@ def compute_statistics(ds: Dataset, opts: Options | None = None, pdf_ranges: dic
     sq_edges = S.default_edges(blmax, opts.bispectrum_bins, lmin=100)
     out["squeezed"] = {c: timed("squeezed", lambda a=a: S.squeezed_bispectrum(
         None, l1_bin=opts.squeezed_l1, edges=sq_edges, alm=_resize(a, lmax, blmax))) for c, a in alms.items()}
+    out["grid_axis"] = {c: timed("grid_axis", lambda m=m: S.grid_axis_power(
+        m, patch=opts.grid_patch, dec_max=opts.grid_dec_max, lmax=lmax)) for c, m in ds.maps.items()}
+    medges = S.band_edges(lmax, opts.moment_bands)
+    out["moments"] = {c: timed("moments", lambda c=c, a=a: S.band_moments(
+        alm=a, kappa_alm=None if c == "kappa" else alms.get("kappa"), lmax=lmax, edges=medges))
+        for c, a in alms.items()}
+    out["pixel_fractions"] = {c: S.source_pixel_fractions(m, opts.frequency)
+                              for c, m in ds.maps.items() if c in SOURCES}
     if "kappa" in ds.maps:
         out["lensing"] = timed("lensing", lambda: lensing_statistics(ds, opts, lmax))
     return out
+
+
+def gaussian_moments(ref: dict, opts: Options, timings: dict | None = None) -> dict:
+    """Band moments of the Gaussian baseline of every component of the reference's statistics: a
+    Gaussian (kappa, X) pair with the reference's C^kk, C^kX, C^XX (X alone where there is no kappa),
+    drawn with seed ``opts.moment_seed`` + the component's index."""
+    t0 = time.perf_counter()
+    cl, lmax, out = ref["cl"], ref["lmax"], {}
+    for i, c in enumerate(ref["components"]):
+        pair = c != "kappa" and "kappa" in ref["components"]
+        gk, gx = S.gaussian_pair_alm(cl["kappaxkappa"] if pair else None, cl[f"kappax{c}"] if pair else None,
+                                     cl[f"{c}x{c}"], lmax=lmax, seed=opts.moment_seed + i)
+        out[c] = S.band_moments(alm=gx, kappa_alm=gk, lmax=lmax, edges=ref["moments"][c]["edges"])
+    if timings is not None:
+        timings["moments"] = timings.get("moments", 0.0) + time.perf_counter() - t0
+    return out
+
+
+def moment_comparison(main: dict, ref: dict, gauss: dict) -> dict:
+    """Per component shared by both skies: :func:`mmdl.stats.compare_moments` of the realization's band
+    moments against the reference's, with the Gaussian baseline's."""
+    return {c: S.compare_moments(main["moments"][c], ref["moments"][c], gauss[c])
+            for c in main["components"] if c in ref["components"] and c in gauss}
 
 
 def _edges_range(centres):
@@ -436,6 +478,124 @@ def plot_maps(datasets: dict, labels: dict):
     return fig
 
 
+def sky_cutout(m, dec_deg: float, size_deg: float):
+    """The ``size_deg`` x ``size_deg`` (on the sky) cutout of a full-sky CAR ndmap centred on RA = 0 and
+    ``dec_deg``: (array, (dy, dx) pixel size [arcmin], extent (RA offset left, right, dec lo, hi) [deg]
+    with RA increasing to the left). The box shrinks to stay within the poles and the map."""
+    ny, nx = m.shape[-2:]
+    res_y, res_x = abs(m.wcs.wcs.cdelt[1]), abs(m.wcs.wcs.cdelt[0])
+    half = min(size_deg / 2, 90 - abs(dec_deg) - res_y)
+    dec = np.degrees(geometry.row_dec((ny, nx), m.wcs))
+    rows = np.flatnonzero(np.abs(dec - dec_deg) < half)
+    cosd = float(np.cos(np.radians(dec_deg)))
+    ncol = min(nx, max(2, round(2 * half / cosd / res_x)))
+    c0 = round(float(enmap.sky2pix((ny, nx), m.wcs, np.radians([dec_deg, 0.0]))[1])) - ncol // 2
+    cols = np.arange(c0, c0 + ncol) % nx
+    cut = np.asarray(m)[rows[0]:rows[-1] + 1][:, cols]
+    w = ncol * res_x * cosd / 2
+    ext = (w, -w, float(dec[rows[0]] - res_y / 2), float(dec[rows[-1]] + res_y / 2))
+    return cut, (res_y * 60, res_x * 60 * cosd), ext
+
+
+def _diverging_limits(values, symmetric):
+    """(vmin, vmax) around 0 from pooled values: symmetric for fields with no sign, else the 0.1 and
+    99.9 percentiles, each side at least 2 % of the other so that both signs stay visible."""
+    v = np.concatenate([np.ravel(x) for x in values])
+    lo, hi = np.quantile(v, [0.001, 0.999]) if v.size else (-1.0, 1.0)
+    if symmetric:
+        a = max(abs(lo), abs(hi)) or 1.0
+        return -a, a
+    a = max(abs(lo), abs(hi)) or 1.0
+    return min(lo, -0.02 * a), max(hi, 0.02 * a)
+
+
+def plot_cutouts(datasets: dict, labels: dict, stats: dict, opts: Options):
+    """Realization and reference side by side: the same cutouts of every component at each of
+    ``opts.cutout_decs``, one shared diverging colour scale per component (0 white: negative source
+    pixels and a tSZ that is not a decrement show), the cutout's own grid-axis ratio in each title
+    and the sky's (mean over patches +- scatter) on the row label."""
+    plt = _plt()
+    comps = [c for c in COMPONENTS if any(c in d.maps for d in datasets.values())]
+    keys = [k for k in ("main", "ref") if k in datasets]
+    decs = list(opts.cutout_decs)
+    ncol = len(decs) * len(keys)
+    fig = plt.figure(figsize=(2.5 * ncol + 0.9, 2.55 * len(comps)))
+    gs = fig.add_gridspec(len(comps), ncol + 1, width_ratios=[1.0] * ncol + [0.06], left=0.07, right=0.95,
+                          bottom=0.03, top=0.95, wspace=0.35, hspace=0.55)
+    axes = np.array([[fig.add_subplot(gs[i, j]) for j in range(ncol)] for i in range(len(comps))])
+    for i, c in enumerate(comps):
+        cuts = {(k, d): sky_cutout(datasets[k].maps[c], d, opts.cutout_deg)
+                for k in keys for d in decs if c in datasets[k].maps}
+        vmin, vmax = _diverging_limits([cut[0] for cut in cuts.values()], c in ("kappa", "ksz"))
+        norm = TwoSlopeNorm(vcenter=0.0, vmin=vmin, vmax=vmax)
+        im = None
+        for j, (d, k) in enumerate((d, k) for d in decs for k in keys):
+            ax = axes[i, j]
+            if (k, d) not in cuts:
+                ax.set_axis_off()
+                ax.text(0.5, 0.5, f"{labels[k]}: no {LABELS[c]}", ha="center", va="center", fontsize=8,
+                        transform=ax.transAxes)
+                continue
+            cut, px, ext = cuts[(k, d)]
+            r = S.axis_power_ratio(cut, px, lmax=stats[k]["lmax"]) if np.ptp(cut) > 0 else float("nan")
+            im = ax.imshow(cut, origin="lower", extent=ext, cmap="RdBu_r", norm=norm, interpolation="nearest")
+            rtxt = f"{r:.2f}" if np.isfinite(r) else "n/a"
+            ax.set_title(f"{labels[k]}\ndec {d:+.0f}: grid-axis {rtxt}", fontsize=7)
+            ax.tick_params(labelsize=6)
+            if j == 0:
+                ga = {kk: stats[kk]["grid_axis"].get(c) for kk in keys if c in stats[kk]["grid_axis"]}
+                txt = "\n".join(f"{'ref' if kk == 'ref' else 'real'} {g['ratio']:.2f}+-{g['scatter']:.2f}"
+                                 for kk, g in ga.items())
+                ax.set_ylabel(f"{LABELS[c]}\ngrid-axis (sky)\n{txt}", fontsize=7)
+        if im is not None:
+            cb = fig.colorbar(im, cax=fig.add_subplot(gs[i, ncol]))
+            cb.set_label(UNITS[c] or "dimensionless", fontsize=7)
+            cb.ax.tick_params(labelsize=6)
+    return fig
+
+
+MOMENT_LABELS = {"skewness": "skewness", "kurtosis": "kurtosis",
+                 "x2k": r"$\langle X^2\kappa\rangle/\sigma_X^2\sigma_\kappa$",
+                 "xk2": r"$\langle X\kappa^2\rangle/\sigma_X\sigma_\kappa^2$"}
+
+
+def plot_moments(main: dict, ref: dict | None, gauss: dict | None, labels: dict):
+    """Band moments per component (columns) and moment (rows): realization solid, reference dashed,
+    the Gaussian baseline dotted with the reference's Gaussian 1-sigma band around 0."""
+    comps = main["components"]
+    names = ("skewness", "kurtosis", "x2k", "xk2")
+    fig, axes = _grid(len(comps), rows=len(names), size=(3.2, 2.1))
+    lm, lr = _legend_labels(labels)
+    for i, c in enumerate(comps):
+        for r, k in enumerate(names):
+            ax = axes[r, i]
+            drawn = False
+            for key, st, lab in (("main", main, lm), ("ref", ref, lr)):
+                mo = None if st is None else st["moments"].get(c)
+                if mo is None or k not in mo:
+                    continue
+                ax.semilogx(mo["l"], mo[k], marker="o", ms=3, label=lab, **STYLE[key])
+                drawn = True
+                if key == "ref":
+                    sig = np.sqrt(mo["variance"][k])
+                    ax.fill_between(mo["l"], -sig, sig, color="gray", alpha=0.3, lw=0)
+            g = None if gauss is None else gauss.get(c)
+            if g is not None and k in g:
+                ax.semilogx(g["l"], g[k], ls=":", color="k", marker=".", label="Gaussian baseline")
+            if not drawn:
+                ax.set_axis_off()
+                continue
+            ax.axhline(0, color="gray", lw=0.6)
+            ax.set_ylabel(MOMENT_LABELS[k], fontsize=8)
+            if r == 0:
+                ax.set_title(LABELS[c], fontsize=10)
+                ax.legend(fontsize=6)
+            if r == len(names) - 1 or k == "kurtosis" and c == "kappa":
+                ax.set_xlabel(r"band $\ell$")
+    _layout(fig)
+    return fig
+
+
 def plot_power_spectra(main: dict, ref: dict | None, labels: dict):
     """D_l = l(l+1) C_l / 2 pi per component (top) and the ratio to the reference (bottom)."""
     comps = main["components"]
@@ -657,6 +817,11 @@ def plot_scatter(scatter: dict):
 FIGURES = (
     ("maps.png", ("Maps at 148 GHz: Mollweide views and 1x1 degree equatorial zooms "
                   "(the paper's map figure).")),
+    ("cutouts.png", ("Realization and reference side by side: the same cutouts of every component at three "
+                     "declinations, one colour scale per component (0 white, negative blue), the cutout's "
+                     "grid-axis power ratio in each title and the sky's on the row label.")),
+    ("moments.png", ("Band-filtered skewness, kurtosis and cross-moments with kappa; dotted: the Gaussian "
+                     "baseline, grey: the reference's Gaussian 1-sigma band.")),
     ("power_spectra.png", "Auto power spectra and their ratio to the reference."),
     ("cross_correlation.png", "Cross-correlation coefficients of kappa with the foregrounds."),
     ("pdf.png", "One-point PDFs of the maps divided by their standard deviation."),
@@ -671,8 +836,90 @@ FIGURES = (
 )
 
 
+def _pm(g):
+    return f"{g['ratio']:.3f} +- {g['scatter']:.3f} ({g['n_patches']} patches)" if g else "-"
+
+
+def check_tables(main: dict, ref: dict | None, moments: dict | None, labels: dict,
+                 frequency: int = products.REFERENCE_FREQUENCY_GHZ) -> list:
+    """The HTML tables of the checks that spectra and PDFs cannot be tuned to pass: (title, note,
+    header, rows) for the grid-axis power, the band moments against the Gaussian baseline and the
+    source-map pixel fractions."""
+    lm, lr = _legend_labels(labels)
+    tables = []
+    comps = main["components"]
+    ga = main["grid_axis"]
+    gb = {} if ref is None else ref["grid_axis"]
+    g0 = next(iter(ga.values()))
+    tables.append((
+        "Grid-axis power (stripes, tile seams)",
+        (f"FFT power on the grid axes (|kx| <= 1 or |ky| <= 1) over the off-axis power at the same |l|, "
+         f"isotropically tapered {g0['patch']}-px patches within |dec| < {g0['dec_max']:g} deg, l in "
+         f"[{g0['lmin']:.0f}, {g0['lmax']:.0f}]: ~1 for isotropic statistics; value +- scatter over "
+         f"patches (the error of the mean is scatter / sqrt(patches))."),
+        ["component", lm, lr],
+        [[c, _pm(ga.get(c)), _pm(gb.get(c))] for c in comps]))
+    if moments:
+        tables.append((
+            "Band moments against a Gaussian baseline",
+            ("Skewness, kurtosis and the cross-moments <X^2 kappa>, <X kappa^2> in multipole bands; "
+             "distance: rms over bands and moments of (m - m_ref) / sqrt(2 Var_Gauss,ref) (~1 for two skies "
+             "of the same near-Gaussian statistics). Baseline: a Gaussian (kappa, X) pair with the "
+             "reference's auto and cross spectra. Closer: distance < baseline's - 3 / sqrt(terms)."),
+            ["component", "distance (realization)", "distance (Gaussian baseline)", "margin",
+             "closer than Gaussian"],
+            [[c, f"{v['distance']:.3g}", f"{v['gaussian_distance']:.3g}", f"{v['margin']:.2f}",
+              "yes" if v["closer"] else "no"] for c, v in moments.items()]))
+    src = [c for c in SOURCES if c in main["pixel_fractions"]]
+    if src:
+        rows = []
+        for c in src:
+            for lab, st in ((lm, main), (lr, ref)):
+                f = None if st is None else st["pixel_fractions"].get(c)
+                if f is not None:
+                    rows.append([c, lab, f"{f['negative']:.4f}", f"{f['nonzero']:.4f}", f"{f['min_mjy']:.3g}",
+                                 f"{f['max_mjy']:.3g}"])
+        tables.append(("Source-map pixels",
+                       ("Fractions of the pixels that are negative and not exactly zero; pixel fluxes in mJy "
+                        f"at {frequency} GHz. A binned catalogue has no negative pixels and zeros between "
+                        "its sources."),
+                       ["component", "sky", "negative fraction", "non-zero fraction", "min [mJy]",
+                        "max [mJy]"], rows))
+    return tables
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+def checks_summary(main: dict, ref: dict | None, moments: dict | None) -> dict:
+    """The numbers of :func:`check_tables` for summary.json."""
+    out = {}
+    for key, st in (("realization", main), ("reference", ref)):
+        if st is None:
+            continue
+        out[key] = {"grid_axis": {c: {k: g[k] for k in ("ratio", "scatter", "error", "n_patches", "patch")}
+                                  for c, g in st["grid_axis"].items()},
+                    "pixel_fractions": st["pixel_fractions"],
+                    "band_moments": {c: {k: v for k, v in mo.items() if k != "variance"}
+                                     for c, mo in st["moments"].items()}}
+    if moments:
+        out["moments_vs_gaussian"] = moments
+    return _jsonable(out)
+
+
 def write_html(out: Path, title: str, rows: list[dict], figures: list[str], notes: list[str],
-               meta: dict) -> Path:
+               meta: dict, tables=()) -> Path:
     caption = dict(FIGURES)
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
              ("<style>body{font-family:sans-serif;max-width:1400px;margin:auto}table{border-collapse:collapse}"
@@ -688,6 +935,12 @@ def write_html(out: Path, title: str, rows: list[dict], figures: list[str], note
         for r in rows:
             parts.append(f"<tr><td>{html.escape(r['statistic'])}</td><td>{html.escape(r['component'])}</td>"
                          f"<td class='v'>{r['value']:.4g}</td><td>{html.escape(r['measure'])}</td></tr>")
+        parts.append("</table>")
+    for name, note, header, body in tables:
+        parts.append(f"<h2>{html.escape(name)}</h2><p>{html.escape(note)}</p><table><tr>"
+                     + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr>")
+        for r in body:
+            parts.append("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in r) + "</tr>")
         parts.append("</table>")
     for f in figures:
         parts.append(f"<h2>{html.escape(f.removesuffix('.png'))}</h2><figure><img src='{html.escape(f)}' "
@@ -749,6 +1002,14 @@ def build_report(seed: int, reference=None, root=None, release: str | None = Non
         figures.append(name)
 
     save("maps.png", plot_maps(datasets, labels))
+    stats = {"main": main} | ({"ref": ref} if ref is not None else {})
+    save("cutouts.png", plot_cutouts(datasets, labels, stats, opts))
+    gauss = moments = None
+    if ref is not None:
+        log("Gaussian baseline of the band moments ...")
+        gauss = gaussian_moments(ref, opts, timings)
+        moments = moment_comparison(main, ref, gauss)
+    save("moments.png", plot_moments(main, ref, gauss, labels))
     save("power_spectra.png", plot_power_spectra(main, ref, labels))
     if "kappa" in main["components"] and len(main["components"]) > 1:
         save("cross_correlation.png", plot_cross_correlation(main, ref, labels))
@@ -776,12 +1037,13 @@ def build_report(seed: int, reference=None, root=None, release: str | None = Non
         else:
             notes.append("scatter: skipped (fewer than two seeds hold kappa, ksz or cib)")
     rows = distances(main, ref) if ref is not None else []
-    (out / "summary.json").write_text(json.dumps({"rows": rows, "notes": notes, "timings_s": timings},
-                                                 indent=1))
+    (out / "summary.json").write_text(json.dumps({"rows": rows, "notes": notes, "timings_s": timings,
+                                                  "checks": checks_summary(main, ref, moments)}, indent=1))
     meta = {"realization": main_ds.label, "reference": labels.get("ref", "none"),
             "frequency": f"{opts.frequency} GHz", "lmax": lmax,
             "generated": time.strftime("%Y-%m-%d %H:%M:%S"),
             "compute time": f"{time.perf_counter() - t_start:.0f} s"}
-    path = write_html(out, f"mmdl validation report: {main_ds.label}", rows, figures, notes, meta)
+    path = write_html(out, f"mmdl validation report: {main_ds.label}", rows, figures, notes, meta,
+                      tables=check_tables(main, ref, moments, labels, opts.frequency))
     log(f"wrote {path} ({len(figures)} figures)")
     return path

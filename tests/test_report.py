@@ -70,7 +70,9 @@ def test_report_renders_every_figure_and_notes_missing_components(store, tmp_pat
     for stat in ("power spectrum", "one-point PDF", "Minkowski chi", "source counts", "bispectrum",
                  "cross-correlation r_l", "lensing reconstruction", "lensing foreground bias"):
         assert f"<td>{stat}</td>" in page, stat
-    assert "<td>radio</td>" not in page
+    summary = page[page.index("Summary distances"):]
+    summary = summary[:summary.index("</table>")]
+    assert "<td>radio</td>" not in summary  # no distance without a reference radio map
 
 
 def test_power_spectrum_figure_of_a_known_input_draws_its_cl(store):
@@ -120,3 +122,57 @@ def test_products_and_cutouts_carry_their_geometry_into_the_statistics(store):
     np.testing.assert_allclose(pos[0], cut["dec"].values[[0, -1]], atol=1e-6)
     np.testing.assert_allclose(np.mod(pos[1], 360), np.mod(cut["ra"].values[[0, -1]], 360), atol=1e-6)
     assert abs(patch.pixel_size[0] - RES) < 1e-9 and patch.pixel_size[1] < RES
+
+
+def test_report_checks_see_stripes_and_negative_source_pixels(store):
+    """A realization whose kSZ carries stripes (a random function of the column) and whose radio map
+    carries a diffuse zero-mean field: its grid-axis ratio and pixel fractions say so, the reference's
+    do not, and the cutouts figure prints the ratio in every panel title."""
+    from pixell import enmap
+
+    from mmdl.report import (
+        Dataset,
+        Options,
+        check_tables,
+        compute_statistics,
+        gaussian_moments,
+        moment_comparison,
+        plot_cutouts,
+    )
+
+    _root, truth = store
+    shape, wcs = geometry.fullsky_geometry(RES)
+    maps = truth[0][0]
+    rng = np.random.default_rng(3)
+    bad = dict(maps)
+    bad["ksz"] = maps["ksz"] + 0.5 * maps["ksz"].std() * rng.standard_normal(shape[1])[None, :]
+    bad["radio"] = maps["radio"] + 0.01 * rng.standard_normal(shape)
+    ref_ds = Dataset("ref", 0, "ref:0", {c: enmap.ndmap(maps[c], wcs) for c in ("kappa", "ksz", "radio")})
+    bad_ds = Dataset("bad", 0, "bad:0", {c: enmap.ndmap(bad[c], wcs) for c in ("kappa", "ksz", "radio")})
+    opts = Options(grid_patch=100, bispectrum_lmax=60)
+    ref, main = compute_statistics(ref_ds, opts), compute_statistics(bad_ds, opts)
+    g_ref, g_bad = ref["grid_axis"]["ksz"], main["grid_axis"]["ksz"]
+    assert abs(g_ref["ratio"] - 1) < 4 * g_ref["error"] + 0.05
+    assert g_bad["ratio"] - 1 > 4 * g_bad["error"] and g_bad["ratio"] > 1.5
+    assert ref["pixel_fractions"]["radio"]["negative"] == 0
+    frac = main["pixel_fractions"]["radio"]
+    assert 0.4 < frac["negative"] < 0.6 < frac["nonzero"] and frac["min_mjy"] < 0
+    cmp = moment_comparison(main, ref, gaussian_moments(ref, opts))
+    assert set(cmp) == {"kappa", "ksz", "radio"} and all(isinstance(v["closer"], bool) for v in cmp.values())
+    # the same radio sources plus a small diffuse field keep their non-Gaussian moments
+    assert cmp["radio"]["closer"]
+    labels = {"main": "bad:0", "ref": "ref:0 (reference)"}
+    tables = {t[0]: t for t in check_tables(main, ref, cmp, labels)}
+    assert {"Grid-axis power (stripes, tile seams)", "Band moments against a Gaussian baseline",
+            "Source-map pixels"} == set(tables)
+    ksz_row = next(r for r in tables["Grid-axis power (stripes, tile seams)"][3] if r[0] == "ksz")
+    assert ksz_row[1].startswith(f"{g_bad['ratio']:.3f}")
+    fig = plot_cutouts({"main": bad_ds, "ref": ref_ds}, labels, {"main": main, "ref": ref}, opts)
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert len(titles) == 3 * 2 * 3 and all("grid-axis" in t for t in titles)
+    # rows: kappa, ksz, radio; the striped kSZ cutouts (40 x 40 px at 30') stand out
+    ksz = [re.fullmatch(r"(.*)\ndec ([-+]\d+): grid-axis (\S+)", t).groups() for t in titles[6:12]]
+    r_bad = [float(r) for who, _, r in ksz if who == "bad:0"]
+    r_ref = [float(r) for who, _, r in ksz if who != "bad:0"]
+    assert len(r_bad) == len(r_ref) == 3, ksz
+    assert np.mean(r_bad) > 1.5 and np.mean(r_bad) > np.mean(r_ref) + 0.3, ksz

@@ -360,3 +360,184 @@ def test_knox_scatter_of_gaussian_realizations_matches_the_formula():
     out = S.scatter_ratio(cls, np.arange(2, lmax + 2, 6), cl_theory=cl)
     assert np.all(np.abs(out["ratio"] - 1) < 4 * out["ratio_err"])
     assert abs(out["ratio"].mean() - 1) < 3 * err / np.sqrt(len(out["ratio"]))
+
+
+# ----------------------------------------------------------------------------- grid-axis power
+
+def _red_sky(res, lmax, seed):
+    shape, wcs = geometry.fullsky_geometry(res)
+    ell = np.arange(lmax + 1.0)
+    cl = np.zeros(lmax + 1)
+    cl[2:] = (ell[2:] / 100.0) ** -2.5 + 0.05  # steep (kappa-like) then flat (shot-noise-like)
+    return curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=seed), enmap.zeros(shape, wcs))
+
+
+def test_grid_axis_power_is_one_for_an_isotropic_field_and_not_for_stripes_or_tiles():
+    m = _red_sky(8.0, 600, seed=0)  # 8' full sky, 63 patches of 128 px within |dec| < 30
+    iso = S.grid_axis_power(m, patch=128)
+    assert iso["n_patches"] > 50 and np.all(np.abs(iso["dec"]) < 30)
+    assert 0.05 < iso["scatter"] < 0.2
+    assert abs(iso["ratio"] - 1) < 3 * iso["error"], iso
+    rng = np.random.default_rng(0)
+    sd = float(np.std(m))
+    stripes = 0.1 * sd * rng.standard_normal(m.shape[1])[None, :]  # a random function of the column
+    striped = S.grid_axis_power(m + stripes, patch=128)
+    assert striped["ratio"] > 1.2 and striped["ratio"] - 1 > 8 * striped["error"], striped
+    # a rectangular tile pattern: offsets constant on 45 x 45 px tiles (seams along rows and columns)
+    ny, nx = m.shape
+    tiles = np.kron(rng.standard_normal((ny // 45 + 1, nx // 45 + 1)), np.ones((45, 45)))[:ny, :nx]
+    tiled = S.grid_axis_power(m + 0.5 * sd * tiles, patch=128)
+    assert tiled["ratio"] > 1.4 and tiled["ratio"] - 1 > 8 * tiled["error"], tiled
+
+
+def test_axis_power_ratio_of_flat_patches_and_the_taper():
+    rng = np.random.default_rng(1)
+    n = 256
+    k = np.fft.fftfreq(2 * n) * 2 * n
+    kk = np.hypot(*np.meshgrid(k, k, indexing="ij"))
+    # a steep P ~ k^-4 field cut out of a larger periodic one: its edges are not periodic
+    r_tapered, r_bare = [], []
+    for _ in range(4):
+        amp = np.where(kk > 0, kk, 1.0) ** -2
+        f = np.fft.ifft2(np.fft.fft2(rng.standard_normal((2 * n, 2 * n))) * amp).real
+        r_tapered.append(S.axis_power_ratio(f[:n, :n], (1.0, 1.0)))
+        r_bare.append(S.axis_power_ratio(f[:n, :n], (1.0, 1.0), window=np.ones((n, n))))
+    assert abs(np.mean(r_tapered) - 1) < 0.06, r_tapered
+    assert np.mean(r_bare) > 3  # untapered, the edges' discontinuity lands on the axes
+    w = S.radial_taper((64, 128), (2.0, 1.0))  # on the sky: a circle of radius 64 units
+    assert w[32, 64] == 1 and w[0, 0] == 0 and w[32, 0] < 0.01 and w[0, 64] < 0.01
+    # white noise plus white stripes of variance a^2: the ky = 0 row (one of the six axis lines)
+    # gains n a^2 per mode, R = 1 + n a^2 / 6
+    a = 0.1
+    r = [S.axis_power_ratio(rng.standard_normal((n, n)) + a * rng.standard_normal(n)[None, :], (1.0, 1.0),
+                            window=np.ones((n, n))) for _ in range(24)]
+    assert abs(np.mean(r) - (1 + n * a * a / 6)) < 0.08, np.mean(r)
+
+
+# ----------------------------------------------------------------------------- band moments
+
+def test_band_moments_of_a_gaussian_pair_are_zero_within_their_gaussian_errors():
+    lmax = 300
+    ell = np.arange(lmax + 1.0)
+    cl = np.zeros(lmax + 1)
+    cl[2:] = (ell[2:] / 100.0) ** -2.5
+    z = []
+    for s in range(6):
+        k, b = (curvedsky.rand_alm(cl, lmax=lmax, seed=s + off) for off in (0, 100))
+        x = 0.6 * k + 0.8 * b  # r = 0.6 with kappa
+        mo = S.band_moments(alm=x, kappa_alm=k, lmax=lmax)
+        assert np.all(np.abs(mo["r"] - 0.6) < 0.15)
+        for name in ("skewness", "kurtosis", "x2k", "xk2"):
+            z.append(mo[name] / np.sqrt(mo["variance"][name]))
+    z = np.concatenate(z)
+    # 96 z-scores: zero mean and unit variance if the Gaussian variances are right
+    assert np.all(np.abs(z) < 4.5) and 0.6 < np.mean(z**2) < 1.5, np.mean(z**2)
+    np.testing.assert_array_equal(mo["edges"], S.band_edges(lmax))
+    assert S.band_edges(1250).tolist()[0] == 42 and S.band_edges(1250)[-1] == 1251
+
+
+def _hermite_expectation(fn):
+    """E[fn(g)] for g ~ N(0, 1), by Gauss-Hermite quadrature (exact for polynomials)."""
+    x, w = np.polynomial.hermite_e.hermegauss(40)
+    return float(np.sum(w * fn(x)) / np.sqrt(2 * np.pi))
+
+
+def test_band_moments_of_known_non_gaussian_fields():
+    # flat, one band holding every mode: the moments are the pixel moments. Lognormal exp(s g):
+    # skewness (e^s2 + 2) sqrt(e^s2 - 1), excess kurtosis e^4s2 + 2 e^3s2 + 3 e^2s2 - 6
+    rng = np.random.default_rng(0)
+    g = rng.standard_normal((512, 512))
+    s = 0.25
+    e = np.exp(s * s)
+    mo = S.band_moments(S.as_map(np.exp(s * g), pixel_size=1.0), edges=(1, 1e9))
+    assert abs(mo["skewness"][0] / ((e + 2) * np.sqrt(e - 1)) - 1) < 0.03
+    assert abs(mo["kurtosis"][0] / (e**4 + 2 * e**3 + 3 * e**2 - 6) - 1) < 0.08
+    # chi-square X = g^2 - 1 against kappa = g: S = sqrt 8, K = 12, <X^2 k> = 0, <X k^2> / sqrt2 = 1
+    mo = S.band_moments(S.as_map(g**2 - 1, pixel_size=1.0), edges=(1, 1e9), kappa=g)
+    assert abs(mo["skewness"][0] / np.sqrt(8) - 1) < 0.03 and abs(mo["kurtosis"][0] / 12 - 1) < 0.08
+    assert abs(mo["x2k"][0]) < 0.08 and abs(mo["xk2"][0] / np.sqrt(2) - 1) < 0.03
+    # curved sky: y = x + a (x^2 - 1) of a band-limited Gaussian x (l <= 300, unit variance) is
+    # band-limited to 600; in the band [1, 601) its moments are those of the field, whose expectations
+    # follow from Gaussian moments of x (sampling scatter over 8 seeds: 0.008 in S, 0.05 in K)
+    shape, wcs = geometry.fullsky_geometry(8.0)
+    x = curvedsky.alm2map(curvedsky.rand_alm(np.r_[0.0, np.ones(300)], lmax=300, seed=3),
+                          enmap.zeros(shape, wcs))
+    area = np.broadcast_to(geometry.row_pixel_area(shape, wcs)[:, None], shape)
+    x = x / np.sqrt(np.average(x**2, weights=area))
+    a = 0.2
+    mo = S.band_moments(enmap.ndmap(x + a * (x**2 - 1), wcs), edges=(1, 601), lmax=600)
+
+    def y(t):
+        return t + a * (t * t - 1)
+
+    var = _hermite_expectation(lambda t: y(t) ** 2)
+    skew = _hermite_expectation(lambda t: y(t) ** 3) / var**1.5
+    kurt = _hermite_expectation(lambda t: y(t) ** 4) / var**2 - 3
+    assert abs(skew - (6 * a + 8 * a**3) / (1 + 2 * a * a) ** 1.5) < 1e-9  # the quadrature itself
+    assert abs(mo["skewness"][0] - skew) < 0.04 and abs(mo["kurtosis"][0] - kurt) < 0.25, (mo, skew, kurt)
+
+
+def _smooth_field(n, seed, width=2.0):
+    rng = np.random.default_rng(seed)
+    k = 2 * np.pi * np.fft.fftfreq(n)
+    kk = np.hypot(*np.meshgrid(k, k, indexing="ij"))
+    u = np.fft.ifft2(np.fft.fft2(rng.standard_normal((n, n))) * np.exp(-(kk * width) ** 2 / 2)).real
+    return u / u.std()
+
+
+def test_gaussian_baseline_tells_a_lognormal_realization_from_a_gaussian_one():
+    n, sig, px = 256, 0.5, 2.0
+    kref = _smooth_field(n, 1)
+    ref = S.as_map(np.exp(sig * kref), pixel_size=px)
+    # a lognormal realization of the same lognormal model: closer to the reference than the baseline
+    kl = _smooth_field(n, 2)
+    c = S.compare_to_gaussian(S.as_map(np.exp(sig * kl), pixel_size=px), ref, kappa=kl,
+                              reference_kappa=kref, seed=5)
+    assert c["closer"] and c["distance"] < 0.75 * c["gaussian_distance"], c
+    assert c["n_terms"] == 16 and c["moments"] == ["skewness", "kurtosis", "x2k", "xk2"]
+    # a Gaussian field with the reference's auto and cross spectra (another draw): not closer
+    gk, gx = S.gaussian_pair(S.as_map(kref, pixel_size=px), ref, seed=11)
+    c = S.compare_to_gaussian(gx, ref, kappa=gk, reference_kappa=kref, seed=5)
+    assert not c["closer"], c
+    # the baseline has the reference's spectra: binned auto and cross within sampling error
+    edges = np.linspace(200, 4000, 9)
+    for a, b, ga, gb in ((ref, ref, gx, gx), (kref, ref, gk, gx)):
+        _, want, nm = S.flat_power_spectrum(a, b, edges=edges, pixel_size=px)
+        _, got, _ = S.flat_power_spectrum(ga, gb, edges=edges, pixel_size=px)
+        _, aa, _ = S.flat_power_spectrum(a, a, edges=edges, pixel_size=px)
+        _, bb, _ = S.flat_power_spectrum(b, b, edges=edges, pixel_size=px)
+        assert np.all(np.abs(got - want) < 5 * np.sqrt((aa * bb + want**2) / nm)), (got, want)
+    # curved sky: the 2x2 draw has the requested correlation
+    lmax = 200
+    cl = np.r_[0.0, 0.0, np.ones(lmax - 1)]
+    k, x = S.gaussian_pair_alm(cl, 0.6 * cl, cl, lmax=lmax, seed=2)
+    r = hp.alm2cl(k, x)[2:].sum() / np.sqrt(hp.alm2cl(k)[2:].sum() * hp.alm2cl(x)[2:].sum())
+    assert abs(r - 0.6) < 4 * (1 - 0.36) / np.sqrt((lmax + 1) ** 2)
+
+
+# ----------------------------------------------------------------------------- source-map pixels
+
+def test_source_pixel_fractions_of_a_hand_made_map(car):
+    from mmdl.sky.units import mjy_to_uk
+
+    shape, wcs = car
+    area = enmap.pixsizemap(shape, wcs)
+    m = np.zeros(shape)
+    pos = [(100, 10), (200, 400), (300, 700), (337, 0), (500, 1300), (10, 5), (600, 600)]
+    neg = [(250, 250), (400, 1000), (337, 675)]
+    for iy, ix in pos:
+        m[iy, ix] = mjy_to_uk(1.5, 148, area[iy, ix])
+    for (iy, ix), f in zip(neg, (-0.1, -2.0, -0.5), strict=True):
+        m[iy, ix] = mjy_to_uk(f, 148, area[iy, ix])
+    out = S.source_pixel_fractions(enmap.ndmap(m, wcs), nu_ghz=148)
+    npix = shape[0] * shape[1]
+    assert out["n_pixels"] == npix
+    assert out["negative"] == 3 / npix and out["nonzero"] == 10 / npix and out["positive"] == 7 / npix
+    assert abs(out["min_mjy"] + 2.0) < 0.02 and abs(out["max_mjy"] - 1.5) < 0.015  # pixell vs mmdl areas
+    north = np.broadcast_to((geometry.row_dec(shape, wcs) > 0)[:, None], shape)
+    half = S.source_pixel_fractions(enmap.ndmap(m, wcs), mask=north)
+    n_north = int(north.sum())
+    assert half["n_pixels"] == n_north
+    # dec > 0 is rows 338-674 (row 337 is centred on the equator): (500, 1300), (600, 600), (400, 1000)
+    assert half["nonzero"] == 3 / n_north and half["negative"] == 1 / n_north
+    assert abs(half["min_mjy"] + 2.0) < 0.02
