@@ -115,8 +115,9 @@ class MockSky:
     lmax: int
     maps: dict
     catalogs: dict
-    haloes: dict  # ra, dec [deg], mass [M_sun]
+    haloes: dict  # ra, dec [deg], mass [M_sun], theta_c [arcmin], tsz and ksz integrals [uK sr]
     config: MockConfig
+    ksz_gaussian: np.ndarray | None = None  # the band-limited Gaussian part of ksz (ny, nx) [uK_CMB]
 
     def source_maps(self, component: str, flux_cut_mjy: float | None = None) -> np.ndarray:
         """``component`` ('cib'|'radio') at the six ``FREQUENCIES`` (6, ny, nx) [uK_CMB]; pixels whose
@@ -140,6 +141,23 @@ class MockSky:
     def alm(self, component: str, lmax: int | None = None) -> np.ndarray:
         """alm (complex128) of a smooth map (kappa, ksz, tsz at 148 GHz); full-sky mocks only."""
         return _analyze(self.maps[component], self.shape, self.wcs, lmax or self.lmax)
+
+    def harmonic_alm(self, component: str, lmax: int | None = None) -> np.ndarray | None:
+        """alm of the band-limited part of a smooth map (kappa; the Gaussian kSZ; tSZ has none:
+        None), the part that may be rotated in harmonic space; full-sky mocks only."""
+        if component == "tsz":
+            return None
+        m = self.ksz_gaussian if component == "ksz" else self.maps[component]
+        return _analyze(m, self.shape, self.wcs, lmax or self.lmax)
+
+    def paint_haloes(self, ra_deg, dec_deg, shape, wcs) -> dict:
+        """{"tsz", "ksz"}: the haloes' profiles (tSZ, and the cluster term of kSZ) painted at the
+        positions ``ra_deg, dec_deg`` [deg] (the haloes' own, or rotated ones) on ``shape, wcs``
+        [uK_CMB at 148 GHz], in pixel space (:func:`paint_profiles`)."""
+        h = self.haloes
+        tsz, ksz = paint_profiles(ra_deg, dec_deg, h["theta_c"], [h["tsz_int"], h["ksz_int"]], shape, wcs,
+                                  self.config.profile_truncation)
+        return {"tsz": tsz.astype(np.float32), "ksz": ksz.astype(np.float32)}
 
     def sources(self, component: str):
         """(ra, dec [deg], S_148 [mJy]) of 'cib' or 'radio' (the interface of
@@ -388,7 +406,8 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
     rho = cfg.ksz_kappa_corr
     own = white_alm(rng("ksz"), lmax)
     ksz_alm = curvedsky.almxfl(rho * white + np.sqrt(1 - rho**2) * own, np.sqrt(clksz))
-    ksz = _synthesize(ksz_alm, shape, wcs) + ksz_clusters
+    ksz_gaussian = _synthesize(ksz_alm, shape, wcs)
+    ksz = ksz_gaussian + ksz_clusters
 
     catalogs = {}
     for comp in products.SOURCE_MAPS:
@@ -402,7 +421,9 @@ def mock_sky(seed: int, shape, wcs, lmax: int, config: MockConfig | None = None)
 
     maps = {"kappa": kappa.astype(np.float32), "ksz": ksz.astype(np.float32), "tsz": tsz.astype(np.float32)}
     sky = MockSky(seed=int(seed), shape=shape, wcs=wcs, lmax=int(lmax), maps=maps, catalogs=catalogs,
-                  haloes={"ra": halo_ra, "dec": halo_dec, "mass": mass}, config=cfg)
+                  haloes={"ra": halo_ra, "dec": halo_dec, "mass": mass, "theta_c": theta_c,
+                          "tsz_int": t_int, "ksz_int": k_int},
+                  config=cfg, ksz_gaussian=ksz_gaussian.astype(np.float32))
     for comp in products.SOURCE_MAPS:
         maps[comp] = sky.source_map(comp)  # 148 GHz, no cut
     return sky

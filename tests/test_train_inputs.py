@@ -30,15 +30,28 @@ def test_s10_files_round_trip_to_the_mocks_car_maps(mock):
     assert inputs.nside == 256
     got = s10.rotated_sky(inputs, 0, 0, sky.shape, sky.wcs, LMAX)
     want = sky.network_maps(flux_cut_mjy=7.0)
-    # smooth maps: band-limited at lmax = 1.2 nside, through HEALPix (healpy map2alm, 3 iterations):
-    # residual RMS below 0.5 % of the map RMS
-    for c in range(3):
-        rel = np.sqrt(np.mean((got[c] - want[c]) ** 2) / np.mean(want[c] ** 2))
+    # smooth maps: the S10 files hold them band-limited at lmax = 1.2 nside (the mock's haloes are
+    # painted in pixel space, not band-limited), through HEALPix (healpy map2alm, 3 iterations):
+    # residual RMS below 0.5 % of the map RMS of the band-limited mock
+    for c, comp in enumerate(("kappa", "ksz", "tsz")):
+        band_limited = np.asarray(curvedsky.alm2map(sky.alm(comp, LMAX), enmap.zeros(sky.shape, sky.wcs)))
+        rel = np.sqrt(np.mean((got[c] - band_limited) ** 2) / np.mean(band_limited**2))
         assert rel < 5e-3, (c, rel)
     # sources: straight from the text catalogues into pixels, 0.75 undone/redone, 7 mJy cut
     for c in (3, 4):
         np.testing.assert_allclose(got[c], want[c], rtol=1e-5, atol=1e-6 * want[c].max())
     assert np.count_nonzero(got[3]) > 10000
+
+
+def test_a_rotated_mock_keeps_its_tsz_a_decrement_and_its_haloes_whole(mock):
+    sky, _ = mock
+    same = s10.rotated_sky(sky, 0, 0, sky.shape, sky.wcs, LMAX)
+    for c, comp in enumerate(("kappa", "ksz", "tsz")):  # no rotation: the mock's own maps
+        np.testing.assert_allclose(same[c], sky.maps[comp], atol=1e-4 * np.abs(sky.maps[comp]).max())
+    turned = s10.rotated_sky(sky, 45, 40, sky.shape, sky.wcs, LMAX)
+    assert turned[2].max() <= 0.0 and turned[2].min() < 0  # repainted, not rotated through alm
+    area = enmap.pixsizemap(sky.shape, sky.wcs)
+    np.testing.assert_allclose((turned[2] * area).sum(), (sky.maps["tsz"] * area).sum(), rtol=2e-3)
 
 
 def test_rotations_are_the_references_25():

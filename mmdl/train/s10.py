@@ -90,13 +90,25 @@ def rotated_sky(inputs, psi: float, theta: float, shape, wcs, lmax: int, alms: d
 
     ``inputs`` is an :class:`mmdl.s10_layout.S10Inputs` (or anything with its ``alm`` and
     ``sources``); ``alms`` caches the unrotated alm per component across rotations. One component is
-    in memory at a time besides the cache."""
+    in memory at a time besides the cache. A mock sky (:class:`mmdl.mock.MockSky`, which has
+    ``paint_haloes``) rotates only the band-limited parts of its smooth maps in harmonic space and
+    repaints its haloes at their rotated positions in pixel space, as sources are placed, so that
+    its tSZ stays a decrement (no band-limited ringing)."""
     alms = {} if alms is None else alms
     out = np.empty((len(NETWORK_CHANNELS),) + tuple(shape[-2:]), np.float32)
+    painted = {}
+    if hasattr(inputs, "paint_haloes"):
+        ra, dec = rotate_positions(inputs.haloes["ra"], inputs.haloes["dec"], psi, theta)
+        painted = inputs.paint_haloes(ra, dec, shape, wcs)
     for comp in SMOOTH_FIELDS:
         if comp not in alms:
-            alms[comp] = inputs.alm(comp, lmax)
-        out[NETWORK_CHANNELS.index(comp)] = synthesize_rows(rotate_alm(alms[comp], psi, theta), shape, wcs)
+            alms[comp] = inputs.harmonic_alm(comp, lmax) if painted else inputs.alm(comp, lmax)
+        m = np.zeros(tuple(shape[-2:]), np.float32)
+        if alms[comp] is not None:
+            m += synthesize_rows(rotate_alm(alms[comp], psi, theta), shape, wcs)
+        if comp in painted:
+            m += painted[comp]
+        out[NETWORK_CHANNELS.index(comp)] = m
     for comp in SOURCE_MAPS:
         ra, dec, s148 = inputs.sources(comp)
         ra, dec = rotate_positions(ra, dec, psi, theta)
