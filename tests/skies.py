@@ -109,5 +109,6 @@ def tiny_calibration(shape=(675, 1350), lmax=312) -> dict:
         "mix_ksz_alpha": 0.5 * np.exp(-ell / 100.0), "mix_ksz_beta": 1.0 + 0.05 * np.sin(ell / 30.0),
         "src_cib_in": fluxes, "src_cib_out": 0.8 * fluxes, "src_cib_peaks": np.int64(0),
         "src_radio_in": fluxes, "src_radio_out": 1.5 * fluxes, "src_radio_peaks": np.int64(1),
-        "mix_radio_alpha": 1e-3 * np.exp(-ell / 50.0), "mix_radio_beta": np.ones(lmax + 1),
+        "mix_tsz_alpha": 1e-3 * np.exp(-ell / 50.0), "mix_tsz_beta": np.ones(lmax + 1),
+        "version": np.int64(2),
     }

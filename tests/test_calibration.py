@@ -22,7 +22,7 @@ def test_the_shipped_demo_calibration_round_trips(tmp_path):
 def test_every_kind_of_correction_is_parsed():
     cal = Calibration.from_arrays(tiny_calibration())
     assert set(cal.transfer_2d) == {"kappa"} and set(cal.transfer_1d) == {"kappa", "tsz"}
-    assert set(cal.pixel_tables) == {"ksz"} and set(cal.mixing) == {"ksz", "radio"}
+    assert set(cal.pixel_tables) == {"ksz"} and set(cal.mixing) == {"ksz", "tsz"}
     assert cal.to_arrays().keys() == tiny_calibration().keys()
     assert not Calibration() and Calibration.coerce(None).keys() == []
 
@@ -31,10 +31,16 @@ def test_every_kind_of_correction_is_parsed():
     ({"tf3d_kappa": np.ones(3)}, "unknown calibration key 'tf3d_kappa'"),
     ({"tf1d_cib": np.ones(3)}, "tf1d corrections apply to kappa, ksz, tsz"),
     ({"mix_kappa_alpha": np.ones(3), "mix_kappa_beta": np.ones(3)}, "mix corrections apply to ksz"),
+    ({"version": 2, "mix_radio_alpha": np.ones(3), "mix_radio_beta": np.ones(3)},
+     "mix corrections apply to ksz, tsz$"),
+    ({"mix_radio_alpha": np.ones(3), "mix_radio_beta": np.ones(3)}, "version 1.*recalibrate"),
+    ({"pix_tsz_in": np.arange(3.0), "pix_tsz_out": np.arange(3.0)}, "applied first in version 1"),
+    ({"version": 3, "tf1d_ksz": np.ones(3)}, "calibration version 3"),
     ({"tf2d_tsz_py": np.ones(3)}, "tf2d_tsz lacks _px"),
     ({"src_radio_in": np.ones(3), "src_radio_peaks": np.array(1)}, "src_radio lacks _out"),
     ({"tf1d_ksz": np.array([1.0, np.nan])}, "must be a finite 1-D array"),
-    ({"pix_tsz_in": np.array([1.0, 0.0]), "pix_tsz_out": np.ones(2)}, "pix_tsz_in must be increasing"),
+    ({"version": 2, "pix_tsz_in": np.array([1.0, 0.0]), "pix_tsz_out": np.ones(2)},
+     "pix_tsz_in must be increasing"),
 ])
 def test_bad_calibrations_are_refused_with_the_key_named(arrays, message):
     with pytest.raises(ValueError, match=message):

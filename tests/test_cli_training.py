@@ -7,6 +7,7 @@ import pytest
 import zarr
 
 import mmdl
+from mmdl import products
 from mmdl.cli import main
 
 RECIPE = """
@@ -99,11 +100,12 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     skies = [mock_sky(s, shape, wcs, 312, cfg) for s in (10, 11)]
     refs = [s.network_maps(7.0) for s in skies]
     # unsmoothed filters (a random-weight network's spectra have sharp tile harmonics, which the
-    # paper's sigma_l = 10 smooths over): the mixing is linear, so on the calibration seeds the
-    # pipeline must give the references' mean spectra exactly if it applies what was fitted
+    # paper's sigma_l = 10 smooths over): the filters and the mixing are linear, so on the
+    # calibration seeds the pipeline must give the references' mean kappa and ksz spectra exactly if
+    # it applies what was fitted
     cal, report = calibrate_model(model, tmp_path / "work", 16.0, 312, seeds=(0, 1), preset=str(preset),
                                   references=refs, sigma_l=1e-3)
-    assert "kappa" in cal.transfer_1d and {"ksz", "radio"} <= set(cal.mixing)
+    assert "kappa" in cal.transfer_1d and set(cal.mixing) == {"ksz", "tsz"}  # no source maps
     assert {"cib", "radio"} <= set(cal.source_tables) and "tsz" in cal.pixel_tables
     assert not cal.transfer_1d_applies("ksz") and report["radio"]["ref_nonzero_fraction"] > 0
     # the pipeline, run with the calibration, gives the calibration seeds the references' r and power
@@ -118,11 +120,27 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
         real = Realization(seed, preset=str(preset), root=tmp_path / "run", model=str(calibrated))
         real.run(stop_after="corrections", progress=False)
         got.append(_r_and_power([a[:] for a in real.workdir.channels("corrected")], 312))
+    # the physics the corrections keep, pixel by pixel, in the stored products of the last seed:
+    # sources >= 0 at every frequency, tSZ a decrement at 148 GHz (the mock's y >= 0, the pixel
+    # table last), totals the sum of their parts
+    real.run(progress=False)
+    prod = {p.key: mmdl.open_product(1, p.component, p.frequency, stokes=p.stokes,
+                                     root=tmp_path / "run").values for p in products.PRODUCTS}
+    for nu in products.FREQUENCIES_GHZ:
+        assert prod[f"cib_{nu:03d}"].min() >= 0 and prod[f"radio_{nu:03d}"].min() >= 0, nu
+        parts = (prod["cmb_T"] + prod["ksz"] + prod[f"tsz_{nu:03d}"] + prod[f"cib_{nu:03d}"]
+                 + prod[f"radio_{nu:03d}"])
+        np.testing.assert_allclose(prod[f"total_{nu:03d}"], parts, rtol=1e-5, atol=1e-3)
+    assert prod["tsz_148"].max() <= 0.0 and prod["tsz_148"].min() < 0
+    assert 0 < np.mean(prod["radio_148"] > 0) < 0.5  # sparse: no diffuse field added
     want = [_r_and_power(r, 312) for r in refs]
     r_got, r_want = np.mean([g[0] for g in got], 0), np.mean([w[0] for w in want], 0)
     p_got, p_want = np.mean([g[1] for g in got], 0), np.mean([w[1] for w in want], 0)
-    np.testing.assert_allclose(r_got, r_want, atol=0.01)
-    np.testing.assert_allclose(p_got / p_want, 1.0, atol=0.01)
+    # the linear corrections are exact: kappa's power, ksz's power and r (its mixing within bounds);
+    # tSZ ends on a pixel table and the source maps get no additive correction, so neither is forced
+    assert report["ksz"]["mix"]["clipped_fraction"] == 0
+    np.testing.assert_allclose(r_got[0], r_want[0], atol=0.01)
+    np.testing.assert_allclose(p_got[:2] / p_want[:2], 1.0, atol=0.01)
     # the command, against an S10 directory written from the first sky
     write_s10(skies[0], tmp_path / "s10")
     assert main(["calibrate", "--model", str(calibrated), "--preset", str(preset), "--seeds", "0-1",

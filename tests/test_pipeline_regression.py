@@ -1,11 +1,14 @@
-"""The tiny calibrated pipeline against figures recorded before the issue-14 refactor.
+"""The tiny calibrated pipeline against recorded figures: a guard against unintended change.
 
 ``tests/data/tiny_products.json`` holds, per product of seed 3 of the tiny preset with a model
 that carries every kind of correction (``skies.tiny_calibration``), the float64 sum, the sum of
-squares and 16 fixed pixels, as the pipeline produced them before its modules were reorganised.
-The refactor promised no behaviour change; this test holds it to that (to float32 rounding, so
-that other CPUs' arithmetic passes; on the machine that recorded them the arrays were identical:
-``scripts/product_digest.py``)."""
+squares and 16 fixed pixels. They were recorded before the issue-14 refactor, which promised no
+behaviour change and kept them (bit-identical arrays on the recording machine:
+``scripts/product_digest.py``), and recorded again for the deliberate changes of issue 15 (the
+pixel tables applied last, negative source fluxes zeroed, no mixing of source maps). Record them
+anew only for a change meant to alter the products: ``python tests/test_pipeline_regression.py DIR``.
+Compared to float32 rounding, so that other CPUs' arithmetic passes.
+"""
 
 import json
 

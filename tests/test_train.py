@@ -149,8 +149,10 @@ def test_calibration_restores_a_known_power_suppression():
     offset = calibrate.transfer_1d(np.r_[0.0, 0.0, cl[2:]], np.r_[4.0, 1.0, cl[2:]])
     assert offset[0] == 0 and offset[1] == 0
     assert calibrate.transfer_1d(np.r_[1.0, 0.0, cl[2:]], np.r_[4.0, 0.0, cl[2:]])[0] == 0.5
-    # the 2-D filter, then the 1-D one on the 2-D-corrected maps, restore the power of a new realization
-    fit = calibrate.fit_smooth_transfer(nets_, refs, wcs, lmax)
+    # the 2-D filter (the anisotropy: none here), then the 1-D one on the 2-D-corrected maps, restore
+    # the power of a new realization (sigma_l = 3: smoothing this steep 1 / suppression with the
+    # default 10 biases it high by 13 % at l = 10-30)
+    fit = calibrate.fit_smooth_transfer(nets_, refs, wcs, lmax, sigma_l=3.0)
     geom = MapGeometry.car(shape, wcs)
     alm = curvedsky.rand_alm(cl, lmax=lmax, seed=100)  # a new realization
     m = np.asarray(curvedsky.alm2map(curvedsky.almxfl(alm, suppression), enmap.zeros(shape, wcs)))
@@ -269,3 +271,57 @@ def test_pixel_table_maps_a_signed_distribution_onto_the_reference():
     assert apply_pixel_table(np.array([2 * tin[0]]), tin, tout)[0] == pytest.approx(2 * tout[0], rel=1e-5)
     held = apply_pixel_table(np.array([-5.0, 5.0]), np.array([-1.0, 1.0]), np.array([1.0, 2.0]))
     np.testing.assert_allclose(held, [1.0, 10.0])
+
+
+def _flat_fields(n, shape, seed, filt=None):
+    """n isotropic Gaussian fields (ny, nx) with a power-law spectrum, optionally filtered by
+    ``filt(ky, kx)`` (cycles per pixel) in Fourier space."""
+    rng = np.random.default_rng(seed)
+    ky = np.fft.fftfreq(shape[0])[:, None]
+    kx = np.fft.rfftfreq(shape[1])[None, :]
+    amp = np.hypot(ky, kx).clip(1e-3) ** -1.2
+    if filt is not None:
+        amp = amp * filt(ky, kx)
+    return [np.fft.irfft2(np.fft.rfft2(rng.standard_normal(shape)) * amp, s=shape) for _ in range(n)]
+
+
+def test_2d_transfer_function_fits_the_anisotropy_only_and_never_adds_grid_axis_power():
+    shape = (128, 256)
+    refs = _flat_fields(4, shape, 1)
+    # an isotropic loss of small-scale power: the 1-D transfer function's job, not the 2-D one's
+    iso = _flat_fields(4, shape, 2, lambda ky, kx: np.exp(-(np.hypot(ky, kx) / 0.15) ** 2))
+    report = {}
+    py, px = calibrate.fit_transfer_2d(iso, refs, report=report)
+    ok_x, ok_y = np.abs(np.fft.fftfreq(256)) < 0.2, np.abs(np.fft.fftfreq(128)) < 0.2
+    assert np.abs(np.log(px[ok_x])).max() < 0.2 and np.abs(np.log(py[ok_y])).max() < 0.2
+    axis = report["tf2d"]["axis_power_ratio"]
+    assert axis["corrected"] <= calibrate.AXIS_TOLERANCE * max(axis["network"], axis["reference"])
+    # an anisotropic loss along x (the tiling's kind) is raised, within the gain bound (only in part:
+    # where the loss fills whole |k| annuli it is the 1-D transfer function's to restore)
+    aniso = _flat_fields(4, shape, 3, lambda ky, kx: 1.0 / (1.0 + 3.0 * (np.abs(kx) > 0.2)))
+    py, px = calibrate.fit_transfer_2d(aniso, refs)
+    hi, lo = np.abs(np.fft.fftfreq(256)) > 0.25, np.abs(np.fft.fftfreq(256)) < 0.15
+    assert np.median(px[hi]) > 1.2 * np.median(px[lo])  # the lost direction is raised, within the bound
+    assert px.max() <= calibrate.TF2D_BOUND and px.min() >= 1 / calibrate.TF2D_BOUND
+    # a power-law field with stripes along one axis: the axis metric sees them, not the isotropic one
+    striped = [m + 3.0 * np.random.default_rng(9).standard_normal(shape[1])[None, :] for m in refs]
+    p = calibrate.two_d_power
+    assert calibrate.axis_power_ratio(p(refs), shape) == pytest.approx(1.0, abs=0.1)
+    assert calibrate.axis_power_ratio(p(striped), shape) > 2.0
+
+
+def test_kappa_mixing_gains_are_bounded():
+    lmax = 200
+    ell = np.arange(lmax + 1.0)
+    kk = 1e-7 / (1 + ell) ** 2
+    net = (kk, 0.01 * np.sqrt(kk * 1e-2), np.full(lmax + 1, 1e-2))  # the network: weakly correlated, faint
+    ref = (kk, 0.9 * np.sqrt(kk * 1.0), np.full(lmax + 1, 1.0))  # the reference: strong, bright
+    alpha, beta = calibrate.kappa_mixing(net, ref, sigma_l=1e-3)
+    assert beta[2:].max() > 4  # unbounded: the mixing would amplify the network 4x
+    alpha, beta = calibrate.kappa_mixing(net, ref, sigma_l=1e-3, beta_bound=2.0)
+    assert beta.max() <= 2.0 and beta.min() >= 0.0
+    # X' = alpha kappa + beta X keeps the reference's cross spectrum; its auto falls short
+    cross = alpha * net[0] + beta * net[1]
+    auto = alpha**2 * net[0] + 2 * alpha * beta * net[1] + beta**2 * net[2]
+    np.testing.assert_allclose(cross[2:], ref[1][2:], rtol=1e-6)
+    assert np.all(auto[2:] < ref[2][2:])

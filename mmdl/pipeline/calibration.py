@@ -9,16 +9,19 @@ key                         meaning                                          com
 ``tf2d_<comp>_py``/``_px``  separable 2-D Fourier filter outer(py, px),      smooth fields
                             numpy FFT order, (ny,) and (nx,)
 ``tf1d_<comp>``             harmonic filter on C_ell, ell = 0..lmax          smooth fields
-``pix_<comp>_in``/``_out``  monotone map of raw pixel values (applied        smooth fields
-                            first), increasing ``_in``
+``pix_<comp>_in``/``_out``  monotone map of the corrected pixel values       ksz, tsz
+                            (applied last), increasing ``_in``
 ``src_<comp>_in``/``_out``  quantile table of 148 GHz pixel fluxes [mJy]     source maps
 ``src_<comp>_peaks``        0/1: the table applies to collapsed peaks        source maps
-``mix_<comp>_alpha``/       kappa mixing X' = X + synth((beta - 1) X_lm +    foregrounds
+``mix_<comp>_alpha``/       kappa mixing X' = X + synth((beta - 1) X_lm +    ksz, tsz
 ``_beta``                   alpha kappa_lm), ell = 0..lmax; replaces tf1d
+``version``                 the grammar's version (absent: 1)
 ==========================  ===============================================  ===================
 
 Missing entries are the identity. ``mmdl.train.calibrate`` fits them; the corrections stage
-(``mmdl.pipeline.corrections``) applies them.
+(``mmdl.pipeline.corrections``) applies them. Version 2 (this one) applies the pixel tables last
+and gives source maps no additive correction; a version-1 calibration with pixel tables or a
+mixing of source maps (fitted by mmdl 0.1) is refused: recalibrate it with ``mmdl calibrate``.
 """
 
 from __future__ import annotations
@@ -29,14 +32,16 @@ from pathlib import Path
 
 import numpy as np
 
-from mmdl.products import NETWORK_CHANNELS, SMOOTH_FIELDS, SOURCE_MAPS
+from mmdl.products import SMOOTH_FIELDS, SOURCE_MAPS
 
-FOREGROUNDS = tuple(c for c in NETWORK_CHANNELS if c != "kappa")
+SMOOTH_FOREGROUNDS = tuple(c for c in SMOOTH_FIELDS if c != "kappa")  # kappa is the networks' input
+VERSION = 2
 _KEY = re.compile(r"^(tf2d|tf1d|pix|src|mix)_([a-z]+)(?:_(py|px|in|out|peaks|alpha|beta))?$")
 _PARTS = {"tf2d": ("py", "px"), "tf1d": (None,), "pix": ("in", "out"), "src": ("in", "out", "peaks"),
           "mix": ("alpha", "beta")}
-_ALLOWED = {"tf2d": SMOOTH_FIELDS, "tf1d": SMOOTH_FIELDS, "pix": SMOOTH_FIELDS, "src": SOURCE_MAPS,
-            "mix": FOREGROUNDS}
+_ALLOWED = {"tf2d": SMOOTH_FIELDS, "tf1d": SMOOTH_FIELDS, "pix": SMOOTH_FOREGROUNDS, "src": SOURCE_MAPS,
+            "mix": SMOOTH_FOREGROUNDS}
+_RECALIBRATE = "fitted by mmdl 0.1 (calibration version 1); recalibrate with `mmdl calibrate --model DIR`"
 
 
 @dataclass(frozen=True)
@@ -59,6 +64,7 @@ class Calibration:
     pixel_tables: dict = field(default_factory=dict)
     source_tables: dict = field(default_factory=dict)
     mixing: dict = field(default_factory=dict)
+    version: int = VERSION
 
     def __bool__(self) -> bool:
         return any((self.transfer_2d, self.transfer_1d, self.pixel_tables, self.source_tables, self.mixing))
@@ -81,6 +87,8 @@ class Calibration:
             out[f"src_{comp}_peaks"] = np.int64(bool(t.peaks))
         for comp, (alpha, beta) in self.mixing.items():
             out[f"mix_{comp}_alpha"], out[f"mix_{comp}_beta"] = alpha, beta
+        if out:
+            out["version"] = np.int64(self.version)
         return out
 
     def keys(self) -> list[str]:
@@ -91,6 +99,10 @@ class Calibration:
         """Parse and validate flat arrays; unknown keys, components or incomplete pairs raise
         ``ValueError`` naming ``source`` and the key."""
         groups: dict[tuple[str, str], dict] = {}
+        arrays = dict(arrays)
+        version = int(arrays.pop("version", 1))
+        if version not in (1, VERSION):
+            raise ValueError(f"{source}: calibration version {version}; this mmdl reads 1 and {VERSION}")
         for key, value in arrays.items():
             m = _KEY.match(key)
             if not m or m.group(3) not in _PARTS[m.group(1)]:
@@ -98,12 +110,16 @@ class Calibration:
             kind, comp, part = m.groups()
             if comp not in _ALLOWED[kind]:
                 valid = ", ".join(_ALLOWED[kind])
-                raise ValueError(f"{source}: {key!r}: {kind} corrections apply to {valid}")
+                old = f"; {_RECALIBRATE}" if version == 1 and kind in ("mix", "pix") else ""
+                raise ValueError(f"{source}: {key!r}: {kind} corrections apply to {valid}{old}")
+            if version == 1 and kind == "pix":
+                raise ValueError(f"{source}: {key!r}: pixel tables were applied first in version 1, "
+                                 f"last since version {VERSION}; {_RECALIBRATE}")
             arr = np.asarray(value)
             if part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
                 raise ValueError(f"{source}: {key!r} must be a finite 1-D array; got shape {arr.shape}")
             groups.setdefault((kind, comp), {})[part] = arr
-        fields: dict[str, dict] = {name: {} for name in cls.__dataclass_fields__}
+        fields: dict[str, dict] = {name: {} for name in cls.__dataclass_fields__ if name != "version"}
         for (kind, comp), parts in groups.items():
             need = [p for p in _PARTS[kind] if p != "peaks"]
             missing = [p for p in need if p not in parts]
@@ -123,7 +139,7 @@ class Calibration:
         for kind, comp in (("pix", c) for c in fields["pixel_tables"]):
             if np.any(np.diff(fields["pixel_tables"][comp][0]) < 0):
                 raise ValueError(f"{source}: {kind}_{comp}_in must be increasing")
-        return cls(**fields)
+        return cls(**fields, version=VERSION)
 
     @classmethod
     def coerce(cls, value) -> Calibration:

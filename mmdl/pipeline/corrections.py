@@ -3,14 +3,16 @@
 Everything comes from the model's :class:`~mmdl.pipeline.calibration.Calibration`; each
 correction is the identity when absent. In order, streaming through the work arrays:
 
-1. smooth fields (kappa, ksz, tsz): a monotone pixel table (raw values onto the reference's
-   quantiles), then a separable 2-D Fourier filter outer(py, px), then a 1-D harmonic filter on
-   C_ell (almxfl) unless a kappa mixing replaces it;
-2. point sources (cib, radio) at 148 GHz in mJy per pixel: the model's quantile tables (after
-   collapsing the network's blobs to single pixels where the table says so) or the paper's fixed
-   corrections (``mmdl.sky.sources``), then the preset's flux cut;
-3. the kappa mixing X' = X + synth((beta_l - 1) X_lm + alpha_l kappa_lm) of each foreground that
-   has one, with the corrected kappa (``mmdl.train.calibrate.kappa_mixing`` fits it).
+1. smooth fields (kappa, ksz, tsz): a separable 2-D Fourier filter outer(py, px), then a 1-D
+   harmonic filter on C_ell (almxfl) unless a kappa mixing replaces it;
+2. point sources (cib, radio) at 148 GHz in mJy per pixel, negative network fluxes set to zero:
+   the model's quantile tables (after collapsing the network's blobs to single pixels where the
+   table says so) or the paper's fixed corrections (``mmdl.sky.sources``), then the preset's flux
+   cut; no additive correction, so the maps stay non-negative and as sparse as the network made;
+3. the kappa mixing X' = X + synth((beta_l - 1) X_lm + alpha_l kappa_lm) of ksz and tsz where the
+   model has one, with the corrected kappa (``mmdl.train.calibrate.kappa_mixing`` fits it);
+4. the pixel tables of ksz and tsz, last: a monotone map of the values onto the reference's
+   quantiles (a reference tSZ <= 0 gives a tSZ decrement everywhere).
 
 Only the 2-D Fourier filter holds a whole map (and its FFT) in memory.
 """
@@ -59,22 +61,20 @@ def correct_maps(real, opts=None) -> None:
             c = NETWORK_CHANNELS.index(name)
             alpha, beta = cal.mixing[name]
             apply_kappa_mixing(out[c], kalm, shape, wcs, alpha, beta, lmax, out=out[c])
+    for name, (table_in, table_out) in cal.pixel_tables.items():
+        c = NETWORK_CHANNELS.index(name)
+        for y0 in range(0, shape[0], BLOCK_ROWS):
+            out[c][y0:y0 + BLOCK_ROWS] = apply_pixel_table(out[c][y0:y0 + BLOCK_ROWS], table_in, table_out)
 
 
 def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name: str) -> None:
-    """Pixel table, 2-D and 1-D transfer functions of one smooth field, ``raw`` -> ``out`` (ny, nx)."""
+    """2-D and 1-D transfer functions of one smooth field, ``raw`` -> ``out`` (ny, nx)."""
     has2d, has1d = name in cal.transfer_2d, cal.transfer_1d_applies(name)
-    src = raw
-    if name in cal.pixel_tables:  # the pixel table first, as it was fitted on the raw maps
-        table_in, table_out = cal.pixel_tables[name]
-        for y0 in range(0, shape[0], BLOCK_ROWS):
-            out[y0:y0 + BLOCK_ROWS] = apply_pixel_table(raw[y0:y0 + BLOCK_ROWS], table_in, table_out)
-        src = out
     if has2d:
-        out[:] = apply_transfer_2d(np.asarray(src[:]), *cal.transfer_2d[name])
+        out[:] = apply_transfer_2d(np.asarray(raw[:]), *cal.transfer_2d[name])
     if has1d:  # the analysis completes before the synthesis writes, so in place is safe
-        apply_transfer_1d(out if has2d else src, shape, wcs, cal.transfer_1d[name], lmax, out=out)
-    if src is raw and not (has1d or has2d):
+        apply_transfer_1d(out if has2d else raw, shape, wcs, cal.transfer_1d[name], lmax, out=out)
+    if not (has1d or has2d):
         for y0 in range(0, shape[0], BLOCK_ROWS):
             out[y0:y0 + BLOCK_ROWS] = raw[y0:y0 + BLOCK_ROWS]
 
@@ -126,7 +126,8 @@ def apply_kappa_mixing(m, kappa_alm: np.ndarray, shape, wcs, alpha: np.ndarray, 
 
 def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,
                     calibration: Calibration | None = None):
-    """148 GHz source maps [uK_CMB] -> corrected and cut [uK_CMB]; ``pixel_area_sr`` broadcasts (rows, 1).
+    """148 GHz source maps [uK_CMB] -> corrected and cut [uK_CMB], >= 0; ``pixel_area_sr``
+    broadcasts (rows, 1). Negative network fluxes count as zero.
 
     A model calibrated by ``mmdl.train.calibrate`` carries quantile tables [mJy], used instead of
     the paper's fixed corrections (which were fitted to the paper's networks), and, where the table
@@ -136,7 +137,7 @@ def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.
     tables = (calibration or Calibration()).source_tables
     out = []
     for comp, m in zip(SOURCE_MAPS, (cib_uk, radio_uk)):
-        mjy = uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, pixel_area_sr)
+        mjy = np.maximum(uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, pixel_area_sr), 0.0)  # fluxes are >= 0
         if comp in tables:
             table = tables[comp]
             if table.peaks:

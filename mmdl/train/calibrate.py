@@ -3,18 +3,23 @@
 For several seeds the pipeline runs the model up to the raw stitched maps; fresh training skies
 (mock) at the same resolution are the reference. Then, for kappa, ksz and tsz:
 
-- the 2-D transfer function: the separable fit outer(py, px) of sqrt(P_ref / P_net) over the
-  full-map 2-D Fourier power (averaged over realizations), which absorbs the tiling's anisotropy;
+- the 2-D transfer function: a separable filter outer(py, px) for the *anisotropy* of the tiling
+  only: the full-map 2-D Fourier ratio sqrt(P_ref / P_net) divided by its mean in each |k| annulus,
+  fitted separably, gains bounded to [1 / TF2D_BOUND, TF2D_BOUND]; dropped (the identity) when it
+  would leave more power on the grid axes than both the raw maps and the reference have;
 - the 1-D transfer function: sqrt(C_ref / C_net) of the 2-D-corrected maps, averaged over
   realizations and Gaussian-smoothed with sigma_l = 10;
 
 and for cib and radio the source-count correction: the monotone map of network pixel fluxes (or of
 the network's collapsed peaks) onto the reference's at equal quantiles (mJy at 148 GHz), applied
-before the flux cut. Beyond the paper, the kappa mixing (:func:`kappa_mixing`) gives ksz, tsz, cib
-and radio the reference's cross spectrum with kappa as well as its auto spectrum, and a pixel
-table (:func:`pixel_table`) maps the raw tSZ values onto the reference's before the filters.
+before the flux cut. Beyond the paper, for ksz and tsz only, the kappa mixing (:func:`kappa_mixing`,
+its gain on the network map bounded: 0 <= beta <= MIX_BETA_BOUND) gives
+the reference's cross spectrum with kappa and, within the bound, its auto spectrum, and a pixel table
+(:func:`pixel_table`), fitted and applied last, maps the tSZ values onto the reference's at equal
+quantiles, so that a reference with Compton-y >= 0 gives a tSZ decrement everywhere. Source maps
+get no additive correction: they stay non-negative and as sparse as the network made them.
 Everything is returned as a :class:`mmdl.pipeline.calibration.Calibration`, the record a model
-directory's ``calibration.npz`` holds.
+directory's ``calibration.npz`` holds, with a report of the fitted gains and their bounds.
 """
 
 from __future__ import annotations
@@ -26,19 +31,21 @@ from scipy.ndimage import gaussian_filter1d
 from mmdl.geometry import fullsky_geometry, row_pixel_area
 from mmdl.geometry.harmonics import car_alm
 from mmdl.mock import mock_sky
-from mmdl.pipeline.calibration import Calibration, SourceTable
-from mmdl.pipeline.corrections import apply_pixel_table, apply_transfer_1d, apply_transfer_2d, correct_sources
+from mmdl.pipeline.calibration import SMOOTH_FOREGROUNDS, Calibration, SourceTable
+from mmdl.pipeline.corrections import apply_kappa_mixing, apply_transfer_1d, apply_transfer_2d
 from mmdl.pipeline.presets import load_preset
 from mmdl.pipeline.run import Realization
-from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SMOOTH_FIELDS, SOURCE_MAPS
+from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
 from mmdl.s10_layout import S10Inputs
 from mmdl.sky import uk_to_mjy
 from mmdl.sky.sources import collapse_peaks
 from mmdl.store import MapGeometry
 from mmdl.train.s10 import rotated_sky
 
-SMOOTH_FOREGROUNDS = tuple(c for c in SMOOTH_FIELDS if c != "kappa")  # kappa is the networks' input
 SIGMA_L = 10.0
+TF2D_BOUND = 2.0  # 2-D transfer-function gains within [1 / bound, bound]
+MIX_BETA_BOUND = 2.0  # kappa-mixing beta within [0, bound]
+AXIS_TOLERANCE = 1.05  # a 2-D transfer function may leave 5 % more grid-axis power than it found
 
 
 def separable_fit(ratio: np.ndarray, weight: np.ndarray, iterations: int = 20
@@ -75,7 +82,7 @@ def transfer_1d(cl_ref: np.ndarray, cl_net: np.ndarray, sigma_l: float = SIGMA_L
     return tf
 
 
-def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L):
+def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, beta_bound: float | None = None):
     """Harmonic mixing X' = alpha_l kappa + beta_l X that gives the network pair (kappa, X) the
     reference's auto and cross spectra: the 2-point generalisation of :func:`transfer_1d`.
 
@@ -85,7 +92,11 @@ def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L):
     alpha = (b_ref - c_ref b_net / c_net) / a_net, beta = c_ref / c_net. Then
     C^X'X' = C^XX_ref and C^kX' = (a_net / a_ref) C^kX_ref (kappa is left alone; it is already
     calibrated, a_net = a_ref). Spectra are Gaussian-smoothed with sigma_l for ell >= 2; the
-    monopole and dipole get beta = sqrt(C^XX_ref / C^XX_net), alpha = 0.
+    monopole and dipole get beta = sqrt(C^XX_ref / C^XX_net), alpha = 0. With ``beta_bound``, beta
+    (the gain on the network's own map, which would amplify its anisotropies) is clipped to
+    [0, beta_bound] and alpha follows from the clipped beta, alpha = (b_ref - beta b_net) / a_net:
+    the cross spectrum is still the reference's, the auto spectrum falls short where beta is
+    clipped.
     Returns (alpha, beta), each (lmax + 1,)."""
     def factors(cl):
         kk, kx, xx = (np.asarray(v, np.float64).copy() for v in cl)
@@ -106,6 +117,10 @@ def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L):
     for ell in (0, 1):
         alpha[ell] = 0.0
         beta[ell] = np.sqrt(xr[ell] / xn[ell]) if xn[ell] > 0 and xr[ell] >= 0 else 1.0
+    if beta_bound is not None:
+        beta = np.clip(beta, 0.0, beta_bound)
+        alpha[ok] = (br[ok] - beta[ok] * bn[ok]) / an[ok]
+        alpha[:2] = 0.0
     return alpha, beta
 
 
@@ -131,21 +146,87 @@ def quantile_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 160) -> tuple
     return qin[keep], np.maximum.accumulate(qout[keep])
 
 
-def fit_transfer_2d(nets, refs) -> tuple[np.ndarray, np.ndarray]:
-    """Separable 2-D transfer function (py, px), numpy FFT order, taking the full-map 2-D Fourier
-    power of ``nets`` to that of ``refs`` (lists of CAR maps (ny, nx), one per realization)."""
-    p_net = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in nets) / len(nets)
-    p_ref = sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in refs) / len(refs)
+def radial_k(shape) -> np.ndarray:
+    """|k| [cycles per pixel] on the rfft2 grid (ny, nx//2+1) of a map of ``shape``."""
+    ky = np.fft.fftfreq(shape[0])[:, None]
+    kx = np.fft.rfftfreq(shape[1])[None, :]
+    return np.hypot(ky, kx)
+
+
+def axis_power_ratio(power: np.ndarray, shape) -> float:
+    """Power on the rfft2 grid axes (|kx| <= 1 or |ky| <= 1 bins, k != 0) over the power off them in
+    the same |k| annuli (mean of the annulus ratios weighted by the off-axis power): ~1 when the
+    2-D power depends on |k| only; stripes and tile seams raise it."""
+    ny, nx = shape
+    iy = np.abs(np.fft.fftfreq(ny) * ny)[:, None]
+    ix = (np.fft.rfftfreq(nx) * nx)[None, :]
+    on = ((iy <= 1) | (ix <= 1)) & ~((iy == 0) & (ix == 0))
+    k = radial_k(shape)
+    edges = np.geomspace(3.0 / min(ny, nx), 0.5, 25)
+    ring = np.digitize(k, edges)
+    num = den = 0.0
+    for r in range(1, len(edges)):
+        sel = ring == r
+        a, b = power[sel & on], power[sel & ~on]
+        if a.size and b.size and b.mean() > 0:
+            num += a.mean() / b.mean() * b.sum()
+            den += b.sum()
+    return float(num / den) if den else 1.0
+
+
+def isotropic_part(ratio: np.ndarray, weight: np.ndarray, shape) -> np.ndarray:
+    """The weighted mean of ``ratio`` (rfft2 grid) in |k| annuli, spread back onto the grid."""
+    k = radial_k(shape)
+    edges = np.concatenate([[0.0], np.geomspace(1.0 / max(shape), 0.75, 200)])
+    ring = np.clip(np.digitize(k, edges) - 1, 0, len(edges) - 2)
+    ok = np.isfinite(ratio) & (weight > 0)
+    w = np.where(ok, weight, 0.0)
+    num = np.bincount(ring.ravel(), (w * np.where(ok, ratio, 0.0)).ravel(), minlength=len(edges) - 1)
+    den = np.bincount(ring.ravel(), w.ravel(), minlength=len(edges) - 1)
+    mean = np.divide(num, den, out=np.ones_like(num), where=den > 0)
+    return mean[ring]
+
+
+def two_d_power(maps) -> np.ndarray:
+    """Mean |rfft2|^2 of a list of CAR maps (ny, nx)."""
+    return sum(np.abs(np.fft.rfft2(np.asarray(m, np.float64))) ** 2 for m in maps) / len(maps)
+
+
+def fit_transfer_2d(nets, refs, bound: float = TF2D_BOUND, report: dict | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Separable 2-D transfer function (py, px), numpy FFT order, for the anisotropy of the maps
+    ``nets`` against ``refs`` (lists of CAR maps (ny, nx), one per realization): the ratio
+    sqrt(P_ref / P_net) over its isotropic part, fitted separably (mean log gain zero), gains
+    clipped to [1 / bound, bound]. The identity when it would raise the grid-axis power of the
+    maps above both theirs and the reference's (:func:`axis_power_ratio`). ``report`` (a dict)
+    receives the fitted gain range, the bound and the axis ratios."""
+    shape = np.shape(nets[0])[-2:]
+    p_net, p_ref = two_d_power(nets), two_d_power(refs)
     floor = 1e-8 * p_net.max()
     ratio = np.where(p_net > floor, np.sqrt(p_ref / np.maximum(p_net, floor)), np.nan)
-    py, pxh = separable_fit(ratio, p_ref)
-    return py, full_px(pxh, nets[0].shape[-1])
+    aniso = ratio / isotropic_part(ratio, p_ref, shape)
+    py, pxh = separable_fit(aniso, p_ref)
+    w = np.where(np.isfinite(aniso), p_ref, 0.0)
+    mean_log = float((w * (np.log(py)[:, None] + np.log(pxh)[None, :])).sum() / max(w.sum(), 1e-300))
+    py, pxh = py * np.exp(-mean_log / 2), pxh * np.exp(-mean_log / 2)
+    fitted = (float(min(py.min(), pxh.min())), float(max(py.max(), pxh.max())))
+    py, pxh = np.clip(py, 1 / bound, bound), np.clip(pxh, 1 / bound, bound)
+    axis = {"reference": axis_power_ratio(p_ref, shape), "network": axis_power_ratio(p_net, shape),
+            "corrected": axis_power_ratio(p_net * (py[:, None] * pxh[None, :]) ** 2, shape)}
+    kept = axis["corrected"] <= AXIS_TOLERANCE * max(axis["reference"], axis["network"])
+    if report is not None:
+        report["tf2d"] = {"fitted_gain_range": fitted, "bound": [1 / bound, bound], "kept": bool(kept),
+                          "axis_power_ratio": axis}
+    if not kept:
+        return np.ones(shape[0]), np.ones(shape[1])
+    return py, full_px(pxh, shape[1])
 
 
-def fit_smooth_transfer(nets, refs, wcs, lmax: int, sigma_l: float = SIGMA_L) -> dict:
+def fit_smooth_transfer(nets, refs, wcs, lmax: int, sigma_l: float = SIGMA_L, report: dict | None = None
+                        ) -> dict:
     """2-D then 1-D transfer functions taking maps ``nets`` to the power of ``refs`` (lists of
     full-sky CAR maps (ny, nx), one per realization): {"py", "px", "tf1d"}."""
-    py, px = fit_transfer_2d(nets, refs)
+    py, px = fit_transfer_2d(nets, refs, report=report)
 
     def cl(m):
         return curvedsky.alm2cl(curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax))
@@ -182,14 +263,15 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     geometry, e.g. the S10 sky from :func:`s10_reference`; any number, spectra are averaged.
     Default: fresh mock skies, ``mock_seeds`` (10000 + each seed). ``sigma_l``: the Gaussian
     smoothing in ell of the 1-D transfer functions and of the spectra behind the mixing.
-    ``pixel_tables``: smooth components whose raw pixel values are first mapped onto the
-    reference's at equal quantiles (:func:`pixel_table`), before the 2-D transfer function.
+    ``pixel_tables``: smooth foregrounds whose corrected pixel values are finally mapped onto the
+    reference's at equal quantiles (:func:`pixel_table`).
 
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then (``mixing``)
-    the kappa mixing in place of the 1-D one. cib, radio: the quantile tables, fitted to the
-    network's collapsed peaks where the network has at least as many peaks as the reference has
-    occupied pixels (else to its pixels), then (``mixing``) the kappa mixing.
-    Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper."""
+    the bounded kappa mixing in place of the 1-D one, then the pixel table. cib, radio: the
+    quantile tables, fitted to the network's collapsed peaks where the network has at least as
+    many peaks as the reference has occupied pixels (else to its pixels); negative network fluxes
+    count as zero. Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper.
+    The report gives, per component, the fitted gains, their bounds and the grid-axis power."""
     shape, wcs = fullsky_geometry(res_arcmin)
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
@@ -211,9 +293,13 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         nets.append(np.stack([np.asarray(a[:]) for a in real.workdir.channels("raw")]))
     tf2d, tf1d, pix, src, mixes, report = {}, {}, {}, {}, {}, {}
     ik = NETWORK_CHANNELS.index("kappa")
-    fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax, sigma_l)
-    tf2d["kappa"], tf1d["kappa"] = (fit["py"], fit["px"]), fit["tf1d"]
-    report["kappa"] = {"median_tf1d_l50+": float(np.median(fit["tf1d"][50:]))}
+    report["kappa"] = {}
+    fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax, sigma_l,
+                              report=report["kappa"])
+    tf1d["kappa"] = fit["tf1d"]
+    if report["kappa"]["tf2d"]["kept"]:
+        tf2d["kappa"] = (fit["py"], fit["px"])
+    report["kappa"]["median_tf1d_l50+"] = float(np.median(fit["tf1d"][50:]))
     kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom.shape, geom.wcs,
                                fit["tf1d"], lmax) for n in nets]
     k_net = [car_alm(k, geom.shape, geom.wcs, lmax) for k in kappa]
@@ -222,31 +308,44 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     def mix(c, corrected):
         x_net = [car_alm(m, geom.shape, geom.wcs, lmax) for m in corrected]
         x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom.shape, geom.wcs, lmax) for r in refs]
-        alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l)
+        free = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l)
+        alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l,
+                                   beta_bound=MIX_BETA_BOUND)
         mixes[c] = (alpha, beta)
-        report[c]["median_mix_beta_l50+"] = float(np.median(beta[50:]))
-        report[c]["median_mix_alpha_l50+"] = float(np.median(alpha[50:]))
+        report[c]["mix"] = {"fitted_beta_range": [float(free[1].min()), float(free[1].max())],
+                            "fitted_abs_alpha_max": float(np.abs(free[0]).max()),
+                            "beta_bound": [0.0, MIX_BETA_BOUND],
+                            "abs_alpha_max": float(np.abs(alpha).max()),
+                            "clipped_fraction": float(np.mean(free[1] != beta)),
+                            "median_beta_l50+": float(np.median(beta[50:])),
+                            "median_alpha_l50+": float(np.median(alpha[50:]))}
+        return [apply_kappa_mixing(m, k, geom.shape, geom.wcs, alpha, beta, lmax)
+                for m, k in zip(corrected, k_net, strict=True)]
 
     for c in SMOOTH_FOREGROUNDS:
         i = NETWORK_CHANNELS.index(c)
         maps = [n[i] for n in nets]
         report[c] = {}
-        if c in pixel_tables:
-            tin, tout = pixel_table(np.concatenate([m.ravel() for m in maps]),
-                                    np.concatenate([r[i].ravel() for r in refs]))
-            pix[c] = (tin, tout)
-            maps = [apply_pixel_table(m, tin, tout) for m in maps]
         if mixing:
-            py, px = fit_transfer_2d(maps, [r[i] for r in refs])
-            tf2d[c] = (py, px)
-            mix(c, [apply_transfer_2d(m, py, px) for m in maps])
+            py, px = fit_transfer_2d(maps, [r[i] for r in refs], report=report[c])
+            if report[c]["tf2d"]["kept"]:
+                tf2d[c] = (py, px)
+                maps = [apply_transfer_2d(m, py, px) for m in maps]
+            maps = mix(c, maps)
         else:
-            fit = fit_smooth_transfer(maps, [r[i] for r in refs], wcs, lmax, sigma_l)
-            tf2d[c], tf1d[c] = (fit["py"], fit["px"]), fit["tf1d"]
+            fit = fit_smooth_transfer(maps, [r[i] for r in refs], wcs, lmax, sigma_l, report=report[c])
+            tf1d[c] = fit["tf1d"]
+            if report[c]["tf2d"]["kept"]:
+                tf2d[c] = (fit["py"], fit["px"])
             report[c]["median_tf1d_l50+"] = float(np.median(fit["tf1d"][50:]))
+            maps = [apply_transfer_1d(apply_transfer_2d(m, fit["py"], fit["px"]), geom.shape, geom.wcs,
+                                      fit["tf1d"], lmax) for m in maps]
+        if c in pixel_tables:  # last: the values end on the reference's (a tSZ decrement stays one)
+            pix[c] = pixel_table(np.concatenate([np.ravel(m) for m in maps]),
+                                 np.concatenate([r[i].ravel() for r in refs]))
     for c in SOURCE_MAPS:
         i = NETWORK_CHANNELS.index(c)
-        net = [uk_to_mjy(n[i], REFERENCE_FREQUENCY_GHZ, area) for n in nets]
+        net = [np.maximum(uk_to_mjy(n[i], REFERENCE_FREQUENCY_GHZ, area), 0.0) for n in nets]
         ref = [uk_to_mjy(r[i], REFERENCE_FREQUENCY_GHZ, area) for r in refs]
         peaks = [collapse_peaks(m) for m in net]
         ref_occupied = float(np.mean([np.mean(m > 0) for m in ref]))
@@ -258,12 +357,6 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                      "collapse_peaks": bool(collapse),
                      "net_p99_mjy": float(np.quantile(net[0], 0.99)),
                      "ref_p99_mjy": float(np.quantile(ref[0], 0.99))}
-    if mixing:
-        ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
-        tables = Calibration(source_tables=src)
-        corrected = [correct_sources(n[ic], n[ir], area, cut, tables) for n in nets]
-        mix("cib", [c[0] for c in corrected])
-        mix("radio", [c[1] for c in corrected])
     cal = Calibration(transfer_2d=tf2d, transfer_1d=tf1d, pixel_tables=pix, source_tables=src, mixing=mixes)
     return cal, report
 

@@ -1,0 +1,130 @@
+"""Where do the stripes come from? The grid-axis power of each smooth field, step by step.
+
+    python scripts/diagnose_stripes.py --root WORK [--model DIR] [--seed 0] [--mock-seed 2000]
+                                       [--out docs/figures/stripes.png] [--json stripes.json]
+
+Steps, each measured with ``mmdl.stats.grid_axis_power`` (R ~ 1 for statistically isotropic maps):
+
+1. ``mock``: the mock sky the model was trained on (the truth);
+2. ``tiles``: that mock map cut into the preset's tiles and stitched back, no network (what the
+   tile engine, its interpolation and its taper do alone);
+3. ``network``: the model's raw stitched output for ``--seed`` (the pipeline up to ``stitch``);
+4. ``+ 2-D transfer``, ``+ 1-D transfer``, ``+ kappa mixing``, ``+ pixel table``: the model's
+   calibrated corrections (``mmdl.pipeline.corrections``), in the pipeline's order.
+
+The figure shows, per field, the same 10 x 10 deg cutout (dec 0) after each step, with R in the
+title. Writes a JSON record of the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from mmdl import geometry, stats
+from mmdl.geometry.harmonics import car_alm
+from mmdl.mock import mock_sky
+from mmdl.pipeline.corrections import (
+    apply_kappa_mixing,
+    apply_pixel_table,
+    apply_transfer_1d,
+    apply_transfer_2d,
+)
+from mmdl.pipeline.run import Realization
+from mmdl.products import NETWORK_CHANNELS, SMOOTH_FIELDS
+
+
+def tiles_round_trip(m, real) -> np.ndarray:
+    """``m`` cut into the realization's tiles and stitched back (its component's methods)."""
+    tiling = real.tiling
+    bands = ((b, geometry.extract_band(m, tiling, b, method="cubic")[:, None]) for b in range(tiling.rows))
+    return geometry.stitch_map(bands, tiling, "linear")[0]
+
+
+def steps(real, mock, seed_maps) -> dict:
+    """{field: [(step, map), ...]} for the smooth fields."""
+    shape, wcs, lmax, cal = real.shape, real.stored_wcs, real.preset.lmax, real.model.calibration
+    out = {}
+    corrected_kappa = None
+    for name in SMOOTH_FIELDS:  # kappa first: the mixing uses the corrected kappa
+        raw = seed_maps[NETWORK_CHANNELS.index(name)]
+        truth = mock.maps[name]
+        seq = [("mock", truth), ("tiles", tiles_round_trip(truth, real)), ("network", raw)]
+        m = raw
+        if name in cal.transfer_2d:
+            m = apply_transfer_2d(m, *cal.transfer_2d[name])
+            seq.append(("+ 2-D transfer", m))
+        if cal.transfer_1d_applies(name):
+            m = apply_transfer_1d(m, shape, wcs, cal.transfer_1d[name], lmax)
+            seq.append(("+ 1-D transfer", m))
+        if name == "kappa":
+            corrected_kappa = car_alm(np.asarray(m, np.float32), shape, wcs, lmax)
+        if name in cal.mixing:
+            alpha, beta = cal.mixing[name]
+            m = apply_kappa_mixing(np.asarray(m, np.float32), corrected_kappa, shape, wcs, alpha, beta, lmax)
+            seq.append(("+ kappa mixing", m))
+        if name in cal.pixel_tables:
+            m = apply_pixel_table(m, *cal.pixel_tables[name])
+            seq.append(("+ pixel table", m))
+        out[name] = seq
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", type=Path, required=True, help="work root for the pipeline run")
+    p.add_argument("--model", default=None, help="model directory (default: the preset's)")
+    p.add_argument("--preset", default="demo")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mock-seed", type=int, default=2000)
+    p.add_argument("--out", type=Path, default=None, help="figure (PNG)")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    real = Realization(args.seed, args.preset, args.root, args.model)
+    real.run(stop_after="stitch", progress=False)
+    seed_maps = [np.asarray(a[:]) for a in real.workdir.channels("raw")]
+    mock = mock_sky(args.mock_seed, real.shape, real.wcs, real.preset.lmax)
+    record = {}
+    table = steps(real, mock, seed_maps)
+    for name, seq in table.items():
+        record[name] = {}
+        for step, m in seq:
+            r = stats.grid_axis_power(np.asarray(m, np.float64))
+            record[name][step] = {"ratio": r["ratio"], "error": r["error"]}
+            print(f"{name:6s} {step:16s} R = {r['ratio']:.2f} +- {r['error']:.2f}")
+    if args.json:
+        args.json.write_text(json.dumps({"model": str(real.model.path), "seed": args.seed,
+                                         "mock_seed": args.mock_seed, "grid_axis_power": record}, indent=1))
+    if args.out:
+        ncol = max(len(seq) for seq in table.values())
+        fig, axes = plt.subplots(len(table), ncol, figsize=(2.6 * ncol, 2.8 * len(table)), squeeze=False)
+        dec = np.degrees(geometry.row_dec(real.shape, real.wcs))
+        y0 = int(np.argmin(np.abs(dec - 5.0)))
+        n = round(10 * 60 / real.preset.res_arcmin)
+        for i, (name, seq) in enumerate(table.items()):
+            ref = np.asarray(seq[0][1])[y0:y0 + n, :n]
+            lim = np.percentile(np.abs(ref), 99.5) or 1.0
+            for j in range(ncol):
+                ax = axes[i, j]
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if j >= len(seq):
+                    ax.axis("off")
+                    continue
+                step, m = seq[j]
+                ax.imshow(np.asarray(m)[y0:y0 + n, :n], cmap="RdBu_r", vmin=-lim, vmax=lim, origin="lower")
+                ax.set_title(f"{name}: {step}\nR = {record[name][step]['ratio']:.2f}", fontsize=8)
+        fig.suptitle(f"grid-axis power R, step by step ({real.model.name}, seed {args.seed}; "
+                     f"10 x 10 deg at dec 5 to 15)", fontsize=9)
+        fig.tight_layout()
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.out, dpi=90)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
