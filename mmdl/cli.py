@@ -313,14 +313,14 @@ def _cmd_calibrate(args) -> int:
     from mmdl.train.calibrate import calibrate_model, s10_reference
 
     preset = load_preset(args.preset)
-    model = load_model(args.model)
+    model = load_model(args.model, calibration=False)  # an old calibration is what is being replaced
     refs = None
     if args.s10:
         refs = [s10_reference(args.s10, preset.res_arcmin, preset.lmax, preset.flux_cut_mjy)]
     cal, report = calibrate_model(model.path, args.work, res_arcmin=preset.res_arcmin, lmax=preset.lmax,
                                   seeds=tuple(_seeds(args.seeds)), preset=args.preset,
                                   mixing=not args.no_mixing, pixel_tables=() if args.no_mixing else ("tsz",),
-                                  references=refs, progress=True)
+                                  references=refs, progress=True, mix_beta_bound=args.mix_beta_bound)
     Calibration.coerce(cal).write(model.path / "calibration.npz")
     meta = json.loads((model.path / "model.json").read_text())
     meta["calibration"] = "calibration.npz"
@@ -498,6 +498,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-mixing", action="store_true",
                    help="only the paper's corrections (1-D transfer functions for ksz and tsz; "
                         "no kappa mixing, no tSZ pixel table)")
+    p.add_argument("--mix-beta-bound", type=float, default=2.0,
+                   help="bound on the kappa mixing's gain on the network map, 0 <= beta <= BOUND (default 2)")
     p.set_defaults(func=_cmd_calibrate)
 
     p = rooted(sub.add_parser("report",

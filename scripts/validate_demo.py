@@ -11,7 +11,12 @@ fresh mock sky at the same resolution, then compares, over the multipoles betwee
 - cross-correlation coefficients r_l = C_l^{kX} / sqrt(C_l^kk C_l^XX) with kappa (bin averages;
   target within 0.1 of the mock's);
 - one-point PDFs of the unit-variance maps (half the L1 distance of histograms) and the 148 GHz
-  source counts (dN/dS per deg^2 per flux bin, ratio and distance).
+  source counts (dN/dS per deg^2 per flux bin, ratio and distance);
+- checks that cannot be matched by construction (``mmdl.stats``): the grid-axis power ratio of
+  every component (stripes, tile seams; ~1 for an isotropic sky), the band-filtered skewness,
+  kurtosis and cross-moments with kappa of tsz, cib and radio against a Gaussian field with the
+  mock's auto and cross spectra (is the realization closer to the mock than that baseline?), the
+  negative and non-zero pixel fractions of the source maps, and the sign of the 148 GHz tSZ.
 
 Prints a JSON record (and writes it with ``--json``); with ``--pairs N`` one record per pair
 (seeds and mock seeds counting up) and a summary: the mean over the pairs, and the largest
@@ -28,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmdl import products
+from mmdl import products, stats
 
 COMPONENTS = products.NETWORK_CHANNELS
 
@@ -116,6 +121,19 @@ def validate_pair(seed: int, mock_seed: int, root: Path, model=None) -> dict:
                                "ratio": np.round(np.where(ok, cn / np.where(ok, cr, 1), np.nan), 3).tolist(),
                                "median_abs_log10_ratio":
                                    float(np.median(np.abs(np.log10(np.maximum(cn[ok], 1e-12) / cr[ok]))))}
+    record["grid_axis_power"] = {}
+    for name, maps in (("realization", net), ("mock", ref)):
+        axis = {c: stats.grid_axis_power(maps[c]) for c in COMPONENTS}
+        record["grid_axis_power"][name] = {c: {"ratio": round(a["ratio"], 3), "error": round(a["error"], 3)}
+                                           for c, a in axis.items()}
+    record["moments_vs_gaussian"] = {}
+    for c in ("tsz", *products.SOURCE_MAPS):
+        cmp = stats.compare_to_gaussian(net[c], ref[c], kappa=net["kappa"], reference_kappa=ref["kappa"],
+                                        lmax=lmax, seed=mock_seed)
+        record["moments_vs_gaussian"][c] = {k: cmp[k] for k in ("distance", "gaussian_distance", "closer")}
+    record["source_pixels"] = {c: {k: v for k, v in stats.source_pixel_fractions(net[c]).items()
+                                   if k in ("negative", "nonzero", "min_mjy")} for c in products.SOURCE_MAPS}
+    record["tsz_148_max_uk"] = float(net["tsz"].max())
     return record
 
 

@@ -45,3 +45,14 @@ def test_every_kind_of_correction_is_parsed():
 def test_bad_calibrations_are_refused_with_the_key_named(arrays, message):
     with pytest.raises(ValueError, match=message):
         Calibration.from_arrays(arrays, source="model x")
+
+
+def test_a_version_1_model_is_refused_until_recalibrated(tmp_path):
+    import shutil
+
+    model = tmp_path / "old"
+    shutil.copytree(load_model("demo").path, model)
+    np.savez(model / "calibration.npz", pix_tsz_in=np.arange(3.0), pix_tsz_out=np.arange(3.0) - 5)
+    with pytest.raises(ValueError, match="recalibrate with `mmdl calibrate --model DIR`"):
+        load_model(str(model))
+    assert not load_model(str(model), calibration=False).calibration  # what mmdl calibrate reads

@@ -103,8 +103,9 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     # paper's sigma_l = 10 smooths over): the filters and the mixing are linear, so on the
     # calibration seeds the pipeline must give the references' mean kappa and ksz spectra exactly if
     # it applies what was fitted
+    # (and no bound on the mixing's beta: a random network has a fraction of the mock's kSZ power)
     cal, report = calibrate_model(model, tmp_path / "work", 16.0, 312, seeds=(0, 1), preset=str(preset),
-                                  references=refs, sigma_l=1e-3)
+                                  references=refs, sigma_l=1e-3, mix_beta_bound=1e6)
     assert "kappa" in cal.transfer_1d and set(cal.mixing) == {"ksz", "tsz"}  # no source maps
     assert {"cib", "radio"} <= set(cal.source_tables) and "tsz" in cal.pixel_tables
     assert not cal.transfer_1d_applies("ksz") and report["radio"]["ref_nonzero_fraction"] > 0
@@ -144,7 +145,8 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     # the command, against an S10 directory written from the first sky
     write_s10(skies[0], tmp_path / "s10")
     assert main(["calibrate", "--model", str(calibrated), "--preset", str(preset), "--seeds", "0-1",
-                 "--work", str(tmp_path / "work"), "--s10", str(tmp_path / "s10")]) == 0
+                 "--work", str(tmp_path / "work"), "--s10", str(tmp_path / "s10"),
+                 "--mix-beta-bound", "1e6"]) == 0
     with np.load(calibrated / "calibration.npz") as f:
         assert "mix_tsz_alpha" in f.files and not np.allclose(f["mix_tsz_beta"], cal.mixing["tsz"][1])
     # now the seeds carry the S10 sky's kappa and ksz power (its Jy/sr read back in uK) and its

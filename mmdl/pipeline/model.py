@@ -69,19 +69,20 @@ HOW_TO_GET = {
 }
 
 
-def load_model(name_or_path) -> Model:
-    """Resolve a model by directory path or by name (``$MMDL_MODELS/<name>``, then the package)."""
+def load_model(name_or_path, calibration: bool = True) -> Model:
+    """Resolve a model by directory path or by name (``$MMDL_MODELS/<name>``, then the package).
+    ``calibration=False`` leaves its calibration out (unread: ``mmdl calibrate`` replaces it)."""
     candidates = [Path(name_or_path)] if os.sep in str(name_or_path) or Path(name_or_path).is_dir() else []
     candidates += _search_paths(str(name_or_path))
     for path in candidates:
         if (path / "model.json").is_file():
-            return _read(path)
+            return _read(path, calibration)
     hint = HOW_TO_GET.get(str(name_or_path), "pass --model DIR pointing at a directory with model.json")
     looked = ", ".join(map(str, candidates))
     raise FileNotFoundError(f"model {name_or_path!r} not found (looked in {looked}): {hint}")
 
 
-def _read(path: Path) -> Model:
+def _read(path: Path, with_calibration: bool = True) -> Model:
     meta = json.loads((path / "model.json").read_text())
     for key in ("name", "pixgan"):
         if key not in meta:
@@ -90,7 +91,9 @@ def _read(path: Path) -> Model:
     for k, f in files.items():
         if not f.is_file():
             raise FileNotFoundError(f"model {meta['name']!r}: {k} file {f} is missing")
-    calibration = Calibration.read(files["calibration"]) if "calibration" in files else Calibration()
+    calibration = Calibration()
+    if with_calibration and "calibration" in files:
+        calibration = Calibration.read(files["calibration"])
     normalization = None
     if "normalization" in files:
         raw = json.loads(files["normalization"].read_text())

@@ -38,7 +38,7 @@ from mmdl.pipeline.bands import assemble_raw, infer_bands, run_band, todo_bands
 from mmdl.pipeline.cmb import lens_band_rows, write_lensed_cmb
 from mmdl.pipeline.corrections import correct_maps
 from mmdl.pipeline.kappa import read_kappa, write_kappa
-from mmdl.pipeline.model import load_model
+from mmdl.pipeline.model import Model, load_model
 from mmdl.pipeline.presets import Preset, load_preset
 from mmdl.pipeline.process import peak_rss_gb
 from mmdl.pipeline.products import write_products
@@ -108,7 +108,7 @@ class Realization:
                  skip_vaegan: bool = False, release: str = DEFAULT_RELEASE, threads: int | None = None):
         self.seed = _check_seed(seed)
         self.preset = preset if isinstance(preset, Preset) else load_preset(preset)
-        self.model = load_model(model or self.preset.model)
+        self.model = model if isinstance(model, Model) else load_model(model or self.preset.model)
         self._kappa_source = str(Path(kappa).resolve()) if isinstance(kappa, str | Path) else None
         self.root, self.release = root_dir(root), release
         self.shape, self.wcs = fullsky_geometry(self.preset.res_arcmin)

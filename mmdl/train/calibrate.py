@@ -33,6 +33,7 @@ from mmdl.geometry.harmonics import car_alm
 from mmdl.mock import mock_sky
 from mmdl.pipeline.calibration import SMOOTH_FOREGROUNDS, Calibration, SourceTable
 from mmdl.pipeline.corrections import apply_kappa_mixing, apply_transfer_1d, apply_transfer_2d
+from mmdl.pipeline.model import load_model
 from mmdl.pipeline.presets import load_preset
 from mmdl.pipeline.run import Realization
 from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
@@ -253,8 +254,8 @@ def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
 
 def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 301, 302),
                     mock_seeds=None, preset="demo", mixing: bool = True, references=None,
-                    sigma_l: float = SIGMA_L, pixel_tables=("tsz",), progress: bool = False
-                    ) -> tuple[Calibration, dict]:
+                    sigma_l: float = SIGMA_L, pixel_tables=("tsz",), progress: bool = False,
+                    mix_beta_bound: float = MIX_BETA_BOUND) -> tuple[Calibration, dict]:
     """Corrections for the model in ``model_dir`` from full-sky pipeline runs of ``seeds`` at the
     preset's resolution against reference skies; returns (the calibration, a report).
 
@@ -264,7 +265,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     Default: fresh mock skies, ``mock_seeds`` (10000 + each seed). ``sigma_l``: the Gaussian
     smoothing in ell of the 1-D transfer functions and of the spectra behind the mixing.
     ``pixel_tables``: smooth foregrounds whose corrected pixel values are finally mapped onto the
-    reference's at equal quantiles (:func:`pixel_table`).
+    reference's at equal quantiles (:func:`pixel_table`). ``mix_beta_bound``: the mixing's bound on
+    beta (:func:`kappa_mixing`).
 
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then (``mixing``)
     the bounded kappa mixing in place of the 1-D one, then the pixel table. cib, radio: the
@@ -286,9 +288,10 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     if not refs or any(r.shape != (5,) + tuple(shape) for r in refs):
         raise ValueError(f"reference skies must be (5, {shape[0]}, {shape[1]}) at {res_arcmin}'; got "
                          f"{[r.shape for r in refs]}")
+    model = load_model(str(model_dir), calibration=False)  # the raw networks; any old calibration is replaced
     nets = []
     for seed in seeds:
-        real = Realization(seed, preset=preset, root=work, model=str(model_dir))
+        real = Realization(seed, preset=preset, root=work, model=model)
         real.run(stop_after="stitch", progress=progress)
         nets.append(np.stack([np.asarray(a[:]) for a in real.workdir.channels("raw")]))
     tf2d, tf1d, pix, src, mixes, report = {}, {}, {}, {}, {}, {}
@@ -310,13 +313,13 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom.shape, geom.wcs, lmax) for r in refs]
         free = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l)
         alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l,
-                                   beta_bound=MIX_BETA_BOUND)
+                                   beta_bound=mix_beta_bound)
         mixes[c] = (alpha, beta)
         report[c]["mix"] = {"fitted_beta_range": [float(free[1].min()), float(free[1].max())],
                             "fitted_abs_alpha_max": float(np.abs(free[0]).max()),
-                            "beta_bound": [0.0, MIX_BETA_BOUND],
+                            "beta_bound": [0.0, mix_beta_bound],
                             "abs_alpha_max": float(np.abs(alpha).max()),
-                            "clipped_fraction": float(np.mean(free[1] != beta)),
+                            "clipped_fraction": float(np.mean((free[1] > mix_beta_bound) | (free[1] < 0))),
                             "median_beta_l50+": float(np.median(beta[50:])),
                             "median_alpha_l50+": float(np.median(alpha[50:]))}
         return [apply_kappa_mixing(m, k, geom.shape, geom.wcs, alpha, beta, lmax)
