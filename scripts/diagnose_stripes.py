@@ -1,7 +1,8 @@
 """Where do the stripes come from? The grid-axis power of each smooth field, step by step.
 
     python scripts/diagnose_stripes.py --root WORK [--model DIR] [--seed 0] [--mock-seed 2000]
-                                       [--out docs/figures/stripes.png] [--json stripes.json]
+                                       [--calibration-v1 NPZ] [--out docs/figures/stripes.png]
+                                       [--json stripes.json]
 
 Steps, each measured with ``mmdl.stats.grid_axis_power`` (R ~ 1 for statistically isotropic maps):
 
@@ -13,7 +14,9 @@ Steps, each measured with ``mmdl.stats.grid_axis_power`` (R ~ 1 for statisticall
    calibrated corrections (``mmdl.pipeline.corrections``), in the pipeline's order.
 
 The figure shows, per field, the same 10 x 10 deg cutout (dec 0) after each step, with R in the
-title. Writes a JSON record of the ratios.
+title. Writes a JSON record of the ratios. ``--calibration-v1 NPZ`` applies a version-1
+calibration (mmdl 0.1, which the pipeline now refuses) in its own order (pixel tables first, the
+source-map mixing ignored here), to show what the first demo calibration did.
 """
 
 from __future__ import annotations
@@ -24,16 +27,20 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
+from pixell import enmap
 
 from mmdl import geometry, stats
 from mmdl.geometry.harmonics import car_alm
 from mmdl.mock import mock_sky
+from mmdl.pipeline.calibration import Calibration
 from mmdl.pipeline.corrections import (
     apply_kappa_mixing,
     apply_pixel_table,
     apply_transfer_1d,
     apply_transfer_2d,
 )
+from mmdl.pipeline.model import load_model
+from mmdl.pipeline.presets import load_preset
 from mmdl.pipeline.run import Realization
 from mmdl.products import NETWORK_CHANNELS, SMOOTH_FIELDS
 
@@ -45,9 +52,23 @@ def tiles_round_trip(m, real) -> np.ndarray:
     return geometry.stitch_map(bands, tiling, "linear")[0]
 
 
-def steps(real, mock, seed_maps) -> dict:
-    """{field: [(step, map), ...]} for the smooth fields."""
-    shape, wcs, lmax, cal = real.shape, real.stored_wcs, real.preset.lmax, real.model.calibration
+def read_v1(path) -> Calibration:
+    """The smooth-field corrections of a version-1 ``calibration.npz`` (no validation)."""
+    with np.load(path) as f:
+        a = {k: np.asarray(f[k]) for k in f.files}
+    comps = SMOOTH_FIELDS
+    return Calibration(
+        transfer_2d={c: (a[f"tf2d_{c}_py"], a[f"tf2d_{c}_px"]) for c in comps if f"tf2d_{c}_py" in a},
+        transfer_1d={c: a[f"tf1d_{c}"] for c in comps if f"tf1d_{c}" in a},
+        pixel_tables={c: (a[f"pix_{c}_in"], a[f"pix_{c}_out"]) for c in comps if f"pix_{c}_in" in a},
+        mixing={c: (a[f"mix_{c}_alpha"], a[f"mix_{c}_beta"]) for c in comps if f"mix_{c}_beta" in a},
+        version=1)
+
+
+def steps(real, mock, seed_maps, cal) -> dict:
+    """{field: [(step, map), ...]} for the smooth fields; ``cal`` version 1 applies the pixel
+    tables first, version 2 (the pipeline's) last."""
+    shape, wcs, lmax = real.shape, real.stored_wcs, real.preset.lmax
     out = {}
     corrected_kappa = None
     for name in SMOOTH_FIELDS:  # kappa first: the mixing uses the corrected kappa
@@ -55,6 +76,9 @@ def steps(real, mock, seed_maps) -> dict:
         truth = mock.maps[name]
         seq = [("mock", truth), ("tiles", tiles_round_trip(truth, real)), ("network", raw)]
         m = raw
+        if cal.version == 1 and name in cal.pixel_tables:
+            m = apply_pixel_table(m, *cal.pixel_tables[name])
+            seq.append(("+ pixel table", m))
         if name in cal.transfer_2d:
             m = apply_transfer_2d(m, *cal.transfer_2d[name])
             seq.append(("+ 2-D transfer", m))
@@ -67,7 +91,7 @@ def steps(real, mock, seed_maps) -> dict:
             alpha, beta = cal.mixing[name]
             m = apply_kappa_mixing(np.asarray(m, np.float32), corrected_kappa, shape, wcs, alpha, beta, lmax)
             seq.append(("+ kappa mixing", m))
-        if name in cal.pixel_tables:
+        if cal.version != 1 and name in cal.pixel_tables:
             m = apply_pixel_table(m, *cal.pixel_tables[name])
             seq.append(("+ pixel table", m))
         out[name] = seq
@@ -81,23 +105,28 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="demo")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mock-seed", type=int, default=2000)
+    p.add_argument("--calibration-v1", type=Path, default=None,
+                   help="apply this version-1 calibration.npz instead of the model's")
     p.add_argument("--out", type=Path, default=None, help="figure (PNG)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    real = Realization(args.seed, args.preset, args.root, args.model)
+    model = load_model(args.model or load_preset(args.preset).model, calibration=not args.calibration_v1)
+    real = Realization(args.seed, args.preset, args.root, model)
+    cal = read_v1(args.calibration_v1) if args.calibration_v1 else model.calibration
     real.run(stop_after="stitch", progress=False)
     seed_maps = [np.asarray(a[:]) for a in real.workdir.channels("raw")]
     mock = mock_sky(args.mock_seed, real.shape, real.wcs, real.preset.lmax)
     record = {}
-    table = steps(real, mock, seed_maps)
+    table = steps(real, mock, seed_maps, cal)
     for name, seq in table.items():
         record[name] = {}
         for step, m in seq:
-            r = stats.grid_axis_power(np.asarray(m, np.float64))
+            r = stats.grid_axis_power(enmap.ndmap(np.asarray(m, np.float64), real.wcs))
             record[name][step] = {"ratio": r["ratio"], "error": r["error"]}
             print(f"{name:6s} {step:16s} R = {r['ratio']:.2f} +- {r['error']:.2f}")
     if args.json:
         args.json.write_text(json.dumps({"model": str(real.model.path), "seed": args.seed,
+                                         "calibration": str(args.calibration_v1 or "the model's"),
                                          "mock_seed": args.mock_seed, "grid_axis_power": record}, indent=1))
     if args.out:
         ncol = max(len(seq) for seq in table.values())

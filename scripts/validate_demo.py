@@ -32,6 +32,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from pixell import enmap
 
 from mmdl import products, stats
 
@@ -123,16 +124,19 @@ def validate_pair(seed: int, mock_seed: int, root: Path, model=None) -> dict:
                                    float(np.median(np.abs(np.log10(np.maximum(cn[ok], 1e-12) / cr[ok]))))}
     record["grid_axis_power"] = {}
     for name, maps in (("realization", net), ("mock", ref)):
-        axis = {c: stats.grid_axis_power(maps[c]) for c in COMPONENTS}
+        axis = {c: stats.grid_axis_power(enmap.ndmap(maps[c], wcs)) for c in COMPONENTS}
         record["grid_axis_power"][name] = {c: {"ratio": round(a["ratio"], 3), "error": round(a["error"], 3)}
                                            for c, a in axis.items()}
     record["moments_vs_gaussian"] = {}
     for c in ("tsz", *products.SOURCE_MAPS):
-        cmp = stats.compare_to_gaussian(net[c], ref[c], kappa=net["kappa"], reference_kappa=ref["kappa"],
-                                        lmax=lmax, seed=mock_seed)
+        cmp = stats.compare_to_gaussian(enmap.ndmap(net[c], wcs), enmap.ndmap(ref[c], wcs),
+                                        kappa=enmap.ndmap(net["kappa"], wcs),
+                                        reference_kappa=enmap.ndmap(ref["kappa"], wcs), lmax=lmax,
+                                        seed=mock_seed)
         record["moments_vs_gaussian"][c] = {k: cmp[k] for k in ("distance", "gaussian_distance", "closer")}
-    record["source_pixels"] = {c: {k: v for k, v in stats.source_pixel_fractions(net[c]).items()
-                                   if k in ("negative", "nonzero", "min_mjy")} for c in products.SOURCE_MAPS}
+    pixels = {c: stats.source_pixel_fractions(enmap.ndmap(net[c], wcs)) for c in products.SOURCE_MAPS}
+    record["source_pixels"] = {c: {k: f[k] for k in ("negative", "nonzero", "min_mjy")}
+                               for c, f in pixels.items()}
     record["tsz_148_max_uk"] = float(net["tsz"].max())
     return record
 
