@@ -253,7 +253,7 @@ def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
 
 
 def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 301, 302),
-                    mock_seeds=None, preset="demo", mixing: bool = True, references=None,
+                    mock_seeds=None, preset="demo", mixing: bool | tuple = True, references=None,
                     sigma_l: float = SIGMA_L, pixel_tables=("tsz",), progress: bool = False,
                     mix_beta_bound: float = MIX_BETA_BOUND) -> tuple[Calibration, dict]:
     """Corrections for the model in ``model_dir`` from full-sky pipeline runs of ``seeds`` at the
@@ -268,8 +268,9 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     reference's at equal quantiles (:func:`pixel_table`). ``mix_beta_bound``: the mixing's bound on
     beta (:func:`kappa_mixing`).
 
-    kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then (``mixing``)
-    the bounded kappa mixing in place of the 1-D one, then the pixel table. cib, radio: the
+    kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then the bounded
+    kappa mixing in place of the 1-D one for the components ``mixing`` names (True: both, False:
+    neither), then the pixel table. cib, radio: the
     quantile tables, fitted to the network's collapsed peaks where the network has at least as
     many peaks as the reference has occupied pixels (else to its pixels); negative network fluxes
     count as zero. Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper.
@@ -277,9 +278,10 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     shape, wcs = fullsky_geometry(res_arcmin)
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
-    if set(pixel_tables) - set(SMOOTH_FOREGROUNDS):
-        raise ValueError(f"pixel tables are for ksz and tsz (kappa is the networks' input); "
-                         f"got {list(pixel_tables)}")
+    mixed = SMOOTH_FOREGROUNDS if mixing is True else tuple(mixing or ())
+    if set(pixel_tables) - set(SMOOTH_FOREGROUNDS) or set(mixed) - set(SMOOTH_FOREGROUNDS):
+        raise ValueError(f"pixel tables and the mixing are for ksz and tsz (kappa is the networks' input); "
+                         f"got pixel_tables={list(pixel_tables)}, mixing={list(mixed)}")
     cut = load_preset(preset).flux_cut_mjy
     if references is None:
         mock_seeds = mock_seeds or tuple(10_000 + s for s in seeds)
@@ -329,7 +331,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         i = NETWORK_CHANNELS.index(c)
         maps = [n[i] for n in nets]
         report[c] = {}
-        if mixing:
+        if c in mixed:
             py, px = fit_transfer_2d(maps, [r[i] for r in refs], report=report[c])
             if report[c]["tf2d"]["kept"]:
                 tf2d[c] = (py, px)
