@@ -1,8 +1,10 @@
 """The realization pipeline: from a kappa map to the 29 products of one seed.
 
-``mmdl.pipeline.run.generate`` runs it (see docs/pipeline.md); modules: ``presets``, ``seeds``,
-``model`` (model directories), ``kappa``, ``bands`` (inference and stitching), ``corrections``,
-``cmb``, ``frequencies``, ``run`` (stages, resume, commit).
+``mmdl.pipeline.run.generate`` runs it (docs/pipeline.md, docs/architecture.md). ``run`` is the
+conductor (the stage table, ``Realization``); the stages are ``kappa``, ``bands`` (inference and
+stitching), ``corrections``, ``cmb`` (lensing) and ``products`` (frequencies and totals); beside
+them ``presets``, ``seeds``, ``model`` (model directories), ``calibration`` (a model's corrections),
+``workdir`` (the work directory's state) and ``process`` (threads, allocator, peak RSS).
 """
 
 from mmdl.pipeline.presets import PRESETS, Preset, load_preset
