@@ -56,3 +56,20 @@ def test_a_version_1_model_is_refused_until_recalibrated(tmp_path):
     with pytest.raises(ValueError, match="recalibrate with `mmdl calibrate --model DIR`"):
         load_model(str(model))
     assert not load_model(str(model), calibration=False).calibration  # what mmdl calibrate reads
+
+
+def test_mmdl_calibrate_can_run_the_networks_of_a_refused_model(tmp_path):
+    import shutil
+
+    from mmdl.pipeline.bands import cached_runner
+
+    model = tmp_path / "old"
+    shutil.copytree(load_model("demo").path, model)
+    np.savez(model / "calibration.npz", pix_tsz_in=np.arange(3.0), pix_tsz_out=np.arange(3.0) - 5)
+    run = cached_runner(str(model), 1, 4, False)  # the bands stage of `mmdl calibrate`
+    assert run(np.zeros((2, 1, 64, 64), np.float32)).shape == (2, 5, 64, 64)
+
+
+def test_a_version_1_file_keeps_its_version():
+    cal = Calibration.from_arrays({"tf1d_kappa": np.ones(5)})
+    assert cal.version == 1 and cal.to_arrays()["version"] == 1

@@ -306,8 +306,8 @@ def test_2d_transfer_function_fits_the_anisotropy_only_and_never_adds_grid_axis_
     # a power-law field with stripes along one axis: the axis metric sees them, not the isotropic one
     striped = [m + 3.0 * np.random.default_rng(9).standard_normal(shape[1])[None, :] for m in refs]
     p = calibrate.two_d_power
-    assert calibrate.axis_power_ratio(p(refs), shape) == pytest.approx(1.0, abs=0.1)
-    assert calibrate.axis_power_ratio(p(striped), shape) > 2.0
+    assert calibrate.fullsky_axis_ratio(p(refs), shape) == pytest.approx(1.0, abs=0.1)
+    assert calibrate.fullsky_axis_ratio(p(striped), shape) > 2.0
 
 
 def test_kappa_mixing_gains_are_bounded():

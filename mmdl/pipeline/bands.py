@@ -27,7 +27,7 @@ ROW_BLOCK = 1080  # rows per block when the stitch stage restores the input kapp
 @functools.lru_cache(maxsize=2)
 def cached_runner(model_path: str, threads: int | None, batch_size: int, skip_vaegan: bool):
     """The model's tile-inference runner (``mmdl.nets.TileInference``), built once per process."""
-    run = load_model(model_path).runner(threads=threads, batch_size=batch_size)
+    run = load_model(model_path, calibration=False).runner(threads=threads, batch_size=batch_size)
     if skip_vaegan:
         run.vaegan = None
     return run
@@ -68,8 +68,8 @@ def infer_bands(real, opts=None) -> None:
 
 
 def assemble_raw(real, opts=None) -> None:
-    """The stitch stage: the saved bands -> the raw 5-channel work maps ``raw_<channel>``; outside a
-    patch the input kappa is kept, so that lensing sees a full-sky field."""
+    """The stitch stage: the saved bands -> the raw 5-channel work maps ``raw_<channel>``; in a patch
+    run the input kappa is kept outside the patch's pixels, so that lensing sees a full-sky field."""
     shape = real.shape
     raw = real.workdir.channels("raw", shape, chunk_rows=real.tiling.stride)  # one chunk per band
     assemble(real.workdir.path, real.tiling, real.bands, raw)

@@ -139,7 +139,7 @@ class Calibration:
         for kind, comp in (("pix", c) for c in fields["pixel_tables"]):
             if np.any(np.diff(fields["pixel_tables"][comp][0]) < 0):
                 raise ValueError(f"{source}: {kind}_{comp}_in must be increasing")
-        return cls(**fields, version=VERSION)
+        return cls(**fields, version=version)
 
     @classmethod
     def coerce(cls, value) -> Calibration:

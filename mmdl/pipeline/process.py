@@ -62,7 +62,7 @@ def worker_share(threads=None) -> int | None:
         return None
     if isinstance(threads, dict) and worker.address in threads:
         return threads[worker.address]
-    return max(1, (os.cpu_count() or 1) // max(1, worker.state.nthreads))
+    return max(1, host_cores() // max(1, worker.state.nthreads))
 
 
 def peak_rss_gb() -> float:

@@ -154,10 +154,12 @@ def radial_k(shape) -> np.ndarray:
     return np.hypot(ky, kx)
 
 
-def axis_power_ratio(power: np.ndarray, shape) -> float:
+def fullsky_axis_ratio(power: np.ndarray, shape) -> float:
     """Power on the rfft2 grid axes (|kx| <= 1 or |ky| <= 1 bins, k != 0) over the power off them in
-    the same |k| annuli (mean of the annulus ratios weighted by the off-axis power): ~1 when the
-    2-D power depends on |k| only; stripes and tile seams raise it."""
+    the same |k| annuli (mean of the annulus ratios weighted by the off-axis power), on a whole CAR
+    map's FFT. Stripes and tile seams raise it; the CAR projection alone puts it near 2 for an
+    isotropic full sky, so it serves as a relative guard (corrected against raw and reference),
+    not as the patch statistic ``mmdl.stats.grid_axis_power``."""
     ny, nx = shape
     iy = np.abs(np.fft.fftfreq(ny) * ny)[:, None]
     ix = (np.fft.rfftfreq(nx) * nx)[None, :]
@@ -199,7 +201,7 @@ def fit_transfer_2d(nets, refs, bound: float = TF2D_BOUND, report: dict | None =
     ``nets`` against ``refs`` (lists of CAR maps (ny, nx), one per realization): the ratio
     sqrt(P_ref / P_net) over its isotropic part, fitted separably (mean log gain zero), gains
     clipped to [1 / bound, bound]. The identity when it would raise the grid-axis power of the
-    maps above both theirs and the reference's (:func:`axis_power_ratio`). ``report`` (a dict)
+    maps above both theirs and the reference's (:func:`fullsky_axis_ratio`). ``report`` (a dict)
     receives the fitted gain range, the bound and the axis ratios."""
     shape = np.shape(nets[0])[-2:]
     p_net, p_ref = two_d_power(nets), two_d_power(refs)
@@ -212,8 +214,8 @@ def fit_transfer_2d(nets, refs, bound: float = TF2D_BOUND, report: dict | None =
     py, pxh = py * np.exp(-mean_log / 2), pxh * np.exp(-mean_log / 2)
     fitted = (float(min(py.min(), pxh.min())), float(max(py.max(), pxh.max())))
     py, pxh = np.clip(py, 1 / bound, bound), np.clip(pxh, 1 / bound, bound)
-    axis = {"reference": axis_power_ratio(p_ref, shape), "network": axis_power_ratio(p_net, shape),
-            "corrected": axis_power_ratio(p_net * (py[:, None] * pxh[None, :]) ** 2, shape)}
+    axis = {"reference": fullsky_axis_ratio(p_ref, shape), "network": fullsky_axis_ratio(p_net, shape),
+            "corrected": fullsky_axis_ratio(p_net * (py[:, None] * pxh[None, :]) ** 2, shape)}
     kept = axis["corrected"] <= AXIS_TOLERANCE * max(axis["reference"], axis["network"])
     if report is not None:
         report["tf2d"] = {"fitted_gain_range": fitted, "bound": [1 / bound, bound], "kept": bool(kept),

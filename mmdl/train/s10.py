@@ -90,10 +90,10 @@ def rotated_sky(inputs, psi: float, theta: float, shape, wcs, lmax: int, alms: d
 
     ``inputs`` is an :class:`mmdl.s10_layout.S10Inputs` (or anything with its ``alm`` and
     ``sources``); ``alms`` caches the unrotated alm per component across rotations. One component is
-    in memory at a time besides the cache. A mock sky (:class:`mmdl.mock.MockSky`, which has
-    ``paint_haloes``) rotates only the band-limited parts of its smooth maps in harmonic space and
-    repaints its haloes at their rotated positions in pixel space, as sources are placed, so that
-    its tSZ stays a decrement (no band-limited ringing)."""
+    in memory at a time besides the cache (for a mock, also its repainted tSZ and kSZ). A mock sky
+    (:class:`mmdl.mock.MockSky`, which has ``paint_haloes``) rotates only the band-limited parts of
+    its smooth maps in harmonic space and repaints its haloes at their rotated positions in pixel
+    space, as sources are placed, so that its tSZ stays a decrement (no band-limited ringing)."""
     alms = {} if alms is None else alms
     out = np.empty((len(NETWORK_CHANNELS),) + tuple(shape[-2:]), np.float32)
     painted = {}
