@@ -1,18 +1,10 @@
 import numpy as np
 import pytest
 import yaml
-from skies import write_realization
 
 import mmdl
 from mmdl import products
 from mmdl.catalog import record_path, seed_ranges
-
-
-@pytest.fixture(scope="module")
-def two_seeds(tmp_path_factory):
-    root = tmp_path_factory.mktemp("root")
-    maps = {s: write_realization(root, s)[0] for s in (0, 1)}
-    return root, maps
 
 
 def test_search_by_every_facet(two_seeds):

@@ -1,19 +1,11 @@
 import dask.array as dsa
 import numpy as np
 import pytest
-from skies import write_realization
 
 import mmdl
 from mmdl.readers import converted, fits, zarr_group
 from mmdl.readers.api import open_product
 from mmdl.readers.stored import open_stored, reader_for, seed_rows
-
-
-@pytest.fixture(scope="module")
-def two_seeds(tmp_path_factory):
-    root = tmp_path_factory.mktemp("root")
-    maps = {s: write_realization(root, s)[0] for s in (0, 1)}
-    return root, maps
 
 
 def test_open_product_is_lazy_and_stacks_seeds(two_seeds):

@@ -136,9 +136,9 @@ class Calibration:
                 fields["source_tables"][comp] = SourceTable(parts["in"], parts["out"], peaks)
             else:
                 fields["mixing"][comp] = (parts["alpha"], parts["beta"])
-        for kind, comp in (("pix", c) for c in fields["pixel_tables"]):
-            if np.any(np.diff(fields["pixel_tables"][comp][0]) < 0):
-                raise ValueError(f"{source}: {kind}_{comp}_in must be increasing")
+        for comp, (table_in, _) in fields["pixel_tables"].items():
+            if np.any(np.diff(table_in) < 0):
+                raise ValueError(f"{source}: pix_{comp}_in must be increasing")
         return cls(**fields, version=version)
 
     @classmethod

@@ -315,9 +315,9 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     def mix(c, corrected):
         x_net = [car_alm(m, geom.shape, geom.wcs, lmax) for m in corrected]
         x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom.shape, geom.wcs, lmax) for r in refs]
-        free = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l)
-        alpha, beta = kappa_mixing(pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref), sigma_l,
-                                   beta_bound=mix_beta_bound)
+        cl_net, cl_ref = pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref)
+        free = kappa_mixing(cl_net, cl_ref, sigma_l)
+        alpha, beta = kappa_mixing(cl_net, cl_ref, sigma_l, beta_bound=mix_beta_bound)
         mixes[c] = (alpha, beta)
         report[c]["mix"] = {"fitted_beta_range": [float(free[1].min()), float(free[1].max())],
                             "fitted_abs_alpha_max": float(np.abs(free[0]).max()),
