@@ -69,6 +69,11 @@ flux_cut_mjy = 7.0
 flux_cut_all_frequencies = false
 stitch_smooth = "linear"
 model = "none"
+kappa_spectrum = "mmdl"
+cmb_spectra = "mmdl"
+spectral_index_tables = "mmdl"
+spectral_index_mode = "full"
+tile_extraction = "exact"
 """
 
 

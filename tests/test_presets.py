@@ -55,3 +55,20 @@ def test_reference_transfer_functions_read(resources_dir):
     assert cal.transfer_1d["kappa"].shape == (10001,) and cal.transfer_2d["tsz"][1].shape == (43200,)
     assert cal.transfer_1d["kappa"][1000] == pytest.approx(0.951, abs=1e-3)  # the reference value at l = 1000
     assert cal.transfer_2d["kappa"][0].shape == (21600,)
+
+
+def test_preset_inputs_are_named_and_checked(tmp_path):
+    assert load_preset("paper").tile_extraction == "reference"
+    assert load_preset("paper").kappa_spectrum == "reference"
+    assert load_preset("demo").spectral_index_mode == "full"
+    text = resources_text("demo").replace('tile_extraction = "exact"', 'tile_extraction = "nearest"')
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    with pytest.raises(ValueError, match="tile_extraction = 'nearest'; valid: exact, reference"):
+        load_preset(str(bad))
+
+
+def resources_text(name):
+    from importlib import resources
+
+    return resources.files("mmdl.data").joinpath(f"presets/{name}.toml").read_text()

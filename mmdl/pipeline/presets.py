@@ -8,12 +8,27 @@ from importlib import resources
 from pathlib import Path
 
 PRESETS = ("demo", "paper")
+# the allowed values of each input key: "mmdl" names this project's own numbers, "reference" the
+# files of the reference code (dwhan89/cosmikyu) shipped in mmdl/data/reference
+INPUT_CHOICES = {
+    "kappa_spectrum": ("mmdl", "reference"),
+    "cmb_spectra": ("mmdl", "reference"),
+    "spectral_index_tables": ("mmdl", "reference"),
+    "spectral_index_mode": ("full", "reference"),
+    "tile_extraction": ("exact", "reference"),
+}
 
 
 @dataclass(frozen=True)
 class Preset:
     """res_arcmin [arcmin], tile/overlap [pixels], lmax (kappa, ksz, tsz band limit), lmax_cmb,
-    batch_size [tiles], flux_cut_mjy [mJy at 148 GHz], model (name or path of the model directory)."""
+    batch_size [tiles], flux_cut_mjy [mJy at 148 GHz], model (name or path of the model directory).
+
+    The inputs, by name (``INPUT_CHOICES``): ``kappa_spectrum`` and ``cmb_spectra`` (the C_ell the
+    Gaussian kappa and the unlensed CMB are drawn from), ``spectral_index_tables`` and
+    ``spectral_index_mode`` (how 148 GHz source fluxes scale), ``tile_extraction`` (how tiles sample
+    the CAR map). The network normalisation and the transfer functions are the model directory's.
+    """
 
     name: str
     description: str
@@ -27,6 +42,11 @@ class Preset:
     flux_cut_all_frequencies: bool
     stitch_smooth: str
     model: str
+    kappa_spectrum: str
+    cmb_spectra: str
+    spectral_index_tables: str
+    spectral_index_mode: str
+    tile_extraction: str
 
     def record(self) -> dict:
         return asdict(self)
@@ -47,4 +67,7 @@ def load_preset(name_or_path) -> Preset:
     if unknown or missing:
         raise ValueError(f"preset {name_or_path}: "
                          f"unknown keys {sorted(unknown)}, missing keys {sorted(missing)}")
+    for key, choices in INPUT_CHOICES.items():
+        if raw[key] not in choices:
+            raise ValueError(f"preset {name_or_path}: {key} = {raw[key]!r}; valid: {', '.join(choices)}")
     return Preset(**raw)
