@@ -119,7 +119,7 @@ class Realization:
         self.kappa_input = None
         if kappa is not None:
             self.kappa_input = read_kappa(kappa, self.shape, self.wcs, self.preset.lmax)
-        self.patch = tuple(float(v) for v in patch) if patch is not None else None
+        self.patch = canonical_patch(patch)
         self.skip_vaegan = bool(skip_vaegan)
         self.threads = threads
         if self.patch:
@@ -205,6 +205,17 @@ class Realization:
                 return summary
         self.workdir.remove()
         return summary
+
+
+def canonical_patch(patch) -> list[float] | None:
+    """The box (ra0, ra1, dec0, dec1) [deg] as a list of 4 floats (None: full sky), the one form
+    the identity, the spec and ``state.json`` hold, so that a JSON round trip compares equal."""
+    if patch is None:
+        return None
+    box = [float(v) for v in patch]
+    if len(box) != 4 or not all(np.isfinite(box)):
+        raise ValueError(f"a patch is 4 finite numbers (ra0, ra1, dec0, dec1) [deg]; got {patch!r}")
+    return box
 
 
 def _check_seed(seed) -> int:

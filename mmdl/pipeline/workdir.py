@@ -25,7 +25,8 @@ class WorkDir:
     """The work directory ``path`` of one seed; ``stages``: all stage names, in order."""
 
     def __init__(self, path: Path, identity: dict, stages: tuple[str, ...]):
-        self.path, self.identity, self.stages = Path(path), identity, tuple(stages)
+        # the identity as state.json holds it (tuples become lists), so that a rerun's compares equal
+        self.path, self.identity, self.stages = Path(path), json.loads(json.dumps(identity)), tuple(stages)
 
     # -- state
     def state(self) -> dict:
