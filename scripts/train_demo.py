@@ -42,7 +42,7 @@ metrics_batch = 256
 seed = 0
 samples = {{"1" = 0, "2" = {s2}, "3" = {s3}}}
 variance_penalty = {{"1" = 0.0, "2" = 100.0, "3" = 100.0}}
-wgan = {{checkpoint_every = 3200, metrics_every = 6400}}
+wgan = {{checkpoint_every = 3200, metrics_every = 6400, spectrum_penalty = {spectrum}}}
 
 [nets]
 tile = 64
@@ -92,6 +92,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "mmdl/data/models/demo")
     p.add_argument("--phase", choices=("data", "train", "calibrate", "all"), default="all")
     p.add_argument("--samples", type=int, nargs=2, default=(160000, 160000), metavar=("STEP2", "STEP3"))
+    p.add_argument("--spectrum-penalty", type=float, default=0.0,
+                   help="weight of the generator's spectrum loss (mmdl.train.wgan.spectrum_loss; "
+                        "not in the paper; default 0)")
     p.add_argument("--threads", type=int,
                    help="torch threads (default: torch's choice; 1 on a shared machine)")
     args = p.parse_args(argv)
@@ -110,7 +113,8 @@ def main(argv=None) -> int:
     from mmdl.train.recipe import Recipe, RecipeConfig
 
     cfg_path = args.work / "recipe.toml"
-    cfg_path.write_text(RECIPE.format(primary=primary, fresh=fresh, s2=args.samples[0], s3=args.samples[1]))
+    cfg_path.write_text(RECIPE.format(primary=primary, fresh=fresh, s2=args.samples[0], s3=args.samples[1],
+                                        spectrum=args.spectrum_penalty))
     recipe = Recipe(args.work / "recipe", RecipeConfig.from_toml(cfg_path))
     if args.phase in ("train", "all"):
         t = time.perf_counter()

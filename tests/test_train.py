@@ -14,7 +14,7 @@ from mmdl.sky.sources import map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train import calibrate
 from mmdl.train.recipe import tsz_curriculum
-from mmdl.train.wgan import Trainer, WGANConfig, gradient_penalty, variance_loss
+from mmdl.train.wgan import Trainer, WGANConfig, gradient_penalty, spectrum_bins, spectrum_loss, variance_loss
 
 T = 16
 
@@ -71,6 +71,28 @@ def test_variance_loss_is_the_mean_absolute_variance_difference():
     b[:, 0, 0, 0] = 4.0  # variance (unbiased) of one 4 among 15 zeros: 16/16 - (4/16)^2 * 16/15
     v = torch.var(b[0, 0])
     torch.testing.assert_close(variance_loss(a, b), v / 2)
+
+
+def test_spectrum_loss_measures_power_ratios_and_lost_correlation():
+    gen = torch.Generator().manual_seed(0)
+    kappa = torch.randn(16, 1, 32, 32, generator=gen)
+    fg = 0.6 * kappa + 0.8 * torch.randn(16, 1, 32, 32, generator=gen)
+    real = torch.cat([kappa, fg], 1)
+    bins = spectrum_bins(32)
+    k = np.fft.fftfreq(32) * 32
+    kr = np.hypot(k[:, None], k[None, :])
+    # disjoint bins covering 1 <= |k| <= T/2
+    assert bins.sum(0).max() == 1 and bins.sum() == ((kr >= 1) & (kr <= 16)).sum()
+    assert spectrum_loss(real, real, bins).item() == 0.0
+    # a fake with 3x the amplitude of every channel: |ln 9| per bin, same correlation
+    ln9 = torch.tensor(np.log(9.0), dtype=torch.float32)
+    torch.testing.assert_close(spectrum_loss(real, 3 * real, bins), ln9)
+    # a fake whose foreground has the sign flipped: same power, r -> -r, so |dr| = 2 |r| per bin
+    flipped = torch.cat([kappa, -fg], 1)
+    f = torch.fft.fft2(real - real.mean(dim=(-2, -1), keepdim=True))
+    p0, p1, c = f[:, 0].abs() ** 2, f[:, 1].abs() ** 2, (f[:, 1] * f[:, 0].conj()).real
+    r = [(c * b).sum() / torch.sqrt((p1 * b).sum() * (p0 * b).sum()) for b in bins]
+    torch.testing.assert_close(spectrum_loss(real, flipped, bins), 2 * torch.stack(r).abs().mean())
 
 
 def test_one_critic_step_decreases_the_critic_loss_on_a_fixed_batch():

@@ -4,6 +4,8 @@
   (1 - eps) fake, eps ~ U(0, 1) per sample, lambda = 10;
 - generator loss: -E[D(fake)] + gamma mean_{sample, channel} |Var_xy(real) - Var_xy(fake)| (the
   paper's variance penalty; gamma = 100 for PIXGAN and VAEGAN, 0 for the DCWGAN-GP);
+- optionally (not in the paper; ``spectrum_penalty``, default 0) + w ``spectrum_loss``: the batch's
+  binned power spectra and cross-correlations with kappa, fake against real;
 - one critic step per batch, a generator step every ``n_critic`` = 5 batches (reusing that batch);
   Adam lr 1e-4, betas (0.5, 0.9), batch 32, random flips.
 
@@ -17,6 +19,7 @@ so a resumed run is the run straight through (to the last bit on the same machin
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -38,6 +41,7 @@ class WGANConfig:
     n_critic: int = 5
     gp_lambda: float = 10.0
     variance_penalty: float = 0.0  # gamma
+    spectrum_penalty: float = 0.0  # w of spectrum_loss; 0 = the paper's generator loss
     flips: bool = True
     seed: int = 0
     checkpoint_every: int = 100_000  # samples
@@ -57,6 +61,37 @@ def gradient_penalty(critic: nn.Module, real: torch.Tensor, fake: torch.Tensor, 
 def variance_loss(real: torch.Tensor, fake: torch.Tensor) -> torch.Tensor:
     """Mean over samples and channels of |Var_xy(real) - Var_xy(fake)|."""
     return (real.var(dim=(2, 3)) - fake.var(dim=(2, 3))).abs().mean()
+
+
+def spectrum_bins(tile: int, nbins: int = 8) -> torch.Tensor:
+    """(nbins, tile, tile) float masks of logarithmic |k| bins from 1 to tile/2 (FFT grid units)."""
+    k = torch.fft.fftfreq(tile) * tile
+    kr = torch.hypot(k[:, None], k[None, :])
+    edges = torch.logspace(0, np.log10(tile / 2), nbins + 1)
+    edges[-1] += 1e-6
+    return torch.stack([((kr >= lo) & (kr < hi)).float() for lo, hi in itertools.pairwise(edges)])
+
+
+def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
+    """Distance of the batch-mean spectra of (N, C, T, T) fake and real batches, channel 0 = kappa.
+
+    Mean over channels and ``bins`` (``spectrum_bins``) of |ln P_fake - ln P_real|, plus, over channels
+    1.., the mean |r_fake - r_real| of the cross-correlation coefficient with channel 0 per bin.
+    Dimensionless; 0 for batches with equal spectra.
+    """
+    def binned(x):
+        f = torch.fft.fft2(x - x.mean(dim=(-2, -1), keepdim=True))
+        auto = torch.einsum("nctk,btk->cb", f.abs() ** 2, bins)
+        cross = torch.einsum("nctk,btk->cb", (f[:, 1:] * f[:, :1].conj()).real, bins)
+        return auto, cross
+
+    tiny = 1e-12
+    ar, cr = binned(real)
+    af, cf = binned(fake)
+    dlnp = (torch.log(af + tiny) - torch.log(ar + tiny)).abs().mean()
+    rr = cr / torch.sqrt(ar[1:] * ar[:1] + tiny)
+    rf = cf / torch.sqrt(af[1:] * af[:1] + tiny)
+    return dlnp + (rf - rr).abs().mean()
 
 
 def flip_batch(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
@@ -107,6 +142,7 @@ class Trainer:
         self.best = (np.inf, None)  # (metric, checkpoint path)
         self.workdir = Path(workdir) if workdir else None
         self.metrics = metrics  # callable(trainer) -> dict with a "distance" entry, or None
+        self.bins = None  # spectrum_bins of the tile size, made at the first generator step that needs them
         if self.workdir:
             self.workdir.mkdir(parents=True, exist_ok=True)
 
@@ -154,6 +190,12 @@ class Trainer:
             else:
                 var = torch.zeros((), device=self.device)
             loss_g = adv + self.cfg.variance_penalty * var
+            if self.cfg.spectrum_penalty:
+                if self.bins is None:
+                    self.bins = spectrum_bins(real.shape[-1]).to(self.device)
+                spec = spectrum_loss(real, fake, self.bins)
+                loss_g = loss_g + self.cfg.spectrum_penalty * spec
+                out["spectrum"] = spec.item()
             self.opt_g.zero_grad(set_to_none=True)
             loss_g.backward()
             self.opt_g.step()
