@@ -329,6 +329,36 @@ def _cmd_calibrate(args) -> int:
     return 0
 
 
+def _cmd_model_import_cosmikyu(args) -> int:
+    """Build a model directory from the reference code's files; say what to run next."""
+    from pathlib import Path
+
+    from mmdl.pipeline.reference_model import REFERENCE_FILES, find_reference_files, import_cosmikyu
+
+    given = {role: getattr(args, role) for role in REFERENCE_FILES}
+    if args.from_dir:
+        found = find_reference_files(args.from_dir, [role for role, path in given.items() if not path])
+        given = {role: given[role] or found[role] for role in REFERENCE_FILES}
+    t0 = time.perf_counter()
+    model, nets = import_cosmikyu(args.out, **given, name=args.name, force=args.force)
+    print(f"model {model.name!r} in {model.path} ({time.perf_counter() - t0:.1f} s), format cosmikyu:")
+    for net in nets:
+        print(f"  {net.role:<7} {net.file:<16} {net.parameters_used:,} parameters used "
+              f"({net.parameters_in_file:,} in the file), every key and shape checked")
+    comps = ", ".join(model.calibration.transfer_1d)
+    print(f"  calibration.npz    the reference's 2-D and 1-D transfer functions ({comps})")
+    print("  normalization.json the reference's network normalisation")
+    print("  model.json         the sha256 of each reference file it came from")
+    out = Path(model.path)
+    print("next (a 2 x 2 deg patch; at the paper's 0.5' it needs about 11 GB of memory, a full sky 16 GB):")
+    if out.name == "paper":
+        print(f"  export MMDL_MODELS={out.parent}   # then --preset paper finds this model")
+        print("  mmdl generate --preset paper --seed 0 --patch 10 12 -1 1")
+    else:
+        print(f"  mmdl generate --preset paper --model {out} --seed 0 --patch 10 12 -1 1")
+    return 0
+
+
 def _cmd_report(args) -> int:
     from mmdl.products import FREQUENCIES_GHZ
     from mmdl.report import Options, build_report
@@ -501,6 +531,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mix-beta-bound", type=float, default=2.0,
                    help="bound on the kappa mixing's gain on the network map, 0 <= beta <= BOUND (default 2)")
     p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("model", help="model directories: import the reference networks")
+    msub = p.add_subparsers(dest="model_command", required=True)
+    p = msub.add_parser(
+        "import-cosmikyu", help="build a model directory from the reference code's checkpoints and files",
+        description="Build a model directory (format cosmikyu) from the files the reference code "
+                    "dwhan89/cosmikyu publishes in resources/ (the .pt files by `git lfs pull`): "
+                    "generator_6.pt (PIXGAN), generator_13.pt (VAEGAN), "
+                    "033021_mlsims_transf_1dspec_final.npz and 033021_mlsims_transf_2dspec_final.npz "
+                    "(transfer functions), 281220_logz_normalization_info_validation.npz (normalisation). "
+                    "Each is checked strictly (every state-dict key and shape, the transfer functions "
+                    "against the paper grid) before anything is written; model.json records their "
+                    "sha256. Give --from DIR (the files there or in DIR/pixgan and DIR/vaegan, as in "
+                    "resources/), or each file; a file given overrides --from's. See docs/networks.md.")
+    p.add_argument("--from", dest="from_dir", metavar="DIR",
+                   help="directory with the reference files (e.g. a cosmikyu clone's resources/)")
+    p.add_argument("--pixgan", metavar="FILE", help="generator_6.pt: the PIXGAN state dict")
+    p.add_argument("--vaegan", metavar="FILE", help="generator_13.pt: the VAEGAN state dict")
+    p.add_argument("--transfer-1d", dest="transfer_1d", metavar="FILE",
+                   help="033021_mlsims_transf_1dspec_final.npz")
+    p.add_argument("--transfer-2d", dest="transfer_2d", metavar="FILE",
+                   help="033021_mlsims_transf_2dspec_final.npz (pickled dicts: unpickled, so name a copy "
+                        "you trust)")
+    p.add_argument("--normalization", metavar="FILE",
+                   help="281220_logz_normalization_info_validation.npz (pickled dicts, likewise)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="the model directory to write; name it paper inside $MMDL_MODELS for --preset paper")
+    p.add_argument("--name", default="paper", help="the model's name in model.json (default paper)")
+    p.add_argument("--force", action="store_true", help="replace a model already in --out")
+    p.set_defaults(func=_cmd_model_import_cosmikyu)
 
     p = rooted(sub.add_parser("report",
                               help="validation figures and HTML page of a realization against a reference"))

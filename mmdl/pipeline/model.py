@@ -5,7 +5,8 @@ A model directory holds ``model.json``::
     {"name": "...", "description": "...", "trained_on": "...",
      "pixgan": "pixgan.pt", "vaegan": "vaegan.pt",          # ours, or reference files + "format": "cosmikyu"
      "calibration": "calibration.npz",                        # optional: transfer functions
-     "normalization": "normalization.json"}                   # optional: the network units
+     "normalization": "normalization.json",                   # optional: the network units
+     "imported": {...}}                                       # import-cosmikyu: the files' sha256
 
 ``calibration.npz`` (optional) holds the corrections fitted for the model, in the grammar of
 ``mmdl.pipeline.calibration`` (read and validated there). Missing corrections are the identity.
@@ -63,9 +64,9 @@ def _search_paths(name: str) -> list[Path]:
 HOW_TO_GET = {
     "demo": "the demo model ships in mmdl/data/models/demo (rebuild it with scripts/train_demo.py); "
             "or pass --model DIR with a model directory of your own",
-    "paper": "put the reference checkpoints (cosmikyu resources/pixgan/generator_6.pt and "
-             "resources/vaegan/generator_13.pt, via git lfs pull) in $MMDL_MODELS/paper with a model.json "
-             "saying \"format\": \"cosmikyu\" (see docs/pipeline.md), or pass --model DIR",
+    "paper": "get the reference checkpoints (cosmikyu resources/pixgan/generator_6.pt and "
+             "resources/vaegan/generator_13.pt, via git lfs pull) and run `mmdl model import-cosmikyu "
+             "--from cosmikyu/resources --out $MMDL_MODELS/paper` (docs/networks.md), or pass --model DIR",
 }
 
 
