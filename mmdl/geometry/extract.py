@@ -1,4 +1,5 @@
-"""Tile extraction: sample each CAR row of a band at the stretched tile positions."""
+"""Tile extraction: sample each CAR row of a band at the stretched tile positions ('exact' or the
+reference code's, :data:`mmdl.geometry.tiles.TILE_EXTRACTIONS`)."""
 
 from __future__ import annotations
 
@@ -6,9 +7,10 @@ import numpy as np
 from scipy import ndimage
 
 from mmdl.geometry.car import check_map
-from mmdl.geometry.tiles import Tiling, row_targets
+from mmdl.geometry.kernels import SPLINE_ORDERS, bspline_weights
+from mmdl.geometry.tiles import Tiling, band_positions, check_extraction, row_targets
 
-EXTRACT_METHODS = ("cubic", "nearest", "area")
+EXTRACT_METHODS = ("cubic", "quintic", "nearest", "area")
 
 
 def _wrap(idx: np.ndarray, n: int, periodic: bool) -> np.ndarray:
@@ -31,37 +33,37 @@ def band_map_rows(m: np.ndarray, tiling: Tiling, band: int) -> np.ndarray:
     return out
 
 
-def sample_positions(tiling: Tiling, band: int) -> np.ndarray:
-    """(tile, cols, tile) fractional x [pixels] sampled by row j, tile column c, tile pixel k of ``band``."""
-    k = np.arange(tiling.tile) - (tiling.tile - 1) / 2
-    s = tiling.band_stretch(band)
-    return tiling.centres()[None, :, None] + k[None, None, :] * s[:, None, None]
+def sample_positions(tiling: Tiling, band: int, extraction: str = "exact") -> np.ndarray:
+    """(tile, cols, tile) fractional x [pixels] sampled by row j, tile column c, tile pixel k of ``band``
+    (``extraction``: 'exact' or 'reference', see :func:`mmdl.geometry.tiles.band_positions`)."""
+    base, shift = band_positions(tiling, band, extraction)
+    return base + shift
 
 
-def _sample_band(rows: np.ndarray, tiling: Tiling, band: int, method: str) -> np.ndarray:
+def _sample_band(rows: np.ndarray, tiling: Tiling, band: int, method: str, extraction: str = "exact"
+                 ) -> np.ndarray:
     """Sample band rows (C, T, nx) at the tile positions -> (C, T, cols * T).
 
-    Tile columns are shifted by whole strides, so the sub-pixel phase (and the spline weights)
-    depend only on (row, tile pixel) and are computed once per band.
+    With 'exact' positions tile columns are shifted by whole strides, so the sub-pixel phase (and
+    the spline weights) depend only on (row, tile pixel) and are computed once per band. On a
+    periodic map the 'reference' positions are wrapped mod nx in float32, as the reference does.
     """
     t, cols, nx = tiling.tile, tiling.cols, tiling.shape[1]
-    k = np.arange(t) - (t - 1) / 2
-    base = (t - 1) / 2 + k[None, :] * tiling.band_stretch(band)[:, None]  # (T rows, T pixels), column 0
-    shift = (tiling.stride * np.arange(cols))[None, :, None]
+    base, shift = band_positions(tiling, band, extraction)
+    if extraction == "reference" and tiling.periodic:
+        base = np.mod(base.astype(np.float32), np.float32(nx)).astype(np.float64)
     flat = np.arange(t)[:, None, None] * nx
     if method == "nearest":
-        idx = flat + _wrap(np.rint(base).astype(np.int64)[:, None, :] + shift, nx, tiling.periodic)
+        idx = flat + _wrap(np.rint(base).astype(np.int64) + shift, nx, tiling.periodic)
         return rows.reshape(rows.shape[0], -1)[:, idx.reshape(t, cols * t)]
     mode = "grid-wrap" if tiling.periodic else "mirror"
-    coef = ndimage.spline_filter1d(rows.astype(np.float64), order=3, axis=-1, mode=mode)
+    order = SPLINE_ORDERS[method]
+    coef = ndimage.spline_filter1d(rows.astype(np.float64), order=order, axis=-1, mode=mode)
     coef = coef.reshape(rows.shape[0], -1)
     i0 = np.floor(base).astype(np.int64)
-    f = (base - i0)[:, None, :]
-    weights = ((1 - f) ** 3 / 6, (3 * f**3 - 6 * f**2 + 4) / 6, (-3 * f**3 + 3 * f**2 + 3 * f + 1) / 6,
-               f**3 / 6)
     out = np.zeros((rows.shape[0], t, cols, t), np.float64)
-    for offset, w in zip((-1, 0, 1, 2), weights):
-        idx = flat + _wrap(i0[:, None, :] + offset + shift, nx, tiling.periodic)
+    for offset, w in bspline_weights(base - i0, order):
+        idx = flat + _wrap(i0 + offset + shift, nx, tiling.periodic)
         out += w[None] * coef[:, idx]
     return out.reshape(rows.shape[0], t, cols * t)
 
@@ -87,18 +89,22 @@ def _area_rows(rows: np.ndarray, tiling: Tiling, band: int) -> np.ndarray:
 
 
 def extract_band(m, tiling: Tiling, band: int, method: str = "cubic", polefix: bool | None = None,
-                 dtype=np.float32) -> np.ndarray:
+                 dtype=np.float32, extraction: str = "exact") -> np.ndarray:
     """Cut the tiles of one band out of a CAR map.
 
     m: (ny, nx) or (C, ny, nx) map on ``tiling``'s geometry; only this band's rows are read (and
     checked for NaN/inf). Returns (cols, tile, tile) or (cols, C, tile, tile).
-    ``method``: 'cubic' (periodic cubic spline along each row, for smooth fields), 'nearest' (value
-    of the nearest pixel) or 'area' (mean of the pixels each tile pixel stands for; with 'nearest'
-    stitching it conserves flux: for point sources). ``polefix`` (default: on
-    for full-sky tilings) replaces the first and last bands by mirrored copies of their neighbours.
+    ``method``: 'cubic' or 'quintic' (interpolating cubic or quintic spline along each row, periodic
+    on the full sky, for smooth fields), 'nearest' (value of the nearest pixel) or 'area' (mean of
+    the pixels each tile pixel stands for; with 'nearest' stitching it conserves flux: for point
+    sources; 'exact' positions only). ``extraction``: the sample positions, 'exact' or 'reference'
+    (:func:`mmdl.geometry.tiles.band_positions`). ``polefix`` (default: on for full-sky tilings)
+    replaces the first and last bands by mirrored copies of their neighbours.
     """
     if method not in EXTRACT_METHODS:
         raise ValueError(f"unknown extraction method {method!r}; valid: {', '.join(EXTRACT_METHODS)}")
+    if check_extraction(extraction) == "reference" and method == "area":
+        raise ValueError("'area' extraction is defined on the 'exact' positions only")
     m = np.asarray(m)
     if m.ndim not in (2, 3) or tuple(m.shape[-2:]) != tiling.shape:
         raise ValueError(f"map has shape {m.shape}, "
@@ -107,7 +113,8 @@ def extract_band(m, tiling: Tiling, band: int, method: str = "cubic", polefix: b
     polefix = tiling.periodic if polefix is None else polefix
     if polefix and tiling.rows >= 3 and band in (0, tiling.rows - 1):
         neighbour = 1 if band == 0 else tiling.rows - 2
-        return extract_band(m, tiling, neighbour, method, polefix=False, dtype=dtype)[..., ::-1, :].copy()
+        tiles = extract_band(m, tiling, neighbour, method, polefix=False, dtype=dtype, extraction=extraction)
+        return tiles[..., ::-1, :].copy()
     squeeze = m.ndim == 2
     t, cols = tiling.tile, tiling.cols
     rows = check_map(band_map_rows(m.reshape((-1,) + tiling.shape), tiling, band), (t, tiling.shape[1]),
@@ -115,6 +122,6 @@ def extract_band(m, tiling: Tiling, band: int, method: str = "cubic", polefix: b
     if method == "area":
         vals = _area_rows(rows, tiling, band)
     else:
-        vals = _sample_band(rows, tiling, band, method)
+        vals = _sample_band(rows, tiling, band, method, extraction)
     tiles = vals.reshape(-1, t, cols, t).transpose(2, 0, 1, 3).astype(dtype)
     return tiles[:, 0] if squeeze else tiles

@@ -12,17 +12,21 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 
 import numpy as np
+from scipy import ndimage
 
-from mmdl.geometry.tiles import Tiling, row_targets
+from mmdl.geometry.kernels import bspline_weights
+from mmdl.geometry.tiles import Tiling, check_extraction, reference_positions, row_targets
 
-STITCH_METHODS = ("linear", "nearest", "cubic")
+STITCH_METHODS = ("linear", "nearest", "cubic", "quintic")
 
 
 def row_taps(u: np.ndarray, method: str, tile: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """Interpolation taps [(k, w), ...] of tile samples for target positions u [tile pixels].
 
     'nearest': the nearest sample; 'linear': the two neighbours; 'cubic': Keys cubic convolution
-    (a = -1/2) on four neighbours, clamped at the tile edge.
+    (a = -1/2) on four neighbours, clamped at the tile edge; 'quintic': the quintic B-spline on six
+    neighbours, mirrored at the tile edge, to be applied to the spline coefficients of the samples
+    (``scipy.ndimage.spline_filter1d``, order 5, mode 'mirror'): the interpolating quintic spline.
     """
     if method == "nearest":
         return [(np.clip(np.rint(u).astype(np.int64), 0, tile - 1), np.ones_like(u))]
@@ -32,15 +36,58 @@ def row_taps(u: np.ndarray, method: str, tile: int) -> list[tuple[np.ndarray, np
         return [(k0, 1 - f), (k0 + 1, f)]
     k0 = np.floor(u).astype(np.int64)
     f = u - k0
+    if method == "quintic":
+        return [(_mirror(k0 + d, tile), w) for d, w in bspline_weights(f, 5)]
     w = (((-0.5 * f + 1.0) * f - 0.5) * f, (1.5 * f - 2.5) * f * f + 1.0,
          ((-1.5 * f + 2.0) * f + 0.5) * f, (0.5 * f - 0.5) * f * f)
     return [(np.clip(k0 + d, 0, tile - 1), wd) for d, wd in zip((-1, 0, 1, 2), w)]
 
 
-def stitch_band(tiles, tiling: Tiling, band: int, methods) -> tuple[np.ndarray, np.ndarray]:
+def _mirror(k: np.ndarray, n: int) -> np.ndarray:
+    period = 2 * (n - 1)
+    k = np.mod(k, period)
+    return np.where(k > n - 1, period - k, k)
+
+
+def _row_pixels(tiling: Tiling, band: int, j: int, extraction: str):
+    """The CAR pixels (cols, n) that tile row ``j`` of each tile column spans (unwrapped), their
+    position u (cols or 1, n) in tile samples, a (cols, n) mask of the valid ones (or None), and
+    for 'reference' positions the nearest sample (cols, n) by the reference's rule."""
+    t, cols = tiling.tile, tiling.cols
+    if extraction == "exact":
+        targets, u = row_targets(tiling.band_stretch(band)[j], t)
+        return targets[None, :] + tiling.stride * np.arange(cols)[:, None], u[None, :], None, None
+    # the reference: scipy interp1d on the row's float32 x, at the integers ceil(x[0]) .. floor(x[-1])
+    x = reference_positions(tiling, band, j)[0]  # (cols, t)
+    lo, hi = np.ceil(x[:, 0]).astype(np.int64), np.floor(x[:, -1]).astype(np.int64)
+    pix = lo[:, None] + np.arange((hi - lo).max() + 1)[None, :]
+    keep = pix <= hi[:, None]
+    pix = np.minimum(pix, hi[:, None])
+    # one sorted array: column c's samples and pixels offset by c * span (exact in float64)
+    span = float(np.ceil(x[:, -1].max() - x[:, 0].min()) + 2)
+    off = span * np.arange(cols)[:, None]
+    k = np.searchsorted((x + off).ravel(), (pix + off).ravel()).reshape(pix.shape)
+    k = k - t * np.arange(cols)[:, None]
+    k = np.clip(k, 1, t - 1)  # interp1d's bracket (k - 1, k)
+    xl, xh = np.take_along_axis(x, k - 1, 1), np.take_along_axis(x, k, 1)
+    u = (k - 1) + (pix - xl) / (xh - xl)
+    mid = ((x[:, 1:].astype(np.float32) + x[:, :-1].astype(np.float32)) / np.float32(2)).astype(np.float64)
+    near = np.searchsorted((mid + off).ravel(), (pix + off).ravel()).reshape(pix.shape)
+    near = near - (t - 1) * np.arange(cols)[:, None]
+    return pix, u, keep, near
+
+
+def _gather(v: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """v (cols, tile) at sample indices k, (1, n) shared by all columns or (cols, n)."""
+    return v[:, k[0]] if k.shape[0] == 1 else np.take_along_axis(v, k, 1)
+
+
+def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "exact"
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted contributions of one band's tiles to its CAR rows.
 
-    tiles: (cols, C, tile, tile); methods: one of ``STITCH_METHODS`` per channel (or one for all).
+    tiles: (cols, C, tile, tile); methods: one of ``STITCH_METHODS`` per channel (or one for all);
+    ``extraction``: the sample positions the tiles were cut at ('exact' or 'reference').
     Returns (numerator, weight), each (C, tile, nx) float32, for CAR rows ``tiling.band_rows(band)``;
     the stitched map is numerator / weight once every band touching a row has been added.
     """
@@ -53,27 +100,38 @@ def stitch_band(tiles, tiling: Tiling, band: int, methods) -> tuple[np.ndarray, 
     if len(methods) != nch or any(mt not in STITCH_METHODS for mt in methods):
         raise ValueError(f"need one method per channel from {STITCH_METHODS}; "
                          f"got {methods} for {nch} channels")
+    check_extraction(extraction)
     tiling.check_band(band)
     nx = tiling.shape[1]
     taper = tiling.taper()
-    s_rows = tiling.band_stretch(band)
     num = np.zeros((nch, t, nx), np.float32)
     den = np.zeros((nch, t, nx), np.float32)
-    offsets = tiling.stride * np.arange(cols)
     for j in range(t):
-        targets, u = row_targets(s_rows[j], t)
-        idx = (targets[None, :] + offsets[:, None]).ravel()
-        idx = np.mod(idx, nx) if tiling.periodic else idx
-        keep = slice(None) if tiling.periodic else (idx >= 0) & (idx < nx)
-        idx = idx[keep]
+        pix, u, keep, near = _row_pixels(tiling, band, j, extraction)
+        idx = np.mod(pix, nx) if tiling.periodic else pix
+        if not tiling.periodic:
+            inside = (idx >= 0) & (idx < nx)
+            keep = inside if keep is None else keep & inside
+        sel = np.ones(pix.shape, bool) if keep is None else keep
+        idx = idx[sel]
         for mt in set(methods):
-            taps = [(k, w * taper[k] * taper[j]) for k, w in row_taps(u, mt, t)]
-            wsum = sum(w for _, w in taps)
-            wrow = np.bincount(idx, np.broadcast_to(wsum, (cols, len(u))).ravel()[keep], minlength=nx)
+            ref_nearest = mt == "nearest" and near is not None
+            taps = [(near, np.ones(pix.shape))] if ref_nearest else row_taps(u, mt, t)
+            spline = mt == "quintic"  # its taps act on spline coefficients of the tapered samples
+            if spline:
+                coef_taper = ndimage.spline_filter1d(taper, order=5, mode="mirror")
+                taps = [(k, w * taper[j]) for k, w in taps]
+                wsum = np.broadcast_to(sum(coef_taper[k] * w for k, w in taps), pix.shape)
+            else:
+                taps = [(k, w * taper[k] * taper[j]) for k, w in taps]
+                wsum = np.broadcast_to(sum(w for _, w in taps), pix.shape)
+            wrow = np.bincount(idx, wsum[sel], minlength=nx)
             for c in (c for c in range(nch) if methods[c] == mt):
                 v = tiles[:, c, j, :]
-                contrib = sum(v[:, k] * w for k, w in taps).ravel()[keep]
-                num[c, j] = np.bincount(idx, contrib, minlength=nx)
+                if spline:
+                    v = ndimage.spline_filter1d(v * taper[None, :], order=5, axis=-1, mode="mirror")
+                contrib = sum(_gather(v, k) * w for k, w in taps)
+                num[c, j] = np.bincount(idx, contrib[sel], minlength=nx)
                 den[c, j] = wrow
     return num, den
 

@@ -10,6 +10,17 @@ from pixell import enmap
 
 from mmdl.geometry.car import is_fullsky, row_stretch
 
+# How tiles sample CAR rows (a preset's ``tile_extraction``; docs/pipeline.md "Tile extraction"):
+# 'exact': x = centre + (k - (tile-1)/2) * stretch, quintic splines both ways (uniform in declination);
+# 'reference': the reference code's x-grid (:func:`reference_positions`), cubic spline in, linear out.
+TILE_EXTRACTIONS = ("exact", "reference")
+
+
+def check_extraction(extraction: str) -> str:
+    if extraction not in TILE_EXTRACTIONS:
+        raise ValueError(f"unknown tile extraction {extraction!r}; valid: {', '.join(TILE_EXTRACTIONS)}")
+    return extraction
+
 
 def tile_grid(shape, tile: int = 128, overlap: int = 20) -> tuple[int, int]:
     """(rows, cols) of the tile grid covering a CAR map of ``shape``: ceil((n - overlap) / stride).
@@ -55,7 +66,9 @@ class Tiling:
     """Tile layout on one CAR geometry.
 
     shape: (ny, nx) of the map; rows, cols: grid size; stride = tile - overlap; periodic: the map wraps
-    in RA (full sky); stretch: (ny,) x-step between tile samples on each CAR row [pixels].
+    in RA (full sky); stretch: (ny,) x-step between tile samples on each CAR row [pixels];
+    reference_stretch: (ny,) the reference code's x-scale, row height / pixell's pixel width
+    (``enmap.pixshapemap``: 1 + 9e-10 times stretch at 0.5'), for its positions (None: ``stretch``).
     Tile (r, c), row j, column k samples CAR row ``stride*r + j`` at
     x = ``centre(c) + (k - (tile-1)/2) * stretch``.
     """
@@ -67,6 +80,7 @@ class Tiling:
     cols: int
     periodic: bool
     stretch: np.ndarray
+    reference_stretch: np.ndarray | None = None
 
     @property
     def stride(self) -> int:
@@ -81,12 +95,14 @@ class Tiling:
         self.check_band(band)
         return self.stride * band + np.arange(self.tile)
 
-    def band_stretch(self, band: int) -> np.ndarray:
-        """(tile,) stretch of each row of ``band``; rows past the map edge mirror the edge rows."""
+    def band_stretch(self, band: int, reference: bool = False) -> np.ndarray:
+        """(tile,) stretch (``reference``: reference_stretch) of each row of ``band``; rows past the
+        map edge mirror the edge rows."""
         rows = self.band_rows(band)
         ny = self.shape[0]
         rows = np.where(rows >= ny, 2 * ny - 1 - rows, rows)
-        return self.stretch[rows]
+        stretch = self.reference_stretch if reference and self.reference_stretch is not None else self.stretch
+        return stretch[rows]
 
     def centres(self) -> np.ndarray:
         """(cols,) x of each tile column's centre [pixels]."""
@@ -100,13 +116,42 @@ class Tiling:
         return taper_profile(self.tile, self.overlap)
 
 
+def reference_positions(tiling: Tiling, band: int, rows=slice(None)) -> np.ndarray:
+    """(tile, cols, tile) x [pixels] of the reference code's tile samples (dwhan89/cosmikyu
+    ``SehgalNetworkFullSky._generate_xgrid_info``, as written before its commit cbd1eaf): row j of
+    tile column c spans ``linspace(int(xmid - w), int(xmid + w), tile)`` with xmid = stride c + tile // 2
+    and w = reference_stretch * tile / 2 (``int`` truncates toward zero), held in float32 as its grid
+    file is.
+    Steps are (2w + 1) / (tile - 1) or 2w / (tile - 1) rounded: 129/127 pixel at the equator.
+    ``rows``: the tile rows wanted (an index or slice of the first axis)."""
+    half = np.atleast_1d(tiling.band_stretch(band, reference=True)[rows])[:, None] * tiling.tile / 2
+    xmid = (tiling.stride * np.arange(tiling.cols) + tiling.tile // 2)[None, :]
+    grid = np.linspace(np.trunc(xmid - half), np.trunc(xmid + half), tiling.tile, axis=-1)
+    return grid.astype(np.float32).astype(np.float64)
+
+
+def band_positions(tiling: Tiling, band: int, extraction: str = "exact") -> tuple[np.ndarray, np.ndarray]:
+    """(base, shift): tile sample x [pixels] = base + shift for (tile row, tile column, tile pixel).
+
+    'exact': base (tile, 1, tile) = (tile-1)/2 + (k - (tile-1)/2) * stretch, shift (1, cols, 1) =
+    stride * c (whole pixels, so sub-pixel phases repeat in every column); 'reference':
+    base = :func:`reference_positions`, shift 0.
+    """
+    if check_extraction(extraction) == "reference":
+        return reference_positions(tiling, band), np.zeros((1, tiling.cols, 1), np.int64)
+    t = tiling.tile
+    k = np.arange(t) - (t - 1) / 2
+    base = (t - 1) / 2 + k[None, :] * tiling.band_stretch(band)[:, None]
+    return base[:, None, :], (tiling.stride * np.arange(tiling.cols))[None, :, None]
+
+
 def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20) -> Tiling:
     """The :class:`Tiling` of a CAR geometry; full-sky geometries wrap in RA.
 
-    The stretch 1/cos(dec) is held at its value ``tile`` pixels from the pole, i.e. constant within
-    the first and last bands of a full sky (1.07 degrees at 0.5'; their input is mirrored from the
-    neighbour bands anyway). Unbounded, a tile row there would wrap the ring up to ~100 times and
-    cost ~50 times an equatorial band to stitch.
+    The stretch 1/cos(dec) (and the reference's x-scale) is held at its value ``tile`` pixels from
+    the pole, i.e. constant within the first and last bands of a full sky (1.07 degrees at 0.5';
+    their input is mirrored from the neighbour bands anyway). Unbounded, a tile row there would
+    wrap the ring up to ~100 times and cost ~50 times an equatorial band to stitch.
     """
     rows, cols = tile_grid(shape, tile, overlap)
     ny, nx = (int(n) for n in shape[-2:])
@@ -116,7 +161,8 @@ def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20) -> Tiling:
     dy, dx = abs(wcs.wcs.cdelt[1]), abs(wcs.wcs.cdelt[0])
     cap = min(nx / tile, dy / (dx * np.sin(np.radians((tile + 0.5) * dy))))
     stretch = row_stretch(shape, wcs, cap=cap)
-    return Tiling((ny, nx), int(tile), int(overlap), rows, cols, periodic, stretch)
+    reference = np.minimum(np.radians(dy) / enmap.pixshapes_cyl((ny, nx), wcs)[1], cap)
+    return Tiling((ny, nx), int(tile), int(overlap), rows, cols, periodic, stretch, reference)
 
 
 def patch_selection(tiling: Tiling, shape, wcs, patch):
