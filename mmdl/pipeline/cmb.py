@@ -1,4 +1,5 @@
-"""The lensed CMB: unlensed T, E, B drawn from the shipped spectra, lensed by the network kappa."""
+"""The lensed CMB: unlensed T, E, B drawn from the preset's spectra (``cmb_spectra``: the shipped CAMB
+spectra or the S10 file), lensed by the network kappa."""
 
 from __future__ import annotations
 
@@ -9,8 +10,7 @@ from pixell import curvedsky, enmap, lensing
 
 from mmdl.geometry.harmonics import car_alm
 from mmdl.pipeline.seeds import rng_for
-from mmdl.sky import theory_spectra
-from mmdl.sky.spectra import white_alm
+from mmdl.sky.spectra import cmb_spectra, white_alm
 
 LENS_BUDGET = 8e9  # [bytes] memory for one lensing band (``lens_band_rows``)
 
@@ -26,15 +26,18 @@ def write_lensed_cmb(real, opts=None) -> None:
     """The stage: lensed T, Q, U of ``real`` on its output rows (the patch's, or the full sky in
     bands of ``lens_band_rows``), lensed by the corrected kappa -> the work array ``cmb``."""
     shape, wcs, lmax = real.shape, real.wcs, real.preset.lmax_cmb
+    spectra = cmb_spectra(real.preset.cmb_spectra, lmax)
     kalm = car_alm(real.workdir.channel("corrected", "kappa"), shape, real.stored_wcs, lmax)
     rows = (real.cut[0], real.cut[1]) if real.patch else (0, shape[0])
     out = real.workdir.array("cmb", (3, rows[1] - rows[0], shape[1]))
-    lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=out, rows=rows, band_rows=lens_band_rows(shape[1]))
+    lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=out, rows=rows, band_rows=lens_band_rows(shape[1]),
+               spectra=spectra)
 
 
-def unlensed_teb(seed: int, lmax: int) -> np.ndarray:
-    """(3, nalm) T, E, B alm [uK_CMB] with the TT/EE/TE/BB spectra of ``mmdl.sky.theory_spectra``."""
-    s = theory_spectra(lmax)
+def unlensed_teb(seed: int, lmax: int, spectra: dict | None = None) -> np.ndarray:
+    """(3, nalm) T, E, B alm [uK_CMB] with the unlensed TT/EE/TE/BB of ``spectra``
+    (``mmdl.sky.spectra.cmb_spectra``; default its "mmdl" choice)."""
+    s = cmb_spectra("mmdl", lmax) if spectra is None else spectra
     rng = rng_for(seed, "cmb")
     g = [white_alm(rng, lmax) for _ in range(3)]
     tt, ee, te, bb = s["unlensed_tt"], s["unlensed_ee"], s["unlensed_te"], s["unlensed_bb"]
@@ -48,8 +51,9 @@ def unlensed_teb(seed: int, lmax: int) -> np.ndarray:
 
 
 def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None, rows=None,
-               band_rows: int | None = None) -> np.ndarray:
-    """Lensed T, Q, U [uK_CMB] float32 on a CAR geometry from kappa_alm (up to lmax).
+               band_rows: int | None = None, spectra: dict | None = None) -> np.ndarray:
+    """Lensed T, Q, U [uK_CMB] float32 on a CAR geometry from kappa_alm (up to lmax), the unlensed
+    CMB drawn from ``spectra`` (``unlensed_teb``).
 
     ``rows`` (y0, y1) restricts the output to those rows (a patch); the rows are lensed in bands of
     ``band_rows`` (default: all at once), each a separate ``pixell.lensing.lens_map_curved`` call on
@@ -59,7 +63,7 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
     to_phi = np.zeros(lmax + 1)
     to_phi[1:] = 2.0 / (ell[1:] * (ell[1:] + 1))
     phi = curvedsky.almxfl(np.asarray(kappa_alm, np.complex128), to_phi)
-    teb = unlensed_teb(seed, lmax)
+    teb = unlensed_teb(seed, lmax, spectra)
     y0, y1 = rows if rows is not None else (0, shape[-2])
     if out is None:
         out = np.zeros((3, y1 - y0, shape[-1]), np.float32)

@@ -11,25 +11,29 @@ from pixell import curvedsky, enmap
 
 from mmdl.geometry import check_map
 from mmdl.pipeline.seeds import rng_for
-from mmdl.sky import theory_spectra
-from mmdl.sky.spectra import white_alm
+from mmdl.sky.spectra import cmb_spectra, kappa_spectrum, white_alm
 
 
 def write_kappa(real, opts=None) -> None:
     """The stage: the input kappa of ``real`` (its user map, else a Gaussian draw) -> the work
-    directory's ``kappa.npy``, a memory map of which band tasks read only their rows."""
+    directory's ``kappa.npy``, a memory map of which band tasks read only their rows. The preset's
+    CMB spectra are read here too, so that a file short of lmax_cmb fails before the networks run."""
+    p = real.preset
+    cmb_spectra(p.cmb_spectra, p.lmax_cmb)
     out = np.lib.format.open_memmap(real.workdir.kappa_path, mode="w+", dtype=np.float32, shape=real.shape)
     if real.kappa_input is not None:
         out[:] = real.kappa_input
     else:
-        gaussian_kappa(real.seed, real.shape, real.wcs, real.preset.lmax, out=out)
+        cl = kappa_spectrum(p.kappa_spectrum, p.lmax)
+        gaussian_kappa(real.seed, real.shape, real.wcs, p.lmax, out=out, cl=cl)
     out.flush()
 
 
-def gaussian_kappa(seed: int, shape, wcs, lmax: int, out=None) -> np.ndarray:
-    """Gaussian kappa (ny, nx) float32 on a CAR geometry from the shipped C_L^kk, band-limited at
-    lmax; synthesised into ``out`` (e.g. a memory map) when given."""
-    cl = theory_spectra(lmax)["kk"]
+def gaussian_kappa(seed: int, shape, wcs, lmax: int, out=None, cl=None) -> np.ndarray:
+    """Gaussian kappa (ny, nx) float32 on a CAR geometry from ``cl`` (C_L^kk on L = 0..lmax; default
+    the shipped "mmdl" spectrum), band-limited at lmax; synthesised into ``out`` (e.g. a memory map)
+    when given."""
+    cl = kappa_spectrum("mmdl", lmax) if cl is None else np.asarray(cl)[: lmax + 1]
     alm = curvedsky.almxfl(white_alm(rng_for(seed, "kappa"), lmax), np.sqrt(cl))
     target = enmap.zeros(shape, wcs, dtype=np.float32) if out is None else enmap.ndmap(out, wcs)
     return np.asarray(curvedsky.alm2map(alm.astype(np.complex64), target))

@@ -6,12 +6,14 @@ What each product is comes from the spec (``mmdl/data/products.toml``), dispatch
 - ``none``: the map itself (kappa, ksz: corrected network channels; cmb: the lensed T, Q, U);
 - ``tsz``: the 148 GHz tSZ times f(nu)/f(148);
 - ``spectral_index``: each non-zero 148 GHz source pixel scaled with its own spectral indices, drawn
-  per product shard from ``SeedSequence([seed, code, shard])`` (``mmdl.pipeline.seeds``); with the
-  preset's ``flux_cut_all_frequencies`` the flux cut is applied again at each frequency;
+  per product shard from ``SeedSequence([seed, code, shard])`` (``mmdl.pipeline.seeds``) from the
+  preset's ``spectral_index_tables`` by its ``spectral_index_mode``; with the preset's
+  ``flux_cut_all_frequencies`` the flux cut is applied again at each frequency;
 - ``sum``: the sum of the components in its ``sum_of`` at that frequency (cmb contributes T).
 
 Written shard by shard (one shard of every product at a time), staged, verified, committed, then
-recorded in the catalogue.
+recorded in the catalogue. The group's attributes record the preset, the model, and every input
+file by a portable name and its sha256 (``inputs``, ``mmdl.pipeline.provenance``).
 """
 
 from __future__ import annotations
@@ -25,9 +27,15 @@ import numpy as np
 from mmdl import products as spec
 from mmdl.catalog import commit
 from mmdl.geometry import row_pixel_area
+from mmdl.pipeline.provenance import (
+    inputs_record,
+    portable_kappa_input,
+    portable_model_record,
+    portable_preset_record,
+)
 from mmdl.pipeline.seeds import layout_record, shard_rng
 from mmdl.sky import apply_flux_cut, draw_spectral_indices, mjy_to_uk, tsz_ratio, uk_to_mjy
-from mmdl.sky.spectral_index import scale_source_temperature
+from mmdl.sky.spectral_index import scale_source_temperature, spectral_index_table
 from mmdl.store import GroupWriter, MapGeometry, component_axis
 
 
@@ -36,10 +44,13 @@ def tsz_at(tsz_148: np.ndarray, nu_ghz: int) -> np.ndarray:
     return (tsz_148 * np.float32(tsz_ratio(nu_ghz))).astype(np.float32)
 
 
-def shard_indices(seed: int, component: str, shard: int, n_sources: int) -> np.ndarray:
-    """Index vectors (n, 5) float32 of the sources of one product shard (row block)."""
+def shard_indices(seed: int, component: str, shard: int, n_sources: int, tables: str = "mmdl",
+                  mode: str = "full") -> np.ndarray:
+    """Index vectors (n, 5) float32 of the sources of one product shard (row block), from the
+    ``tables`` ("mmdl" or "reference") by ``mode`` ("full" or "reference")."""
+    mean, cov = spectral_index_table(component, tables)
     return draw_spectral_indices(n_sources, component, shard_rng(seed, f"{component}_index", shard),
-                                 dtype=np.float32)
+                                 mean, cov, dtype=np.float32, mode=mode)
 
 
 def sources_at(src_148: np.ndarray, nu_ghz: int, alphas: np.ndarray, pixel_area_sr=None,
@@ -61,7 +72,9 @@ class ShardMaps:
 
     def __init__(self, real, inputs: dict, shard: int, rows: slice, area: np.ndarray):
         self.real, self.inputs, self.shard, self.rows, self.area = real, inputs, shard, rows, area
-        self.indices = {c: shard_indices(real.seed, c, shard, int(np.count_nonzero(inputs[c])))
+        p = real.preset
+        self.indices = {c: shard_indices(real.seed, c, shard, int(np.count_nonzero(inputs[c])),
+                                         p.spectral_index_tables, p.spectral_index_mode)
                         for c in spec.SOURCE_MAPS}
 
     def scaled(self, comp: spec.Component, nu: int) -> np.ndarray:
@@ -110,8 +123,9 @@ def write_products(real, opts=None) -> Path:
         out = np.asarray(arr[..., offset + r0:offset + r1, :])
         return out if xs is None else out[..., xs]
 
-    attrs = {"preset": real.preset.record(), "model": real.model.record(), "seed_layout": layout_record(),
-             "patch": real.patch, "kappa_input": real.identity["kappa"], "skip_vaegan": real.skip_vaegan}
+    attrs = {"preset": portable_preset_record(real), "model": portable_model_record(real),
+             "inputs": inputs_record(real), "seed_layout": layout_record(), "patch": real.patch,
+             "kappa_input": portable_kappa_input(real), "skip_vaegan": real.skip_vaegan}
     writer = GroupWriter(real.root, real.release, real.seed, geom, attrs=attrs, overwrite=force)
     full_area = row_pixel_area(real.shape, real.wcs)[:, None]
     try:

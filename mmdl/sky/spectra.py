@@ -1,4 +1,5 @@
-"""Theory spectra: the shipped CAMB spectra and readers for the reference code's spectrum files.
+"""Theory spectra: the shipped CAMB spectra, the reference code's spectrum files, and the choice
+between them that a preset names (``kappa_spectrum``, ``cmb_spectra``: "mmdl" or "reference").
 
 Every spectrum is a C_ell array indexed by ell = 0..lmax: CMB in uK_CMB^2, kappa dimensionless.
 Keys: ``unlensed_{tt,ee,bb,te}``, ``lensed_{tt,ee,bb,te}``, ``kk``.
@@ -7,6 +8,7 @@ Keys: ``unlensed_{tt,ee,bb,te}``, ``lensed_{tt,ee,bb,te}``, ``kk``.
 from __future__ import annotations
 
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 
@@ -14,6 +16,59 @@ from mmdl.sky.units import T_CMB_K
 
 _KEYS = ("unlensed_tt", "unlensed_ee", "unlensed_bb", "unlensed_te",
          "lensed_tt", "lensed_ee", "lensed_bb", "lensed_te", "kk")
+
+
+# the file each choice reads, by its name under mmdl/data ("reference/": the reference code's files)
+KAPPA_SPECTRUM_FILES = {"mmdl": "theory_spectra.npz", "reference": "reference/clkk_sim.npy"}
+CMB_SPECTRA_FILES = {"mmdl": "theory_spectra.npz",
+                     "reference": "reference/bode_almost_wmap5_lmax_1e4_scalCls.dat"}
+UNLENSED_KEYS = ("unlensed_tt", "unlensed_ee", "unlensed_bb", "unlensed_te")
+
+
+def data_file(name: str) -> Path:
+    """A shipped data file by its name under ``mmdl/data`` (e.g. ``reference/clkk_sim.npy``)."""
+    return Path(str(resources.files("mmdl.data"))) / name
+
+
+def _file_for(files: dict, key: str, choice: str) -> Path:
+    if choice not in files:
+        raise ValueError(f"{key} = {choice!r}; valid: {', '.join(files)}")
+    return data_file(files[choice])
+
+
+def kappa_spectrum(choice: str, lmax: int) -> np.ndarray:
+    """C_L^kk on L = 0..lmax that the Gaussian kappa is drawn from: "mmdl" (the shipped CAMB ``kk``) or
+    "reference" (``clkk_sim.npy``, the spectrum of the reference code's Gaussian kappa, L <= 10000)."""
+    path = _file_for(KAPPA_SPECTRUM_FILES, "kappa_spectrum", choice)
+    if choice == "mmdl":
+        return theory_spectra(lmax)["kk"]
+    cl = read_cosmikyu_clkk(path)
+    if lmax > len(cl) - 1:
+        raise ValueError(f"kappa_spectrum = 'reference': {path.name} reaches L = {len(cl) - 1}; "
+                         f"asked for lmax = {lmax}")
+    return cl[: lmax + 1]
+
+
+def cmb_spectra(choice: str, lmax: int) -> dict[str, np.ndarray]:
+    """Unlensed ``unlensed_{tt,ee,bb,te}`` [uK_CMB^2] on ell = 0..lmax that the CMB is drawn from:
+    "mmdl" (the shipped CAMB spectra) or "reference" (the S10 CAMB file
+    ``bode_almost_wmap5_lmax_1e4_scalCls.dat``, ell <= 10000, BB = 0).
+
+    The S10 file's EE turns negative at ell >= 6272 (CAMB round-off); there EE is set to 0, and TE is
+    clipped to |TE| <= sqrt(TT EE) everywhere so that each ell's T/E covariance is positive semi-definite.
+    """
+    path = _file_for(CMB_SPECTRA_FILES, "cmb_spectra", choice)
+    if choice == "mmdl":
+        s = theory_spectra(lmax)
+        return {k: s[k] for k in UNLENSED_KEYS}
+    try:
+        s = read_camb_scalcls(path, lmax)
+    except ValueError as err:
+        raise ValueError(f"cmb_spectra = 'reference': {err}") from None
+    ee = np.maximum(s["unlensed_ee"], 0.0)
+    bound = np.sqrt(s["unlensed_tt"] * ee)
+    return {"unlensed_tt": s["unlensed_tt"], "unlensed_ee": ee, "unlensed_bb": s["unlensed_bb"],
+            "unlensed_te": np.clip(s["unlensed_te"], -bound, bound)}
 
 
 def theory_spectra(lmax: int | None = None) -> dict[str, np.ndarray]:

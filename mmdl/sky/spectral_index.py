@@ -1,31 +1,56 @@
 """Spectral indices of CIB and radio sources and the scaling of 148 GHz fluxes to other frequencies.
 
-Each source gets a correlated index vector alpha = (alpha_30, alpha_90, alpha_219, alpha_277, alpha_350)
-drawn from the tabulated multivariate normal; its flux at nu is S_148 (nu / 148)^alpha_nu. The
-reference code instead drew one standard-normal field per pixel, reused it at every frequency and used
-only the diagonal of the covariance; here the full covariance is honoured, per source.
+Each source gets an index vector alpha = (alpha_30, alpha_90, alpha_219, alpha_277, alpha_350); its
+flux at nu is S_148 (nu / 148)^alpha_nu. Two ways to draw it (a preset's ``spectral_index_mode``):
+
+- ``full``: from the tabulated multivariate normal, full covariance, independently per source;
+- ``reference``: as the reference code: one standard normal z per source, reused at every frequency,
+  alpha_nu = mean_nu + sqrt(cov_nu,nu) z (the diagonal only; the frequencies perfectly correlated).
+
+The tables (a preset's ``spectral_index_tables``): "mmdl" = ``mmdl/data/spectral_indices.json``,
+"reference" = the reference code's ``cib_spectra_indexv3.npz`` and ``radio_spectra_indexv2.npz``
+(``mmdl/data/reference``).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 from importlib import resources
 
 import numpy as np
 
 from mmdl.products import REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
+from mmdl.sky.spectra import data_file
 from mmdl.sky.units import jysr_to_uk, uk_to_jysr
 
 _TABLE = json.loads(resources.files("mmdl.data").joinpath("spectral_indices.json").read_text())
 SPECTRAL_INDEX_FREQUENCIES_GHZ: tuple[int, ...] = tuple(_TABLE["frequencies_ghz"])
+SPECTRAL_INDEX_MODES = ("full", "reference")
+# the file each table choice reads per component, by its name under mmdl/data
+SPECTRAL_INDEX_FILES = {
+    "mmdl": {"cib": "spectral_indices.json", "radio": "spectral_indices.json"},
+    "reference": {"cib": "reference/cib_spectra_indexv3.npz", "radio": "reference/radio_spectra_indexv2.npz"},
+}
 
 
-def spectral_index_table(component: str) -> tuple[np.ndarray, np.ndarray]:
-    """(mean (5,), covariance (5, 5)) of the spectral index of ``component`` ('cib' or 'radio')."""
+def spectral_index_table(component: str, tables: str = "mmdl") -> tuple[np.ndarray, np.ndarray]:
+    """(mean (5,), covariance (5, 5)) of the spectral index of ``component`` ('cib' or 'radio') from
+    the ``tables`` ("mmdl" or "reference")."""
     if component not in SOURCE_MAPS:
         raise ValueError(f"no spectral-index table for {component!r}; valid: {', '.join(SOURCE_MAPS)}")
+    if tables not in SPECTRAL_INDEX_FILES:
+        raise ValueError(f"spectral_index_tables = {tables!r}; valid: {', '.join(SPECTRAL_INDEX_FILES)}")
+    if tables == "reference":
+        mean, cov = _reference_table(component)
+        return mean.copy(), cov.copy()
     t = _TABLE[component]
     return np.array(t["mean"], dtype=float), np.array(t["cov"], dtype=float)
+
+
+@functools.lru_cache(maxsize=2)
+def _reference_table(component: str) -> tuple[np.ndarray, np.ndarray]:
+    return read_cosmikyu_spectral_index(data_file(SPECTRAL_INDEX_FILES["reference"][component]))
 
 
 def read_cosmikyu_spectral_index(path) -> tuple[np.ndarray, np.ndarray]:
@@ -39,11 +64,19 @@ def read_cosmikyu_spectral_index(path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def draw_spectral_indices(n_sources: int, component: str, rng: np.random.Generator,
-                          mean=None, cov=None, dtype=np.float64) -> np.ndarray:
-    """Draw (n_sources, 5) correlated index vectors, columns in ``SPECTRAL_INDEX_FREQUENCIES_GHZ``
-    order; ``dtype`` float32 draws twice as fast (the pipeline's choice), float64 is the default."""
+                          mean=None, cov=None, dtype=np.float64, mode: str = "full") -> np.ndarray:
+    """Draw (n_sources, 5) index vectors, columns in ``SPECTRAL_INDEX_FREQUENCIES_GHZ`` order, from
+    ``mean`` and ``cov`` (default: the "mmdl" table of ``component``) by ``mode`` (``full``: the
+    covariance; ``reference``: one normal per source and the diagonal). ``dtype`` float32 draws twice
+    as fast (the pipeline's choice), float64 is the default."""
+    if mode not in SPECTRAL_INDEX_MODES:
+        raise ValueError(f"spectral_index_mode = {mode!r}; valid: {', '.join(SPECTRAL_INDEX_MODES)}")
     if mean is None or cov is None:
         mean, cov = spectral_index_table(component)
+    if mode == "reference":
+        sigma = np.sqrt(np.diag(np.asarray(cov, float))).astype(dtype)
+        z = rng.standard_normal((int(n_sources), 1), dtype=dtype)
+        return np.asarray(mean, dtype) + z * sigma
     chol = np.linalg.cholesky(np.asarray(cov, float)).astype(dtype)
     z = rng.standard_normal((int(n_sources), len(mean)), dtype=dtype)
     return np.asarray(mean, dtype) + z @ chol.T
