@@ -1,25 +1,13 @@
-"""Reader of a product stored as a Zarr group of the store (``store/<release>/<seed>/<pix>.zarr``).
-
-Reads go through :func:`mmdl.store.strict_store`: zarr checks every chunk's CRC-32C as it decodes
-it, and a missing chunk or shard raises :class:`mmdl.store.MissingChunkError`. A group written
-before the checksummed codecs reads as before, with an :class:`UncheckedStoreWarning`.
-"""
+"""Reader of a product stored as a Zarr group of the store (``store/<release>/<seed>/<pix>.zarr``)."""
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import pandas as pd
 import xarray as xr
-from zarr.codecs import Crc32cCodec
 
-from mmdl.store import component_axis, strict_store
-
-
-class UncheckedStoreWarning(UserWarning):
-    """A group written without per-chunk CRC-32C: corruption inside it is not caught on read."""
-
+from mmdl.store import component_axis
 
 GROUP_ATTRS = ("model", "seed_layout", "preset", "inputs", "mmdl_version", "frame")
 
@@ -36,13 +24,8 @@ def open_array(root: Path, rows: pd.DataFrame, component: str, frequency, stokes
     ``stokes`` scalar coordinate where the component has that axis; attrs carry the group's
     ``geometry``, ``seed``, ``release`` and provenance."""
     store = rows[rows.pixelization == pixelization].iloc[0]["store"]
-    path = Path(root) / store
-    ds = xr.open_zarr(strict_store(path), chunks={}, consolidated=True)
+    ds = xr.open_zarr(Path(root) / store, chunks={}, consolidated=True)
     da = ds[component]
-    if not any(isinstance(c, Crc32cCodec) for c in da.encoding.get("compressors") or ()):
-        warnings.warn(f"{path}: {component} was written without per-chunk checksums (before mmdl "
-                      "checked reads); corruption is not caught on read: run `mmdl verify`, or "
-                      "rewrite it with --force", UncheckedStoreWarning, stacklevel=3)
     axis, labels = component_axis(component)
     if axis == "freq":
         da = da.sel(freq=int(frequency))
