@@ -44,7 +44,8 @@ WHERE = ("the reference publishes them in https://github.com/dwhan89/cosmikyu, f
          "(the .pt files are Git LFS objects: `git lfs pull` in a clone; docs/networks.md)")
 # the 2-D file also holds filters for the source maps, which the reference never applies
 TRANSFER_2D_UNUSED = ("ir", "rad")
-NORMALIZATION_KEYS = {"kappa": False, "ksz": False, "tsz": True, "ir_pts": True, "rad_pts": True}  # -> log?
+# the normalisation file's components -> whether they carry a log scale (``lognorm_std``)
+NORMALIZATION_KEYS = {"kappa": False, "ksz": False, "tsz": True, "ir_pts": True, "rad_pts": True}
 LFS_POINTER = b"version https://git-lfs"
 BUFFERS = ("running_mean", "running_var", "num_batches_tracked")  # BatchNorm state, not parameters
 
@@ -82,6 +83,7 @@ def find_reference_files(directory, roles=tuple(REFERENCE_FILES)) -> dict[str, P
 
 
 def sha256(path) -> str:
+    """The hex sha256 of a file's bytes."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 22), b""):
