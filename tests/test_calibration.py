@@ -12,7 +12,8 @@ def test_the_shipped_demo_calibration_round_trips(tmp_path):
     demo = load_model("demo").calibration
     path = demo.write(tmp_path / "calibration.npz")
     with np.load(path) as f, np.load(load_model("demo").path / "calibration.npz") as g:
-        assert sorted(f.files) == sorted(g.files) == demo.keys()
+        assert sorted(f.files) == demo.keys() == sorted([*g.files, "tile_extraction"])  # shipped without it
+        assert str(f["tile_extraction"]) == "exact"
         for key in g.files:
             np.testing.assert_array_equal(f[key], g[key])
     assert demo.source_tables["radio"].peaks and not demo.source_tables["cib"].peaks
@@ -23,7 +24,7 @@ def test_every_kind_of_correction_is_parsed():
     cal = Calibration.from_arrays(tiny_calibration())
     assert set(cal.transfer_2d) == {"kappa"} and set(cal.transfer_1d) == {"kappa", "tsz"}
     assert set(cal.pixel_tables) == {"ksz"} and set(cal.mixing) == {"ksz", "tsz"}
-    assert cal.to_arrays().keys() == tiny_calibration().keys()
+    assert cal.to_arrays().keys() == tiny_calibration().keys() | {"tile_extraction"}
     assert not Calibration() and Calibration.coerce(None).keys() == []
 
 

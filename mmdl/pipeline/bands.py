@@ -1,10 +1,11 @@
 """The bands and stitch stages: tile inference and stitching by bands of the tile grid.
 
 ``infer_band`` runs one band (extract kappa tiles, normalise, PIXGAN + VAEGAN, stitch the band's
-rows) and saves, for its rows: the final *core* rows no other band touches, and the numerator and
-weight of the overlap rows it shares with its neighbours. ``assemble`` then writes the stitched
-5-channel map row block by row block, adding the overlaps of neighbouring bands. Both stream:
-memory holds one band.
+rows; extraction and stitching as the preset's ``tile_extraction`` says, see
+``mmdl.geometry.tiles.SMOOTH_METHODS``) and saves, for its rows: the final *core* rows no other
+band touches, and the numerator and weight of the overlap rows it shares with its neighbours.
+``assemble`` then writes the stitched 5-channel map row block by row block, adding the overlaps
+of neighbouring bands. Both stream: memory holds one band.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 
 from mmdl import products
 from mmdl.geometry import Tiling, extract_band, stitch_band
+from mmdl.geometry.tiles import SMOOTH_METHODS, check_extraction
 from mmdl.pipeline.model import load_model
 from mmdl.pipeline.process import worker_share
 from mmdl.sky.normalization import normalize
@@ -38,17 +40,26 @@ def todo_bands(real) -> list[int]:
     return [b for b in real.bands if not band_file(real.workdir.path, b).is_file()]
 
 
+def check_tile_extraction(real) -> None:
+    """Refuse a realization whose preset's ``tile_extraction`` differs from the one the model's
+    calibration was fitted with (``ValueError`` naming both)."""
+    real.model.calibration.check_tile_extraction(real.preset.tile_extraction, f"model {real.model.name!r}")
+
+
 def run_band(real, band: int, threads: int | None = None) -> dict:
     """Infer, stitch and save one band of ``real`` (a no-op when saved before); a small record."""
+    check_tile_extraction(real)
     kappa = np.load(real.workdir.kappa_path, mmap_mode="r")  # the band's rows only are read
     threads = threads or worker_share()  # inside a dask worker: its share of the host's cores
     run = cached_runner(str(real.model.path), threads, real.preset.batch_size, real.skip_vaegan)
-    return infer_band(real.workdir.path, kappa, real.tiling, band, run, real.preset.stitch_smooth, real.cols)
+    return infer_band(real.workdir.path, kappa, real.tiling, band, run, real.preset.tile_extraction,
+                      real.cols)
 
 
 def infer_bands(real, opts=None) -> None:
     """The bands stage: every missing band, in this process or, given ``opts.client``, as dask
     tasks (each ships the realization's spec, not its maps; see ``Realization.__reduce__``)."""
+    check_tile_extraction(real)
     client = getattr(opts, "client", None)
     progress = getattr(opts, "progress", None)
     todo = todo_bands(real)
@@ -87,7 +98,9 @@ def assemble_raw(real, opts=None) -> None:
         raw[ik][a:b] = np.where(keep, raw[ik][a:b], kappa[a:b])
 
 
-def stitch_methods(smooth: str) -> list[str]:
+def stitch_methods(extraction: str) -> list[str]:
+    """Per network channel: the mode's smooth-field stitching, or the source maps' own ('nearest')."""
+    smooth = SMOOTH_METHODS[check_extraction(extraction)][1]
     return [smooth if products.component(c).stitch == "linear" else products.component(c).stitch
             for c in products.NETWORK_CHANNELS]
 
@@ -96,18 +109,20 @@ def band_file(work: Path, band: int) -> Path:
     return work / "bands" / f"band_{band:05d}.npz"
 
 
-def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner, smooth: str = "linear",
+def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner, extraction: str = "exact",
                cols=None) -> dict:
-    """Run and save one band; returns a small record. ``cols`` restricts the tile columns (patches)."""
+    """Run and save one band; returns a small record. ``extraction``: the tile extraction mode
+    ('exact' or 'reference'); ``cols`` restricts the tile columns (patches)."""
     path = band_file(work, band)
     if path.is_file():
         return {"band": band, "skipped": True}
-    tiles_k = extract_band(kappa, tiling, band, method=products.component("kappa").extract)
+    tiles_k = extract_band(kappa, tiling, band, method=SMOOTH_METHODS[check_extraction(extraction)][0],
+                           extraction=extraction)
     z = normalize(tiles_k, "kappa", getattr(runner, "normalization", None))
     out = np.zeros((tiling.cols, len(products.NETWORK_CHANNELS), tiling.tile, tiling.tile), np.float32)
     sel = np.arange(tiling.cols) if cols is None else np.asarray(cols)
     out[sel] = runner(z[sel])  # tiles outside ``cols`` stay 0: a patch is exact one tile inside its margin
-    num, den = stitch_band(out, tiling, band, stitch_methods(smooth))
+    num, den = stitch_band(out, tiling, band, stitch_methods(extraction), extraction=extraction)
     ov, t = tiling.overlap, tiling.tile
     core = np.zeros_like(num[:, ov:t - ov])
     np.divide(num[:, ov:t - ov], den[:, ov:t - ov], out=core, where=den[:, ov:t - ov] > 0)

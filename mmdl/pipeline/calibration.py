@@ -16,9 +16,17 @@ key                         meaning                                          com
 ``mix_<comp>_alpha``/       kappa mixing X' = X + synth((beta - 1) X_lm +    ksz, tsz
 ``_beta``                   alpha kappa_lm), ell = 0..lmax; replaces tf1d
 ``version``                 the grammar's version (absent: 1)
+``tile_extraction``         the preset ``tile_extraction`` the corrections
+                            were fitted with, 'exact' or 'reference'
+                            (absent: 'exact', see below)
 ==========================  ===============================================  ===================
 
-Missing entries are the identity. ``mmdl.train.calibrate`` fits them; the corrections stage
+Missing entries are the identity. The transfer functions undo the tiling's losses, which depend on
+how tiles sample the map (``mmdl.geometry.tiles.TILE_EXTRACTIONS``), so a run whose preset names
+another ``tile_extraction`` is refused (:meth:`Calibration.check_tile_extraction`). A file without
+the key (written before it existed) counts as 'exact': mmdl fitted it on its own sample positions
+(with the linear stitching of mmdl <= 0.2; recalibrate to fit the quintic one);
+:func:`read_cosmikyu_transfer` gives 'reference'. ``mmdl.train.calibrate`` fits them; the corrections stage
 (``mmdl.pipeline.corrections``) applies them. Version 2 (this one) applies the pixel tables last
 and gives source maps no additive correction; a version-1 calibration with pixel tables or a
 mixing of source maps (fitted by mmdl 0.1) is refused: recalibrate it with ``mmdl calibrate``.
@@ -32,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmdl.geometry.tiles import TILE_EXTRACTIONS
 from mmdl.products import SMOOTH_FIELDS, SOURCE_MAPS
 
 SMOOTH_FOREGROUNDS = tuple(c for c in SMOOTH_FIELDS if c != "kappa")  # kappa is the networks' input
@@ -42,6 +51,7 @@ _PARTS = {"tf2d": ("py", "px"), "tf1d": (None,), "pix": ("in", "out"), "src": ("
 _ALLOWED = {"tf2d": SMOOTH_FIELDS, "tf1d": SMOOTH_FIELDS, "pix": SMOOTH_FOREGROUNDS, "src": SOURCE_MAPS,
             "mix": SMOOTH_FOREGROUNDS}
 _RECALIBRATE = "fitted by mmdl 0.1 (calibration version 1); recalibrate with `mmdl calibrate --model DIR`"
+DEFAULT_TILE_EXTRACTION = "exact"  # of a file without the key
 
 
 @dataclass(frozen=True)
@@ -57,7 +67,8 @@ class SourceTable:
 @dataclass(frozen=True)
 class Calibration:
     """Per component: ``transfer_2d`` (py, px), ``transfer_1d`` fl, ``pixel_tables`` (in, out),
-    ``source_tables`` :class:`SourceTable`, ``mixing`` (alpha, beta). Empty: no corrections."""
+    ``source_tables`` :class:`SourceTable`, ``mixing`` (alpha, beta). Empty: no corrections.
+    ``tile_extraction``: the mode they were fitted with (None: any, for an empty calibration)."""
 
     transfer_2d: dict = field(default_factory=dict)
     transfer_1d: dict = field(default_factory=dict)
@@ -65,9 +76,27 @@ class Calibration:
     source_tables: dict = field(default_factory=dict)
     mixing: dict = field(default_factory=dict)
     version: int = VERSION
+    tile_extraction: str | None = None
+
+    def __post_init__(self):
+        if self.tile_extraction is not None and self.tile_extraction not in TILE_EXTRACTIONS:
+            raise ValueError(f"calibration tile_extraction {self.tile_extraction!r}; "
+                             f"valid: {', '.join(TILE_EXTRACTIONS)}")
+        if self.tile_extraction is None and self:
+            object.__setattr__(self, "tile_extraction", DEFAULT_TILE_EXTRACTION)
 
     def __bool__(self) -> bool:
         return any((self.transfer_2d, self.transfer_1d, self.pixel_tables, self.source_tables, self.mixing))
+
+    def check_tile_extraction(self, preset_mode: str, model: str = "the model") -> None:
+        """Refuse (``ValueError``, naming both modes) a run whose preset's ``tile_extraction`` is not
+        the one these corrections were fitted with."""
+        if self.tile_extraction is not None and preset_mode != self.tile_extraction:
+            raise ValueError(
+                f"{model}'s calibration was fitted with tile_extraction = {self.tile_extraction!r}, but the "
+                f"preset uses tile_extraction = {preset_mode!r}: its transfer functions undo the losses of "
+                f"the other sampling. Use a preset with tile_extraction = {self.tile_extraction!r}, or "
+                f"recalibrate the model with that preset (`mmdl calibrate --model DIR --preset ...`)")
 
     def transfer_1d_applies(self, comp: str) -> bool:
         """The 1-D transfer function is used unless a kappa mixing replaces it."""
@@ -89,6 +118,7 @@ class Calibration:
             out[f"mix_{comp}_alpha"], out[f"mix_{comp}_beta"] = alpha, beta
         if out:
             out["version"] = np.int64(self.version)
+            out["tile_extraction"] = np.str_(self.tile_extraction)
         return out
 
     def keys(self) -> list[str]:
@@ -103,6 +133,9 @@ class Calibration:
         version = int(arrays.pop("version", 1))
         if version not in (1, VERSION):
             raise ValueError(f"{source}: calibration version {version}; this mmdl reads 1 and {VERSION}")
+        mode = str(np.asarray(arrays.pop("tile_extraction", DEFAULT_TILE_EXTRACTION)))
+        if mode not in TILE_EXTRACTIONS:
+            raise ValueError(f"{source}: tile_extraction {mode!r}; valid: {', '.join(TILE_EXTRACTIONS)}")
         for key, value in arrays.items():
             m = _KEY.match(key)
             if not m or m.group(3) not in _PARTS[m.group(1)]:
@@ -119,7 +152,8 @@ class Calibration:
             if part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
                 raise ValueError(f"{source}: {key!r} must be a finite 1-D array; got shape {arr.shape}")
             groups.setdefault((kind, comp), {})[part] = arr
-        fields: dict[str, dict] = {name: {} for name in cls.__dataclass_fields__ if name != "version"}
+        fields: dict[str, dict] = {name: {} for name in cls.__dataclass_fields__
+                                   if name not in ("version", "tile_extraction")}
         for (kind, comp), parts in groups.items():
             need = [p for p in _PARTS[kind] if p != "peaks"]
             missing = [p for p in need if p not in parts]
@@ -139,7 +173,7 @@ class Calibration:
         for comp, (table_in, _) in fields["pixel_tables"].items():
             if np.any(np.diff(table_in) < 0):
                 raise ValueError(f"{source}: pix_{comp}_in must be increasing")
-        return cls(**fields, version=version)
+        return cls(**fields, version=version, tile_extraction=mode if arrays else None)
 
     @classmethod
     def coerce(cls, value) -> Calibration:
@@ -160,7 +194,8 @@ class Calibration:
 
 def read_cosmikyu_transfer(path_1d=None, path_2d=None) -> Calibration:
     """The transfer functions of the reference files ``033021_mlsims_transf_1dspec_final.npz`` and
-    ``..._2dspec_final.npz`` (the latter stores pickled dicts: read only a copy you trust)."""
+    ``..._2dspec_final.npz`` (the latter stores pickled dicts: read only a copy you trust), fitted on
+    the reference's tiling: ``tile_extraction`` 'reference'."""
     tf1d, tf2d = {}, {}
     if path_1d:
         with np.load(path_1d, allow_pickle=False) as f:
@@ -171,4 +206,4 @@ def read_cosmikyu_transfer(path_1d=None, path_2d=None) -> Calibration:
             for comp in SMOOTH_FIELDS:
                 d = f[comp].item()
                 tf2d[comp] = (np.asarray(d["py"], np.float64), np.asarray(d["px"], np.float64))
-    return Calibration(transfer_2d=tf2d, transfer_1d=tf1d)
+    return Calibration(transfer_2d=tf2d, transfer_1d=tf1d, tile_extraction="reference")

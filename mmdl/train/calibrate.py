@@ -276,7 +276,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     quantile tables, fitted to the network's collapsed peaks where the network has at least as
     many peaks as the reference has occupied pixels (else to its pixels); negative network fluxes
     count as zero. Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper.
-    The report gives, per component, the fitted gains, their bounds and the grid-axis power."""
+    The report gives, per component, the fitted gains, their bounds and the grid-axis power. The
+    calibration records the preset's ``tile_extraction``; runs with another one are refused."""
     shape, wcs = fullsky_geometry(res_arcmin)
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
@@ -284,7 +285,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     if set(pixel_tables) - set(SMOOTH_FOREGROUNDS) or set(mixed) - set(SMOOTH_FOREGROUNDS):
         raise ValueError(f"pixel tables and the mixing are for ksz and tsz (kappa is the networks' input); "
                          f"got pixel_tables={list(pixel_tables)}, mixing={list(mixed)}")
-    cut = load_preset(preset).flux_cut_mjy
+    spec = load_preset(preset)
+    cut = spec.flux_cut_mjy
     if references is None:
         mock_seeds = mock_seeds or tuple(10_000 + s for s in seeds)
         references = [mock_sky(m, shape, wcs, lmax).network_maps(cut) for m in mock_seeds]
@@ -364,7 +366,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                      "collapse_peaks": bool(collapse),
                      "net_p99_mjy": float(np.quantile(net[0], 0.99)),
                      "ref_p99_mjy": float(np.quantile(ref[0], 0.99))}
-    cal = Calibration(transfer_2d=tf2d, transfer_1d=tf1d, pixel_tables=pix, source_tables=src, mixing=mixes)
+    cal = Calibration(transfer_2d=tf2d, transfer_1d=tf1d, pixel_tables=pix, source_tables=src, mixing=mixes,
+                      tile_extraction=spec.tile_extraction)  # the tiling's losses they undo are this mode's
     return cal, report
 
 
