@@ -75,7 +75,7 @@ def test_healpix_cutout_reads_only_touched_blocks(sky):
     root, _maps, _shape, _wcs = sky
     hmap = mmdl.open_product(4, "tsz", 148, pixelization="healpix", root=root)
     cut = mmdl.cutout(hmap, disc=(10.0, 5.0, 5.0))
-    ipix = hp.query_disc(256, hp.ang2vec(10.0, 5.0, lonlat=True), np.radians(5.0), inclusive=True)
+    ipix = hp.query_disc(256, hp.ang2vec(10.0, 5.0, lonlat=True), np.radians(5.0))  # pixel centres
     np.testing.assert_array_equal(cut.pix.values, np.sort(ipix))
     np.testing.assert_allclose(cut.values, hmap.values[np.sort(ipix)])
     assert cut.data.npartitions < hmap.data.npartitions

@@ -113,7 +113,7 @@ def test_products_and_cutouts_carry_their_geometry_into_the_statistics(store):
     stored = S.power_spectrum(da, lmax=LMAX)
     direct = S.power_spectrum(enmap.ndmap(truth[0][0]["kappa"], sm.wcs), lmax=LMAX)
     np.testing.assert_allclose(stored[2:], direct[2:], rtol=1e-4)  # float32 storage
-    cut = mmdl.cutout(da, box=((-20, 30), (20, 70)))
+    cut = mmdl.cutout(da, box=(30, 70, -20, 20))
     patch = S.as_map(cut)
     assert patch.kind == "patch" and patch.shape == cut.shape
     # the rebuilt WCS puts every pixel where the cutout's coordinates say

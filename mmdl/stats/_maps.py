@@ -6,6 +6,7 @@ pixell ``ndmap``, a HEALPix RING array, or a plain 2-D array with ``pixel_size``
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,6 +97,8 @@ def as_map(m, wcs=None, pixel_size=None, nside=None) -> SkyMap:
 
 def _from_dataarray(da) -> SkyMap:
     geom = da.attrs.get("geometry")
+    if isinstance(geom, str):  # a cutout holds its geometry as JSON text (mmdl.cutouts)
+        geom = json.loads(geom)
     data = np.asarray(da.values, dtype=np.float64)
     if geom is None:
         if "dec" in da.coords and "ra" in da.coords:
@@ -112,7 +115,9 @@ def _from_dataarray(da) -> SkyMap:
         return SkyMap(data, "healpix", nside=g.nside)
     wcs = g.wcs
     if tuple(data.shape[-2:]) == tuple(g.shape):
-        return SkyMap(data, "car", wcs=wcs)
+        if is_fullsky(g.shape, wcs) and g.shape[0] * abs(wcs.wcs.cdelt[1]) > 180 - 1e-6:
+            return SkyMap(data, "car", wcs=wcs)
+        return SkyMap(data, "patch", wcs=wcs, pixel_size=patch_pixel_size(data.shape[-2:], wcs))
     # a cutout: rebuild its WCS from the full-sky one and the first pixel's position
     dec0, ra0 = float(da["dec"].values[0]), float(da["ra"].values[0])
     full_shape = tuple(g.shape)
