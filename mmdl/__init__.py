@@ -1,8 +1,8 @@
 """mmdl: deep-learning simulations of the millimetre-wave sky (after Han, Sehgal & Villaescusa-Navarro 2021).
 
 ``mmdl.open_catalog(root)`` and ``mmdl.open_product(seed, component, ...)`` look up and lazily load
-stored realizations; ``mmdl.cutout`` cuts a lazy product. Importing mmdl is light and never imports
-torch: submodules load on first use. Modules: ``products`` (the 29-product spec), ``sky`` (units,
+stored realizations; ``mmdl.cutout`` cuts a lazy product, ``mmdl.to_enmap`` / ``mmdl.to_healpy`` hand
+one to pixell / healpy. Importing mmdl is light and never imports torch: submodules load on first use. Modules: ``products`` (the 29-product spec), ``sky`` (units,
 frequency scaling, normalisation, spectra), ``geometry`` (CAR geometry, tile engine), ``nets`` (the
 networks; torch), ``store``, ``catalog`` (the index), ``readers`` (opening products), ``convert``,
 ``cutouts``.
@@ -10,7 +10,8 @@ networks; torch), ``store``, ``catalog`` (the index), ``readers`` (opening produ
 
 __version__ = "0.1.0"
 
-_LAZY = {"open_catalog": "mmdl.catalog", "open_product": "mmdl.readers.api", "cutout": "mmdl.cutouts"}
+_LAZY = {"open_catalog": "mmdl.catalog", "open_product": "mmdl.readers.api", "cutout": "mmdl.cutouts",
+         "to_enmap": "mmdl.cutouts", "to_healpy": "mmdl.cutouts"}
 
 
 def __getattr__(name):
@@ -21,4 +22,4 @@ def __getattr__(name):
     raise AttributeError(f"module 'mmdl' has no attribute {name!r}")
 
 
-__all__ = ["__version__", "cutout", "open_catalog", "open_product"]
+__all__ = ["__version__", "cutout", "open_catalog", "open_product", "to_enmap", "to_healpy"]
