@@ -2,10 +2,10 @@
 
 ``mmdl.open_catalog(root)`` and ``mmdl.open_product(seed, component, ...)`` look up and lazily load
 stored realizations; ``mmdl.cutout`` cuts a lazy product, ``mmdl.to_enmap`` / ``mmdl.to_healpy`` hand
-one to pixell / healpy. Importing mmdl is light and never imports torch: submodules load on first use. Modules: ``products`` (the 29-product spec), ``sky`` (units,
-frequency scaling, normalisation, spectra), ``geometry`` (CAR geometry, tile engine), ``nets`` (the
-networks; torch), ``store``, ``catalog`` (the index), ``readers`` (opening products), ``convert``,
-``cutouts``.
+one to pixell / healpy. Importing mmdl is light and never imports torch: submodules load on first
+use. Modules: ``products`` (the 29-product spec), ``sky`` (units, frequency scaling, normalisation,
+spectra), ``geometry`` (CAR geometry, tile engine), ``nets`` (the networks; torch), ``store``,
+``catalog`` (the index), ``readers`` (opening products), ``convert``, ``cutouts``.
 """
 
 __version__ = "0.1.0"
