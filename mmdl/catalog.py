@@ -5,10 +5,13 @@ generated from it, and the lookup of product rows (``open_catalog``). Opening pr
 ``catalog/manifest/`` holds one JSON record per committed (release, seed, pixelization) group,
 written atomically under its own name, so concurrent committers of different seeds never touch the
 same file and re-committing the same group is idempotent. ``catalog/mmdl.yaml`` is regenerated from
-the manifest; it holds no pickles or imports and loads with plain ``intake.from_yaml_file``::
+the manifest for plain intake 2::
 
     cat = intake.from_yaml_file("catalog/mmdl.yaml")
-    ds = cat(seed=42)["tsz_090_car"].read()      # lazy xarray.Dataset; select freq=90 from tsz
+    tsz90 = cat(seed=42)["tsz_090_car"].read()   # lazy xarray.DataArray: tsz at 90 GHz, seed 42
+
+mmdl itself reads only the JSON manifest. intake imports and calls what a YAML names, so a YAML
+you did not write is opened with ``open_intake_catalog`` (``check_intake_yaml`` first).
 
 Facets: release, seed, component, frequency (GHz, or "none"), stokes (or "none"), pixelization.
 """
@@ -18,11 +21,14 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import re
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import intake
 import pandas as pd
+import yaml
 from intake.readers.datatypes import Zarr
 from intake.readers.entry import Catalog
 from intake.readers.readers import XArrayDatasetReader
@@ -156,40 +162,143 @@ def table(root=None) -> pd.DataFrame:
 
 # ----------------------------------------------------------------------------- intake 2 YAML
 
+# What mmdl.yaml names, all intake's own: the classes intake imports and calls, and the methods its
+# pipeline steps call on the opened xarray objects (``check_intake_yaml`` refuses anything else).
+INTAKE_READERS = ("intake.readers.readers:XArrayDatasetReader", "intake.readers.convert:Pipeline")
+INTAKE_DATATYPES = ("intake.readers.datatypes:Zarr",)
+INTAKE_STEP = "{func(intake.readers.transform:Method)}"
+INTAKE_METHODS = ("isel", "assign_coords", "to_dataarray", "squeeze", "assign_attrs")
+STORE_URL = re.compile(r"\{CATALOG_DIR\}/\.\./store/[A-Za-z0-9_.-]+/\{seed:05d\}/(car|healpix)\.zarr")
+TEMPLATE_CALL = re.compile(r"\{\s*(func|import|pickle64|env|data)\s*\(")
+
+
+def _product_reader(url: str, comp: str, freq, stokes, arrays, metadata: dict):
+    """An intake pipeline reading one product map as a lazy ``xarray.DataArray``: open the group with
+    only ``comp``'s array, select the frequency or Stokes index, the array with the group's attributes
+    plus units, long name and component."""
+    spec = products.component(comp)
+    reader = XArrayDatasetReader(Zarr(url=url), chunks={}, drop_variables=[a for a in arrays if a != comp],
+                                 metadata=metadata)
+    axis, labels = component_axis(comp)
+    if axis == "freq":
+        reader = reader.isel(freq=labels.index(int(freq)))
+    elif axis == "stokes":
+        reader = reader.isel(stokes=labels.index(stokes)).assign_coords(stokes=stokes)
+    reader = reader.to_dataarray(dim="variable", name=comp).squeeze(dim="variable", drop=True)
+    reader = reader.assign_attrs(units=spec.units, long_name=spec.description, component=comp)
+    kinds = reader.output_instances  # the last three steps make and keep a DataArray
+    kinds[-3:] = ["xarray:DataArray"] * 3
+    reader.output_instance = kinds[-1]
+    return reader
+
+
 def write_intake_catalog(root=None) -> Path:
     """Regenerate ``catalog/mmdl.yaml``: one entry ``<product key>_<pixelization>`` per product and
-    release, reading the group of a ``seed`` parameter through intake's xarray reader (only that
-    component's array; the entry metadata says which frequency/stokes to select)."""
+    release (other releases prefixed ``<release>_``) whose ``read()`` is that product map of the
+    catalogue's ``seed`` parameter, a lazy ``xarray.DataArray`` (intake's xarray reader, then
+    intake ``Method`` steps). The ``seed`` default is the smallest seed stored in every group."""
     df = table(root)
     df = df[df["store"].notna()] if len(df) else df  # FITS-by-reference products are not in the YAML
     cat = Catalog(metadata={"description": "mmdl realizations", "mmdl_version": __version__})
-    for (release, pix), sub in df.groupby(["release", "pixelization"]) if len(df) else []:
-        seeds = sorted(sub["seed"].unique().tolist())
-        seed_up = SimpleUserParameter(dtype=int, default=int(seeds[0]),
-                                      description=f"realization seed; committed: {seed_ranges(seeds)}")
+    groups = {key: sorted(sub["seed"].unique().tolist())
+              for key, sub in (df.groupby(["release", "pixelization"]) if len(df) else [])}
+    for (release, pix), seeds in groups.items():
+        sub = df[(df.release == release) & (df.pixelization == pix)]
         arrays = sorted(sub["array"].unique())
+        url = "{CATALOG_DIR}/../store/" + release + "/{seed:05d}/" + f"{pix}.zarr"
         for (comp, freq, stokes), _ in sub.groupby(["component", "frequency", "stokes"], sort=False):
             key = products.product(comp, None if freq == NONE else int(freq),
                                    None if stokes == NONE else stokes).key
             name = f"{key}_{pix}" if release == DEFAULT_RELEASE else f"{release}_{key}_{pix}"
-            url = "{CATALOG_DIR}/../store/" + release + "/{seed:05d}/" + f"{pix}.zarr"
-            select = {"freq": int(freq)} if freq != NONE else ({"stokes": stokes} if stokes != NONE else {})
-            reader = XArrayDatasetReader(
-                Zarr(url=url), chunks={}, drop_variables=[a for a in arrays if a != comp],
-                metadata={"component": comp, "frequency": freq, "stokes": stokes, "pixelization": pix,
-                          "release": release, "variable": comp, "select": select,
-                          "units": products.component(comp).units, "seeds": seed_ranges(seeds)},
-            )
-            cat.add_entry(reader, name=name)
-            cat.entries[name].user_parameters["seed"] = seed_up
-        for data in cat.data.values():
-            data.user_parameters.setdefault("seed", seed_up)
+            meta = {"component": comp, "frequency": freq, "stokes": stokes, "pixelization": pix,
+                    "release": release, "units": products.component(comp).units, "seeds": seed_ranges(seeds)}
+            cat.add_entry(_product_reader(url, comp, freq, stokes, arrays, meta), name=name)
+    if groups:
+        common = set.intersection(*(set(s) for s in groups.values()))
+        default = min(common) if common else min(min(s) for s in groups.values())
+        committed = "; ".join(f"{r} {p} {seed_ranges(s)}" for (r, p), s in groups.items())
+        cat.user_parameters["seed"] = SimpleUserParameter(
+            dtype=int, default=int(default), description=f"realization seed; committed: {committed}")
     path = catalog_dir(root) / "mmdl.yaml"
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".mmdl.yaml.{os.getpid()}.tmp")
     cat.to_yaml_file(str(tmp))
     os.replace(tmp, path)
     return path
+
+
+def check_intake_yaml(path) -> dict:
+    """Check that an intake YAML names only what ``write_intake_catalog`` writes, before intake runs
+    it: the two readers, the Zarr datatype with a store URL, ``Method`` steps calling
+    ``INTAKE_METHODS``, no other template call (``func``, ``import``, ``pickle64``, ``env``).
+    Parses with ``yaml.safe_load`` (nothing imported); returns the parsed dict; ``ValueError``
+    naming the first thing refused."""
+    doc = yaml.safe_load(Path(path).read_text())
+    if not isinstance(doc, dict) or doc.get("version") != 2:
+        raise ValueError(f"{path}: not an intake 2 catalogue")
+    data, entries = doc.get("data") or {}, doc.get("entries") or {}
+
+    def refuse(where, what):
+        raise ValueError(f"{path}: {where}: {what} is not what mmdl writes; refusing to open it")
+
+    def plain(where, value):  # no template call anywhere below here
+        if isinstance(value, dict):
+            if "cls" in value:
+                refuse(where, f"class {value['cls']!r}")
+            for k, v in value.items():
+                plain(f"{where}.{k}", v)
+        elif isinstance(value, list):
+            for i, v in enumerate(value):
+                plain(f"{where}[{i}]", v)
+        elif isinstance(value, str) and TEMPLATE_CALL.search(value):
+            refuse(where, f"template {value!r}")
+
+    def ref(where, value, table):
+        m = re.fullmatch(r"\{data\(([0-9a-f]+)\)\}", value) if isinstance(value, str) else None
+        if m is None or m.group(1) not in table:
+            refuse(where, f"reference {value!r}")
+        return table[m.group(1)]
+
+    for key in ("metadata", "user_parameters", "aliases"):
+        plain(key, doc.get(key))
+    for tok, d in data.items():
+        if d.get("datatype") not in INTAKE_DATATYPES:
+            refuse(f"data {tok}", f"datatype {d.get('datatype')!r}")
+        url = (d.get("kwargs") or {}).get("url")
+        if not isinstance(url, str) or not STORE_URL.fullmatch(url):
+            refuse(f"data {tok}", f"url {url!r}")
+        plain(f"data {tok}", {k: v for k, v in d.items() if k != "kwargs"})
+        plain(f"data {tok}", {k: v for k, v in d["kwargs"].items() if k != "url"})
+    for name, e in entries.items():
+        kwargs = dict(e.get("kwargs") or {})
+        if e.get("reader") == INTAKE_READERS[0]:
+            args = kwargs.pop("args", None)
+            if not isinstance(args, list) or len(args) != 1:
+                refuse(f"entry {name}", f"args {args!r}")
+            ref(f"entry {name}", args[0], data)
+        elif e.get("reader") == INTAKE_READERS[1]:
+            steps = kwargs.pop("steps", None) or [[None]]
+            first = ref(f"entry {name} step 0", steps[0][0], entries)
+            if first.get("reader") != INTAKE_READERS[0]:
+                refuse(f"entry {name} step 0", f"reader {first.get('reader')!r}")
+            for i, step in enumerate(steps[1:], 1):
+                ok = (isinstance(step, list) and len(step) == 3 and step[0] == INTAKE_STEP
+                      and isinstance(step[2], dict) and step[2].get("method_name") in INTAKE_METHODS)
+                if not ok:
+                    refuse(f"entry {name} step {i}", f"step {step!r}")
+                plain(f"entry {name} step {i}", step[1:])
+        else:
+            refuse(f"entry {name}", f"reader {e.get('reader')!r}")
+        plain(f"entry {name}", kwargs)
+        plain(f"entry {name}", {k: v for k, v in e.items() if k != "kwargs"})
+    return doc
+
+
+def open_intake_catalog(path):
+    """``intake.from_yaml_file(path)`` after :func:`check_intake_yaml` passed: the safe way to open
+    an mmdl.yaml you did not write."""
+    check_intake_yaml(path)
+    return intake.from_yaml_file(str(path))
 
 
 def seed_ranges(seeds) -> str:
@@ -234,15 +343,40 @@ class CatalogView:
     def __len__(self) -> int:
         return len(self.df)
 
+    def why_missing(self, release: str, seed: int, component: str) -> str:
+        """Why (release, seed, component) has no rows, naming what the catalogue holds instead."""
+        df = self.df
+        if not len(df):
+            return (f"the catalogue at {self.root} is empty (no catalog/manifest/*.json there): "
+                    "is the root (root=, --root, $MMDL_ROOT) right?")
+        if release not in set(df.release):
+            by_release = df.groupby("release")["seed"].unique().items()
+            holds = "; ".join(f"{r} (seeds {seed_ranges(s)})" for r, s in by_release)
+            return f"no release {release!r} in the catalogue at {self.root}; it holds {holds}"
+        mine = df[df.release == release]
+        if int(seed) not in set(mine.seed):
+            return (f"seed {seed} of release {release!r} is not in the catalogue; "
+                    f"committed seeds: {seed_ranges(mine.seed.unique())}")
+        have = ", ".join(dict.fromkeys(mine[mine.seed == int(seed)].component))
+        return f"seed {seed} of release {release!r} has no {component!r}; it holds {have}"
+
+
+def as_integer(name: str, value) -> int:
+    """``value`` as an int; ``ValueError`` unless it is a whole number (90.0 is 90; 90.4 is refused)."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an integer; got {value!r}") from None
+    if isinstance(value, bool) or not number.is_integer():
+        raise ValueError(f"{name} must be an integer; got {value!r}")
+    return int(number)
+
 
 def _normalise_facet(name: str, value):
     if value is None and name in ("frequency", "stokes"):
         return NONE
     if name in ("seed",) or (name == "frequency" and value != NONE):
-        try:
-            return int(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"facet {name} must be an integer; got {value!r}") from None
+        return as_integer(f"facet {name}", value)
     return value
 
 

@@ -7,30 +7,32 @@ from pathlib import Path
 
 import pandas as pd
 import xarray as xr
+import zarr
 
 from mmdl import products
-from mmdl.catalog import CatalogView, open_catalog, seed_ranges
+from mmdl.catalog import CatalogView, as_integer, open_catalog
 from mmdl.readers import fits, zarr_group
-from mmdl.store import DEFAULT_RELEASE, check_pixelization
+from mmdl.store import DEFAULT_RELEASE, check_pixelization, component_axis, root_dir
 
 READERS = (zarr_group, fits)
 
 
 def check_request(component: str, frequency, stokes, pixelization: str) -> None:
-    """Raise ``ValueError`` naming the valid values for an unknown product or pixelization."""
+    """Raise ``ValueError`` naming the valid values for an unknown product or pixelization (a
+    frequency that is not a whole number of GHz, e.g. 90.4, included)."""
+    if frequency is not None:
+        frequency = as_integer("frequency [GHz]", frequency)
     products.product(component, frequency, stokes)
     check_pixelization(pixelization)
 
 
 def seed_rows(view: CatalogView, release: str, seed: int, component: str) -> pd.DataFrame:
-    """The catalogue rows of one (release, seed, component), every pixelization; ``ValueError`` listing
-    the committed seeds if there are none."""
+    """The catalogue rows of one (release, seed, component), every pixelization; ``ValueError`` saying
+    what the catalogue holds if there are none (an empty root, the releases, the committed seeds)."""
     df = view.df
     rows = df[(df.release == release) & (df.seed == int(seed)) & (df.component == component)]
     if not len(rows):
-        known = sorted(df[df.release == release].seed.unique().tolist())
-        raise ValueError(f"seed {seed} of release {release!r} is not in the catalogue; "
-                         f"committed seeds: {seed_ranges(known)}")
+        raise ValueError(view.why_missing(release, seed, component))
     return rows
 
 
@@ -53,3 +55,25 @@ def open_stored(root, release: str | None, seed: int, component: str, frequency=
         raise ValueError(f"seed {seed} of release {release!r} is not stored as {pixelization} "
                          f"(stored: {have})")
     return reader.open_array(Path(view.root), rows, component, frequency, stokes, pixelization)
+
+
+def stale_products(root, release: str, seed: int, pixelization: str) -> list[str]:
+    """The maps of a persisted conversion whose source has changed since they were converted."""
+    path = Path(root_dir(root)) / "store" / release / f"{int(seed):05d}" / f"{pixelization}.zarr"
+    attrs = dict(zarr.open_group(str(path), mode="r").attrs)
+    recorded = (attrs.get("conversion") or {}).get("source_digests", {})
+    if not recorded:
+        return []
+    rows = open_catalog(root).df
+    out = []
+    for p in products.PRODUCTS:
+        if p.key not in recorded:
+            continue
+        comp_rows = rows[(rows.release == release) & (rows.seed == int(seed))
+                         & (rows.component == p.component)]
+        axis, labels = component_axis(p.component)
+        index = labels.index(p.frequency if axis == "freq" else p.stokes) if axis else None
+        now = zarr_group.source_digest(root_dir(root), comp_rows, attrs["converted_from"], p.component, index)
+        if now != recorded[p.key]:
+            out.append(f"{p.key} is stale: its {attrs['converted_from']} source changed since the conversion")
+    return out
