@@ -1,17 +1,22 @@
 """Interchange with the reference-code release layout: FITS files ``{seed:05d}/<name>.fits``.
 
 ``export_seed`` writes a stored realization as FITS in the reference file names (CAR via
-``pixell.enmap.write_map``, HEALPix via ``healpy.write_map``, float32, BUNIT set). ``ingest_tree``
-registers such a tree (e.g. the public MillimeterDL release): by reference (lazy reads from the
-FITS files through :mod:`mmdl.readers.fits`, nothing copied) or by copying into Zarr. The WCS of
-every CAR file is taken from its header. Ingest never follows a symlink or a path out of the given
-tree, and never replaces a committed product without ``force``.
+``pixell.enmap.write_map``, HEALPix via ``healpy.write_map``, float32), each header saying what the
+map is (``product_cards``: seed, product, frequency, units, frame, polarization convention, model
+and input checksums, mmdl version). ``ingest_tree`` registers such a tree (e.g. the public
+MillimeterDL release): by reference (lazy reads from the FITS files through
+:mod:`mmdl.readers.fits`, nothing copied) or by copying into Zarr. The WCS of every CAR file is
+taken from its header. Ingest never follows a symlink or a path out of the given tree, never
+replaces a committed product without ``force``, refuses a file whose SEED or PRODUCT card disagrees
+with its name, and warns, naming them, about components a seed's folder lacks.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
+import warnings
 from pathlib import Path
 
 import healpy as hp
@@ -19,11 +24,11 @@ import numpy as np
 from astropy.io import fits
 from pixell import enmap
 
-from mmdl import products
+from mmdl import __version__, products
 from mmdl.catalog import commit, commit_reference, records
 from mmdl.readers.api import open_product
 from mmdl.readers.fits import find_map_hdu, geometry_of, read_fits_map
-from mmdl.store import GroupWriter, MapGeometry, component_axis, root_dir
+from mmdl.store import DEFAULT_RELEASE, GroupWriter, MapGeometry, component_axis, root_dir
 
 SEED_DIR = re.compile(r"^\d{5}$")
 FITS_UNITS = {"uK_CMB": "uK_CMB", "1": ""}
@@ -47,9 +52,60 @@ def parse_reference_name(name: str):
     return None
 
 
+def _model_name(model) -> str | None:
+    if isinstance(model, str):
+        model = json.loads(model) if model.startswith("{") else {"name": model}
+    return (model or {}).get("name")
+
+
+def _inputs(attrs) -> dict:
+    inputs = attrs.get("inputs") or {}
+    return json.loads(inputs) if isinstance(inputs, str) else inputs
+
+
+def product_cards(attrs: dict, product, seed: int, release: str) -> list[tuple[str, object, str]]:
+    """The FITS cards that say what an exported map is: (keyword, value, comment).
+
+    SEED, RELEASE, PRODUCT (the product key), COMPNT, FREQ [GHz] or STOKES, BUNIT, COORDSYS ``C``
+    and RADESYS ``ICRS``, POLCCONV ``COSMO`` (CMB), MODEL (its name), MODELSHA (sha256 of its
+    model.json) and INPUTn / INSHAn (every input file of the ``inputs`` attribute and its sha256,
+    where the product records them), MMDLVERS (the mmdl that wrote the product) and MMDLEXP (the one
+    that exported it)."""
+    cards = [("SEED", int(seed), "realization seed"), ("RELEASE", release, "mmdl release"),
+             ("PRODUCT", product.key, "mmdl product key"), ("COMPNT", product.component, "sky component")]
+    if product.frequency is not None:
+        cards.append(("FREQ", int(product.frequency), "[GHz] observing frequency"))
+    if product.stokes is not None:
+        cards.append(("STOKES", product.stokes, "Stokes parameter of this map"))
+    cards += [("BUNIT", FITS_UNITS[product.units], f"map units ({product.units})"),
+              ("COORDSYS", "C", "celestial (equatorial) coordinates"),
+              ("RADESYS", "ICRS", "reference frame of RA, Dec")]
+    if product.component == "cmb":
+        cards.append(("POLCCONV", "COSMO", "polarization convention (HEALPix / pixell)"))
+    name = _model_name(attrs.get("model"))
+    if name:
+        cards.append(("MODEL", name, "network model"))
+    inputs = _inputs(attrs)
+    if "model.json" in inputs:
+        cards.append(("MODELSHA", inputs["model.json"]["sha256"], "sha256 of the model's model.json"))
+    for i, (role, rec) in enumerate(sorted(inputs.items()), 1):
+        cards.append((f"INPUT{i}", f"{role}: {rec['file']}", "input file"))
+        cards.append((f"INSHA{i}", rec["sha256"], f"sha256 of INPUT{i}"))
+    cards += [("MMDLVERS", str(attrs.get("mmdl_version", "unknown")), "mmdl version that made the product"),
+              ("MMDLEXP", __version__, "mmdl version that exported this file")]
+    return cards
+
+
+def healpix_column(product) -> str:
+    """The binary-table column name of a HEALPix export: the Stokes parameter for the CMB (T, Q, U),
+    else the component in capitals."""
+    return product.stokes if product.stokes is not None else product.component.upper()
+
+
 def export_seed(root, seed: int, out_dir, pixelization: str = "car", release: str | None = None,
                 overwrite: bool = False) -> list[Path]:
-    """Write the 29 maps of one stored seed as FITS under ``out_dir/{seed:05d}/``."""
+    """Write the 29 maps of one stored seed as FITS under ``out_dir/{seed:05d}/``, each header saying
+    what it is (``product_cards``)."""
     folder = Path(out_dir) / f"{int(seed):05d}"
     folder.mkdir(parents=True, exist_ok=True)
     written = []
@@ -60,14 +116,16 @@ def export_seed(root, seed: int, out_dir, pixelization: str = "car", release: st
         if path.exists() and not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=True (--force) to replace it")
         data = np.asarray(da.values, dtype=np.float32)
+        cards = product_cards(da.attrs, p, seed, da.attrs.get("release", release or DEFAULT_RELEASE))
         tmp = path.with_name(f".{path.name}.tmp")
         if pixelization == "car":
             geom = MapGeometry.from_attrs(da.attrs["geometry"])
             enmap.write_map(str(tmp), enmap.ndmap(data, geom.wcs), fmt="fits",
-                            extra={"BUNIT": FITS_UNITS[p.units]})
+                            extra={key: (value, comment) for key, value, comment in cards})
         else:
-            hp.write_map(str(tmp), data, nest=False, coord="C", column_units=FITS_UNITS[p.units] or None,
-                         dtype=np.float32, overwrite=True, extra_header=[("BUNIT", FITS_UNITS[p.units])])
+            hp.write_map(str(tmp), data, nest=False, coord="C", column_names=[healpix_column(p)],
+                         column_units=FITS_UNITS[p.units] or None, dtype=np.float32, overwrite=True,
+                         extra_header=cards)
         os.replace(tmp, path)
         written.append(path)
     return written
@@ -112,6 +170,10 @@ def scan_tree(directory) -> dict[tuple[int, str], dict]:
             if units not in (None, "") and units != FITS_UNITS[spec_units] and units != spec_units:
                 raise ValueError(f"{f}: units {units!r} disagree with the product spec ({spec_units})")
             key = products.product(comp, freq, stokes).key
+            for card, want in (("PRODUCT", key), ("SEED", seed)):
+                if card in header and header[card] != want:
+                    raise ValueError(f"{f}: header {card} = {header[card]!r} disagrees with the file name "
+                                     f"({want!r})")
             found.setdefault((seed, pix), {})[key] = (f, header)
     return found
 
@@ -142,6 +204,12 @@ def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = Fa
     out = []
     for seed, pix, files, geom in plans:
         comps = sorted({products.by_key(k).component for k in files}, key=list(products.COMPONENTS).index)
+        missing = [c for c in products.COMPONENTS if c not in comps]
+        if missing:
+            names = [p.reference_filename(seed) for p in products.PRODUCTS if p.component in missing]
+            warnings.warn(f"seed {seed} ({pix}) under {directory} lacks {', '.join(missing)} "
+                          f"({len(names)} file(s): {', '.join(names)}); registering the other "
+                          f"{len(files)} products", stacklevel=2)
         complete = set(files)
         for comp in comps:
             axis, labels = component_axis(comp)
@@ -170,5 +238,5 @@ def ingest_tree(directory, root=None, release: str = "ingested", copy: bool = Fa
         else:
             commit_reference(root, release, seed, pix, geom, {k: str(p) for k, (p, _) in files.items()})
         out.append({"release": release, "seed": seed, "pixelization": pix, "products": len(files),
-                    "copied": copy})
+                    "copied": copy, "missing": missing})
     return out
