@@ -121,7 +121,7 @@ def main() -> None:
 
         m, shape, _wcs, t_store, t_npy = make_product(work, args.res)
         gb = m.nbytes / 1e9
-        box_deg = ((-0.5, 10.0), (0.5, 11.0))
+        box_deg = (10.0, 11.0, -0.5, 0.5)  # (ra0, ra1, dec0, dec1)
 
         def ours():
             da = mmdl.open_product(0, "kappa", root=work)
