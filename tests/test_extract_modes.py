@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 from pixell import enmap, utils
+from scipy import ndimage
 from scipy.interpolate import CubicSpline, interp1d
 from skies import tiny_model_and_preset
 
@@ -65,6 +66,29 @@ def reference_stitch(tiles, shape, wcs, band, taper, kind, tile=128, overlap=20)
             num[j, xin % nx] += interp1d(xvals, tiles[c, j] * w, kind=kind, assume_sorted=True)(xin)
             den[j, xin % nx] += interp1d(xvals, w, kind=kind, assume_sorted=True)(xin)
     return num, den
+
+
+def test_quintic_extraction_equals_scipy_map_coordinates(sky4):
+    shape, _wcs, tiling = sky4
+    m = np.random.default_rng(4).normal(size=shape)
+    band = 9
+    tiles = geometry.extract_band(m, tiling, band, method="quintic", dtype=np.float64)
+    x = geometry.extract.sample_positions(tiling, band)
+    for j in (0, 77, 127):
+        row = m[tiling.band_rows(band)[j]]
+        want = ndimage.map_coordinates(row, [x[j].ravel()], order=5, mode="grid-wrap").reshape(x[j].shape)
+        np.testing.assert_allclose(tiles[:, j, :], want, atol=1e-10)
+
+
+@pytest.mark.parametrize("extraction", ["exact", "reference"])
+def test_constant_map_roundtrips_in_both_modes(extraction):
+    shape, wcs = geometry.fullsky_geometry(8.0)
+    tiling = geometry.tiling_for(shape, wcs, tile=64, overlap=10)  # 21 x 42 tiles, poles included
+    extract, stitch = SMOOTH_METHODS[extraction]
+    bands = ((b, geometry.extract_band(np.full(shape, 3.25), tiling, b, method=extract, extraction=extraction)
+              [:, None].repeat(2, axis=1)) for b in range(tiling.rows))
+    out = geometry.stitch_map(bands, tiling, [stitch, "nearest"], extraction=extraction)
+    np.testing.assert_allclose(out, 3.25, rtol=2e-6)
 
 
 @pytest.mark.parametrize("band", [3, 12, 21])  # -68, -4, +60 deg; bands 1 and 23 hold capped stretches

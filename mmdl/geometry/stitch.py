@@ -142,7 +142,8 @@ def _finish(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     return out
 
 
-def stitch_bands(bands: Iterable, tiling: Tiling, methods) -> Iterator[tuple[int, np.ndarray]]:
+def stitch_bands(bands: Iterable, tiling: Tiling, methods, extraction: str = "exact"
+                 ) -> Iterator[tuple[int, np.ndarray]]:
     """Stream-stitch consecutive bands: consume (band, tiles) pairs in order from 0, yield
     (first_row, rows (C, n, nx)) as soon as no later band can touch those rows. Memory: two bands."""
     t, stride, ny = tiling.tile, tiling.stride, tiling.shape[0]
@@ -150,7 +151,7 @@ def stitch_bands(bands: Iterable, tiling: Tiling, methods) -> Iterator[tuple[int
     for expected, (band, tiles) in enumerate(bands):
         if band != expected:
             raise ValueError(f"bands must arrive in order; expected band {expected}, got {band}")
-        num, den = stitch_band(tiles, tiling, band, methods)
+        num, den = stitch_band(tiles, tiling, band, methods, extraction)
         r0 = stride * band
         if pending is not None:
             p0, pnum, pden = pending
@@ -166,10 +167,10 @@ def stitch_bands(bands: Iterable, tiling: Tiling, methods) -> Iterator[tuple[int
     yield p0, _finish(pnum[:, :n], pden[:, :n])
 
 
-def stitch_map(bands: Iterable, tiling: Tiling, methods) -> np.ndarray:
+def stitch_map(bands: Iterable, tiling: Tiling, methods, extraction: str = "exact") -> np.ndarray:
     """Stitch all bands into a (C, ny, nx) float32 map (see :func:`stitch_bands`)."""
     out = None
-    for r0, rows in stitch_bands(bands, tiling, methods):
+    for r0, rows in stitch_bands(bands, tiling, methods, extraction):
         if out is None:
             out = np.zeros((rows.shape[0],) + tiling.shape, np.float32)
         n = min(rows.shape[1], tiling.shape[0] - r0)
