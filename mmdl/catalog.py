@@ -174,12 +174,12 @@ TEMPLATE_CALL = re.compile(r"\{\s*(func|import|pickle64|env|data)\s*\(")
 
 def _product_reader(url: str, comp: str, freq, stokes, arrays, metadata: dict):
     """An intake pipeline reading one product map as a lazy ``xarray.DataArray``: open the group with
-    only ``comp``'s array, select the frequency or Stokes index, the array with the group's attributes
-    plus units, long name and component."""
+    only ``comp``'s array (and ``freq`` only where it has that axis), select the frequency or Stokes
+    index, the array with the group's attributes plus units, long name and component."""
     spec = products.component(comp)
-    reader = XArrayDatasetReader(Zarr(url=url), chunks={}, drop_variables=[a for a in arrays if a != comp],
-                                 metadata=metadata)
     axis, labels = component_axis(comp)
+    drop = [a for a in arrays if a != comp] + ([] if axis == "freq" else ["freq"])
+    reader = XArrayDatasetReader(Zarr(url=url), chunks={}, drop_variables=drop, metadata=metadata)
     if axis == "freq":
         reader = reader.isel(freq=labels.index(int(freq)))
     elif axis == "stokes":

@@ -5,6 +5,7 @@ hand-over to pixell and healpy."""
 import json
 
 import healpy as hp
+import intake
 import numpy as np
 import pytest
 import xarray as xr
@@ -163,6 +164,9 @@ def test_healpix_cutouts_of_a_stored_group(healpix_root):
     np.testing.assert_array_equal(full[want], maps["cmb_U"][want])
     assert (full[np.setdiff1d(np.arange(full.size), want)] == hp.UNSEEN).all()
     np.testing.assert_array_equal(to_healpy(da), maps["cmb_U"])
+    # the intake entry of a HEALPix group reads the same map, and cuts the same
+    entry = intake.from_yaml_file(str(root / "catalog" / "mmdl.yaml"))["cmb_U_healpix"].read()
+    np.testing.assert_array_equal(mmdl.cutout(entry, box=box).values, cut.values)
 
 
 def test_cutouts_save_to_netcdf_and_zarr_and_read_back(two_seeds, healpix_root, tmp_path):
