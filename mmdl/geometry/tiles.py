@@ -14,6 +14,7 @@ from mmdl.geometry.car import is_fullsky, row_stretch
 # 'exact': x = centre + (k - (tile-1)/2) * stretch, quintic splines both ways (uniform in declination);
 # 'reference': the reference code's x-grid (:func:`reference_positions`), cubic spline in, linear out.
 TILE_EXTRACTIONS = ("exact", "reference")
+SMOOTH_METHODS = {"exact": ("quintic", "quintic"), "reference": ("cubic", "linear")}  # (extract, stitch)
 
 
 def check_extraction(extraction: str) -> str:
