@@ -126,12 +126,56 @@ def _cmd_ingest(args) -> int:
 
 
 def _cmd_convert(args) -> int:
-    from mmdl.convert import persist
+    from mmdl.convert import ConversionOptions, persist
 
+    options = ConversionOptions(args.nside, args.lmax, args.ordering, args.coord).checked(args.to)
     for seed in _seeds(args.seeds):
         t0 = time.perf_counter()
-        path = persist(args.root, args.release, seed, args.to, force=args.force)
+        path = persist(args.root, args.release, seed, args.to, force=args.force, options=options)
         print(f"seed {seed}: {path} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _cmd_verify(args) -> int:
+    """Check every committed group (and FITS file registered by reference); exit 1 listing the bad."""
+    from pathlib import Path
+
+    from mmdl.catalog import records
+    from mmdl.readers.stored import stale_products
+    from mmdl.store import check_group, root_dir
+
+    root = root_dir(args.root)
+    wanted = set(_seeds(args.seeds)) if args.seeds else None
+    bad, checked = [], 0
+    for rec in records(root):
+        if args.release and rec["release"] != args.release:
+            continue
+        if wanted is not None and rec["seed"] not in wanted:
+            continue
+        checked += 1
+        label = f"{rec['release']} seed {rec['seed']} {rec['pixelization']}"
+        if rec.get("store"):
+            problems = check_group(root / rec["store"], rec["components"])
+            problems += stale_products(root, rec["release"], rec["seed"], rec["pixelization"])
+        else:
+            problems = [f"{f}: missing" for f in rec.get("files", {}).values() if not Path(f).is_file()]
+        for problem in problems:
+            bad.append(f"{label}: {problem}")
+    for line in bad:
+        print(f"BAD {line}")
+    print(f"{checked} groups checked, {len(bad)} problems")
+    return 1 if bad else 0
+
+
+def _cmd_clean(args) -> int:
+    from mmdl.store import clean
+
+    removed, kept = clean(args.root, everything=args.all)
+    for p in removed:
+        print(f"removed {p}")
+    for why in kept:
+        print(f"kept {why}")
+    print(f"{len(removed)} removed, {len(kept)} kept")
     return 0
 
 
@@ -477,7 +521,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--to", required=True, choices=("car", "healpix"))
     p.add_argument("--release", default="mmdl")
     p.add_argument("--force", action="store_true")
+    p.add_argument("--nside", type=int, help="HEALPix target nside (default: matched to the CAR resolution)")
+    p.add_argument("--lmax", type=int,
+                   help="harmonic band limit (default: the lower of the source's and the target's own)")
+    p.add_argument("--ordering", default="RING", choices=("RING", "NEST"), help="HEALPix target ordering")
+    p.add_argument("--coord", default="equatorial", choices=("equatorial", "galactic"),
+                   help="frame of the target map")
     p.set_defaults(func=_cmd_convert)
+
+    p = rooted(sub.add_parser("verify", help="check every stored shard against its checksums; exit 1 "
+                                             "listing the bad products"))
+    p.add_argument("--seeds", help="only these seeds, e.g. 0-9")
+    p.add_argument("--release", help="only this release")
+    p.set_defaults(func=_cmd_verify)
+
+    p = rooted(sub.add_parser("clean", help="remove staging left by killed writers"))
+    p.add_argument("--all", action="store_true",
+                   help="also staging from writers on other hosts (only when no writer runs anywhere)")
+    p.set_defaults(func=_cmd_clean)
 
     p = rooted(sub.add_parser("mock",
                               help="draw mock S10-like skies into the store (release 'mock') or S10 files"))

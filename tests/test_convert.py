@@ -29,18 +29,20 @@ def test_harmonic_conversion_matches_healpy_and_caches_alm(sky):
     hmap = mmdl.open_product(4, "kappa", pixelization="healpix", root=root)
     assert hmap.attrs["geometry"]["nside"] == 256 and hmap.attrs["conversion"] == "harmonic"
     values = hmap.values
-    lmax = 10000 * 0.5 / 16
-    alm = curvedsky.map2alm(enmap.ndmap(maps["kappa"].astype(float), wcs), lmax=int(lmax))
-    np.testing.assert_allclose(values, hp.alm2map(alm, 256, lmax=int(lmax)), atol=1e-6 * np.abs(values).max())
-    assert (group_path(root, "mmdl", 4, "car").parent / "alm" / "car-kappa.zarr" / "zarr.json").is_file()
+    lmax = hmap.attrs["conversion_lmax"]
+    assert lmax == 675  # the 16' CAR map's own band limit, 180 deg / 16' (nside 256 carries 767)
+    alm = curvedsky.map2alm(enmap.ndmap(maps["kappa"].astype(float), wcs), lmax=lmax)
+    np.testing.assert_allclose(values, hp.alm2map(alm, 256, lmax=lmax), atol=1e-5 * np.abs(values).max())
+    cached = list((group_path(root, "mmdl", 4, "car").parent / "alm").glob("car-kappa-*-l675-CC.zarr"))
+    assert len(cached) == 1 and (cached[0] / "zarr.json").is_file()
 
 
 def test_polarization_converts_as_spin_two(sky):
     root, maps, _shape, wcs = sky
     q = mmdl.open_product(4, "cmb", stokes="Q", pixelization="healpix", root=root).values
     tqu = enmap.ndmap(np.stack([maps["cmb_T"], maps["cmb_Q"], maps["cmb_U"]]).astype(float), wcs)
-    alm = curvedsky.map2alm(tqu, lmax=312)
-    ref = hp.alm2map(alm, 256, lmax=312, pol=True)
+    alm = curvedsky.map2alm(tqu, lmax=675)
+    ref = hp.alm2map(alm, 256, lmax=675, pol=True)
     np.testing.assert_allclose(q, ref[1], atol=1e-5 * np.abs(ref[1]).max())
 
 

@@ -13,27 +13,28 @@ import pandas as pd
 import xarray as xr
 
 from mmdl import products
-from mmdl.convert import Conversion, cached_alm
-from mmdl.store import root_dir
+from mmdl.convert import Conversion, ConversionOptions
 
 
 def open_array(root: Path, rows: pd.DataFrame, component: str, frequency, stokes,
-               pixelization: str) -> xr.DataArray:
+               pixelization: str, options: ConversionOptions | None = None) -> xr.DataArray:
     """``component`` in ``pixelization``, converted from the first stored pixelization of ``rows``."""
     first = rows.iloc[0]
     return converted_product(root, first["release"], int(first["seed"]), component, frequency, stokes,
-                             source=first["pixelization"], target=pixelization)
+                             source=first["pixelization"], target=pixelization, options=options)
 
 
 def converted_product(root, release: str, seed: int, component: str, frequency=None, stokes=None,
                       source: str = "car", target: str = "healpix", method: str | None = None,
-                      block: int | None = None) -> xr.DataArray:
+                      block: int | None = None, options: ConversionOptions | None = None) -> xr.DataArray:
     """Lazy ``xarray.DataArray`` of a stored product converted from ``source`` to ``target``.
 
     ``block``: pixels (HEALPix) or rows (CAR) computed per task; default the target's chunk size
     (the cutout read unit). Persisting uses whole shards, which repeats fewer boundary rings.
+    ``options``: :class:`mmdl.convert.ConversionOptions` (nside, lmax, ordering, coord). The attrs
+    record ``conversion_lmax`` (harmonic route), ``conversion_options`` and ``source_digest``.
     """
-    conv = Conversion(root, release, seed, component, frequency, stokes, source, target, method)
+    conv = Conversion(root, release, seed, component, frequency, stokes, source, target, method, options)
     return _lazy_array(conv, block)
 
 
@@ -49,16 +50,18 @@ def _lazy_array(conv: Conversion, block: int | None) -> xr.DataArray:
         return total.rename(conv.component)
     tgeom = conv.geometry
     shared = ()
-    if conv.method == "harmonic":  # the alm is computed once per graph
-        alm = dask.delayed(cached_alm, pure=True)(str(root_dir(conv.root)), conv.release, int(conv.seed),
-                                                  conv.component, conv.source, conv.stokes, conv.frequency)
-        shared = (alm,)
+    if conv.method == "harmonic":  # the alm is computed once per graph (token: the source's content)
+        shared = (dask.delayed(conv.alm, pure=True)(),)
     data = _lazy(tgeom.shape, block or tgeom.chunks()[0], conv.rows, *shared)
     if conv.target == "car":
         data = data.rechunk(tgeom.chunks())
     src = conv.source_array
     coords = {k: v for k, v in src.coords.items() if k in ("freq", "stokes")} | tgeom.coords()
-    attrs = dict(src.attrs, geometry=tgeom.attrs(), converted_from=conv.source, conversion=conv.method)
+    attrs = {k: v for k, v in src.attrs.items() if k != "content_digest"}
+    attrs.update(geometry=tgeom.attrs(), converted_from=conv.source, conversion=conv.method,
+                 conversion_options=conv.options.record(), source_digest=conv.source_digest)
+    if conv.method == "harmonic":
+        attrs["conversion_lmax"] = conv.lmax
     return xr.DataArray(data, dims=tgeom.dims, coords=coords, attrs=attrs, name=conv.component)
 
 

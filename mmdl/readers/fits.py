@@ -6,7 +6,9 @@ RING order). Reads are memory-mapped and touch only the rows asked for.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 from pathlib import Path
 
 import dask.array as dsa
@@ -75,6 +77,13 @@ def read_fits_map(path, pix: str) -> np.ndarray:
     return data.reshape(data.shape[-2:])
 
 
+def file_digest(path) -> str:
+    """Content key of a FITS file read in place: sha256 (16 hex digits) of its path, size and
+    modification time (rewriting the file changes it; hashing gigabytes on every open would not pay)."""
+    st = os.stat(path)
+    return hashlib.sha256(f"{Path(path).resolve()}|{st.st_size}|{st.st_mtime_ns}".encode()).hexdigest()[:16]
+
+
 def can_open(rows: pd.DataFrame, pixelization: str) -> bool:
     """Whether ``rows`` hold ``pixelization`` as FITS files by reference."""
     stored = rows[rows.pixelization == pixelization]
@@ -94,5 +103,6 @@ def open_array(root: Path, rows: pd.DataFrame, component: str, frequency, stokes
     coords = geom.coords()
     spec = products.component(component)
     attrs = {"units": spec.units, "long_name": spec.description, "component": component,
-             "geometry": geom_attrs, "seed": int(row["seed"]), "release": row["release"], "file": row["file"]}
+             "geometry": geom_attrs, "seed": int(row["seed"]), "release": row["release"], "file": row["file"],
+             "content_digest": file_digest(row["file"])}
     return xr.DataArray(data, dims=geom.dims, coords=coords, attrs=attrs, name=component)
