@@ -104,6 +104,7 @@ def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "ex
     tiling.check_band(band)
     nx = tiling.shape[1]
     taper = tiling.taper()
+    coef_taper = ndimage.spline_filter1d(taper, order=5, mode="mirror")  # for 'quintic'
     num = np.zeros((nch, t, nx), np.float32)
     den = np.zeros((nch, t, nx), np.float32)
     for j in range(t):
@@ -119,7 +120,6 @@ def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "ex
             taps = [(near, np.ones(pix.shape))] if ref_nearest else row_taps(u, mt, t)
             spline = mt == "quintic"  # its taps act on spline coefficients of the tapered samples
             if spline:
-                coef_taper = ndimage.spline_filter1d(taper, order=5, mode="mirror")
                 taps = [(k, w * taper[j]) for k, w in taps]
                 wsum = np.broadcast_to(sum(coef_taper[k] * w for k, w in taps), pix.shape)
             else:
