@@ -25,7 +25,7 @@ Missing entries are the identity. The transfer functions undo the tiling's losse
 how tiles sample the map (``mmdl.geometry.tiles.TILE_EXTRACTIONS``), so a run whose preset names
 another ``tile_extraction`` is refused (:meth:`Calibration.check_tile_extraction`). A file without
 the key (written before it existed) counts as 'exact': mmdl fitted it on its own sample positions
-(with the linear stitching of mmdl <= 0.2; recalibrate to fit the quintic one);
+(with the former cubic-in, linear-out interpolation; recalibrate to fit the quintic one);
 :func:`read_cosmikyu_transfer` gives 'reference'. ``mmdl.train.calibrate`` fits them; the corrections stage
 (``mmdl.pipeline.corrections``) applies them. Version 2 (this one) applies the pixel tables last
 and gives source maps no additive correction; a version-1 calibration with pixel tables or a
