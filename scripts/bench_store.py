@@ -8,8 +8,13 @@
    synthesis written to the store) vs ``pixell.reproject.map2healpix`` on the same map, each in a
    fresh process: time and peak RSS.
 
-Usage: ``python scripts/bench_store.py [--res 0.5] [--workdir DIR] [--skip-conversion]``; needs
-~12 GB of disk and ~16 GB of memory at 0.5'. Prints Markdown for docs/performance.md.
+4. ``--read-checks``: the cost of the checks on read (CRC-32C of every chunk and shard index, a
+   missing chunk raising): the same map read whole and as a 1-degree cutout through
+   ``mmdl.open_product`` against a baseline copy without checksums read by plain ``xarray.open_zarr``
+   (same chunks, shards and compressor), alternated, medians of 7.
+
+Usage: ``python scripts/bench_store.py [--res 0.5] [--workdir DIR] [--skip-conversion] [--read-checks]``;
+needs ~12 GB of disk and ~16 GB of memory at 0.5'. Prints Markdown for docs/performance.md.
 """
 
 from __future__ import annotations
@@ -99,6 +104,69 @@ def peak_rss_gb():
 """
 
 
+def unchecked_copy(path: Path, out: Path, component: str = "kappa") -> None:
+    """``component`` of the group at ``path`` rewritten without the CRC-32C codecs (blosc only)."""
+    import xarray as xr
+    import zarr
+
+    from mmdl.store import CHUNK_COMPRESSORS
+
+    src = zarr.open_group(str(path), mode="r")[component]
+    g = zarr.open_group(str(out), mode="w", zarr_format=3)
+    a = g.create_array(component, shape=src.shape, chunks=src.chunks, shards=src.shards, dtype=src.dtype,
+                       fill_value=src.fill_value, dimension_names=src.metadata.dimension_names,
+                       compressors=CHUNK_COMPRESSORS[:1], config={"write_empty_chunks": True})
+    for sl in range(0, src.shape[0], src.shards[0]):
+        a[sl:sl + src.shards[0]] = src[sl:sl + src.shards[0]]
+    xr.open_zarr(out, consolidated=False)  # opens as a plain dataset
+
+
+def read_checks(work: Path, repeats: int = 7) -> None:
+    """Median times of whole-map and 1-degree reads: checked (the store's own group through
+    ``mmdl.store.strict_store``: CRC-32C verified, missing chunks raise) vs an unchecked copy read by
+    plain ``xarray.open_zarr``; both opened on every read, as a user would."""
+    import xarray as xr
+
+    from mmdl.store import group_path, strict_store
+
+    path = group_path(work, "mmdl", 0, "car")
+    base = work / "unchecked.zarr"
+    unchecked_copy(path, base)
+    ny, _nx = zarr_shape(path)
+    res = 180 * 60 / ny
+    cut = (slice(ny // 2 - round(30 / res), ny // 2 + round(30 / res)), slice(0, round(60 / res)))
+
+    def checked(sel):
+        return xr.open_zarr(strict_store(path), consolidated=True)["kappa"][sel].values
+
+    def plain(sel):
+        return xr.open_zarr(base, consolidated=False)["kappa"][sel].values
+
+    whole = (slice(None), slice(None))
+    assert np.array_equal(checked(whole), plain(whole))
+    times = {k: [] for k in ("cw", "pw", "cc", "pc")}
+    for _ in range(repeats):
+        for key, fn, sel in (("pw", plain, whole), ("cw", checked, whole), ("pc", plain, cut),
+                             ("cc", checked, cut)):
+            t0 = time.perf_counter()
+            fn(sel)
+            times[key].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print()
+    print(f"| read (medians of {repeats}, alternated) | unchecked copy (plain xarray) | checked "
+          "(strict store, CRC-32C) | ratio |")
+    print("|---|---|---|---|")
+    print(f"| whole map | {med['pw']:.2f} s | {med['cw']:.2f} s | {med['cw'] / med['pw']:.3f} |")
+    print(f"| 1-degree cutout | {med['pc'] * 1e3:.1f} ms | {med['cc'] * 1e3:.1f} ms | "
+          f"{med['cc'] / med['pc']:.3f} |")
+
+
+def zarr_shape(path: Path) -> tuple[int, int]:
+    import zarr
+
+    return tuple(zarr.open_group(str(path), mode="r")["kappa"].shape)
+
+
 def run_child(code, *args):
     out = subprocess.run([sys.executable, "-c", PEAK + code, *map(str, args)], capture_output=True, text=True,
                          check=True)
@@ -111,6 +179,8 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--skip-conversion", action="store_true")
     ap.add_argument("--conversion-only", action="store_true", help="only the CAR -> HEALPix comparison")
+    ap.add_argument("--read-checks", action="store_true",
+                    help="only the cost of the checks on read (checked vs unchecked reads)")
     args = ap.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="mmdl-bench-store-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -120,6 +190,11 @@ def main() -> None:
         import mmdl
 
         m, shape, _wcs, t_store, t_npy = make_product(work, args.res)
+        if args.read_checks:
+            print(f"full-sky CAR {shape} float32 = {m.nbytes / 1e9:.2f} GB, {args.res}' pixels")
+            del m
+            read_checks(work)
+            return
         gb = m.nbytes / 1e9
         box_deg = (10.0, 11.0, -0.5, 0.5)  # (ra0, ra1, dec0, dec1)
 
