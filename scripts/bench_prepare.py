@@ -13,11 +13,15 @@ killed on this 24 GB machine), then scaled by the ratio of band rows, in one run
    that band and written to Zarr;
 3. ``synthesis``: one component's band synthesised from alm at lmax 10000 (``curvedsky.alm2map``
    on the band rows), the per-rotation, per-component harmonic cost of S10;
-4. ``rotation``: ``healpy.rotate_alm`` at the probe lmax values, scaled as lmax^3 to 10000;
+4. ``rotation``: the three smooth components rotated together (``mmdl.train.s10.rotate_alm`` on
+   their stack, ``ducc0.sht.rotate_alm``) at the probe lmax values, scaled as lmax^3 to 10000;
+   beside it, the baseline of the same run: ``healpy.rotate_alm`` on one component at the same
+   probes (the former route, three times per rotation);
 5. ``sources``: rotating and binning 1e7 catalogue positions (S10 holds ~1e8 IR + radio sources
    after the octant copies), scaled linearly.
 
-The S10 projection is 25 x (3 x (rotation + synthesis) + sources + patches) plus the one-off
+The S10 projection is 25 x (rotation + 3 x synthesis + sources + patches), the healpy baseline's
+25 x (3 x (rotation + synthesis) + sources + patches), plus the one-off
 HEALPix analyses (3 x map2alm at nside 8192, not measured here: about an hour each on 2 cores by
 the same lmax^3 scaling of the rotation probes is an upper bound quoted, not measured).
 Peak memory is the process's VmHWM after each phase.
@@ -40,6 +44,7 @@ def main(argv=None) -> int:
     p.add_argument("--dec-max", type=float, default=2.5)
     p.add_argument("--lmax-probe", type=int, nargs="+", default=(1500, 3000))
     p.add_argument("--sources", type=int, default=10_000_000)
+    p.add_argument("--threads", type=int, default=0, help="rotation threads (0: all cores)")
     args = p.parse_args(argv)
     import healpy
 
@@ -77,16 +82,25 @@ def main(argv=None) -> int:
     t_syn = (time.perf_counter() - t0) * scale
     rows.append(("synthesis (1 component)", t_syn, rss_gb(), f"alm2map lmax {lmax} on the band, x {scale:g}"))
     del alm
-    probes = []
+    probes, baseline = [], []
     for lp in args.lmax_probe:
-        a = (rng.standard_normal((lp + 1) * (lp + 2) // 2) + 0j).astype(np.complex128)
+        n = (lp + 1) * (lp + 2) // 2
+        a = (rng.standard_normal((3, n)) + 1j * rng.standard_normal((3, n))).astype(np.complex128)
         t0 = time.perf_counter()
-        healpy.rotate_alm(a, 0.3, 0.7, 0.0)
+        s10.rotate_alm(a, 45, 40, nthreads=args.threads)
         probes.append((lp, time.perf_counter() - t0))
+        one = a[0].copy()
+        t0 = time.perf_counter()
+        healpy.rotate_alm(one, np.radians(45), np.radians(40), 0.0)
+        baseline.append((lp, time.perf_counter() - t0))
     t_rot = np.median([t * (lmax / lp) ** 3 for lp, t in probes])
-    rows.append(("rotation (1 component)", t_rot, rss_gb(),
-                 "rotate_alm " + ", ".join(f"{t:.1f} s at {lp}" for lp, t in probes)
+    t_base = np.median([t * (lmax / lp) ** 3 for lp, t in baseline])
+    rows.append(("rotation (3 components)", t_rot, rss_gb(),
+                 "ducc0 rotate_alm on the stack " + ", ".join(f"{t:.1f} s at {lp}" for lp, t in probes)
                  + f", x (l/lp)^3 to {lmax}"))
+    rows.append(("baseline: healpy (1 comp.)", t_base, rss_gb(),
+                 "healpy rotate_alm " + ", ".join(f"{t:.1f} s at {lp}" for lp, t in baseline)
+                 + f", x (l/lp)^3 to {lmax}; 3 of them: {3 * t_base / t_rot:.1f}x the ducc0 stack"))
     ra, dec = rng.uniform(0, 360, args.sources), np.degrees(np.arcsin(rng.uniform(-1, 1, args.sources)))
     flux = rng.pareto(1.5, args.sources)
     t0 = time.perf_counter()
@@ -94,12 +108,15 @@ def main(argv=None) -> int:
     s10.place_sources(r2, d2, flux, shape, wcs)
     t_src = (time.perf_counter() - t0) * 1e8 / args.sources
     rows.append(("sources (1e8, scaled)", t_src, rss_gb(), f"measured on {args.sources:.0e} positions"))
-    per_rot = 3 * (t_rot + t_syn) + t_src + t_patch
+    per_rot = t_rot + 3 * t_syn + t_src + t_patch
+    per_rot_base = 3 * (t_base + t_syn) + t_src + t_patch
     print(f"{'phase':<26} {'seconds':>9} {'peak RSS [GB]':>14}  note")
     for name, t, m, note in rows:
         print(f"{name:<26} {t:9.1f} {m:14.2f}  {note}")
-    print(f"\nS10 per rotation: 3 x (rotation + synthesis) + sources + patches = {per_rot:.0f} s")
-    print(f"S10, 25 rotations: {25 * per_rot / 3600:.1f} h (plus the 3 one-off HEALPix analyses)")
+    print(f"\nS10 per rotation: rotation + 3 x synthesis + sources + patches = {per_rot:.0f} s "
+          f"(healpy baseline: {per_rot_base:.0f} s)")
+    print(f"S10, 25 rotations: {25 * per_rot / 3600:.1f} h "
+          f"(healpy baseline: {25 * per_rot_base / 3600:.1f} h; plus the 3 one-off HEALPix analyses)")
     return 0
 
 

@@ -5,11 +5,13 @@ What the paper (and its code) did, done here per rotation and per component:
 
 - tsz and CIB fluxes are rescaled by 0.75 (the S10 convention); maps are converted Jy/sr -> uK_CMB
   (both on reading, :class:`mmdl.s10_layout.S10Inputs`);
-- kappa, ksz, tsz at 148 GHz: HEALPix -> alm (lmax 10000 at 0.5') -> rotated -> CAR rows;
+- kappa, ksz, tsz at 148 GHz: HEALPix -> alm (lmax 10000 at 0.5') -> rotated (the three at once,
+  ``ducc0.sht.rotate_alm``) -> CAR rows;
 - sources: catalogue positions rotated by the same Euler angles and summed into the nearest CAR
   pixel (no harmonic step, so no ringing), then the per-pixel 7 mJy cut at 148 GHz;
 - 25 rotations: psi in {0, 15, ..., 75} deg x theta in {0, 20, ..., 80} deg, dropping (psi != 0,
-  theta = 0), each the active rotation R = Rz(0) Ry(theta) Rz(psi) of ``healpy.rotate_alm``.
+  theta = 0), each the active rotation R = Rz(0) Ry(theta) Rz(psi) of ``healpy.rotate_alm``
+  (``ducc0.sht.rotate_alm`` takes the same Euler angles in the same sense, ~10x faster).
 
 The S10 catalogues hold one octant, copied to the 8 octants on reading
 (:func:`mmdl.s10_layout.replicate_octants`). The mock sky (``mmdl.mock.write_s10``) is full-sky.
@@ -17,7 +19,7 @@ The S10 catalogues hold one octant, copied to the 8 octants on reading
 
 from __future__ import annotations
 
-import healpy
+import ducc0
 import numpy as np
 from pixell import curvedsky, enmap
 
@@ -58,11 +60,20 @@ def rotate_positions(ra_deg, dec_deg, psi_deg: float, theta_deg: float):
     return np.mod(np.degrees(np.arctan2(y, x)), 360.0), np.degrees(np.arcsin(np.clip(z, -1, 1)))
 
 
-def rotate_alm(alm: np.ndarray, psi_deg: float, theta_deg: float) -> np.ndarray:
-    """A rotated copy of ``alm`` (healpy/pixell order), as :func:`rotation_matrix` says."""
+def rotate_alm(alm: np.ndarray, psi_deg: float, theta_deg: float, nthreads: int = 0) -> np.ndarray:
+    """A rotated copy of ``alm`` (healpy/pixell order; one set (nalm,) or a stack (ncomp, nalm) of the
+    same lmax, all turned alike), as :func:`rotation_matrix` says.
+
+    ``ducc0.sht.rotate_alm`` with the Euler angles of ``healpy.rotate_alm(alm, psi, theta, 0)``; a
+    stack shares the Wigner work, so three components cost about one. ``nthreads`` 0: all cores.
+    """
     out = np.array(alm, dtype=np.complex128, copy=True)
+    lmax = curvedsky.nalm2lmax(out.shape[-1]) if out.ndim in (1, 2) else -1
+    if lmax < 0 or (lmax + 1) * (lmax + 2) // 2 != out.shape[-1]:
+        raise ValueError(f"alm must be (nalm,) or (ncomp, nalm) with nalm = (lmax+1)(lmax+2)/2; "
+                         f"got shape {out.shape}")
     if psi_deg or theta_deg:
-        healpy.rotate_alm(out, np.radians(psi_deg), np.radians(theta_deg), 0.0)
+        ducc0.sht.rotate_alm(out, lmax, np.radians(psi_deg), np.radians(theta_deg), 0.0, nthreads, out=out)
     return out
 
 
@@ -89,11 +100,13 @@ def rotated_sky(inputs, psi: float, theta: float, shape, wcs, lmax: int, alms: d
     dimensionless) for one rotation, on ``shape, wcs`` (e.g. the |dec| < 10 deg band).
 
     ``inputs`` is an :class:`mmdl.s10_layout.S10Inputs` (or anything with its ``alm`` and
-    ``sources``); ``alms`` caches the unrotated alm per component across rotations. One component is
-    in memory at a time besides the cache (for a mock, also its repainted tSZ and kSZ). A mock sky
-    (:class:`mmdl.mock.MockSky`, which has ``paint_haloes``) rotates only the band-limited parts of
-    its smooth maps in harmonic space and repaints its haloes at their rotated positions in pixel
-    space, as sources are placed, so that its tSZ stays a decrement (no band-limited ringing)."""
+    ``sources``); ``alms`` caches the unrotated alm per component across rotations. The smooth
+    components rotate together (:func:`rotate_alm` on their stack), so besides the cache their three
+    rotated alm are in memory (2.4 GB at lmax 10000; for a mock, also its repainted tSZ and kSZ).
+    A mock sky (:class:`mmdl.mock.MockSky`, which has ``paint_haloes``) rotates only the
+    band-limited parts of its smooth maps in harmonic space and repaints its haloes at their rotated
+    positions in pixel space, as sources are placed, so that its tSZ stays a decrement (no
+    band-limited ringing)."""
     alms = {} if alms is None else alms
     out = np.empty((len(NETWORK_CHANNELS),) + tuple(shape[-2:]), np.float32)
     painted = {}
@@ -103,12 +116,16 @@ def rotated_sky(inputs, psi: float, theta: float, shape, wcs, lmax: int, alms: d
     for comp in SMOOTH_FIELDS:
         if comp not in alms:
             alms[comp] = inputs.harmonic_alm(comp, lmax) if painted else inputs.alm(comp, lmax)
+    harmonic = [comp for comp in SMOOTH_FIELDS if alms[comp] is not None]
+    rotated = rotate_alm([alms[comp] for comp in harmonic], psi, theta) if harmonic else []
+    for comp in SMOOTH_FIELDS:
         m = np.zeros(tuple(shape[-2:]), np.float32)
-        if alms[comp] is not None:
-            m += synthesize_rows(rotate_alm(alms[comp], psi, theta), shape, wcs)
+        if comp in harmonic:
+            m += synthesize_rows(rotated[harmonic.index(comp)], shape, wcs)
         if comp in painted:
             m += painted[comp]
         out[NETWORK_CHANNELS.index(comp)] = m
+    del rotated
     for comp in SOURCE_MAPS:
         ra, dec, s148 = inputs.sources(comp)
         ra, dec = rotate_positions(ra, dec, psi, theta)
