@@ -67,7 +67,6 @@ lmax_cmb = 312
 batch_size = 512
 flux_cut_mjy = 7.0
 flux_cut_all_frequencies = false
-stitch_smooth = "linear"
 model = "none"
 kappa_spectrum = "mmdl"
 cmb_spectra = "mmdl"

@@ -40,7 +40,6 @@ class Preset:
     batch_size: int
     flux_cut_mjy: float
     flux_cut_all_frequencies: bool
-    stitch_smooth: str
     model: str
     kappa_spectrum: str
     cmb_spectra: str
