@@ -14,6 +14,8 @@ mmdl itself reads only the JSON manifest. intake imports and calls what a YAML n
 you did not write is opened with ``open_intake_catalog`` (``check_intake_yaml`` first).
 
 Facets: release, seed, component, frequency (GHz, or "none"), stokes (or "none"), pixelization.
+Derived products (``y``) are listed wherever their source is, with ``derived_from`` set; they are
+computed on read (``mmdl.open_product``) and are not in the intake YAML.
 """
 
 from __future__ import annotations
@@ -129,6 +131,19 @@ def commit_reference(root, release: str, seed: int, pixelization: str, geometry,
     return rec_path
 
 
+def derived_rows(rec: dict) -> list[dict]:
+    """Rows of the derived products (computed on read, no array) whose source a record holds; their
+    ``derived_from`` is the source's product key."""
+    rows = []
+    for p in products.DERIVED_PRODUCTS:
+        if products.by_key(p.spec.derived_from).component in rec["components"]:
+            rows.append({"release": rec["release"], "seed": int(rec["seed"]), "component": p.component,
+                         "frequency": NONE, "stokes": NONE, "pixelization": rec["pixelization"],
+                         "array": None, "index": None, "units": p.units, "store": rec["store"],
+                         "derived_from": p.spec.derived_from})
+    return rows
+
+
 def records(root=None) -> list[dict]:
     """All manifest records (YAML-safe JSON; unreadable files are reported, not skipped)."""
     mdir = catalog_dir(root) / "manifest"
@@ -155,7 +170,8 @@ def table(root=None) -> pd.DataFrame:
                 row["file"] = files[key]
                 row["geometry"] = json.dumps(rec["geometry"])
             rows.append(row)
-    cols = list(FACETS) + ["units", "store", "array", "index", "file", "geometry"]
+        rows += derived_rows(rec)
+    cols = list(FACETS) + ["units", "store", "array", "index", "file", "geometry", "derived_from"]
     df = pd.DataFrame(rows, columns=cols)
     return df.astype({"seed": "int64"}) if len(df) else df
 
@@ -198,7 +214,8 @@ def write_intake_catalog(root=None) -> Path:
     catalogue's ``seed`` parameter, a lazy ``xarray.DataArray`` (intake's xarray reader, then
     intake ``Method`` steps). The ``seed`` default is the smallest seed stored in every group."""
     df = table(root)
-    df = df[df["store"].notna()] if len(df) else df  # FITS-by-reference products are not in the YAML
+    # FITS-by-reference and derived products (no stored array) are not in the YAML
+    df = df[df["store"].notna() & df["derived_from"].isna()] if len(df) else df
     cat = Catalog(metadata={"description": "mmdl realizations", "mmdl_version": __version__})
     groups = {key: sorted(sub["seed"].unique().tolist())
               for key, sub in (df.groupby(["release", "pixelization"]) if len(df) else [])}

@@ -442,7 +442,7 @@ def persist(root, release: str, seed: int, target: str, source: str | None = Non
     if not have:
         raise ValueError(f"seed {seed} of release {release!r} is not in the catalogue")
     source = source or next(p for p in have if p != target)
-    comps = list(dict.fromkeys(rows[rows.pixelization == source].component))
+    comps = list(dict.fromkeys(rows[(rows.pixelization == source) & rows.derived_from.isna()].component))
     first = Conversion(root, release, seed, comps[0], *_first_labels(comps[0]), source=source, target=target,
                        options=options)
     geom = first.geometry

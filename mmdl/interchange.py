@@ -4,7 +4,8 @@
 ``pixell.enmap.write_map``, HEALPix via ``healpy.write_map``, float32), each header saying what the
 map is (``product_cards``: seed, product, frequency, units, frame, polarization convention, model
 and input checksums, mmdl version). ``ingest_tree`` registers such a tree (e.g. the public
-MillimeterDL release): by reference (lazy reads from the FITS files through
+MillimeterDL release; derived products such as ``y_{seed:05d}.fits`` are skipped, being
+computed on read): by reference (lazy reads from the FITS files through
 :mod:`mmdl.readers.fits`, nothing copied) or by copying into Zarr. The WCS of every CAR file is
 taken from its header. Ingest never follows a symlink or a path out of the given tree, never
 replaces a committed product without ``force``, refuses a file whose SEED or PRODUCT card disagrees
@@ -82,6 +83,8 @@ def product_cards(attrs: dict, product, seed: int, release: str) -> list[tuple[s
               ("RADESYS", "ICRS", "reference frame of RA, Dec")]
     if product.component == "cmb":
         cards.append(("POLCCONV", "COSMO", "polarization convention (HEALPix / pixell)"))
+    if product.spec.derived_from:
+        cards.append(("DERIVED", product.spec.derived_from, "computed on read from this product"))
     name = _model_name(attrs.get("model"))
     if name:
         cards.append(("MODEL", name, "network model"))
@@ -104,12 +107,12 @@ def healpix_column(product) -> str:
 
 def export_seed(root, seed: int, out_dir, pixelization: str = "car", release: str | None = None,
                 overwrite: bool = False) -> list[Path]:
-    """Write the 29 maps of one stored seed as FITS under ``out_dir/{seed:05d}/``, each header saying
-    what it is (``product_cards``)."""
+    """Write the 29 maps of one stored seed and its derived products (``y_{seed:05d}.fits``) as FITS
+    under ``out_dir/{seed:05d}/``, each header saying what it is (``product_cards``)."""
     folder = Path(out_dir) / f"{int(seed):05d}"
     folder.mkdir(parents=True, exist_ok=True)
     written = []
-    for p in products.PRODUCTS:
+    for p in products.PRODUCTS + products.DERIVED_PRODUCTS:
         da = open_product(seed, p.component, p.frequency, pixelization=pixelization, stokes=p.stokes,
                           root=root, release=release)
         path = folder / p.reference_filename(int(seed))

@@ -5,6 +5,10 @@
 work at; ``NETWORK_CHANNELS`` is the channel order inside the networks, ``SMOOTH_FIELDS`` its
 smooth fields (harmonic conversion) and ``SOURCE_MAPS`` its point-source maps (scaled by spectral
 indices). Nothing else in mmdl hard-codes these lists.
+
+``DERIVED`` and ``DERIVED_PRODUCTS`` are the products computed on read from a stored one (the
+Compton-y map ``y`` from ``tsz_148``); they are not among the 29 stored ``PRODUCTS``, and
+:func:`component`, :func:`product` and :func:`by_key` know them.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ class Component:
     extract: str | None = None
     stitch: str | None = None
     sum_of: tuple[str, ...] = ()
+    derived_from: str | None = None
 
 
 @dataclass(frozen=True)
@@ -49,7 +54,7 @@ class Product:
 
     @property
     def spec(self) -> Component:
-        return COMPONENTS[self.component]
+        return component(self.component)
 
     @property
     def key(self) -> str:
@@ -65,8 +70,8 @@ class Product:
         return self.spec.reference_file.format(seed=seed, freq=self.frequency or 0, stokes=self.stokes)
 
 
-COMPONENTS: dict[str, Component] = {
-    name: Component(
+def _component(name: str, c: dict) -> Component:
+    return Component(
         name=name,
         description=c["description"],
         units=c["units"],
@@ -80,9 +85,12 @@ COMPONENTS: dict[str, Component] = {
         extract=c.get("extract"),
         stitch=c.get("stitch"),
         sum_of=tuple(c.get("sum_of", ())),
+        derived_from=c.get("derived_from"),
     )
-    for name, c in _SPEC["component"].items()
-}
+
+
+COMPONENTS: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC["component"].items()}
+DERIVED: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC.get("derived", {}).items()}
 
 
 def _expand(comp: Component) -> list[Product]:
@@ -94,6 +102,7 @@ def _expand(comp: Component) -> list[Product]:
 
 
 PRODUCTS: tuple[Product, ...] = tuple(p for c in COMPONENTS.values() for p in _expand(c))
+DERIVED_PRODUCTS: tuple[Product, ...] = tuple(p for c in DERIVED.values() for p in _expand(c))
 
 NETWORK_CHANNELS: tuple[str, ...] = tuple(
     c.name for c in sorted(COMPONENTS.values(), key=lambda c: c.network_channel) if c.network_channel >= 0
@@ -105,19 +114,22 @@ SOURCE_MAPS: tuple[str, ...] = tuple(c for c in NETWORK_CHANNELS if COMPONENTS[c
 
 
 def component(name: str) -> Component:
-    """The spec of component ``name``; unknown names raise ``ValueError`` listing the valid ones."""
-    try:
-        return COMPONENTS[name]
-    except KeyError:
-        raise ValueError(f"unknown component {name!r}; valid components: {', '.join(COMPONENTS)}") from None
+    """The spec of component ``name`` (stored or derived); unknown names raise ``ValueError`` listing
+    the valid ones."""
+    spec = COMPONENTS.get(name) or DERIVED.get(name)
+    if spec is None:
+        valid = ", ".join([*COMPONENTS, *DERIVED])
+        raise ValueError(f"unknown component {name!r}; valid components: {valid}")
+    return spec
 
 
 def by_key(key: str) -> Product:
     """The product named ``key`` (e.g. ``tsz_090``, ``cmb_Q``); ``ValueError`` for unknown keys."""
-    for p in PRODUCTS:
+    for p in PRODUCTS + DERIVED_PRODUCTS:
         if p.key == key:
             return p
-    raise ValueError(f"unknown product key {key!r}; valid: {', '.join(p.key for p in PRODUCTS)}")
+    valid = ", ".join(p.key for p in PRODUCTS + DERIVED_PRODUCTS)
+    raise ValueError(f"unknown product key {key!r}; valid: {valid}")
 
 
 def product(name: str, frequency: int | None = None, stokes: str | None = None) -> Product:

@@ -18,13 +18,14 @@ LAYERS = {
     "mmdl.data": 1, "mmdl.products": 1, "mmdl.sky": 1, "mmdl.geometry": 1,
     "mmdl.nets": 2,
     "mmdl.store": 3, "mmdl.catalog": 3, "mmdl.readers": 3, "mmdl.convert": 3, "mmdl.cutouts": 3,
-    "mmdl.interchange": 3, "mmdl.s10_layout": 3,
+    "mmdl.interchange": 3, "mmdl.s10_layout": 3, "mmdl.beams": 3, "mmdl.pysm": 3,
     "mmdl.mock": 4, "mmdl.pipeline": 4, "mmdl.bulk": 4, "mmdl.train": 4,
     "mmdl.stats": 5, "mmdl.report": 5,
     "mmdl.cli": 6,
 }
 NO_TORCH = ("mmdl.products", "mmdl.sky", "mmdl.geometry", "mmdl.store", "mmdl.catalog", "mmdl.readers",
-            "mmdl.convert", "mmdl.cutouts", "mmdl.interchange", "mmdl.stats", "mmdl.report")
+            "mmdl.convert", "mmdl.cutouts", "mmdl.interchange", "mmdl.beams", "mmdl.pysm", "mmdl.stats",
+            "mmdl.report")
 
 
 def module_name(path: pathlib.Path) -> str:

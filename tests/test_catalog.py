@@ -16,13 +16,13 @@ from mmdl.catalog import check_intake_yaml, open_intake_catalog, record_path, se
 def test_search_by_every_facet(two_seeds):
     root, _ = two_seeds
     cat = mmdl.open_catalog(root)
-    assert len(cat.df) == 58
-    assert len(cat.search(seed=1)) == 29
+    assert len(cat.df) == 60  # 29 stored products and the derived y, per seed
+    assert len(cat.search(seed=1)) == 30
     assert len(cat.search(component="tsz")) == 12
     assert len(cat.search(frequency=148)) == 2 * 4
-    assert len(cat.search(frequency="none")) == 2 * 5
+    assert len(cat.search(frequency="none")) == 2 * 6
     assert len(cat.search(stokes="Q")) == 2
-    assert len(cat.search(pixelization="car")) == 58
+    assert len(cat.search(pixelization="car")) == 60
     assert len(cat.search(release="mmdl", seed=[0, 1], component="radio", frequency=[30, 350])) == 4
     row = cat.search(seed=0, component="cmb", stokes="U").iloc[0]
     assert row["array"] == "cmb" and row["index"] == 2 and row["units"] == "uK_CMB"
@@ -107,7 +107,7 @@ def test_intake_runs_what_a_yaml_names_and_the_check_refuses_it(two_seeds, tmp_p
     new, path, marker = tampered_root(root, tmp_path)
     # mmdl reads only the JSON manifest: the tampered YAML is never run
     np.testing.assert_array_equal(mmdl.open_product(1, "kappa", root=new).values, maps[1]["kappa"])
-    assert len(mmdl.open_catalog(new).df) == 58 and not marker.exists()
+    assert len(mmdl.open_catalog(new).df) == 60 and not marker.exists()
     with pytest.raises(ValueError, match=r"entry kappa_car: reader 'intake.readers.convert:GenericFunc'"):
         check_intake_yaml(path)
     with pytest.raises(ValueError, match="refusing to open it"):

@@ -47,7 +47,7 @@ def test_reading_never_imports_torch(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True,
                          check=True)
-    assert json.loads(out.stdout) == {"torch": False, "n": 29}
+    assert json.loads(out.stdout) == {"torch": False, "n": 30}
     r = run("ls", "--root", str(tmp_path))
     assert r.returncode == 0 and "1 seeds" in r.stdout
 

@@ -88,7 +88,7 @@ def test_persist_writes_store_and_catalogue(sky):
     path = persist(root, "mmdl", 4, "healpix")
     assert path == group_path(root, "mmdl", 4, "healpix")
     cat = mmdl.open_catalog(root)
-    assert len(cat.search(seed=4, pixelization="healpix")) == 29
+    assert len(cat.search(seed=4, pixelization="healpix")) == 30  # and the derived y
     stored = mmdl.open_product(4, "ksz", pixelization="healpix", root=root)
     assert "conversion" not in stored.attrs
     lazy = converted_product(root, "mmdl", 4, "ksz", source="car", target="healpix")

@@ -32,7 +32,7 @@ def test_reference_names_parse():
 
 def test_export_is_readable_by_pixell_and_healpy(exported, tmp_path):
     root, maps, out, files = exported
-    assert len(files) == 29 and (out / "00008" / "ir_pts_148ghz_00008.fits") in files
+    assert len(files) == 30 and (out / "00008" / "ir_pts_148ghz_00008.fits") in files
     m = enmap.read_map(str(out / "00008" / "rad_pts_030ghz_00008.fits"))
     np.testing.assert_array_equal(np.asarray(m), maps["radio_030"])
     assert m.wcs.wcs.ctype[0] == "RA---CAR"
@@ -40,7 +40,7 @@ def test_export_is_readable_by_pixell_and_healpy(exported, tmp_path):
     hp_files = export_seed(root, 8, tmp_path, pixelization="healpix")
     h = hp.read_map(str(tmp_path / "00008" / "kappa_00008.fits"), dtype=np.float32)
     np.testing.assert_array_equal(h, mmdl.open_product(8, "kappa", pixelization="healpix", root=root).values)
-    assert len(hp_files) == 29
+    assert len(hp_files) == 30  # the 29 and y
     # HEALPix headers: the map's identity, Q and U columns named Q and U
     for stokes in "QU":
         q, header = hp.read_map(str(tmp_path / "00008" / f"lensed_cmb_{stokes}_00008.fits"), h=True)

@@ -27,7 +27,7 @@ def _maps(root, seed, release="mmdl"):
 def test_twenty_nine_products_with_attributes(setup):
     root = setup["root"]
     df = mmdl.open_catalog(root).search(seed=1)
-    assert len(df) == 29
+    assert len(df) == 30 and df.derived_from.notna().sum() == 1  # the 29 and y
     da = mmdl.open_product(1, "tsz", 148, root=root)
     assert da.shape == (675, 1350) and da.attrs["units"] == "uK_CMB"
     assert da.attrs["model"]["name"] == "tiny-random" and da.attrs["preset"]["res_arcmin"] == 16.0

@@ -161,7 +161,7 @@ def test_concurrent_commits_lose_no_record(tmp_path):
     assert [p.wait(timeout=180) for p in procs] == [0, 0, 0]
     assert sorted(r["seed"] for r in records(tmp_path)) == [11, 12, 13]
     cat = open_catalog(tmp_path)
-    assert sorted(cat.df.seed.unique()) == [11, 12, 13] and len(cat.df) == 3 * 29
+    assert sorted(cat.df.seed.unique()) == [11, 12, 13] and len(cat.df) == 3 * 30
     import intake
 
     ycat = intake.from_yaml_file(str(tmp_path / "catalog" / "mmdl.yaml"))

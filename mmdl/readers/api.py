@@ -1,5 +1,6 @@
 """``open_product``: one product of one or several seeds, opened by the reader its catalogue rows call
-for (a Zarr group, FITS files by reference, or a lazy conversion)."""
+for (a Zarr group, FITS files by reference, or a lazy conversion); a derived product (``y``) is
+computed on read from its source (:mod:`mmdl.readers.derived`)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,10 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
+from mmdl import products
 from mmdl.catalog import open_catalog
 from mmdl.convert import ConversionOptions
-from mmdl.readers import converted
+from mmdl.readers import converted, derived
 from mmdl.readers.stored import check_request, reader_for, seed_rows
 from mmdl.store import DEFAULT_RELEASE
 
@@ -27,6 +29,12 @@ def open_product(seed, component: str, frequency=None, pixelization: str = "car"
     other options converts nothing: it raises.
     """
     check_request(component, frequency, stokes, pixelization)
+    source_key = products.component(component).derived_from
+    if source_key is not None:
+        src = products.by_key(source_key)
+        return derived.derive(component, open_product(
+            seed, src.component, src.frequency, pixelization, src.stokes, root, release, nside=nside,
+            lmax=lmax, ordering=ordering, coord=coord))
     options = ConversionOptions(nside, lmax, ordering, coord).checked(pixelization)
     release = release or DEFAULT_RELEASE
     many = isinstance(seed, list | tuple | range | np.ndarray)
