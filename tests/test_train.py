@@ -93,6 +93,20 @@ def test_spectrum_loss_measures_power_ratios_and_lost_correlation():
     p0, p1, c = f[:, 0].abs() ** 2, f[:, 1].abs() ** 2, (f[:, 1] * f[:, 0].conj()).real
     r = [(c * b).sum() / torch.sqrt((p1 * b).sum() * (p0 * b).sum()) for b in bins]
     torch.testing.assert_close(spectrum_loss(real, flipped, bins), 2 * torch.stack(r).abs().mean())
+    # power moved onto the grid axes with every annulus's total kept: radial bins cannot see it
+    radial = spectrum_bins(32, axis_width=None)
+    on = (k[:, None] == 0) | (k[None, :] == 0)
+    gain = torch.ones(32, 32)
+    p = (f.abs() ** 2).sum((0, 1))
+    for ring in radial.bool():
+        p_on, p_off = p[ring & torch.from_numpy(on)].sum(), p[ring & ~torch.from_numpy(on)].sum()
+        if p_off > p_on > 0:
+            gain[ring & torch.from_numpy(on)] = 2.0
+            gain[ring & ~torch.from_numpy(on)] = (p_off - p_on) / p_off
+    anisotropic = torch.fft.ifft2(f * gain.sqrt()).real
+    assert spectrum_loss(real, anisotropic, radial) < 0.05
+    assert spectrum_loss(real, anisotropic, bins) > 0.15
+    assert spectrum_loss(real[:, :1], 3 * real[:, :1], bins) == pytest.approx(np.log(9.0))  # kappa alone
 
 
 def test_one_critic_step_decreases_the_critic_loss_on_a_fixed_batch():

@@ -63,13 +63,22 @@ def variance_loss(real: torch.Tensor, fake: torch.Tensor) -> torch.Tensor:
     return (real.var(dim=(2, 3)) - fake.var(dim=(2, 3))).abs().mean()
 
 
-def spectrum_bins(tile: int, nbins: int = 8) -> torch.Tensor:
-    """(nbins, tile, tile) float masks of logarithmic |k| bins from 1 to tile/2 (FFT grid units)."""
+def spectrum_bins(tile: int, nbins: int = 8, axis_width: int | None = 1) -> torch.Tensor:
+    """(B, tile, tile) float masks of logarithmic |k| bins from 1 to tile/2 (FFT grid units).
+
+    With ``axis_width`` each annulus is split into its modes on the grid axes (|kx| or |ky| <=
+    axis_width) and the rest, so that the loss sees stripes and tile-grid patterns, which an
+    isotropic sky does not have (``mmdl.stats.grid_axis_power``); empty masks are dropped.
+    """
     k = torch.fft.fftfreq(tile) * tile
     kr = torch.hypot(k[:, None], k[None, :])
     edges = torch.logspace(0, np.log10(tile / 2), nbins + 1)
     edges[-1] += 1e-6
-    return torch.stack([((kr >= lo) & (kr < hi)).float() for lo, hi in itertools.pairwise(edges)])
+    rings = [(kr >= lo) & (kr < hi) for lo, hi in itertools.pairwise(edges)]
+    if axis_width is not None:
+        on = (k[:, None].abs() <= axis_width) | (k[None, :].abs() <= axis_width)
+        rings = [m for r in rings for m in (r & on, r & ~on)]
+    return torch.stack([m.float() for m in rings if m.any()])
 
 
 def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
@@ -89,6 +98,8 @@ def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor) ->
     ar, cr = binned(real)
     af, cf = binned(fake)
     dlnp = (torch.log(af + tiny) - torch.log(ar + tiny)).abs().mean()
+    if real.shape[1] == 1:
+        return dlnp
     rr = cr / torch.sqrt(ar[1:] * ar[:1] + tiny)
     rf = cf / torch.sqrt(af[1:] * af[:1] + tiny)
     return dlnp + (rf - rr).abs().mean()
