@@ -182,12 +182,18 @@ def _cmd_clean(args) -> int:
 def _cmd_generate(args) -> int:
     bulk = (args.seeds is not None or args.workers is not None or args.scheduler or args.slurm
             or args.dry_run or args.slurm_config)
-    if not bulk:  # one seed, in this process, no cluster (as before the job runner)
+    if not bulk:  # one seed, in this process, no cluster, under the seed's lease as bulk jobs take it
+        from mmdl.pipeline.lease import LeaseLost, SeedHeld
         from mmdl.pipeline.run import generate
 
-        summary = generate(args.seed, preset=args.preset, root=args.root, model=args.model, kappa=args.kappa,
-                           patch=args.patch, skip_vaegan=args.skip_vaegan, force=args.force,
-                           threads=args.threads)
+        try:
+            summary = generate(args.seed, preset=args.preset, root=args.root, model=args.model,
+                               kappa=args.kappa, patch=args.patch, skip_vaegan=args.skip_vaegan,
+                               force=args.force, threads=args.threads, wait=args.wait,
+                               lease_timeout=args.lease_timeout)
+        except (SeedHeld, LeaseLost) as err:
+            print(f"mmdl: {err}", file=sys.stderr)
+            return 75  # EX_TEMPFAIL: another run has the seed; try again later
         print(summary.table())
         return 0
     return _generate_job(args)
@@ -210,9 +216,9 @@ def _generate_job(args) -> int:
         if slurm is not None and args.dry_run:
             print(cluster.slurm_job_script(slurm, seed_memory))
             return 0
-        # build (and so check) the configuration before any cluster starts
+        # build and check the configuration (the model's files too) before any cluster starts
         Realization(seeds[0], args.preset, args.root, args.model, args.kappa, args.patch, args.skip_vaegan,
-                    threads=args.threads)
+                    threads=args.threads).check()
         plan = None
         if not args.scheduler and slurm is None:
             plan = cluster.local_plan(args.workers, args.threads_per_worker, seed_memory=seed_memory)
@@ -445,8 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", help="several seeds, e.g. 0-9 (overrides --seed)")
     p.add_argument("--model", help="model directory (default: the preset's model)")
     p.add_argument("--kappa",
-                   help="input kappa map (FITS, CAR on the preset grid or HEALPix) "
-                        "instead of a Gaussian draw")
+                   help="input kappa map instead of a Gaussian draw: FITS, CAR on the preset's grid (its WCS "
+                        "is checked) or full-sky equatorial HEALPix")
     p.add_argument("--skip-vaegan", action="store_true",
                    help="PIXGAN only (for already non-Gaussian input kappa)")
     p.add_argument("--patch", nargs=4, type=float, metavar=("RA0", "RA1", "DEC0", "DEC1"),
@@ -454,6 +460,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int,
                    help="torch/ducc0 threads per worker (default: its share of the cores)")
     p.add_argument("--force", action="store_true", help="regenerate committed seeds")
+    p.add_argument("--wait", action="store_true",
+                   help="one seed: wait while another run generates it (default: exit 75 naming that run)")
+    p.add_argument("--lease-timeout", type=float, default=120.0,
+                   help="seconds without heartbeat after which another run's seed lease is stale "
+                        "(default 120)")
     g = p.add_argument_group("bulk jobs (--seeds, or any option below: a dask cluster; docs/hpc.md)")
     g.add_argument("--workers", type=int,
                    help="LocalCluster worker processes (default: sized to cores and memory)")
@@ -469,9 +480,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds in flight at most (default: worker threads and memory)")
     g.add_argument("--seed-memory", type=float,
                    help="GB of one seed's heaviest task (default: estimated from the preset)")
-    g.add_argument("--lease-timeout", type=float, default=120.0,
-                   help="seconds without heartbeat after which another job's seed lease is stale "
-                        "(default 120)")
     g.add_argument("--log",
                    help="job log, JSON lines (default: <root>/logs/generate-<time>-<host>-<pid>.jsonl)")
     g.add_argument("--no-progress", action="store_true", help="no live progress display")

@@ -22,10 +22,10 @@ import mmdl
 from mmdl import products
 from mmdl.bulk import cluster
 from mmdl.bulk.jobs import run_job
-from mmdl.bulk.lease import Heartbeat, Lease, LeaseLost, lease_path
 from mmdl.bulk.log import read_log
 from mmdl.catalog import records
 from mmdl.cli import main
+from mmdl.pipeline.lease import Heartbeat, Lease, LeaseLost, lease_path
 from mmdl.store import group_path
 
 SEEDS = [0, 1, 2]

@@ -4,7 +4,7 @@
 
 1. committed already (the CAR group is in the store) -> skipped (with ``force``: only when it was
    committed after this job started, e.g. by a concurrent job);
-2. take the seed's lease (``mmdl.bulk.lease``); held by a live job -> deferred and polled until
+2. take the seed's lease (``mmdl.pipeline.lease``); held by a live job -> deferred and polled until
    that job commits it (skipped) or dies (its stale lease is broken and the seed taken over);
 3. remove what killed writers left for this seed (staging groups, half-written work files) and
    resume at the first incomplete stage of its work directory;
@@ -37,7 +37,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mmdl.bulk.cluster import dashboard_link, worker_threads
-from mmdl.bulk.lease import (
+from mmdl.bulk.log import JobLog, default_log_path
+from mmdl.bulk.tasks import stage_task
+from mmdl.pipeline.lease import (
     DEFAULT_TIMEOUT,
     Heartbeat,
     Lease,
@@ -46,11 +48,8 @@ from mmdl.bulk.lease import (
     read_holder,
     stale_reason,
 )
-from mmdl.bulk.log import JobLog, default_log_path
-from mmdl.bulk.tasks import stage_task
-from mmdl.catalog import commit, record_path
 from mmdl.pipeline.run import STAGES, Realization
-from mmdl.store import DEFAULT_RELEASE, STAGING, clean_seed_staging, group_path, root_dir
+from mmdl.store import DEFAULT_RELEASE, STAGING, root_dir
 
 STATUSES = ("committed", "skipped", "failed", "held")  # held: left to another live job (wait_held=False)
 
@@ -329,10 +328,7 @@ class Job:
 
     def committed_now(self, seed: int) -> bool:
         """The seed's CAR group is in the store (with ``force``: committed since this job started)."""
-        final = group_path(self.root, self.release, seed, "car")
-        if not (final / "zarr.json").is_file():
-            return False
-        return not self.force or final.stat().st_mtime >= self.job_start_fs - 1
+        return self.template.for_seed(seed).committed(since=self.job_start_fs if self.force else None)
 
     def live_holder(self, seed: int) -> dict | None:
         """The lease record of the live job holding the seed, or None."""
@@ -358,20 +354,14 @@ class Job:
             self.show.line(f"seed {seed}: skipped ({result.note})")
 
     def skip(self, seed: int, note: str | None = None) -> None:
-        """Skip a committed seed, first tidying what a killed job left of it when nobody holds it."""
-        root, release = self.root, self.release
-        if self.live_holder(seed) is None:  # nobody is finishing this seed: tidy what a killed job left
-            if not record_path(root, release, seed, "car").is_file():
-                # renamed into place by a writer killed before it wrote the catalogue record
-                commit(root, release, seed, "car",
-                       provenance={"preset": self.template.preset.name, "model": self.template.model.name})
-                note = (note + "; " if note else "") + "catalogue record restored"
-            real = self.template.for_seed(seed)
-            if real.workdir.path.exists():  # left by a job killed between its commit and its cleanup
-                lease = Lease.acquire(root, release, seed, self.job, self.lease_timeout)
-                if lease is not None:
-                    real.workdir.remove()
-                    lease.release()
+        """Skip a committed seed, first tidying what a killed run left of it when nobody holds it."""
+        lease = Lease.acquire(self.root, self.release, seed, self.job, self.lease_timeout)
+        if lease is not None:  # nobody is finishing this seed
+            try:
+                tidied = self.template.for_seed(seed).tidy_committed()
+            finally:
+                lease.release()
+            note = "; ".join(([note] if note else []) + tidied) or None
         self.finish(seed, SeedResult(seed, "skipped", note=note))
 
     def start(self, seed: int) -> bool:
@@ -389,8 +379,7 @@ class Job:
             self.skip(seed, "committed by another job")
             return True
         real = self.template.for_seed(seed)
-        clean_seed_staging(root, release, seed, "car")
-        real.workdir.clean_partial()
+        real.clean_killed()
         real.workdir.state()  # creates the work directory, or discards one of another configuration
         run = _SeedRun(real, lease, self.order[seed])
         self.beats.add(seed, lease)
@@ -534,6 +523,7 @@ def run_job(seeds, preset="demo", root=None, model=None, client=None, *, kappa=N
         preset = str(Path(preset).resolve())
     template = Realization(seeds[0], preset, root, model, kappa, patch, skip_vaegan, release, threads)
     template.spec()  # refuses what cannot be shipped before any work
+    template.check()  # a bad model: one error here, not one per task
     return Job(seeds, template, client, force=force, retries=retries, seed_attempts=seed_attempts,
                seed_memory=seed_memory, memory_budget=memory_budget, max_in_flight=max_in_flight,
                lease_timeout=lease_timeout, heartbeat=heartbeat, log=log, progress=progress,

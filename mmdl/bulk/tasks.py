@@ -13,7 +13,7 @@ from pathlib import Path
 
 from distributed import get_worker
 
-from mmdl.bulk.lease import LeaseLost, read_holder
+from mmdl.pipeline.lease import LeaseLost, read_holder
 from mmdl.pipeline.process import peak_rss_gb, reset_peak_rss, set_threads, tune_allocator, worker_share
 from mmdl.pipeline.run import STAGES, from_spec
 

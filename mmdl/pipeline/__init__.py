@@ -4,7 +4,8 @@
 conductor (the stage table, ``Realization``); the stages are ``kappa``, ``bands`` (inference and
 stitching), ``corrections``, ``cmb`` (lensing) and ``products`` (frequencies and totals); beside
 them ``presets``, ``seeds``, ``model`` (model directories), ``calibration`` (a model's corrections),
-``workdir`` (the work directory's state) and ``process`` (threads, allocator, peak RSS).
+``workdir`` (the work directory's state), ``lease`` (per-seed leases: one run at a time per
+seed, bulk or single) and ``process`` (threads, allocator, peak RSS).
 """
 
 from mmdl.pipeline.presets import PRESETS, Preset, load_preset

@@ -12,12 +12,19 @@ A model directory holds ``model.json``::
 ``mmdl.pipeline.calibration`` (read and validated there). Missing corrections are the identity.
 ``normalization.json`` (the form of ``mmdl/data/normalization.json``)
 gives the normalisation the networks were trained with; without it the paper's table is used.
+
+:func:`load_model` reads ``model.json``, the calibration and the normalisation, refusing files that
+do not parse; :func:`check_model` loads the networks too and checks that they fit a preset (tile
+size, map shape of the transfer functions): runs call it before any stage, a bulk job once in its
+client before it submits a task.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
+import zipfile
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -94,15 +101,66 @@ def _read(path: Path, with_calibration: bool = True) -> Model:
             raise FileNotFoundError(f"model {meta['name']!r}: {k} file {f} is missing")
     calibration = Calibration()
     if with_calibration and "calibration" in files:
+        if not zipfile.is_zipfile(files["calibration"]):  # an .npz is a zip archive; truncated, it is not
+            raise ValueError(f"model {meta['name']!r}: calibration file {files['calibration']} is not a "
+                             "readable .npz (not a whole zip archive)")
         calibration = Calibration.read(files["calibration"])
     normalization = None
     if "normalization" in files:
-        raw = json.loads(files["normalization"].read_text())
-        normalization = {k: NormParams(**v) for k, v in raw.items() if k != "description"}
+        try:
+            raw = json.loads(files["normalization"].read_text())
+            normalization = {k: NormParams(**v) for k, v in raw.items() if k != "description"}
+        except (json.JSONDecodeError, TypeError, AttributeError) as err:
+            raise ValueError(f"model {meta['name']!r}: normalization file {files['normalization']} is not "
+                             f"{{component: {{field: value}}}} JSON ({type(err).__name__}: {err})") from None
     return Model(path=path, name=meta["name"], description=meta.get("description", ""),
                  trained_on=meta.get("trained_on", "unknown"), pixgan=files["pixgan"],
                  vaegan=files.get("vaegan"), format=meta.get("format", "mmdl"), calibration=calibration,
                  normalization=normalization)
+
+
+def check_model(model: Model, tile: int, shape) -> None:
+    """Refuse (``ValueError`` naming the file) a model that cannot run on ``tile``-pixel tiles of a
+    full-sky (ny, nx) map: a checkpoint that does not load or holds another kind of network,
+    networks for another tile size or that do not pair, 2-D transfer functions of another shape."""
+    files = tuple((kind, *_stamp(path)) for kind, path in (("pixgan", model.pixgan), ("vaegan", model.vaegan))
+                  if path is not None)
+    net_tile = _network_tile(model.name, files)
+    if net_tile != int(tile):
+        raise ValueError(f"model {model.name!r} ({model.path}) has networks for {net_tile}-pixel tiles; "
+                         f"the preset cuts {int(tile)}-pixel tiles (use the model made for this preset)")
+    ny, nx = (int(n) for n in shape[-2:])
+    for comp, (py, px) in model.calibration.transfer_2d.items():
+        if py.shape != (ny,) or px.shape != (nx,):
+            raise ValueError(f"model {model.name!r} ({model.path}): the calibration's 2-D transfer "
+                             f"function of {comp} is for a ({py.size}, {px.size}) map; the preset's map "
+                             f"is ({ny}, {nx})")
+
+
+def _stamp(path: Path) -> tuple[str, int, int]:
+    st = Path(path).stat()
+    return str(path), st.st_size, st.st_mtime_ns
+
+
+@functools.lru_cache(maxsize=4)
+def _network_tile(name: str, files: tuple) -> int:
+    """The tile size of a model's networks, ``files`` ((kind, path, size, mtime), ...), each loaded
+    and the pair checked (``TileInference``): once per version of the files."""
+    # lazy: torch loads only where networks are checked or run
+    from mmdl.nets.checkpoint import load  # noqa: PLC0415
+    from mmdl.nets.inference import TileInference  # noqa: PLC0415
+
+    nets = {}
+    for kind, path, _, _ in files:
+        try:
+            nets[kind] = load(path, kind=kind)
+        except Exception as err:  # noqa: BLE001 - whatever torch raises, the file is what is wrong
+            raise ValueError(f"model {name!r}: its {kind} checkpoint {path} does not load "
+                             f"({type(err).__name__}: {err})") from None
+    try:
+        return TileInference(nets["pixgan"], nets.get("vaegan"), device="cpu").tile
+    except (ValueError, KeyError) as err:
+        raise ValueError(f"model {name!r}: its networks do not pair: {err}") from None
 
 
 def save_model_dir(path, pixgan, vaegan=None, name="model", description="", trained_on="",

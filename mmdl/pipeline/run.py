@@ -17,12 +17,18 @@ stage           function                              what it does
 Each stage is recorded in ``state.json`` when complete; a rerun resumes at the first incomplete
 one, and inside ``bands`` at the first missing band. Nothing is visible in the store or the
 catalogue before the products are verified and committed.
+
+A run works on its seed only under the seed's lease (``mmdl.pipeline.lease``), the one bulk jobs
+take: a second run of the seed waits or says who holds it; the holder first removes what a killed
+run of the seed left (staging groups, half-written work files). The model is checked against the
+preset (``model.check_model``) before the lease is taken and before any stage.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import sys
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -33,17 +39,19 @@ import numpy as np
 from tqdm import tqdm
 
 from mmdl import __version__
+from mmdl.catalog import commit, record_path
 from mmdl.geometry import fullsky_geometry, patch_selection, tiling_for
-from mmdl.pipeline.bands import assemble_raw, infer_bands, run_band, todo_bands
+from mmdl.pipeline.bands import assemble_raw, check_tile_extraction, infer_bands, run_band, todo_bands
 from mmdl.pipeline.cmb import lens_band_rows, write_lensed_cmb
 from mmdl.pipeline.corrections import correct_maps
 from mmdl.pipeline.kappa import read_kappa, write_kappa
-from mmdl.pipeline.model import Model, load_model
+from mmdl.pipeline.lease import DEFAULT_TIMEOUT, fs_now, held
+from mmdl.pipeline.model import Model, check_model, load_model
 from mmdl.pipeline.presets import Preset, load_preset
 from mmdl.pipeline.process import peak_rss_gb
 from mmdl.pipeline.products import write_products
 from mmdl.pipeline.workdir import WorkDir
-from mmdl.store import DEFAULT_RELEASE, STAGING, MapGeometry, group_path, root_dir
+from mmdl.store import DEFAULT_RELEASE, STAGING, MapGeometry, clean_seed_staging, group_path, root_dir
 
 STAGE_TABLE = (
     ("kappa", write_kappa),
@@ -75,9 +83,11 @@ class Summary:
     stages: dict = field(default_factory=dict)  # stage -> {"seconds", "peak_rss_gb", "skipped"}
     path: str | None = None
     skipped: bool = False
+    notes: list = field(default_factory=list)  # what the run tidied first, in words
 
     def table(self) -> str:
         lines = [f"seed {self.seed}: {'already committed' if self.skipped else self.path}"]
+        lines += [f"  ({note})" for note in self.notes]
         for stage, rec in self.stages.items():
             tag = " (resumed: done before)" if rec.get("skipped") else ""
             lines.append(f"  {stage:<12} {rec['seconds']:8.1f} s   peak RSS {rec['peak_rss_gb']:.2f} GB{tag}")
@@ -174,36 +184,89 @@ class Realization:
         opts = RunOptions(client=client, force=force, before_commit=before_commit, progress=progress)
         return STAGE_FUNCTIONS[stage](self, opts)
 
-    def run(self, client=None, force=False, stop_after=None, progress=True) -> Summary:
-        """Every pending stage in order (a committed seed is skipped unless ``force``)."""
-        summary = Summary(self.seed)
+    def check(self) -> None:
+        """Refuse, before any work, a model that cannot run on this preset (``check_model``: its
+        checkpoints load, its networks fit the preset's tile, its calibration the map) or whose
+        calibration was fitted in another tile-extraction mode."""
+        check_model(self.model, self.preset.tile, self.shape)
+        check_tile_extraction(self)
+
+    def committed(self, since: float | None = None) -> bool:
+        """The seed's CAR group is in the store (with ``since``: committed at or after that
+        filesystem time [s])."""
         final = group_path(self.root, self.release, self.seed, "car")
-        if final.exists() and not force:
-            summary.skipped, summary.path = True, str(final)
-            return summary
-        state = self.workdir.state()
-        for stage in STAGES:
-            t0 = time.perf_counter()
-            skipped = stage in state["done"]
-            if not skipped:
-                bar = None
-                if progress:
-                    per_band = stage == "bands"
-                    bar = tqdm(total=len(self.bands) if per_band else 1, desc=f"seed {self.seed} {stage}",
-                               unit="band" if per_band else "stage", leave=False)
-                out = self.run_stage(stage, force=force, client=client, progress=bar.update if bar else None)
-                if stage == "products":
-                    summary.path = str(out)
-                if bar is not None:
-                    bar.update(bar.total - bar.n)
-                    bar.close()
-                state["done"].append(stage)
-                self.workdir.save(state)
-            summary.stages[stage] = {"seconds": time.perf_counter() - t0, "peak_rss_gb": peak_rss_gb(),
-                                     "skipped": skipped}
-            if stop_after == stage:
+        if not (final / "zarr.json").is_file():
+            return False
+        return since is None or final.stat().st_mtime >= since - 1
+
+    def clean_killed(self) -> list[str]:
+        """Remove what a killed run of this seed left: its staging groups and half-written work
+        files. Call only holding the seed's lease; returns what was removed, in words."""
+        groups = [p for p in clean_seed_staging(self.root, self.release, self.seed, "car")
+                  if p.name.endswith(".zarr")]
+        partial = self.workdir.clean_partial()
+        notes = [f"removed {len(groups)} staging group(s) a killed run left"] if groups else []
+        return notes + ([f"removed {len(partial)} half-written work file(s)"] if partial else [])
+
+    def tidy_committed(self) -> list[str]:
+        """For a committed seed, what a run killed between its commit and its cleanup left: the
+        catalogue record written when missing, the work directory and staging groups removed. Call
+        only holding the seed's lease; returns what was done, in words."""
+        notes = self.clean_killed()
+        if not record_path(self.root, self.release, self.seed, "car").is_file():
+            commit(self.root, self.release, self.seed, "car",
+                   provenance={"preset": self.preset.name, "model": self.model.name})
+            notes.append("catalogue record restored")
+        if self.workdir.path.exists():
+            self.workdir.remove()
+            notes.append("work directory removed")
+        return notes
+
+    def run(self, client=None, force=False, stop_after=None, progress=True, wait=False,
+            lease_timeout: float = DEFAULT_TIMEOUT) -> Summary:
+        """Every pending stage in order, under the seed's lease (see the module doc): held by another
+        live run, :class:`~mmdl.pipeline.lease.SeedHeld` naming it, or with ``wait`` once that run
+        ends (``lease_timeout`` [s]: a heartbeat older than this is a dead holder's). A committed seed
+        is skipped unless ``force``, and even then when committed while this run waited."""
+        self.check()
+        say = (lambda message: tqdm.write(message, file=sys.stderr)) if progress else None
+        summary = Summary(self.seed)
+        staging = self.root / "store" / STAGING
+        staging.mkdir(parents=True, exist_ok=True)
+        started = fs_now(staging)
+        with held(self.root, self.release, self.seed, f"generate --seed {self.seed}", wait=wait,
+                  timeout=lease_timeout, log=say) as lease:
+            if self.committed(since=started if force else None):
+                summary.skipped = True
+                summary.path = str(group_path(self.root, self.release, self.seed, "car"))
+                summary.notes = self.tidy_committed()
                 return summary
-        self.workdir.remove()
+            summary.notes = self.clean_killed()
+            state = self.workdir.state()
+            for stage in STAGES:
+                t0 = time.perf_counter()
+                skipped = stage in state["done"]
+                if not skipped:
+                    lease.check()
+                    bar = None
+                    if progress:
+                        per_band = stage == "bands"
+                        bar = tqdm(total=len(self.bands) if per_band else 1, desc=f"seed {self.seed} {stage}",
+                                   unit="band" if per_band else "stage", leave=False)
+                    out = self.run_stage(stage, force=force, before_commit=lease.check, client=client,
+                                         progress=bar.update if bar else None)
+                    if stage == "products":
+                        summary.path = str(out)
+                    if bar is not None:
+                        bar.update(bar.total - bar.n)
+                        bar.close()
+                    state["done"].append(stage)
+                    self.workdir.save(state)
+                summary.stages[stage] = {"seconds": time.perf_counter() - t0, "peak_rss_gb": peak_rss_gb(),
+                                         "skipped": skipped}
+                if stop_after == stage:
+                    return summary
+            self.workdir.remove()
         return summary
 
 
@@ -235,7 +298,9 @@ def from_spec(spec: str) -> Realization:
 
 def generate(seed: int, preset="demo", root=None, model=None, kappa=None, patch=None, skip_vaegan=False,
              release: str = DEFAULT_RELEASE, client=None, force=False, threads=None, stop_after=None,
-             progress=True) -> Summary:
-    """Generate, store and catalogue one realization; see :class:`Realization` and the module doc."""
+             progress=True, wait=False, lease_timeout: float = DEFAULT_TIMEOUT) -> Summary:
+    """Generate, store and catalogue one realization; see :class:`Realization`, :meth:`Realization.run`
+    and the module doc."""
     real = Realization(seed, preset, root, model, kappa, patch, skip_vaegan, release, threads)
-    return real.run(client=client, force=force, stop_after=stop_after, progress=progress)
+    return real.run(client=client, force=force, stop_after=stop_after, progress=progress, wait=wait,
+                    lease_timeout=lease_timeout)
