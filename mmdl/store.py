@@ -440,7 +440,7 @@ def clean_staging(root=None) -> list[Path]:
 def clean_seed_staging(root, release: str, seed: int, pixelization: str = "car") -> list[Path]:
     """Remove the staging groups of one (release, seed, pixelization) left by writers that died,
     and interrupted replacements (``trash-*``). Safe beside other writers of *other* seeds; call it
-    while holding the seed's lease (``mmdl.bulk.lease``)."""
+    while holding the seed's lease (``mmdl.pipeline.lease``)."""
     staging = root_dir(root) / "store" / STAGING
     removed = []
     if staging.is_dir():
