@@ -8,6 +8,11 @@ limit, the normalisation's components and fields. The directory gets the two che
 (copied unchanged, under the reference's names), ``calibration.npz`` (the transfer functions),
 ``normalization.json`` and a ``model.json`` with ``"format": "cosmikyu"`` and the sha256 of every
 reference file it came from.
+
+The 2-D transfer function is a filter on the paper's 0.5' full-sky grid (21600, 43200), which runs
+at any other resolution refuse (``mmdl.pipeline.model.check_model``). ``keep_transfer_2d=False``
+leaves it out, so that the paper networks run at another ``res_arcmin`` with the 1-D transfer
+functions alone (in ell, cut at the preset's lmax); ``model.json`` says so (``imported.left_out``).
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ TRANSFER_2D_UNUSED = ("ir", "rad")
 # the normalisation file's components -> whether they carry a log scale (``lognorm_std``)
 NORMALIZATION_KEYS = {"kappa": False, "ksz": False, "tsz": True, "ir_pts": True, "rad_pts": True}
 LFS_POINTER = b"version https://git-lfs"
+TRANSFER_2D_LEFT_OUT = ("left out at import (keep_transfer_2d=False): the reference's 2-D transfer "
+                        "function is on the 0.5' grid (21600, 43200) only; the 1-D transfer functions apply")
 BUFFERS = ("running_mean", "running_var", "num_batches_tracked")  # BatchNorm state, not parameters
 
 
@@ -197,7 +204,8 @@ def reference_calibration(path_1d, path_2d) -> Calibration:
 
 
 def _write_model_dir(build: Path, files: dict[str, Path], nets: list[ImportedNetwork], name: str) -> None:
-    """The checked reference files as a model directory in ``build``."""
+    """The checked reference files as a model directory in ``build`` (without a ``transfer_2d``
+    entry in ``files``: the 2-D transfer function left out, and said so)."""
     sources = {}
     for role, path in files.items():
         sources[role] = {"file": path.name, "path": str(path), "bytes": path.stat().st_size,
@@ -206,7 +214,7 @@ def _write_model_dir(build: Path, files: dict[str, Path], nets: list[ImportedNet
         shutil.copyfile(files[net.role], build / net.file)
         if sha256(build / net.file) != sources[net.role]["sha256"]:
             raise OSError(f"the copy of {files[net.role]} in {build} differs from it")
-    reference_calibration(files["transfer_1d"], files["transfer_2d"]).write(build / "calibration.npz")
+    reference_calibration(files["transfer_1d"], files.get("transfer_2d")).write(build / "calibration.npz")
     table = read_cosmikyu_normalization(files["normalization"])
     norm = {"description": f"network normalisation of the reference file {files['normalization'].name}"}
     norm.update({comp: dataclasses.asdict(p) for comp, p in table.items()})
@@ -218,18 +226,28 @@ def _write_model_dir(build: Path, files: dict[str, Path], nets: list[ImportedNet
             "format": "cosmikyu", "pixgan": nets[0].file, "vaegan": nets[1].file,
             "calibration": "calibration.npz", "normalization": "normalization.json",
             "imported": {"by": f"mmdl {__version__} model import-cosmikyu", "reference_files": sources}}
+    if "transfer_2d" not in files:
+        meta["imported"]["left_out"] = {"transfer_2d": TRANSFER_2D_LEFT_OUT}
     (build / "model.json").write_text(json.dumps(meta, indent=1))
 
 
 def import_cosmikyu(out, pixgan, vaegan, transfer_1d, transfer_2d, normalization, name: str = "paper",
-                    force: bool = False) -> tuple[Model, list[ImportedNetwork]]:
+                    force: bool = False, keep_transfer_2d: bool = True
+                    ) -> tuple[Model, list[ImportedNetwork]]:
     """Check the reference files (paths) and build the model directory ``out`` from them; returns
     the model as :func:`load_model` reads it and the two checked networks.
 
-    Raises ``FileNotFoundError`` / ``ValueError`` naming the file (and key) at fault before
-    anything is written; ``out`` holding a model is replaced only with ``force``."""
+    ``keep_transfer_2d=False``: the 2-D transfer function (0.5' grid only, see the module doc) is
+    left out; ``transfer_2d`` must then be None. Raises ``FileNotFoundError`` / ``ValueError``
+    naming the file (and key) at fault before anything is written; ``out`` holding a model is
+    replaced only with ``force``."""
     files = {"pixgan": pixgan, "vaegan": vaegan, "transfer_1d": transfer_1d, "transfer_2d": transfer_2d,
              "normalization": normalization}
+    if not keep_transfer_2d:
+        if transfer_2d is not None:
+            raise ValueError(f"transfer_2d file {transfer_2d} given with keep_transfer_2d=False; give one or "
+                             f"the other")
+        del files["transfer_2d"]
     missing = [role for role, p in files.items() if p is None]
     if missing:
         raise ValueError(f"no file given for {', '.join(missing)} (or pass --from DIR)")
@@ -244,7 +262,8 @@ def import_cosmikyu(out, pixgan, vaegan, transfer_1d, transfer_2d, normalization
     # cheap checks first, the two large state dicts last
     _check_exists(files)
     _check_transfer_1d(files["transfer_1d"], paper.lmax)
-    _check_transfer_2d(files["transfer_2d"], shape)
+    if "transfer_2d" in files:
+        _check_transfer_2d(files["transfer_2d"], shape)
     _check_normalization(files["normalization"])
     nets = [_check_network(files[role], role) for role in ("pixgan", "vaegan")]
 
