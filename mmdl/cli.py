@@ -385,18 +385,23 @@ def _cmd_model_import_cosmikyu(args) -> int:
 
     from mmdl.pipeline.reference_model import REFERENCE_FILES, find_reference_files, import_cosmikyu
 
+    roles = [role for role in REFERENCE_FILES if not (args.no_transfer_2d and role == "transfer_2d")]
+    if args.no_transfer_2d and args.transfer_2d:
+        raise ValueError("--no-transfer-2d and --transfer-2d contradict each other; give one")
     given = {role: getattr(args, role) for role in REFERENCE_FILES}
     if args.from_dir:
-        found = find_reference_files(args.from_dir, [role for role, path in given.items() if not path])
-        given = {role: given[role] or found[role] for role in REFERENCE_FILES}
+        found = find_reference_files(args.from_dir, [role for role in roles if not given[role]])
+        given = {role: given[role] or found.get(role) for role in REFERENCE_FILES}
     t0 = time.perf_counter()
-    model, nets = import_cosmikyu(args.out, **given, name=args.name, force=args.force)
+    model, nets = import_cosmikyu(args.out, **given, name=args.name, force=args.force,
+                                  keep_transfer_2d=not args.no_transfer_2d)
     print(f"model {model.name!r} in {model.path} ({time.perf_counter() - t0:.1f} s), format cosmikyu:")
     for net in nets:
         print(f"  {net.role:<7} {net.file:<16} {net.parameters_used:,} parameters used "
               f"({net.parameters_in_file:,} in the file), every key and shape checked")
     comps = ", ".join(model.calibration.transfer_1d)
-    print(f"  calibration.npz    the reference's 2-D and 1-D transfer functions ({comps})")
+    which = "1-D (the 2-D left out)" if args.no_transfer_2d else "2-D and 1-D"
+    print(f"  calibration.npz    the reference's {which} transfer functions ({comps})")
     print("  normalization.json the reference's network normalisation")
     print("  model.json         the sha256 of each reference file it came from")
     out = Path(model.path)
@@ -625,6 +630,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "you trust)")
     p.add_argument("--normalization", metavar="FILE",
                    help="281220_logz_normalization_info_validation.npz (pickled dicts, likewise)")
+    p.add_argument("--no-transfer-2d", action="store_true",
+                   help="leave the 2-D transfer function out (it is for the 0.5' grid only: use this for a "
+                        "preset at another resolution; model.json records it)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="the model directory to write; name it paper inside $MMDL_MODELS for --preset paper")
     p.add_argument("--name", default="paper", help="the model's name in model.json (default paper)")

@@ -3,16 +3,25 @@ import pathlib
 import pytest
 from skies import write_realization
 
-RESOURCES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "cosmikyu-resources"
 DATA = pathlib.Path(__file__).resolve().parent / "data"
+SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "cosmikyu-resources"
+PACKAGE_REFERENCE = pathlib.Path(__file__).resolve().parents[1] / "mmdl" / "data" / "reference"
+# the reference code's transfer functions and normalisation: the shared copy beside the checkout
+# when there is one, else the byte-identical test copies (tests/data/cosmikyu/README.md)
+RESOURCES = SHARED if SHARED.is_dir() else DATA / "cosmikyu"
 
 
-@pytest.fixture
-def resources_dir():
-    """The reference code's small data files (shared/cosmikyu-resources), when present beside the checkout."""
-    if not RESOURCES.is_dir():
-        pytest.skip(f"reference resources not found at {RESOURCES}")
-    return RESOURCES
+@pytest.fixture(scope="session")
+def resources_dir(tmp_path_factory):
+    """All seven reference data files in one directory: the shared copy beside the checkout, or (a
+    clean clone) links to the test copies and to the package's shipped ones (mmdl/data/reference)."""
+    if SHARED.is_dir():
+        return SHARED
+    out = tmp_path_factory.mktemp("cosmikyu-resources")
+    for f in [*(DATA / "cosmikyu").glob("*.np[yz]"), *PACKAGE_REFERENCE.glob("*.np[yz]"),
+              *PACKAGE_REFERENCE.glob("*.dat")]:
+        (out / f.name).symlink_to(f)
+    return out
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,6 @@ from mmdl.sky.normalization import NORMALIZATION
 T1D = "033021_mlsims_transf_1dspec_final.npz"
 T2D = "033021_mlsims_transf_2dspec_final.npz"
 NORM = "281220_logz_normalization_info_validation.npz"
-pytestmark = pytest.mark.skipif(not (RESOURCES / T2D).is_file(), reason="reference resources not present")
 
 
 def _randomised(module):
@@ -201,3 +200,16 @@ def test_foreign_transfer_and_normalisation_files_are_refused(ref, tmp_path, cap
     np.savez(small, **{k: np.array(v, dtype=object) for k, v in entries.items()})
     err = _refused(capsys, ref, tmp_path, "--transfer-2d", small)
     assert f"transfer_2d file {small}: tsz['py'] has shape (2700,)" in err and "(21600, 43200)" in err
+
+
+def test_the_2d_transfer_function_can_be_left_out(ref, tmp_path, capsys):
+    rc, out, stderr = _import(capsys, "--from", ref["res"], "--no-transfer-2d", "--out", tmp_path / "m")
+    assert rc == 0, stderr
+    assert "1-D (the 2-D left out)" in out
+    model = load_model(tmp_path / "m")
+    assert not model.calibration.transfer_2d
+    with np.load(RESOURCES / T1D) as f:
+        np.testing.assert_array_equal(model.calibration.transfer_1d["kappa"], f["kappa"])
+    rc, _, stderr = _import(capsys, "--from", ref["res"], "--no-transfer-2d", "--transfer-2d",
+                            ref["res"] / T2D, "--out", tmp_path / "m2")
+    assert rc == 2 and "contradict" in stderr and not (tmp_path / "m2").exists()

@@ -37,7 +37,7 @@ import numpy as np
 import pytest
 import scipy.constants as const
 import torch
-from conftest import DATA, RESOURCES
+from conftest import DATA
 from pixell import enmap
 
 import mmdl
@@ -249,11 +249,9 @@ def test_an_exact_preset_is_refused_before_any_work(paper, tmp_path):
     assert not root.exists() and records(root) == []
 
 
-@pytest.mark.skipif(not (RESOURCES / T2D).is_file(), reason="the reference's 2-D transfer function file is "
-                    "not in the checkout (2.6 MB, not copied to tests/data)")
 def test_the_2d_transfer_function_is_refused_on_the_reduced_grid(paper, tmp_path):
     """Why the model above leaves it out: with it, the reduced preset is refused before any work."""
-    model, _ = import_cosmikyu(tmp_path / "with-2d", *paper["ckpt"].values(), COSMIKYU / T1D, RESOURCES / T2D,
+    model, _ = import_cosmikyu(tmp_path / "with-2d", *paper["ckpt"].values(), COSMIKYU / T1D, COSMIKYU / T2D,
                                COSMIKYU / NORM)
     assert model.calibration.transfer_2d["kappa"][0].shape == (21600,)
     preset = _preset(tmp_path / "paper-reduced.toml", model.path)
