@@ -375,7 +375,9 @@ class CatalogView:
             return (f"seed {seed} of release {release!r} is not in the catalogue; "
                     f"committed seeds: {seed_ranges(mine.seed.unique())}")
         have = ", ".join(dict.fromkeys(mine[mine.seed == int(seed)].component))
-        return f"seed {seed} of release {release!r} has no {component!r}; it holds {have}"
+        why = (f" ({component} is an optional product: stored only for a preset whose optional_products "
+               "names it)") if component in products.OPTIONAL else ""
+        return f"seed {seed} of release {release!r} has no {component!r}{why}; it holds {have}"
 
 
 def as_integer(name: str, value) -> int:

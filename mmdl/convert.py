@@ -244,16 +244,17 @@ def cached_alm(root, release: str, seed: int, component: str, source: str, stoke
     """(alm, lmax, spin) of a stored product at band limit ``lmax`` (default: the source's own,
     :func:`band_limit`), in the frame ``coordsys`` (C, G), computed on first use and cached.
 
-    alm: complex64, healpy triangular layout; (1, nalm) for spin 0, (2, nalm) E/B of cmb Q, U. The
-    cache entry is named by the source's content digest (its shard checksums, or a FITS file's size
-    and time), so a source rewritten with other data (``ingest``/``generate``/``convert --force``)
-    never meets a stale entry; entries of older contents are removed when a new one is written.
+    alm: complex64, healpy triangular layout; (1, nalm) for spin 0, (2, nalm) E/B of the Q, U of a
+    polarized component (cmb, cmb_unlensed). The cache entry is named by the source's content
+    digest (its shard checksums, or a FITS file's size and time), so a source rewritten with other
+    data (``ingest``/``generate``/``convert --force``) never meets a stale entry; entries of older
+    contents are removed when a new one is written.
     """
     root = root_dir(root)
-    spin = 2 if component == "cmb" and stokes in ("Q", "U") else 0
-    key = products.product(component, frequency, stokes).key if spin == 0 else "cmb_QU"
+    spin = 2 if products.component(component).polarized and stokes in ("Q", "U") else 0
+    key = products.product(component, frequency, stokes).key if spin == 0 else f"{component}_QU"
     if spin:
-        maps = [open_stored(root, release, seed, "cmb", None, s, source) for s in "QU"]
+        maps = [open_stored(root, release, seed, component, None, s, source) for s in "QU"]
     else:
         maps = [open_stored(root, release, seed, component, frequency, stokes, source)]
     geometry = MapGeometry.from_attrs(maps[0].attrs["geometry"])
@@ -388,7 +389,7 @@ class Conversion:
             return total
         if self.method == "harmonic":
             alm, lmax, spin = alm_info if alm_info is not None else self.alm()
-            index = {"Q": 0, "U": 1}.get(self.stokes, 0) if self.component == "cmb" else 0
+            index = {"Q": 0, "U": 1}.get(self.stokes, 0) if spin else 0
             if self.target == "healpix":
                 maps = synthesize_healpix_block(alm, lmax, tgeom.nside, a, b, spin)
             else:
@@ -486,7 +487,7 @@ def _ring_shards(conv: Conversion, geom: MapGeometry):
     slices = [sl[0] for sl in geom.shard_slices()]
     if conv.method == "harmonic" and geom.pixelization == "healpix":
         alm, lmax, spin = conv.alm()
-        row = {"Q": 0, "U": 1}.get(conv.stokes, 0) if conv.component == "cmb" else 0
+        row = {"Q": 0, "U": 1}.get(conv.stokes, 0) if spin else 0
         n = len(slices)
         for i in range((n + 1) // 2):
             pair = [slices[i]] if i == n - 1 - i else [slices[i], slices[n - 1 - i]]

@@ -26,7 +26,7 @@ from astropy.io import fits
 from pixell import enmap
 
 from mmdl import __version__, products
-from mmdl.catalog import commit, commit_reference, records
+from mmdl.catalog import commit, commit_reference, open_catalog, records
 from mmdl.readers.api import open_product
 from mmdl.readers.fits import find_map_hdu, geometry_of, read_fits_map
 from mmdl.store import DEFAULT_RELEASE, GroupWriter, MapGeometry, component_axis, root_dir
@@ -81,7 +81,7 @@ def product_cards(attrs: dict, product, seed: int, release: str) -> list[tuple[s
     cards += [("BUNIT", FITS_UNITS[product.units], f"map units ({product.units})"),
               ("COORDSYS", "C", "celestial (equatorial) coordinates"),
               ("RADESYS", "ICRS", "reference frame of RA, Dec")]
-    if product.component == "cmb":
+    if product.spec.polarized:
         cards.append(("POLCCONV", "COSMO", "polarization convention (HEALPix / pixell)"))
     if product.spec.derived_from:
         cards.append(("DERIVED", product.spec.derived_from, "computed on read from this product"))
@@ -105,14 +105,23 @@ def healpix_column(product) -> str:
     return product.stokes if product.stokes is not None else product.component.upper()
 
 
+def optional_products_of(root, seed: int, release: str | None = None) -> tuple:
+    """The optional products (``products.OPTIONAL_PRODUCTS``) the catalogue holds for a seed."""
+    df = open_catalog(root).df
+    mine = df[(df.release == (release or DEFAULT_RELEASE)) & (df.seed == int(seed))] if len(df) else df
+    held = set(mine.component) if len(mine) else set()
+    return tuple(p for p in products.OPTIONAL_PRODUCTS if p.component in held)
+
+
 def export_seed(root, seed: int, out_dir, pixelization: str = "car", release: str | None = None,
                 overwrite: bool = False) -> list[Path]:
-    """Write the 29 maps of one stored seed and its derived products (``y_{seed:05d}.fits``) as FITS
-    under ``out_dir/{seed:05d}/``, each header saying what it is (``product_cards``)."""
+    """Write the 29 maps of one stored seed, the optional products it holds (``phi_{seed:05d}.fits``
+    ...) and its derived products (``y_{seed:05d}.fits``) as FITS under ``out_dir/{seed:05d}/``,
+    each header saying what it is (``product_cards``)."""
     folder = Path(out_dir) / f"{int(seed):05d}"
     folder.mkdir(parents=True, exist_ok=True)
     written = []
-    for p in products.PRODUCTS + products.DERIVED_PRODUCTS:
+    for p in products.PRODUCTS + optional_products_of(root, seed, release) + products.DERIVED_PRODUCTS:
         da = open_product(seed, p.component, p.frequency, pixelization=pixelization, stokes=p.stokes,
                           root=root, release=release)
         path = folder / p.reference_filename(int(seed))

@@ -9,6 +9,11 @@ indices). Nothing else in mmdl hard-codes these lists.
 ``DERIVED`` and ``DERIVED_PRODUCTS`` are the products computed on read from a stored one (the
 Compton-y map ``y`` from ``tsz_148``); they are not among the 29 stored ``PRODUCTS``, and
 :func:`component`, :func:`product` and :func:`by_key` know them.
+
+``OPTIONAL`` and ``OPTIONAL_PRODUCTS`` are the products a preset may ask for beside the 29
+(``optional_products``): the unlensed CMB, the lensing potential phi, the lensed CMB's E and B
+maps. They are stored with the 29 when asked for; :func:`component`, :func:`product` and
+:func:`by_key` know them too.
 """
 
 from __future__ import annotations
@@ -41,6 +46,11 @@ class Component:
     stitch: str | None = None
     sum_of: tuple[str, ...] = ()
     derived_from: str | None = None
+
+    @property
+    def polarized(self) -> bool:
+        """Whether the component holds Q and U (converted and observed together, spin 2)."""
+        return "Q" in self.stokes and "U" in self.stokes
 
 
 @dataclass(frozen=True)
@@ -91,6 +101,7 @@ def _component(name: str, c: dict) -> Component:
 
 COMPONENTS: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC["component"].items()}
 DERIVED: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC.get("derived", {}).items()}
+OPTIONAL: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC.get("optional", {}).items()}
 
 
 def _expand(comp: Component) -> list[Product]:
@@ -103,6 +114,7 @@ def _expand(comp: Component) -> list[Product]:
 
 PRODUCTS: tuple[Product, ...] = tuple(p for c in COMPONENTS.values() for p in _expand(c))
 DERIVED_PRODUCTS: tuple[Product, ...] = tuple(p for c in DERIVED.values() for p in _expand(c))
+OPTIONAL_PRODUCTS: tuple[Product, ...] = tuple(p for c in OPTIONAL.values() for p in _expand(c))
 
 NETWORK_CHANNELS: tuple[str, ...] = tuple(
     c.name for c in sorted(COMPONENTS.values(), key=lambda c: c.network_channel) if c.network_channel >= 0
@@ -114,21 +126,22 @@ SOURCE_MAPS: tuple[str, ...] = tuple(c for c in NETWORK_CHANNELS if COMPONENTS[c
 
 
 def component(name: str) -> Component:
-    """The spec of component ``name`` (stored or derived); unknown names raise ``ValueError`` listing
-    the valid ones."""
-    spec = COMPONENTS.get(name) or DERIVED.get(name)
+    """The spec of component ``name`` (stored, derived or optional); unknown names raise
+    ``ValueError`` listing the valid ones."""
+    spec = COMPONENTS.get(name) or DERIVED.get(name) or OPTIONAL.get(name)
     if spec is None:
-        valid = ", ".join([*COMPONENTS, *DERIVED])
+        valid = ", ".join([*COMPONENTS, *DERIVED, *OPTIONAL])
         raise ValueError(f"unknown component {name!r}; valid components: {valid}")
     return spec
 
 
 def by_key(key: str) -> Product:
     """The product named ``key`` (e.g. ``tsz_090``, ``cmb_Q``); ``ValueError`` for unknown keys."""
-    for p in PRODUCTS + DERIVED_PRODUCTS:
+    known = PRODUCTS + DERIVED_PRODUCTS + OPTIONAL_PRODUCTS
+    for p in known:
         if p.key == key:
             return p
-    valid = ", ".join(p.key for p in PRODUCTS + DERIVED_PRODUCTS)
+    valid = ", ".join(p.key for p in known)
     raise ValueError(f"unknown product key {key!r}; valid: {valid}")
 
 

@@ -389,7 +389,8 @@ def check_group(path, components=None) -> list[str]:
     except Exception as err:  # noqa: BLE001 -- any failure to open is the finding
         return [f"{path}: cannot be opened: {err}"]
     problems = []
-    for comp in components or [k for k in group.array_keys() if k in products.COMPONENTS]:
+    stored = (*products.COMPONENTS, *products.OPTIONAL)
+    for comp in components or [k for k in group.array_keys() if k in stored]:
         arr = group[comp]
         sums = arr.attrs.get("shard_crc32", {})
         axis, labels = component_axis(comp)

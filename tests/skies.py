@@ -73,6 +73,7 @@ cmb_spectra = "mmdl"
 spectral_index_tables = "mmdl"
 spectral_index_mode = "full"
 tile_extraction = "exact"
+optional_products = []
 """
 
 

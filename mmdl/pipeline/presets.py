@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import tomllib
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass
 from importlib import resources
 from pathlib import Path
+
+from mmdl.products import OPTIONAL
 
 PRESETS = ("demo", "paper")
 # the allowed values of each input key: "mmdl" names this project's own numbers, "reference" the
@@ -28,6 +30,10 @@ class Preset:
     Gaussian kappa and the unlensed CMB are drawn from), ``spectral_index_tables`` and
     ``spectral_index_mode`` (how 148 GHz source fluxes scale), ``tile_extraction`` (how tiles sample
     the CAR map). The network normalisation and the transfer functions are the model directory's.
+
+    ``optional_products``: the optional products (``mmdl.products.OPTIONAL``: ``cmb_unlensed``,
+    ``phi``, ``cmb_e``, ``cmb_b``) stored beside the 29, in the spec's order; may be left out of a
+    preset file (none).
     """
 
     name: str
@@ -46,9 +52,23 @@ class Preset:
     spectral_index_tables: str
     spectral_index_mode: str
     tile_extraction: str
+    optional_products: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        asked = self.optional_products
+        if isinstance(asked, str) or not all(isinstance(n, str) for n in asked):
+            raise ValueError(f"preset {self.name}: optional_products is a list of names; got {asked!r}")
+        unknown = [n for n in asked if n not in OPTIONAL]
+        if unknown:
+            names = ", ".join(map(repr, unknown))
+            raise ValueError(f"preset {self.name}: unknown optional product(s) {names}; "
+                             f"valid: {', '.join(OPTIONAL)}")
+        object.__setattr__(self, "optional_products", tuple(n for n in OPTIONAL if n in asked))
 
     def record(self) -> dict:
-        return asdict(self)
+        rec = asdict(self)
+        rec["optional_products"] = list(self.optional_products)
+        return rec
 
 
 def load_preset(name_or_path) -> Preset:
@@ -61,8 +81,9 @@ def load_preset(name_or_path) -> Preset:
     else:
         raise ValueError(f"unknown preset {name_or_path!r}; "
                          f"shipped presets: {', '.join(PRESETS)} (or a .toml file)")
-    fields = set(Preset.__dataclass_fields__)
-    unknown, missing = set(raw) - fields, fields - set(raw)
+    fields = Preset.__dataclass_fields__
+    required = {k for k, f in fields.items() if f.default is MISSING}
+    unknown, missing = set(raw) - set(fields), required - set(raw)
     if unknown or missing:
         raise ValueError(f"preset {name_or_path}: "
                          f"unknown keys {sorted(unknown)}, missing keys {sorted(missing)}")

@@ -11,6 +11,10 @@ What each product is comes from the spec (``mmdl/data/products.toml``), dispatch
   ``flux_cut_all_frequencies`` the flux cut is applied again at each frequency;
 - ``sum``: the sum of the components in its ``sum_of`` at that frequency (cmb contributes T).
 
+The optional products the preset asks for (``optional_products``: ``cmb_unlensed``, ``phi``,
+``cmb_e``, ``cmb_b``) are the ``cmb`` stage's work arrays of their names, written as they are
+(``none``) into the same group and listed in the catalogue; products not asked for are absent.
+
 Written shard by shard (one shard of every product at a time), staged, verified, committed, then
 recorded in the catalogue. The group's attributes record the preset, the model, and every input
 file by a portable name and its sha256 (``inputs``, ``mmdl.pipeline.provenance``).
@@ -99,6 +103,11 @@ def _label(part: spec.Component, nu: int):
     return part.stokes[0] if part.stokes else None
 
 
+def stored_components(preset) -> list[str]:
+    """The components a realization of ``preset`` stores: the spec's, then its optional products."""
+    return [*spec.COMPONENTS, *preset.optional_products]
+
+
 def output_geometry(real):
     """(first output row, output columns or None, MapGeometry) of the realization's products."""
     if not real.patch:
@@ -123,34 +132,40 @@ def write_products(real, opts=None) -> Path:
         out = np.asarray(arr[..., offset + r0:offset + r1, :])
         return out if xs is None else out[..., xs]
 
+    optional = list(real.preset.optional_products)
+    work = {name: real.workdir.array(name) for name in optional}  # the output rows, like cmb
     attrs = {"preset": portable_preset_record(real), "model": portable_model_record(real),
              "inputs": inputs_record(real), "seed_layout": layout_record(), "patch": real.patch,
              "kappa_input": portable_kappa_input(real), "skip_vaegan": real.skip_vaegan}
-    writer = GroupWriter(real.root, real.release, real.seed, geom, attrs=attrs, overwrite=force)
+    components = stored_components(real.preset)
+    writer = GroupWriter(real.root, real.release, real.seed, geom, attrs=attrs, components=components,
+                         overwrite=force)
     full_area = row_pixel_area(real.shape, real.wcs)[:, None]
     try:
         for shard, sl in enumerate(geom.shard_slices()):
             r0, r1 = sl[0].start, sl[0].stop
             inputs = {name: rows_of(arr, r0, r1) for name, arr in corrected.items()}
             inputs["cmb"] = rows_of(cmb, r0, r1, offset=0)
+            inputs.update({name: rows_of(arr, r0, r1, offset=0) for name, arr in work.items()})
             maps = ShardMaps(real, inputs, shard, sl[0], full_area[y0 + r0:y0 + r1])
-            write_shard(writer, maps)
+            write_shard(writer, maps, [spec.OPTIONAL[name] for name in optional])
         if before_commit is not None:
             before_commit()
         path = writer.commit()
     except BaseException:
         writer.abort()
         raise
-    commit(real.root, real.release, real.seed, "car",
+    commit(real.root, real.release, real.seed, "car", components=components,
            provenance={"preset": real.preset.name, "model": real.model.name})
     return path
 
 
-def write_shard(writer: GroupWriter, maps: ShardMaps) -> None:
-    """Every product's rows of one shard: the components without a frequency axis, then, one
-    frequency at a time, the scaled components and the sums (only one frequency held at once)."""
+def write_shard(writer: GroupWriter, maps: ShardMaps, optional=()) -> None:
+    """Every product's rows of one shard: the components without a frequency axis and the
+    ``optional`` ones (specs), then, one frequency at a time, the scaled components and the sums
+    (only one frequency held at once)."""
     comps = list(spec.COMPONENTS.values())
-    for comp in comps:
+    for comp in comps + list(optional):
         if not comp.frequency_axis:
             _, labels = component_axis(comp.name)
             for i, label in enumerate(labels or [None]):

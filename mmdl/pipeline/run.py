@@ -49,7 +49,7 @@ from mmdl.pipeline.lease import DEFAULT_TIMEOUT, fs_now, held
 from mmdl.pipeline.model import Model, check_model, load_model
 from mmdl.pipeline.presets import Preset, load_preset
 from mmdl.pipeline.process import peak_rss_gb
-from mmdl.pipeline.products import write_products
+from mmdl.pipeline.products import stored_components, write_products
 from mmdl.pipeline.workdir import WorkDir
 from mmdl.store import DEFAULT_RELEASE, STAGING, MapGeometry, clean_seed_staging, group_path, root_dir
 
@@ -214,7 +214,7 @@ class Realization:
         only holding the seed's lease; returns what was done, in words."""
         notes = self.clean_killed()
         if not record_path(self.root, self.release, self.seed, "car").is_file():
-            commit(self.root, self.release, self.seed, "car",
+            commit(self.root, self.release, self.seed, "car", components=stored_components(self.preset),
                    provenance={"preset": self.preset.name, "model": self.model.name})
             notes.append("catalogue record restored")
         if self.workdir.path.exists():
