@@ -19,7 +19,7 @@ LAYERS = {
     "mmdl.nets": 2,
     "mmdl.store": 3, "mmdl.catalog": 3, "mmdl.readers": 3, "mmdl.convert": 3, "mmdl.cutouts": 3,
     "mmdl.interchange": 3, "mmdl.s10_layout": 3, "mmdl.beams": 3, "mmdl.pysm": 3,
-    "mmdl.mock": 4, "mmdl.pipeline": 4, "mmdl.bulk": 4, "mmdl.train": 4,
+    "mmdl.mock": 4, "mmdl.pipeline": 4, "mmdl.bulk": 4, "mmdl.train": 4, "mmdl.simulation": 4,
     "mmdl.stats": 5, "mmdl.report": 5,
     "mmdl.cli": 6,
 }

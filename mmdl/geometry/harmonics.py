@@ -87,12 +87,17 @@ def synthesize_car_rows(alm: np.ndarray, lmax: int, shape, wcs, y0: int, y1: int
     return np.asarray(band)
 
 
-def synthesize_into(alm: np.ndarray, lmax: int, shape, wcs, out=None, base=None) -> np.ndarray:
+def synthesize_into(alm: np.ndarray, lmax: int, shape, wcs, out=None, base=None, rows=None) -> np.ndarray:
     """The CAR map (ny, nx) of ``alm`` (nalm,), plus ``base`` rows when given, written band by band
-    into ``out`` (default: a new float32 array; may be ``base`` itself)."""
+    into ``out`` (default: a new float32 array; may be ``base`` itself). ``rows`` (y0, y1): only
+    the bands that meet those rows are synthesised (the same bands, so the same values, as for
+    the whole map); the other rows of ``out`` are left as they are."""
     out = np.empty(shape, np.float32) if out is None else out
+    lo, hi = rows if rows is not None else (0, shape[0])
     for y0 in range(0, shape[0], BAND_ROWS):
         y1 = min(y0 + BAND_ROWS, shape[0])
+        if y1 <= lo or y0 >= hi:
+            continue
         rows = synthesize_car_rows(alm[None], lmax, shape, wcs, y0, y1)[0]
         out[y0:y1] = rows if base is None else np.asarray(base[y0:y1]) + rows
     return out

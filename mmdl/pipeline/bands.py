@@ -11,8 +11,6 @@ of neighbouring bands. Both stream: memory holds one band.
 from __future__ import annotations
 
 import functools
-import os
-from pathlib import Path
 
 import numpy as np
 
@@ -36,8 +34,8 @@ def cached_runner(model_path: str, threads: int | None, batch_size: int, skip_va
 
 
 def todo_bands(real) -> list[int]:
-    """The bands of ``real`` whose files are not in its work directory yet."""
-    return [b for b in real.bands if not band_file(real.workdir.path, b).is_file()]
+    """The bands of ``real`` not saved in its work yet."""
+    return [b for b in real.bands if not real.workdir.has_band(b)]
 
 
 def check_tile_extraction(real) -> None:
@@ -49,11 +47,10 @@ def check_tile_extraction(real) -> None:
 def run_band(real, band: int, threads: int | None = None) -> dict:
     """Infer, stitch and save one band of ``real`` (a no-op when saved before); a small record."""
     check_tile_extraction(real)
-    kappa = np.load(real.workdir.kappa_path, mmap_mode="r")  # the band's rows only are read
+    kappa = real.workdir.kappa()  # in a work directory, a memory map: the band's rows only are read
     threads = threads or worker_share()  # inside a dask worker: its share of the host's cores
     run = cached_runner(str(real.model.path), threads, real.preset.batch_size, real.skip_vaegan)
-    return infer_band(real.workdir.path, kappa, real.tiling, band, run, real.preset.tile_extraction,
-                      real.cols)
+    return infer_band(real.workdir, kappa, real.tiling, band, run, real.preset.tile_extraction, real.cols)
 
 
 def infer_bands(real, opts=None) -> None:
@@ -83,10 +80,10 @@ def assemble_raw(real, opts=None) -> None:
     run the input kappa is kept outside the patch's pixels, so that lensing sees a full-sky field."""
     shape = real.shape
     raw = real.workdir.channels("raw", shape, chunk_rows=real.tiling.stride)  # one chunk per band
-    assemble(real.workdir.path, real.tiling, real.bands, raw)
+    assemble(real.workdir, real.tiling, real.bands, raw)
     if not real.patch:
         return
-    kappa = np.load(real.workdir.kappa_path, mmap_mode="r")
+    kappa = real.workdir.kappa()
     y0, y1, xs, _ = real.cut
     inside = np.zeros(shape[1], bool)
     inside[xs] = True
@@ -105,16 +102,12 @@ def stitch_methods(extraction: str) -> list[str]:
             for c in products.NETWORK_CHANNELS]
 
 
-def band_file(work: Path, band: int) -> Path:
-    return work / "bands" / f"band_{band:05d}.npz"
-
-
-def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner, extraction: str = "exact",
+def infer_band(work, kappa: np.ndarray, tiling: Tiling, band: int, runner, extraction: str = "exact",
                cols=None) -> dict:
-    """Run and save one band; returns a small record. ``extraction``: the tile extraction mode
-    ('exact' or 'reference'); ``cols`` restricts the tile columns (patches)."""
-    path = band_file(work, band)
-    if path.is_file():
+    """Run one band and save it in ``work`` (``mmdl.pipeline.workdir``); returns a small record.
+    ``extraction``: the tile extraction mode ('exact' or 'reference'); ``cols`` restricts the tile
+    columns (patches)."""
+    if work.has_band(band):
         return {"band": band, "skipped": True}
     tiles_k = extract_band(kappa, tiling, band, method=SMOOTH_METHODS[check_extraction(extraction)][0],
                            extraction=extraction)
@@ -126,24 +119,20 @@ def infer_band(work: Path, kappa: np.ndarray, tiling: Tiling, band: int, runner,
     ov, t = tiling.overlap, tiling.tile
     core = np.zeros_like(num[:, ov:t - ov])
     np.divide(num[:, ov:t - ov], den[:, ov:t - ov], out=core, where=den[:, ov:t - ov] > 0)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, core=core, head_num=num[:, :ov], head_den=den[:, :ov], tail_num=num[:, t - ov:],
-             tail_den=den[:, t - ov:])
-    os.replace(tmp, path)
+    work.save_band(band, {"core": core, "head_num": num[:, :ov], "head_den": den[:, :ov],
+                          "tail_num": num[:, t - ov:], "tail_den": den[:, t - ov:]})
     return {"band": band, "skipped": False, "tiles": len(sel)}
 
 
-def assemble(work: Path, tiling: Tiling, bands, out) -> None:
-    """Write the stitched maps from saved consecutive bands into ``out``: one (ny, nx) array-like
-    per channel (numpy, memmap or zarr), filled one stride of rows per band (chunk-aligned when the
-    arrays are chunked by ``tiling.stride`` rows)."""
+def assemble(work, tiling: Tiling, bands, out) -> None:
+    """Write the stitched maps from consecutive bands saved in ``work`` into ``out``: one (ny, nx)
+    array-like per channel (numpy, memmap or zarr), filled one stride of rows per band
+    (chunk-aligned when the arrays are chunked by ``tiling.stride`` rows)."""
     ny = tiling.shape[0]
     ov, t, s = tiling.overlap, tiling.tile, tiling.stride
     prev = None
     for b in bands:
-        with np.load(band_file(work, b)) as f:
-            cur = {k: f[k] for k in f.files}
+        cur = work.load_band(b)
         r0 = s * b
         head_num, head_den = cur["head_num"], cur["head_den"]
         if prev is not None and prev[0] == b - 1:

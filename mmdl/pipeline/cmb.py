@@ -22,7 +22,8 @@ import warnings
 import numpy as np
 from pixell import curvedsky, enmap, lensing
 
-from mmdl.geometry.harmonics import car_alm, car_map2alm_bands, synthesize_car_rows
+from mmdl.geometry.harmonics import car_map2alm_bands, synthesize_car_rows
+from mmdl.pipeline.corrections import corrected_kappa_alm
 from mmdl.pipeline.seeds import rng_for
 from mmdl.sky.spectra import cmb_spectra, white_alm
 
@@ -43,7 +44,7 @@ def write_lensed_cmb(real, opts=None) -> None:
     shape, wcs, lmax = real.shape, real.wcs, real.preset.lmax_cmb
     asked = real.preset.optional_products
     spectra = cmb_spectra(real.preset.cmb_spectra, lmax)
-    kalm = car_alm(real.workdir.channel("corrected", "kappa"), shape, real.stored_wcs, lmax)
+    kalm = corrected_kappa_alm(real, lmax)
     rows = (real.cut[0], real.cut[1]) if real.patch else (0, shape[0])
     ny = rows[1] - rows[0]
     out = real.workdir.array("cmb", (3, ny, shape[1]))

@@ -36,44 +36,72 @@ BLOCK_ROWS = 1080  # rows per streamed block
 PAPER_SOURCE_CORRECTIONS = {"cib": cib_flux_correction, "radio": radio_flux_correction}
 
 
+def product_rows(real) -> tuple[int, int]:
+    """The rows (y0, y1) of the full-sky maps that ``real``'s products hold: the patch's, or all."""
+    return (real.cut[0], real.cut[1]) if real.patch else (0, real.shape[0])
+
+
+def row_blocks(ny: int, rows: tuple[int, int]) -> list[tuple[int, int, int]]:
+    """(block start, y0, y1) of the streamed blocks (``BLOCK_ROWS`` from row 0) that meet
+    ``rows``, [y0, y1) their rows inside ``rows``: each is corrected as a part of its block, so
+    it has the values the whole block would give it."""
+    out = []
+    for a in range(0, ny, BLOCK_ROWS):
+        y0, y1 = max(a, rows[0]), min(a + BLOCK_ROWS, ny, rows[1])
+        if y0 < y1:
+            out.append((a, y0, y1))
+    return out
+
+
+def corrected_kappa_alm(real, lmax: int) -> np.ndarray:
+    """alm (nalm,) of ``real``'s corrected kappa up to ``lmax`` (kept by an in-memory work for
+    the stages after it: the mixing and the lensing use the same)."""
+    return real.workdir.cached(("corrected_kappa_alm", lmax), lambda: car_alm(
+        real.workdir.channel("corrected", "kappa"), real.shape, real.stored_wcs, lmax))
+
+
 def correct_maps(real, opts=None) -> None:
-    """The stage: work arrays ``raw_<channel>`` -> ``corrected_<channel>`` of realization ``real``."""
+    """The stage: work arrays ``raw_<channel>`` -> ``corrected_<channel>`` of realization ``real``.
+    The corrected kappa is the full sky's (the lensing and the mixing analyse it); the other
+    channels are corrected on the row blocks (and synthesis bands) of the products' rows only."""
     shape, wcs, lmax = real.shape, real.stored_wcs, real.preset.lmax
     cal = real.model.calibration
+    rows = product_rows(real)
     raw = real.workdir.channels("raw")
     out = real.workdir.channels("corrected", shape)
     for name in SMOOTH_FIELDS:
         c = NETWORK_CHANNELS.index(name)
-        correct_smooth_field(raw[c], out[c], shape, wcs, lmax, cal, name)
+        correct_smooth_field(raw[c], out[c], shape, wcs, lmax, cal, name,
+                             rows=None if name == "kappa" else rows)
     ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
 
     def area(a, b):
         return row_pixel_area(shape, real.wcs, np.arange(a, b))[:, None]
 
-    for y0 in range(0, shape[0], BLOCK_ROWS):
-        y1 = min(y0 + BLOCK_ROWS, shape[0])
+    for start, y0, y1 in row_blocks(shape[0], rows):
         out[ic][y0:y1], out[ir][y0:y1] = correct_source_rows(raw[ic], raw[ir], y0, y1, area,
-                                                             real.preset.flux_cut_mjy, cal)
+                                                             real.preset.flux_cut_mjy, cal, start=start)
     mixed = [name for name in NETWORK_CHANNELS if name in cal.mixing]
     if mixed:
-        kalm = car_alm(out[NETWORK_CHANNELS.index("kappa")], shape, wcs, lmax)
+        kalm = corrected_kappa_alm(real, lmax)
         for name in mixed:
             c = NETWORK_CHANNELS.index(name)
             alpha, beta = cal.mixing[name]
-            apply_kappa_mixing(out[c], kalm, shape, wcs, alpha, beta, lmax, out=out[c])
+            apply_kappa_mixing(out[c], kalm, shape, wcs, alpha, beta, lmax, out=out[c], rows=rows)
     for name, (table_in, table_out) in cal.pixel_tables.items():
         c = NETWORK_CHANNELS.index(name)
-        for y0 in range(0, shape[0], BLOCK_ROWS):
-            out[c][y0:y0 + BLOCK_ROWS] = apply_pixel_table(out[c][y0:y0 + BLOCK_ROWS], table_in, table_out)
+        for _, y0, y1 in row_blocks(shape[0], rows):
+            out[c][y0:y1] = apply_pixel_table(out[c][y0:y1], table_in, table_out)
 
 
-def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name: str) -> None:
-    """2-D and 1-D transfer functions of one smooth field, ``raw`` -> ``out`` (ny, nx)."""
+def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name: str, rows=None) -> None:
+    """2-D and 1-D transfer functions of one smooth field, ``raw`` -> ``out`` (ny, nx); with
+    ``rows`` (y0, y1) the 1-D filter's synthesis covers only the bands meeting those rows."""
     has2d, has1d = name in cal.transfer_2d, cal.transfer_1d_applies(name)
     if has2d:
         out[:] = apply_transfer_2d(np.asarray(raw[:]), *cal.transfer_2d[name])
     if has1d:  # the analysis completes before the synthesis writes, so in place is safe
-        apply_transfer_1d(out if has2d else raw, shape, wcs, cal.transfer_1d[name], lmax, out=out)
+        apply_transfer_1d(out if has2d else raw, shape, wcs, cal.transfer_1d[name], lmax, out=out, rows=rows)
     if not (has1d or has2d):
         for y0 in range(0, shape[0], BLOCK_ROWS):
             out[y0:y0 + BLOCK_ROWS] = raw[y0:y0 + BLOCK_ROWS]
@@ -103,25 +131,27 @@ def apply_pixel_table(m: np.ndarray, table_in: np.ndarray, table_out: np.ndarray
     return out.astype(np.float32)
 
 
-def apply_transfer_1d(m, shape, wcs, fl: np.ndarray, lmax: int, out=None) -> np.ndarray:
+def apply_transfer_1d(m, shape, wcs, fl: np.ndarray, lmax: int, out=None, rows=None) -> np.ndarray:
     """Filter a full-sky CAR map (ny, nx) (array, memmap or zarr) by the harmonic transfer function
-    fl (ell = 0..) up to lmax; analysis and synthesis go band by band, into ``out`` (default new)."""
+    fl (ell = 0..) up to lmax; analysis and synthesis go band by band, into ``out`` (default new;
+    with ``rows`` (y0, y1) only the synthesis bands meeting them)."""
     lmax = min(lmax, len(fl) - 1)
     alm = curvedsky.almxfl(car_alm(m, shape, wcs, lmax), fl[: lmax + 1])
-    return synthesize_into(alm, lmax, shape, wcs, out)
+    return synthesize_into(alm, lmax, shape, wcs, out, rows=rows)
 
 
 def apply_kappa_mixing(m, kappa_alm: np.ndarray, shape, wcs, alpha: np.ndarray, beta: np.ndarray, lmax: int,
-                       out=None) -> np.ndarray:
+                       out=None, rows=None) -> np.ndarray:
     """m + synth((beta - 1) m_lm + alpha kappa_lm) for a full-sky CAR map ``m`` (ny, nx) and the alm
     of the corrected kappa at ``lmax`` (alpha, beta: ell = 0.., padded with the identity); band by
-    band into ``out`` (may be ``m``: the analysis completes before the synthesis writes)."""
+    band into ``out`` (may be ``m``: the analysis completes before the synthesis writes; with
+    ``rows`` (y0, y1) only the bands meeting them)."""
     n = lmax + 1  # a mixing calibrated to a lower lmax is the identity above it
     a, b = np.zeros(n), np.ones(n)
     a[: min(n, len(alpha))] = alpha[:n]
     b[: min(n, len(beta))] = beta[:n]
     delta = curvedsky.almxfl(car_alm(m, shape, wcs, lmax), b - 1.0) + curvedsky.almxfl(kappa_alm, a)
-    return synthesize_into(delta, lmax, shape, wcs, out, base=m)
+    return synthesize_into(delta, lmax, shape, wcs, out, base=m, rows=rows)
 
 
 def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,
@@ -151,11 +181,15 @@ def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.
             mjy_to_uk(radio, REFERENCE_FREQUENCY_GHZ, pixel_area_sr).astype(np.float32))
 
 
-def correct_source_rows(cib, radio, y0: int, y1: int, area_of_rows, flux_cut_mjy: float, calibration=None):
+def correct_source_rows(cib, radio, y0: int, y1: int, area_of_rows, flux_cut_mjy: float, calibration=None,
+                        start: int | None = None):
     """Rows [y0, y1) of the corrected 148 GHz (cib, radio) maps [uK_CMB] from full-map arrays,
     reading one halo row on each side so that the peak collapse sees every neighbour.
-    ``area_of_rows(a, b)`` -> pixel areas [sr] of rows a:b, shape (b - a, 1)."""
-    a, b = max(0, y0 - 1), min(cib.shape[0], y1 + 1)
+    ``area_of_rows(a, b)`` -> pixel areas [sr] of rows a:b, shape (b - a, 1). ``start`` (default
+    y0): the first row of the streamed block the rows belong to; they are read from there, since
+    the collapse's 3x3 sums (scipy's running ``uniform_filter``) depend on where a block starts,
+    so rows [y0, y1) get the values their whole block would give them."""
+    a, b = max(0, (y0 if start is None else start) - 1), min(cib.shape[0], y1 + 1)
     c, r = correct_sources(np.asarray(cib[a:b]), np.asarray(radio[a:b]), area_of_rows(a, b), flux_cut_mjy,
                            calibration)
     return c[y0 - a:y1 - a], r[y0 - a:y1 - a]

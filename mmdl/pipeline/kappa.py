@@ -16,18 +16,21 @@ from mmdl.sky.spectra import cmb_spectra, kappa_spectrum, white_alm
 
 
 def write_kappa(real, opts=None) -> None:
-    """The stage: the input kappa of ``real`` (its user map, else a Gaussian draw) -> the work
-    directory's ``kappa.npy``, a memory map of which band tasks read only their rows. The preset's
-    CMB spectra are read here too, so that a file short of lmax_cmb fails before the networks run."""
+    """The stage: the input kappa of ``real`` (its user map, else a Gaussian draw) -> the work's
+    kappa (in a work directory ``kappa.npy``, a memory map of which band tasks read only their
+    rows). The preset's CMB spectra are read here too, so that a file short of lmax_cmb fails
+    before the networks run."""
     p = real.preset
     cmb_spectra(p.cmb_spectra, p.lmax_cmb)
-    out = np.lib.format.open_memmap(real.workdir.kappa_path, mode="w+", dtype=np.float32, shape=real.shape)
-    if real.kappa_input is not None:
-        out[:] = real.kappa_input
-    else:
-        cl = kappa_spectrum(p.kappa_spectrum, p.lmax)
-        gaussian_kappa(real.seed, real.shape, real.wcs, p.lmax, out=out, cl=cl)
-    out.flush()
+
+    def fill(out):
+        if real.kappa_input is not None:
+            out[:] = real.kappa_input
+        else:
+            cl = kappa_spectrum(p.kappa_spectrum, p.lmax)
+            gaussian_kappa(real.seed, real.shape, real.wcs, p.lmax, out=out, cl=cl)
+
+    real.workdir.new_kappa(real.shape, fill)
 
 
 def gaussian_kappa(seed: int, shape, wcs, lmax: int, out=None, cl=None) -> np.ndarray:

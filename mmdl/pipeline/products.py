@@ -124,6 +124,32 @@ def write_products(real, opts=None) -> Path:
     called first: the bulk job checks its lease there) and record them in the catalogue."""
     force = bool(getattr(opts, "force", False))
     before_commit = getattr(opts, "before_commit", None)
+    components = stored_components(real.preset)
+    writer = GroupWriter(real.root, real.release, real.seed, output_geometry(real)[2],
+                         attrs=product_attrs(real), components=components, overwrite=force)
+    try:
+        write_shards(real, writer)
+        if before_commit is not None:
+            before_commit()
+        path = writer.commit()
+    except BaseException:
+        writer.abort()
+        raise
+    commit(real.root, real.release, real.seed, "car", components=components,
+           provenance={"preset": real.preset.name, "model": real.model.name})
+    return path
+
+
+def product_attrs(real) -> dict:
+    """The attributes the products of ``real`` record (beside the store's own)."""
+    return {"preset": portable_preset_record(real), "model": portable_model_record(real),
+            "inputs": inputs_record(real), "seed_layout": layout_record(), "patch": real.patch,
+            "kappa_input": portable_kappa_input(real), "skip_vaegan": real.skip_vaegan}
+
+
+def write_shards(real, writer) -> None:
+    """Every product shard of ``real``, from its work arrays, into ``writer`` (a ``GroupWriter``,
+    or anything with its ``write``: ``mmdl.simulate`` collects them in memory)."""
     corrected = dict(zip(spec.NETWORK_CHANNELS, real.workdir.channels("corrected")))
     cmb = real.workdir.array("cmb")  # holds the output rows only
     y0, xs, geom = output_geometry(real)
@@ -134,30 +160,14 @@ def write_products(real, opts=None) -> Path:
 
     optional = list(real.preset.optional_products)
     work = {name: real.workdir.array(name) for name in optional}  # the output rows, like cmb
-    attrs = {"preset": portable_preset_record(real), "model": portable_model_record(real),
-             "inputs": inputs_record(real), "seed_layout": layout_record(), "patch": real.patch,
-             "kappa_input": portable_kappa_input(real), "skip_vaegan": real.skip_vaegan}
-    components = stored_components(real.preset)
-    writer = GroupWriter(real.root, real.release, real.seed, geom, attrs=attrs, components=components,
-                         overwrite=force)
     full_area = row_pixel_area(real.shape, real.wcs)[:, None]
-    try:
-        for shard, sl in enumerate(geom.shard_slices()):
-            r0, r1 = sl[0].start, sl[0].stop
-            inputs = {name: rows_of(arr, r0, r1) for name, arr in corrected.items()}
-            inputs["cmb"] = rows_of(cmb, r0, r1, offset=0)
-            inputs.update({name: rows_of(arr, r0, r1, offset=0) for name, arr in work.items()})
-            maps = ShardMaps(real, inputs, shard, sl[0], full_area[y0 + r0:y0 + r1])
-            write_shard(writer, maps, [spec.OPTIONAL[name] for name in optional])
-        if before_commit is not None:
-            before_commit()
-        path = writer.commit()
-    except BaseException:
-        writer.abort()
-        raise
-    commit(real.root, real.release, real.seed, "car", components=components,
-           provenance={"preset": real.preset.name, "model": real.model.name})
-    return path
+    for shard, sl in enumerate(geom.shard_slices()):
+        r0, r1 = sl[0].start, sl[0].stop
+        inputs = {name: rows_of(arr, r0, r1) for name, arr in corrected.items()}
+        inputs["cmb"] = rows_of(cmb, r0, r1, offset=0)
+        inputs.update({name: rows_of(arr, r0, r1, offset=0) for name, arr in work.items()})
+        maps = ShardMaps(real, inputs, shard, sl[0], full_area[y0 + r0:y0 + r1])
+        write_shard(writer, maps, [spec.OPTIONAL[name] for name in optional])
 
 
 def write_shard(writer: GroupWriter, maps: ShardMaps, optional=()) -> None:

@@ -1,5 +1,8 @@
-"""A seed's work directory: the stages' intermediate arrays and ``state.json``, the record of
-which stages are done for which configuration (its *identity*).
+"""A seed's work: the stages' intermediate arrays, on disk (:class:`WorkDir`, with ``state.json``,
+the record of which stages are done for which configuration, its *identity*) or in memory
+(:class:`MemoryWork`, for ``mmdl.simulate``). The stages see only the interface the two share
+(``kappa``, ``new_kappa``, ``has_band`` / ``save_band`` / ``load_band``, ``array``, ``channels``,
+``channel``, ``cached``), so both run the same code on the same values.
 
 A rerun with the same identity resumes at the first stage not recorded as done; a work directory
 of another identity is discarded. Work arrays are uncompressed zarr in 1080-row chunks rather
@@ -14,6 +17,7 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import zarr
 
 from mmdl.products import NETWORK_CHANNELS
@@ -99,3 +103,83 @@ class WorkDir:
     def kappa_path(self) -> Path:
         """The input kappa (a .npy memory map: band tasks read only their rows)."""
         return self.path / "kappa.npy"
+
+    def new_kappa(self, shape, fill) -> None:
+        """Create the input kappa map (float32 ``shape``, a memory map) and ``fill(map)`` it."""
+        out = np.lib.format.open_memmap(self.kappa_path, mode="w+", dtype=np.float32, shape=tuple(shape))
+        fill(out)
+        out.flush()
+
+    def kappa(self) -> np.ndarray:
+        """The input kappa, read-only (a memory map: only the rows read are loaded)."""
+        return np.load(self.kappa_path, mmap_mode="r")
+
+    # -- bands
+    def band_path(self, band: int) -> Path:
+        return self.path / "bands" / f"band_{band:05d}.npz"
+
+    def has_band(self, band: int) -> bool:
+        return self.band_path(band).is_file()
+
+    def save_band(self, band: int, parts: dict) -> None:
+        """Save one band's arrays (written to a temporary file, then renamed into place)."""
+        path = self.band_path(band)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, **parts)
+        os.replace(tmp, path)
+
+    def load_band(self, band: int) -> dict:
+        with np.load(self.band_path(band)) as f:
+            return {k: f[k] for k in f.files}
+
+    def cached(self, key, compute):
+        """``compute()``: a work directory keeps no values between stages (they may run in other
+        processes)."""
+        return compute()
+
+
+class MemoryWork:
+    """A seed's work held in memory: the interface of :class:`WorkDir` on numpy arrays, with no
+    files, state or resumption; ``cached`` keeps values (e.g. the corrected kappa's alm) for the
+    stages that follow."""
+
+    def __init__(self, kappa: np.ndarray | None = None):
+        self.arrays: dict[str, np.ndarray] = {}
+        self.bands: dict[int, dict] = {}
+        self.values: dict = {}
+        if kappa is not None:
+            self.arrays["kappa"] = kappa
+
+    def new_kappa(self, shape, fill) -> None:
+        self.arrays["kappa"] = np.zeros(shape, np.float32)
+        fill(self.arrays["kappa"])
+
+    def kappa(self) -> np.ndarray:
+        return self.arrays["kappa"]
+
+    def has_band(self, band: int) -> bool:
+        return band in self.bands
+
+    def save_band(self, band: int, parts: dict) -> None:
+        self.bands[band] = parts
+
+    def load_band(self, band: int) -> dict:
+        return self.bands[band]
+
+    def array(self, name: str, shape=None, chunk_rows: int = CHUNK_ROWS) -> np.ndarray:
+        if shape is not None:
+            self.arrays[name] = np.zeros(shape, np.float32)
+        return self.arrays[name]
+
+    def channels(self, prefix: str, shape=None, chunk_rows: int = CHUNK_ROWS) -> list:
+        return [self.array(f"{prefix}_{name}", shape) for name in NETWORK_CHANNELS]
+
+    def channel(self, prefix: str, name: str) -> np.ndarray:
+        return self.arrays[f"{prefix}_{name}"]
+
+    def cached(self, key, compute):
+        """The value of ``key``, from ``compute()`` the first time."""
+        if key not in self.values:
+            self.values[key] = compute()
+        return self.values[key]
