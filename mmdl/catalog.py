@@ -352,6 +352,10 @@ class CatalogView:
             wanted = [_normalise_facet(name, v) for v in wanted]
             valid = sorted(set(self.df[name].tolist()), key=str)
             bad = [v for v in wanted if v not in valid]
+            if bad and not valid:
+                raise ValueError(f"no {name} {bad[0]!r}: the catalogue at {self.root} is empty (no "
+                                 "catalog/manifest/*.json there): is the root (root=, --root, "
+                                 "$MMDL_ROOT) right?")
             if bad:
                 raise ValueError(f"no {name} {bad[0]!r} in the catalogue; valid values: {valid}")
             df = df[df[name].isin(wanted)]

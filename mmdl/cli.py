@@ -3,8 +3,77 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+from pathlib import Path
+
+
+def _progress_wanted(args) -> bool:
+    """Progress bars (on stderr): ``--progress`` / ``--no-progress``, else when stderr is a terminal."""
+    wanted = getattr(args, "progress", None)
+    return sys.stderr.isatty() if wanted is None else wanted
+
+
+def _bar(args, total: int, desc: str, unit: str):
+    """A tqdm bar on stderr for ``total`` steps, shown as :func:`_progress_wanted` says."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False,
+                disable=not _progress_wanted(args), dynamic_ncols=True)
+
+
+def _say(message: str) -> None:
+    """A line on stdout that does not tear a live progress bar."""
+    from tqdm import tqdm
+
+    tqdm.write(message, file=sys.stdout)
+
+
+def _bytes_of(paths) -> int:
+    """Bytes of the files at or below ``paths`` (files and directories; symlinks not followed)."""
+    total = 0
+    for path in map(Path, paths):
+        if path.is_file():
+            total += path.stat().st_size
+        elif path.is_dir():
+            for top, _, files in os.walk(path):
+                total += sum((Path(top) / f).lstat().st_size for f in files)
+    return total
+
+
+def _size(nbytes: float) -> str:
+    """Bytes in words: 1.2 MB, 3.4 GB (decimal units)."""
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if nbytes < 1000 or unit == "TB":
+            return f"{nbytes:.0f} {unit}" if unit == "B" else f"{nbytes:.1f} {unit}"
+        nbytes /= 1000
+    raise AssertionError("unreachable")
+
+
+def _summary(command: str, counts: str, paths, seconds: float) -> str:
+    """The one-line summary a long command ends with: what it did, how many bytes it wrote, how long."""
+    return f"mmdl {command}: {counts}, {_size(_bytes_of(paths))} written in {seconds:.1f} s"
+
+
+def _check_stored(root, release: str | None, seeds) -> None:
+    """``ValueError`` saying what the catalogue holds unless every seed of ``release`` is in it
+    (checked before a command writes anything)."""
+    from mmdl.catalog import open_catalog
+    from mmdl.store import DEFAULT_RELEASE
+
+    view = open_catalog(root)
+    release = release or DEFAULT_RELEASE
+    df = view.df
+    have = set(df[df.release == release].seed) if len(df) else set()
+    for seed in seeds:
+        if seed not in have:
+            raise ValueError(view.why_missing(release, seed, "any product"))
+
+
+def _error_text(err: BaseException) -> str:
+    """An exception in words: its message, or its type's name when it has none."""
+    return str(err) or f"{type(err).__name__} (no message)"
 
 
 def _cmd_products(args) -> int:
@@ -108,10 +177,22 @@ def _cmd_ls(args) -> int:
 def _cmd_export(args) -> int:
     from mmdl.interchange import export_seed
 
-    for seed in _seeds(args.seeds):
-        files = export_seed(args.root, seed, args.out, pixelization=args.pixelization, release=args.release,
-                            overwrite=args.force)
-        print(f"seed {seed}: {len(files)} files in {files[0].parent}")
+    t0, seeds, written = time.perf_counter(), _seeds(args.seeds), []
+    _check_stored(args.root, args.release, seeds)
+    with _bar(args, len(seeds), "export", "seed") as bar:
+        for seed in seeds:
+            with _bar(args, 0, f"seed {seed}", "file") as files_bar:
+                def step(path, total, files_bar=files_bar):
+                    files_bar.total = total
+                    files_bar.update(1)
+
+                files = export_seed(args.root, seed, args.out, pixelization=args.pixelization,
+                                    release=args.release, overwrite=args.force, progress=step)
+            written += files
+            _say(f"seed {seed}: {len(files)} files in {files[0].parent}")
+            bar.update(1)
+    print(_summary("export", f"{len(seeds)} seed(s), {len(written)} FITS files in {args.out}", written,
+                   time.perf_counter() - t0))
     return 0
 
 
@@ -129,10 +210,25 @@ def _cmd_convert(args) -> int:
     from mmdl.convert import ConversionOptions, persist
 
     options = ConversionOptions(args.nside, args.lmax, args.ordering, args.coord).checked(args.to)
-    for seed in _seeds(args.seeds):
-        t0 = time.perf_counter()
-        path = persist(args.root, args.release, seed, args.to, force=args.force, options=options)
-        print(f"seed {seed}: {path} ({time.perf_counter() - t0:.1f} s)")
+    start, seeds, groups, maps = time.perf_counter(), _seeds(args.seeds), [], 0
+    _check_stored(args.root, args.release, seeds)
+    with _bar(args, len(seeds), f"convert to {args.to}", "seed") as bar:
+        for seed in seeds:
+            t0 = time.perf_counter()
+            with _bar(args, 0, f"seed {seed}", "map") as maps_bar:
+                def step(key, total, maps_bar=maps_bar):
+                    maps_bar.total = total
+                    maps_bar.set_postfix_str(key, refresh=False)
+                    maps_bar.update(1)
+
+                path = persist(args.root, args.release, seed, args.to, force=args.force, options=options,
+                               progress=step)
+            groups.append(path)
+            maps += maps_bar.n
+            _say(f"seed {seed}: {path} ({time.perf_counter() - t0:.1f} s)")
+            bar.update(1)
+    print(_summary("convert", f"{len(seeds)} seed(s) to {args.to}, {maps} maps", groups,
+                   time.perf_counter() - start))
     return 0
 
 
@@ -192,7 +288,7 @@ def _cmd_generate(args) -> int:
                                force=args.force, threads=args.threads, wait=args.wait,
                                lease_timeout=args.lease_timeout)
         except (SeedHeld, LeaseLost) as err:
-            print(f"mmdl: {err}", file=sys.stderr)
+            print(f"mmdl: {_error_text(err)}", file=sys.stderr)
             return 75  # EX_TEMPFAIL: another run has the seed; try again later
         print(summary.table())
         return 0
@@ -239,7 +335,7 @@ def _generate_job(args) -> int:
         finally:
             signal.signal(signal.SIGTERM, previous)
     except cluster.ClusterError as err:
-        print(f"mmdl: error: {err}", file=sys.stderr)
+        print(f"mmdl: error: {_error_text(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:
         print(f"mmdl: interrupted ({err or 'Ctrl-C'}); rerun the same command to continue", file=sys.stderr)
@@ -274,19 +370,27 @@ def _cmd_mock(args) -> int:
             raise ValueError(f"--source-scale must be in (0, 1]; got {args.source_scale}")
         cfg = replace(cfg, cib=replace(cfg.cib, density_deg2=cfg.cib.density_deg2 * args.source_scale),
                       radio=replace(cfg.radio, density_deg2=cfg.radio.density_deg2 * args.source_scale))
-    for seed in _seeds(args.seeds):
-        t0 = time.perf_counter()
-        sky = mock_sky(seed, shape, wcs, lmax, cfg)
-        done = []
-        if not args.no_store:
-            done.append(str(store_mock(sky, args.root, release=args.release, force=args.force)))
-        if args.s10:
-            done.append(str(write_s10(sky, args.s10 if len(_seeds(args.seeds)) == 1
-                                      else f"{args.s10}/{seed:05d}")))
-        n = {c: len(v) for c, v in sky.catalogs.items()}
-        print(f"mock seed {seed}: {shape[0]} x {shape[1]} at {args.res}', lmax {lmax}, "
-              f"{len(sky.haloes['mass'])} haloes, {n['cib']} CIB and {n['radio']} radio sources, "
-              f"{time.perf_counter() - t0:.1f} s -> {', '.join(done)}")
+    seeds = _seeds(args.seeds)
+    if args.no_store and not args.s10:
+        raise ValueError("--no-store without --s10 DIR would write nothing; give --s10 DIR or drop "
+                         "--no-store")
+    start, written = time.perf_counter(), []
+    with _bar(args, len(seeds), "mock", "seed") as bar:
+        for seed in seeds:
+            t0 = time.perf_counter()
+            sky = mock_sky(seed, shape, wcs, lmax, cfg)
+            done = []
+            if not args.no_store:
+                done.append(store_mock(sky, args.root, release=args.release, force=args.force))
+            if args.s10:
+                done.append(write_s10(sky, args.s10 if len(seeds) == 1 else f"{args.s10}/{seed:05d}"))
+            written += done
+            n = {c: len(v) for c, v in sky.catalogs.items()}
+            _say(f"mock seed {seed}: {shape[0]} x {shape[1]} at {args.res}', lmax {lmax}, "
+                 f"{len(sky.haloes['mass'])} haloes, {n['cib']} CIB and {n['radio']} radio sources, "
+                 f"{time.perf_counter() - t0:.1f} s -> {', '.join(map(str, done))}")
+            bar.update(1)
+    print(_summary("mock", f"{len(seeds)} seed(s) at {args.res}'", written, time.perf_counter() - start))
     return 0
 
 
@@ -333,9 +437,13 @@ def _cmd_prepare(args) -> int:
                 cache.update(seed=seed, sky=mock_sky(seed, *full, lmax), alms={})
             return s10.rotated_sky(cache["sky"], psi, theta, shape, wcs, lmax, alms=cache["alms"])
 
+    t0 = time.perf_counter()
     out = prepare_patches(args.out, sky_for, skies, counts, tile=args.tile, res_arcmin=args.res,
-                          dec_max_deg=args.dec_max, seed=args.seed, source=source)
+                          dec_max_deg=args.dec_max, seed=args.seed, source=source,
+                          progress=_progress_wanted(args))
     print(f"patch dataset {out}: {counts} of {args.tile} px from {len(skies)} skies")
+    print(_summary("prepare", f"{sum(counts.values())} patches of {args.tile} px from {len(skies)} skies",
+                   [out], time.perf_counter() - t0))
     return 0
 
 
@@ -450,6 +558,14 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--root", default=None, help="directory holding store/ and catalog/ (default: .)")
         return p
 
+    def progressive(p):
+        g = p.add_mutually_exclusive_group()
+        g.add_argument("--progress", action="store_const", const=True, default=None,
+                       help="progress bars on stderr (default: when stderr is a terminal)")
+        g.add_argument("--no-progress", dest="progress", action="store_const", const=False,
+                       help="no progress bars")
+        return p
+
     p = rooted(sub.add_parser("generate", help="generate realizations into the store and catalogue"))
     p.add_argument("--preset", default="demo", help="demo, paper, or a preset .toml file")
     p.add_argument("--seed", type=int, default=0)
@@ -513,7 +629,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--products", action="store_true", help="one line per product map")
     p.set_defaults(func=_cmd_ls)
 
-    p = rooted(sub.add_parser("export", help="write realizations as FITS in the reference layout"))
+    p = progressive(rooted(sub.add_parser("export",
+                                          help="write realizations as FITS in the reference layout")))
     p.add_argument("--seeds", required=True)
     p.add_argument("--out", required=True, help="output directory (gets {seed:05d}/ folders)")
     p.add_argument("--pixelization", default="car", choices=("car", "healpix"))
@@ -529,7 +646,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace already committed products")
     p.set_defaults(func=_cmd_ingest)
 
-    p = rooted(sub.add_parser("convert", help="persist a HEALPix (or CAR) copy of stored realizations"))
+    p = progressive(rooted(sub.add_parser("convert",
+                                          help="persist a HEALPix (or CAR) copy of stored realizations")))
     p.add_argument("--seeds", required=True)
     p.add_argument("--to", required=True, choices=("car", "healpix"))
     p.add_argument("--release", default="mmdl")
@@ -553,8 +671,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also staging from writers on other hosts (only when no writer runs anywhere)")
     p.set_defaults(func=_cmd_clean)
 
-    p = rooted(sub.add_parser("mock",
-                              help="draw mock S10-like skies into the store (release 'mock') or S10 files"))
+    p = progressive(rooted(sub.add_parser(
+        "mock", help="draw mock S10-like skies into the store (release 'mock') or S10 files")))
     p.add_argument("--seeds", default="0", help="seeds: 0-9 or 1,5,7 (default 0)")
     p.add_argument("--res", type=float, default=4.0, help="CAR resolution [arcmin] (default 4)")
     p.add_argument("--lmax", type=int, help="band limit of the smooth maps (default 5000 / res)")
@@ -566,7 +684,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=_cmd_mock)
 
-    p = sub.add_parser("prepare", help="S10 files or mock skies -> a primary patch dataset (Zarr)")
+    p = progressive(sub.add_parser("prepare",
+                                   help="S10 files or mock skies -> a primary patch dataset (Zarr)"))
     p.add_argument("--s10", help="directory with the S10 files (LAMBDA layout)")
     p.add_argument("--mock-seeds", help="mock sky seeds instead of S10: 0-3")
     p.add_argument("--out", required=True, help="the dataset, a .zarr path")
@@ -660,7 +779,7 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except (ValueError, FileExistsError, FileNotFoundError) as err:
-        print(f"mmdl: error: {err}", file=sys.stderr)
+        print(f"mmdl: error: {_error_text(err)}", file=sys.stderr)
         return 2
     except BrokenPipeError:
         return 0

@@ -429,8 +429,9 @@ class Conversion:
 
 
 def persist(root, release: str, seed: int, target: str, source: str | None = None,
-            force: bool = False, options: ConversionOptions | None = None) -> Path:
-    """Convert every product of a seed into ``target`` and commit it to the store and catalogue.
+            force: bool = False, options: ConversionOptions | None = None, progress=None) -> Path:
+    """Convert every product of a seed into ``target`` and commit it to the store and catalogue;
+    ``progress(key, total)`` is called after each map (its product key, the number of maps).
 
     The group's ``conversion`` attribute (and the manifest's provenance) records the options, the
     band limit and the content digest of every source map. A NEST target is synthesised in RING
@@ -450,6 +451,7 @@ def persist(root, release: str, seed: int, target: str, source: str | None = Non
     record = {**options.record(), "lmax": first.lmax, "source_digests": {}}
     writer = GroupWriter(root, release, seed, geom, attrs={"converted_from": source}, components=comps,
                          overwrite=force)
+    total = sum(len(component_axis(comp)[1]) or 1 for comp in comps)
     try:
         for comp in comps:
             axis, labels = component_axis(comp)
@@ -470,6 +472,8 @@ def persist(root, release: str, seed: int, target: str, source: str | None = Non
                             for sl in (s[0] for s in geom.shard_slices())]
                 for sl, values in ring:
                     writer.write(comp, values, index=index, rows=sl)
+                if progress is not None:
+                    progress(products.product(comp, freq, stokes).key, total)
         writer.group.attrs["conversion"] = record
         path = writer.commit()
     except BaseException:

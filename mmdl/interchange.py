@@ -114,17 +114,19 @@ def optional_products_of(root, seed: int, release: str | None = None) -> tuple:
 
 
 def export_seed(root, seed: int, out_dir, pixelization: str = "car", release: str | None = None,
-                overwrite: bool = False) -> list[Path]:
+                overwrite: bool = False, progress=None) -> list[Path]:
     """Write the 29 maps of one stored seed, the optional products it holds (``phi_{seed:05d}.fits``
     ...) and its derived products (``y_{seed:05d}.fits``) as FITS under ``out_dir/{seed:05d}/``,
-    each header saying what it is (``product_cards``)."""
+    each header saying what it is (``product_cards``); ``progress(path, total)`` is called after
+    each file (its path, the number of files)."""
     folder = Path(out_dir) / f"{int(seed):05d}"
-    folder.mkdir(parents=True, exist_ok=True)
     written = []
-    for p in products.PRODUCTS + optional_products_of(root, seed, release) + products.DERIVED_PRODUCTS:
+    todo = products.PRODUCTS + optional_products_of(root, seed, release) + products.DERIVED_PRODUCTS
+    for p in todo:
         da = open_product(seed, p.component, p.frequency, pixelization=pixelization, stokes=p.stokes,
                           root=root, release=release)
         path = folder / p.reference_filename(int(seed))
+        folder.mkdir(parents=True, exist_ok=True)  # once the seed's first product opened
         if path.exists() and not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=True (--force) to replace it")
         data = np.asarray(da.values, dtype=np.float32)
@@ -140,6 +142,8 @@ def export_seed(root, seed: int, out_dir, pixelization: str = "car", release: st
                          extra_header=cards)
         os.replace(tmp, path)
         written.append(path)
+        if progress is not None:
+            progress(path, len(todo))
     return written
 
 

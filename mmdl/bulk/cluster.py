@@ -29,6 +29,7 @@ from dask.utils import parse_bytes
 from distributed import Client, LocalCluster
 from distributed.comm import connect as comm_connect
 
+from mmdl.bulk.log import error_text
 from mmdl.pipeline.process import host_cores, library_env
 
 HPC_HINT = "SLURM clusters need dask-jobqueue: pip install 'mmdl[hpc]' (or pip install dask-jobqueue)"
@@ -74,9 +75,13 @@ def local_plan(workers: int | None = None, threads_per_worker: int | None = None
 
 
 def local_cluster(plan: LocalPlan, dashboard_address: str | None = ":8787", processes: bool = True):
+    """A LocalCluster sized by ``plan``; ``dashboard_address`` None: no dashboard, and the HTTP
+    server distributed starts anyway (health and metrics routes, on :8787 unless told otherwise)
+    on a free port, so that a busy 8787 (another cluster's dashboard) is not warned about."""
+    quiet = None if dashboard_address is not None else {"dashboard": False, "dashboard_address": ":0"}
     return LocalCluster(n_workers=plan.workers, threads_per_worker=plan.threads_per_worker,
                         processes=processes, memory_limit=plan.memory_limit,
-                        dashboard_address=dashboard_address,
+                        dashboard_address=dashboard_address, scheduler_kwargs=quiet,
                         env=library_env(plan.library_threads) if processes else None)
 
 
@@ -97,7 +102,7 @@ def connect(address: str, timeout: float = 5.0):
     else:
         kwargs = {"address": text}
     def unanswered(err):
-        why = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+        why = error_text(err)
         return ClusterError(f"no dask scheduler answered at {text} within {timeout:g} s ({why}); "
                             f"is the scheduler running and reachable from here?")
 
@@ -261,6 +266,8 @@ def dashboard_link(client) -> str | None:
     local = isinstance(getattr(client, "cluster", None), LocalCluster)
     if local and importlib.util.find_spec("bokeh") is None:
         return None  # the local scheduler serves no dashboard pages without bokeh
+    if local and client.cluster.scheduler_spec["options"].get("dashboard") is False:
+        return None  # turned off (--dashboard none): the HTTP server left serves no pages
     try:
         services = client.scheduler_info(n_workers=0).get("services", {})
     except (OSError, KeyError, TimeoutError):

@@ -37,7 +37,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mmdl.bulk.cluster import dashboard_link, worker_threads
-from mmdl.bulk.log import JobLog, default_log_path
+from mmdl.bulk.log import JobLog, default_log_path, error_text
 from mmdl.bulk.tasks import stage_task
 from mmdl.pipeline.lease import (
     DEFAULT_TIMEOUT,
@@ -468,7 +468,7 @@ class Job:
             try:
                 self.submit_next(run)
             except Exception as err:  # noqa: BLE001 - reported below
-                self.fail(run, f"{type(err).__name__}: {err}", final=True)
+                self.fail(run, error_text(err), final=True)
             return
         self.beats.remove(run.seed)
         run.lease.release()
@@ -486,7 +486,7 @@ class Job:
         run.futures.discard(fut)
         if fut.status != "finished":
             err = fut.exception() if fut.status == "error" else f"task {fut.status}"
-            self.fail(run, f"{type(err).__name__}: {err}" if isinstance(err, BaseException) else str(err))
+            self.fail(run, error_text(err) if isinstance(err, BaseException) else str(err))
             return
         run.records.append(fut.result())
         if not run.futures:
@@ -494,7 +494,7 @@ class Job:
                 self.complete_stage(run)
                 self.submit_next(run)
             except Exception as err:  # noqa: BLE001 - a seed's failure must not stop the others
-                self.fail(run, f"{type(err).__name__}: {err}", final=True)
+                self.fail(run, error_text(err), final=True)
 
 
 def run_job(seeds, preset="demo", root=None, model=None, client=None, *, kappa=None, patch=None,

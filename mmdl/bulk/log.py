@@ -28,6 +28,12 @@ class JobLog:
             fh.write(json.dumps(record, default=str) + "\n")
 
 
+def error_text(err: BaseException) -> str:
+    """An exception as the log and the summary record it: ``Type: message``, or ``Type (no
+    message)`` for one raised without a message (never a bare colon)."""
+    return f"{type(err).__name__}: {err}" if str(err) else f"{type(err).__name__} (no message)"
+
+
 def read_log(path) -> list[dict]:
     """The records of a job log, in order."""
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]

@@ -85,8 +85,9 @@ def load_preset(name_or_path) -> Preset:
     required = {k for k, f in fields.items() if f.default is MISSING}
     unknown, missing = set(raw) - set(fields), required - set(raw)
     if unknown or missing:
-        raise ValueError(f"preset {name_or_path}: "
-                         f"unknown keys {sorted(unknown)}, missing keys {sorted(missing)}")
+        what = ([f"unknown keys {sorted(unknown)}"] if unknown else []) + \
+               ([f"missing keys {sorted(missing)}"] if missing else [])
+        raise ValueError(f"preset {name_or_path}: {', '.join(what)} (the keys: {', '.join(fields)})")
     for key, choices in INPUT_CHOICES.items():
         if raw[key] not in choices:
             raise ValueError(f"preset {name_or_path}: {key} = {raw[key]!r}; valid: {', '.join(choices)}")
