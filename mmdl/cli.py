@@ -71,6 +71,15 @@ def _check_stored(root, release: str | None, seeds) -> None:
             raise ValueError(view.why_missing(release, seed, "any product"))
 
 
+def _optional_maps(preset) -> list:
+    """The optional product maps a preset (name or file) stores beside the 29."""
+    from mmdl.pipeline.presets import load_preset
+    from mmdl.products import OPTIONAL_PRODUCTS
+
+    asked = load_preset(preset).optional_products
+    return [p for p in OPTIONAL_PRODUCTS if p.component in asked]
+
+
 def _error_text(err: BaseException) -> str:
     """An exception in words: its message, or its type's name when it has none."""
     return str(err) or f"{type(err).__name__} (no message)"
@@ -282,6 +291,7 @@ def _cmd_generate(args) -> int:
         from mmdl.pipeline.lease import LeaseLost, SeedHeld
         from mmdl.pipeline.run import generate
 
+        t0 = time.perf_counter()
         try:
             summary = generate(args.seed, preset=args.preset, root=args.root, model=args.model,
                                kappa=args.kappa, patch=args.patch, skip_vaegan=args.skip_vaegan,
@@ -291,6 +301,15 @@ def _cmd_generate(args) -> int:
             print(f"mmdl: {_error_text(err)}", file=sys.stderr)
             return 75  # EX_TEMPFAIL: another run has the seed; try again later
         print(summary.table())
+        seconds = time.perf_counter() - t0
+        if summary.skipped:
+            print(_summary("generate", f"seed {args.seed} already committed", [], seconds))
+        else:
+            from mmdl.products import PRODUCTS
+
+            maps = len(PRODUCTS) + len(_optional_maps(args.preset))
+            print(_summary("generate", f"seed {args.seed}, {maps} product maps in {summary.path}",
+                           [summary.path], seconds))
         return 0
     return _generate_job(args)
 

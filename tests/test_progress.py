@@ -8,7 +8,7 @@ import socket
 import warnings
 
 import pytest
-from skies import write_realization
+from skies import tiny_model_and_preset, write_realization
 
 from mmdl.bulk import cluster
 from mmdl.bulk.jobs import JobSummary, SeedResult
@@ -85,6 +85,23 @@ def test_mock_and_prepare_bars_and_summaries(tmp_path, capsys):
     assert main(["prepare", "--s10", str(s10), "--res", "30", "--lmax", "150", "--out", str(quiet),
                  "--counts", "4,2,2", "--tile", "16", "--rotations", "1", "--no-progress"]) == 0
     assert capsys.readouterr().err == ""
+
+
+def test_generate_products_stage_bar_and_summary(tmp_path, capsys):
+    """The products stage counts its shards; generate ends with the summary of what it stored."""
+    model, preset = tiny_model_and_preset(tmp_path)
+    preset.write_text(preset.read_text().replace("optional_products = []", 'optional_products = ["phi"]'))
+    root = tmp_path / "root"
+    args = ["generate", "--seed", "2", "--preset", str(preset), "--model", str(model), "--root", str(root)]
+    assert main(args) == 0
+    cap = capsys.readouterr()
+    assert re.search(r"seed 2 products: .*1/1 .*shard", cap.err), cap.err
+    command, counts, nbytes, _ = summary_of(cap.out)
+    group = root / "store" / "mmdl" / "00002" / "car.zarr"
+    assert command == "generate" and counts == f"seed 2, 30 product maps in {group}"  # the 29 and phi
+    assert abs(nbytes - du(group)) <= 0.05e6 + 0.001 * du(group)
+    assert main(args) == 0
+    assert summary_of(capsys.readouterr().out)[1:3] == ("seed 2 already committed", 0)
 
 
 def test_bad_seeds_write_nothing_and_say_what_is_there(stored, tmp_path, capsys):

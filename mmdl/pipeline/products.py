@@ -119,16 +119,22 @@ def output_geometry(real):
     return y0, xs, MapGeometry.car((y1 - y0, len(xs)), wcs)
 
 
+def shard_count(real) -> int:
+    """How many product shards (row blocks) the products stage writes: its progress steps."""
+    return len(output_geometry(real)[2].shard_slices())
+
+
 def write_products(real, opts=None) -> Path:
-    """The stage: write the products shard by shard, verify, commit (``opts.before_commit()`` is
-    called first: the bulk job checks its lease there) and record them in the catalogue."""
+    """The stage: write the products shard by shard (``opts.progress(1)`` after each), verify,
+    commit (``opts.before_commit()`` is called first: the bulk job checks its lease there) and
+    record them in the catalogue."""
     force = bool(getattr(opts, "force", False))
     before_commit = getattr(opts, "before_commit", None)
     components = stored_components(real.preset)
     writer = GroupWriter(real.root, real.release, real.seed, output_geometry(real)[2],
                          attrs=product_attrs(real), components=components, overwrite=force)
     try:
-        write_shards(real, writer)
+        write_shards(real, writer, getattr(opts, "progress", None))
         if before_commit is not None:
             before_commit()
         path = writer.commit()
@@ -147,9 +153,10 @@ def product_attrs(real) -> dict:
             "kappa_input": portable_kappa_input(real), "skip_vaegan": real.skip_vaegan}
 
 
-def write_shards(real, writer) -> None:
+def write_shards(real, writer, progress=None) -> None:
     """Every product shard of ``real``, from its work arrays, into ``writer`` (a ``GroupWriter``,
-    or anything with its ``write``: ``mmdl.simulate`` collects them in memory)."""
+    or anything with its ``write``: ``mmdl.simulate`` collects them in memory); ``progress(1)``
+    after each shard."""
     corrected = dict(zip(spec.NETWORK_CHANNELS, real.workdir.channels("corrected")))
     cmb = real.workdir.array("cmb")  # holds the output rows only
     y0, xs, geom = output_geometry(real)
@@ -168,6 +175,8 @@ def write_shards(real, writer) -> None:
         inputs.update({name: rows_of(arr, r0, r1, offset=0) for name, arr in work.items()})
         maps = ShardMaps(real, inputs, shard, sl[0], full_area[y0 + r0:y0 + r1])
         write_shard(writer, maps, [spec.OPTIONAL[name] for name in optional])
+        if progress is not None:
+            progress(1)
 
 
 def write_shard(writer: GroupWriter, maps: ShardMaps, optional=()) -> None:

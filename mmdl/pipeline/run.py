@@ -49,7 +49,7 @@ from mmdl.pipeline.lease import DEFAULT_TIMEOUT, fs_now, held
 from mmdl.pipeline.model import Model, check_model, load_model
 from mmdl.pipeline.presets import Preset, load_preset
 from mmdl.pipeline.process import peak_rss_gb
-from mmdl.pipeline.products import stored_components, write_products
+from mmdl.pipeline.products import shard_count, stored_components, write_products
 from mmdl.pipeline.workdir import WorkDir
 from mmdl.store import DEFAULT_RELEASE, STAGING, MapGeometry, clean_seed_staging, group_path, root_dir
 
@@ -69,7 +69,7 @@ STAGE_FUNCTIONS = dict(STAGE_TABLE)
 class RunOptions:
     """What a run passes to its stages: a dask ``client`` for the bands (None: this process),
     ``force`` (replace a committed group), ``before_commit()`` (called just before the products
-    are committed), ``progress(n)`` (n more bands done)."""
+    are committed), ``progress(n)`` (n more bands, or product shards, done)."""
 
     client: Any = None
     force: bool = False
@@ -250,9 +250,9 @@ class Realization:
                     lease.check()
                     bar = None
                     if progress:
-                        per_band = stage == "bands"
-                        bar = tqdm(total=len(self.bands) if per_band else 1, desc=f"seed {self.seed} {stage}",
-                                   unit="band" if per_band else "stage", leave=False)
+                        steps, unit = {"bands": (len(self.bands), "band"),
+                                       "products": (shard_count(self), "shard")}.get(stage, (1, "stage"))
+                        bar = tqdm(total=steps, desc=f"seed {self.seed} {stage}", unit=unit, leave=False)
                     out = self.run_stage(stage, force=force, before_commit=lease.check, client=client,
                                          progress=bar.update if bar else None)
                     if stage == "products":
