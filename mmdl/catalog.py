@@ -13,7 +13,12 @@ the manifest for plain intake 2::
 mmdl itself reads only the JSON manifest. intake imports and calls what a YAML names, so a YAML
 you did not write is opened with ``open_intake_catalog`` (``check_intake_yaml`` first).
 
-Facets: release, seed, component, frequency (GHz, or "none"), stokes (or "none"), pixelization.
+Facets: release, seed, component, frequency (GHz, or "none"), stokes (or "none"), pixelization,
+model. ``model`` is the model variant that made a realization: the model's name as
+``generate`` records it in the manifest (``provenance.model``); a record without one (a persisted
+conversion) takes the model of its seed's other records, else ``"unknown"`` (ingested or test
+skies, stores written before the facet). Realizations of several models live side by side as
+releases of one store (``store/<release>/<seed>``), and a lookup picks one by ``model``.
 Derived products (``y``) are listed wherever their source is, with ``derived_from`` set; they are
 computed on read (``mmdl.open_product``) and are not in the intake YAML.
 """
@@ -40,7 +45,8 @@ from mmdl import __version__, products
 from mmdl.store import DEFAULT_RELEASE, component_axis, group_path, root_dir
 
 NONE = "none"
-FACETS = ("release", "seed", "component", "frequency", "stokes", "pixelization")
+UNKNOWN_MODEL = "unknown"
+FACETS = ("release", "seed", "component", "frequency", "stokes", "pixelization", "model")
 
 
 def catalog_dir(root=None) -> Path:
@@ -156,12 +162,26 @@ def records(root=None) -> list[dict]:
     return out
 
 
+def record_models(recs: list[dict]) -> list[str]:
+    """The model (variant) of each record: its ``provenance.model``, else that of another record of
+    the same (release, seed), else ``UNKNOWN_MODEL``."""
+    own = [(rec.get("provenance") or {}).get("model") for rec in recs]
+    of_seed = {}
+    for rec, model in zip(recs, own):
+        if model:
+            of_seed.setdefault((rec["release"], int(rec["seed"])), str(model))
+    return [str(m) if m else of_seed.get((rec["release"], int(rec["seed"])), UNKNOWN_MODEL)
+            for rec, m in zip(recs, own)]
+
+
 def table(root=None) -> pd.DataFrame:
     """The catalogue as a table: one row per product map (see ``FACETS``), plus store path, array, index."""
     rows = []
-    for rec in records(root):
+    recs = records(root)
+    for rec, model in zip(recs, record_models(recs)):
         files = rec.get("files")
         for row in product_rows(rec["release"], rec["seed"], rec["pixelization"], rec["components"]):
+            row["model"] = model
             row["store"] = rec["store"]
             if files:
                 key = products.product(row["component"],
@@ -170,7 +190,7 @@ def table(root=None) -> pd.DataFrame:
                 row["file"] = files[key]
                 row["geometry"] = json.dumps(rec["geometry"])
             rows.append(row)
-        rows += derived_rows(rec)
+        rows += [dict(row, model=model) for row in derived_rows(rec)]
     cols = list(FACETS) + ["units", "store", "array", "index", "file", "geometry", "derived_from"]
     df = pd.DataFrame(rows, columns=cols)
     return df.astype({"seed": "int64"}) if len(df) else df
@@ -228,7 +248,8 @@ def write_intake_catalog(root=None) -> Path:
                                    None if stokes == NONE else stokes).key
             name = f"{key}_{pix}" if release == DEFAULT_RELEASE else f"{release}_{key}_{pix}"
             meta = {"component": comp, "frequency": freq, "stokes": stokes, "pixelization": pix,
-                    "release": release, "units": products.component(comp).units, "seeds": seed_ranges(seeds)}
+                    "release": release, "models": sorted(set(sub["model"])),
+                    "units": products.component(comp).units, "seeds": seed_ranges(seeds)}
             cat.add_entry(_product_reader(url, comp, freq, stokes, arrays, meta), name=name)
     if groups:
         common = set.intersection(*(set(s) for s in groups.values()))
@@ -363,6 +384,39 @@ class CatalogView:
 
     def __len__(self) -> int:
         return len(self.df)
+
+    def holdings(self, df: pd.DataFrame | None = None) -> str:
+        """What the catalogue (or ``df``, a part of it) holds, in words: model, release, seeds."""
+        df = self.df if df is None else df
+        by = df.groupby(["model", "release"])["seed"].unique().items()
+        return "; ".join(f"model {m!r} in release {r!r} (seeds {seed_ranges(s)})" for (m, r), s in by)
+
+    def release_of(self, seed: int, model: str | None = None, release: str | None = None) -> str:
+        """The release to read ``seed`` from: ``release`` (default ``DEFAULT_RELEASE``) when no
+        ``model`` is asked for; else the one release holding that model's realization of the seed
+        (checked to be ``release`` when given). ``ValueError`` naming what the catalogue holds when
+        none, or several, fit."""
+        if model is None:
+            return release or DEFAULT_RELEASE
+        df = self.df
+        if not len(df):
+            raise ValueError(f"the catalogue at {self.root} is empty (no catalog/manifest/*.json there): "
+                             "is the root (root=, --root, $MMDL_ROOT) right?")
+        if model not in set(df.model):
+            raise ValueError(f"no model {model!r} in the catalogue at {self.root}; "
+                             f"it holds {self.holdings()}")
+        sel = df[(df.model == model) & (df.seed == int(seed))]
+        if release is not None:
+            sel = sel[sel.release == release]
+        releases = sorted(set(sel.release))
+        if len(releases) == 1:
+            return releases[0]
+        if releases:
+            raise ValueError(f"seed {seed} of model {model!r} is in releases {releases}: pass release= "
+                             "to pick one")
+        where = f" in release {release!r}" if release is not None else ""
+        raise ValueError(f"seed {seed} of model {model!r}{where} is not in the catalogue; it holds "
+                         f"{self.holdings(df[df.model == model])}")
 
     def why_missing(self, release: str, seed: int, component: str) -> str:
         """Why (release, seed, component) has no rows, naming what the catalogue holds instead."""
