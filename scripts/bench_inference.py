@@ -1,11 +1,17 @@
 """Benchmark tile inference of the paper-size PIXGAN + VAEGAN, and Linear Channel against the
 reference code's formulation.
 
-Prints, per device (CPU; CUDA when present): tiles/s of the runner at batch sizes 8, 32, 128, the
-raw forward time of the same modules on the same batch, the runner's overhead over raw forward, and
-the projected time for the 80,000 tiles of a 0.5' full sky. Timings are medians.
+Prints, per device (CPU; CUDA when present): tiles/s of the runner at each batch size, the
+forward time of the reference modules on the same batch (the networks as built, conv -> batch
+norm -> activation, contiguous NCHW fp32, as the reference code runs them), the runner's time
+over theirs (the runner folds batch norm into the convolutions and runs channels-last,
+``mmdl.nets.inference.inference_copy``), the largest difference of the two outputs (normalised
+units), and the projected time for the 80,000 tiles of a 0.5' full sky. Ratios are given on wall
+time and on process CPU time (the fairer one for a 1-thread run on a shared machine). On CUDA the bf16 and
+fp16 runners are also compared with the fp32 runner on the outputs' per-channel mean and standard
+deviation. Timings are medians of alternated runs, ratios medians of per-round ratios.
 
-Usage: ``python scripts/bench_inference.py [--batches 8 32 128] [--repeat 3] [--threads N]``.
+Usage: ``python scripts/bench_inference.py [--batches 16 32] [--repeat 5] [--threads N]``.
 """
 
 from __future__ import annotations
@@ -62,40 +68,63 @@ def bench_linear_channel(repeat):
 
 
 def bench_device(device, batches, repeat, precision="fp32"):
+    """Rows (batch, runner tiles/s, reference [s], runner [s], runner / reference on wall and CPU
+    time, max |diff|, projected 80,000 tiles [s], half-precision statistics or None)."""
     torch.manual_seed(0)
     pix, vae = nets.UNetGenerator().eval(), nets.VAEGANGenerator().eval()
+    for m in list(pix.modules()) + list(vae.modules()):  # batch-norm statistics as after training
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0.0, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    pix, vae = pix.to(device), vae.to(device)
     runner = nets.TileInference(pix, vae, device=device, precision=precision, batch_size=max(batches))
+    fp32 = (nets.TileInference(pix, vae, device=device, batch_size=max(batches))
+            if precision != "fp32" else None)
     rows = []
     for b in batches:
         runner.batch_size = b
         kappa = np.random.default_rng(0).normal(size=(b, 1, 128, 128)).astype(np.float32)
         x = torch.from_numpy(kappa).to(device)
 
-        def raw(x=x):
+        def reference(x=x):
             with torch.inference_mode():
-                if precision == "fp32":
-                    y = vae(torch.cat([x, pix(x)], 1))
-                else:
-                    with torch.autocast(device.type, dtype=nets.inference.PRECISIONS[precision]):
-                        y = vae(torch.cat([x, pix(x)], 1))
-                return y.float().cpu()
+                return vae(torch.cat([x, pix(x)], 1)).float().cpu()
 
-        # alternate the two so drifts of the machine hit both alike; medians
-        raw()
-        runner(kappa)
-        t_raw, t_run = [], []
-        for _ in range(repeat):
-            t_raw.append(median_time(raw, 1, warmup=0))
-            t_run.append(median_time(lambda kappa=kappa: runner(kappa), 1, warmup=0))
-        t_raw, t_run = statistics.median(t_raw), statistics.median(t_run)
-        rows.append((b, b / t_run, t_raw, t_run, 100 * (t_run / t_raw - 1), FULL_SKY_TILES / (b / t_run)))
+        want = reference().numpy()
+        got = runner.normalized(kappa)
+        diff = float(np.abs(got - want).max())
+        stats = None
+        if fp32 is not None:
+            ref32 = fp32.normalized(kappa)
+            stats = (np.abs(got.mean((0, 2, 3)) - ref32.mean((0, 2, 3))) / ref32.std((0, 2, 3)),
+                     got.std((0, 2, 3)) / ref32.std((0, 2, 3)) - 1)
+        t_ref, t_run = [], []
+        for _ in range(repeat):  # alternated, so that drifts of the machine hit both alike
+            t_ref.append(wall_and_cpu(reference))
+            t_run.append(wall_and_cpu(lambda kappa=kappa: runner(kappa)))
+        ratio, cpu_ratio = (statistics.median(r[i] / f[i] for r, f in zip(t_run, t_ref, strict=True))
+                            for i in (0, 1))
+        t_ref, t_run = (statistics.median(t[0] for t in ts) for ts in (t_ref, t_run))
+        rows.append((b, b / t_run, t_ref, t_run, ratio, cpu_ratio, diff, FULL_SKY_TILES / (b / t_run), stats))
     return rows
+
+
+def wall_and_cpu(fn):
+    """(wall-clock, process CPU) seconds of one call; on a shared machine a 1-thread run's CPU time
+    is the work done, its wall time also the waits for a core."""
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+    return time.perf_counter() - w0, time.process_time() - c0
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batches", type=int, nargs="+", default=[8, 32, 128])
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--batches", type=int, nargs="+", default=[16, 32])
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--linear-channel-only", action="store_true")
     args = ap.parse_args()
@@ -113,15 +142,21 @@ def main() -> None:
 
     devices = [(torch.device("cpu"), "fp32")]
     if torch.cuda.is_available():
-        devices += [(torch.device("cuda"), "fp32"), (torch.device("cuda"), "bf16")]
+        devices += [(torch.device("cuda"), p) for p in ("fp32", "bf16", "fp16")]
     for device, precision in devices:
         name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU, {args.threads} threads"
         print(f"PIXGAN + VAEGAN (paper size), {name}, {precision}")
-        print("| batch | runner tiles/s | raw forward [s] | runner [s] | overhead | projected 80,000 tiles |")
-        print("|---|---|---|---|---|---|")
-        for b, rate, t_raw, t_run, over, proj in bench_device(device, args.batches, args.repeat, precision):
-            print(f"| {b} | {rate:.2f} | {t_raw:.3f} | {t_run:.3f} | {over:+.1f} % | {proj / 3600:.2f} h |",
-                  flush=True)
+        print("| batch | runner tiles/s | reference modules [s] | runner [s] | runner / reference (wall) | "
+              "(CPU time) | max abs diff | projected 80,000 tiles |")
+        print("|---|---|---|---|---|---|---|---|")
+        for b, rate, t_ref, t_run, ratio, cpu_ratio, diff, proj, stats in bench_device(
+                device, args.batches, args.repeat, precision):
+            print(f"| {b} | {rate:.2f} | {t_ref:.3f} | {t_run:.3f} | {ratio:.3f} | {cpu_ratio:.3f} | "
+                  f"{diff:.1e} | {proj / 3600:.2f} h |", flush=True)
+            if stats is not None:
+                print(f"|   | {precision} vs fp32 runner: |mean shift| / std per channel "
+                      f"{', '.join(f'{v:.1e}' for v in stats[0])}; std ratio - 1 "
+                      f"{', '.join(f'{v:+.1e}' for v in stats[1])} | | | | | | |")
         print()
 
 

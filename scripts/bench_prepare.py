@@ -14,7 +14,8 @@ killed on this 24 GB machine), then scaled by the ratio of band rows, in one run
 3. ``synthesis``: one component's band synthesised from alm at lmax 10000 (``curvedsky.alm2map``
    on the band rows), the per-rotation, per-component harmonic cost of S10;
 4. ``rotation``: the three smooth components rotated together (``mmdl.train.s10.rotate_alm`` on
-   their stack, ``ducc0.sht.rotate_alm``) at the probe lmax values, scaled as lmax^3 to 10000;
+   their stack, ``ducc0.sht.rotate_alm``) at the probe lmax values, the largest scaled as lmax^3
+   to 10000 (the cost grows at least as fast as lmax^3 between the probes here);
    beside it, the baseline of the same run: ``healpy.rotate_alm`` on one component at the same
    probes (the former route, three times per rotation);
 5. ``sources``: rotating and binning 1e7 catalogue positions (S10 holds ~1e8 IR + radio sources
@@ -44,7 +45,8 @@ def main(argv=None) -> int:
     p.add_argument("--dec-max", type=float, default=2.5)
     p.add_argument("--lmax-probe", type=int, nargs="+", default=(1500, 3000))
     p.add_argument("--sources", type=int, default=10_000_000)
-    p.add_argument("--threads", type=int, default=0, help="rotation threads (0: all cores)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="ducc0 rotation threads (0: all cores; healpy's follow OMP_NUM_THREADS)")
     args = p.parse_args(argv)
     import healpy
 
@@ -93,14 +95,14 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         healpy.rotate_alm(one, np.radians(45), np.radians(40), 0.0)
         baseline.append((lp, time.perf_counter() - t0))
-    t_rot = np.median([t * (lmax / lp) ** 3 for lp, t in probes])
-    t_base = np.median([t * (lmax / lp) ** 3 for lp, t in baseline])
+    t_rot = max(probes)[1] * (lmax / max(probes)[0]) ** 3
+    t_base = max(baseline)[1] * (lmax / max(baseline)[0]) ** 3
     rows.append(("rotation (3 components)", t_rot, rss_gb(),
                  "ducc0 rotate_alm on the stack " + ", ".join(f"{t:.1f} s at {lp}" for lp, t in probes)
-                 + f", x (l/lp)^3 to {lmax}"))
+                 + f", the largest x (l/lp)^3 to {lmax}"))
     rows.append(("baseline: healpy (1 comp.)", t_base, rss_gb(),
                  "healpy rotate_alm " + ", ".join(f"{t:.1f} s at {lp}" for lp, t in baseline)
-                 + f", x (l/lp)^3 to {lmax}; 3 of them: {3 * t_base / t_rot:.1f}x the ducc0 stack"))
+                 + f", the largest x (l/lp)^3 to {lmax}; 3 of them: {3 * t_base / t_rot:.1f}x the stack"))
     ra, dec = rng.uniform(0, 360, args.sources), np.degrees(np.arcsin(rng.uniform(-1, 1, args.sources)))
     flux = rng.pareto(1.5, args.sources)
     t0 = time.perf_counter()

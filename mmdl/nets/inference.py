@@ -3,18 +3,40 @@
 PIXGAN maps kappa to the four foregrounds; VAEGAN then corrects [kappa, foregrounds] jointly
 (skip it for already non-Gaussian input kappa). Runs batched in ``torch.inference_mode`` on CUDA
 when available (optionally in bf16/fp16 there), else on the CPU with an explicit thread count.
+The runner works on copies of the networks prepared for inference (:func:`inference_copy`): batch
+norm folded into the convolutions, in-place activations, channels-last memory.
 """
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from mmdl.nets.blocks import Down, Up
 from mmdl.products import NETWORK_CHANNELS, SOURCE_MAPS
 from mmdl.sky.normalization import NORMALIZATION
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def inference_copy(module: nn.Module, device: torch.device | str = "cpu") -> nn.Module:
+    """An eval-mode copy of ``module`` on ``device`` for inference only: every :class:`Down` and
+    :class:`Up` block's BatchNorm2d folded into its Conv2d / ConvTranspose2d with its running
+    statistics (``torch.nn.utils.fusion.fuse_conv_bn_eval``; outputs equal the unfolded module's to
+    float32 rounding), activations in place, weights channels-last. ``module`` is left as it is."""
+    out = copy.deepcopy(module).eval()
+    for block in out.modules():
+        if isinstance(block, Down | Up):
+            if isinstance(block.norm, nn.BatchNorm2d):
+                block.conv = fuse_conv_bn_eval(block.conv, block.norm, transpose=isinstance(block, Up))
+                block.norm = nn.Identity()
+            if isinstance(block.act, nn.LeakyReLU | nn.ReLU):
+                block.act.inplace = True
+    return out.to(device, memory_format=torch.channels_last)
 
 
 class TileInference:
@@ -23,7 +45,8 @@ class TileInference:
     ``__call__(kappa)`` takes normalised kappa tiles (N, 1, T, T) or (N, T, T) and returns physical
     tiles (N, 5, T, T) float32 in channel order ``NETWORK_CHANNELS`` (kappa dimensionless, the rest
     uK_CMB), negative point-source values clipped to 0. ``threads`` sets torch's CPU thread count
-    (give each dask worker its share of the cores).
+    (give each dask worker its share of the cores). ``pixgan`` and ``vaegan`` are used through
+    :func:`inference_copy` (batch norm folded); the caller's modules are not changed.
     """
 
     def __init__(self, pixgan: nn.Module, vaegan: nn.Module | None = None, *, batch_size: int = 32,
@@ -46,8 +69,8 @@ class TileInference:
             raise ValueError(f"VAEGAN must map {len(NETWORK_CHANNELS)} channels on {cfg['tile']}-pixel "
                              f"tiles; got {vaegan.config}")
         self.tile = cfg["tile"]
-        self.pixgan = pixgan.to(self.device).eval()
-        self.vaegan = vaegan.to(self.device).eval() if vaegan is not None else None
+        self.pixgan = inference_copy(pixgan, self.device)
+        self.vaegan = inference_copy(vaegan, self.device) if vaegan is not None else None
         self.batch_size = int(batch_size)
         self.precision = precision
         self.normalization = normalization
@@ -70,7 +93,8 @@ class TileInference:
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Raw network pass on a normalised batch (N, 1, T, T) -> normalised (N, 5, T, T)."""
-        out = torch.cat([x, self.pixgan(x)], dim=1)
+        # channels-last again: torch.cat follows its first input, and a 1-channel tile reads as NCHW
+        out = torch.cat([x, self.pixgan(x)], dim=1).contiguous(memory_format=torch.channels_last)
         return self.vaegan(out) if self.vaegan is not None else out
 
     def _unnormalize(self, y: torch.Tensor) -> torch.Tensor:
@@ -92,7 +116,8 @@ class TileInference:
         dtype = PRECISIONS[self.precision]
         with torch.inference_mode():
             for i in range(0, kappa.shape[0], self.batch_size):
-                x = torch.from_numpy(kappa[i:i + self.batch_size]).to(self.device, non_blocking=True)
+                x = torch.from_numpy(kappa[i:i + self.batch_size]).to(self.device, non_blocking=True,
+                                                                      memory_format=torch.channels_last)
                 if dtype is None:
                     y = self.forward(x)
                 else:
