@@ -86,14 +86,21 @@ def _error_text(err: BaseException) -> str:
 
 
 def _cmd_products(args) -> int:
-    from mmdl.products import PRODUCTS
+    from mmdl.products import DERIVED_PRODUCTS, OPTIONAL_PRODUCTS, PRODUCTS
 
-    print(f"{'key':<12} {'component':<10} {'freq [GHz]':>10} {'stokes':>6}  units    reference file (seed 0)")
-    for p in PRODUCTS:
-        freq = "-" if p.frequency is None else str(p.frequency)
-        print(f"{p.key:<12} {p.component:<10} {freq:>10} {p.stokes or '-':>6}  "
-              f"{p.units:<8} {p.reference_filename(0)}")
+    def rows(products):
+        for p in products:
+            freq = "-" if p.frequency is None else str(p.frequency)
+            print(f"{p.key:<16} {p.component:<12} {freq:>10} {p.stokes or '-':>6}  "
+                  f"{p.units:<8} {p.reference_filename(0)}")
+
+    print(f"{'key':<16} {'component':<12} {'freq [GHz]':>10} {'stokes':>6}  units    reference file (seed 0)")
+    rows(PRODUCTS)
     print(f"{len(PRODUCTS)} products")
+    print("\noptional, stored when a preset's optional_products names them:")
+    rows(OPTIONAL_PRODUCTS)
+    print("\nderived on read:")
+    rows(DERIVED_PRODUCTS)
     return 0
 
 

@@ -18,6 +18,7 @@ from skies import TINY_PRESET, tiny_model_and_preset
 
 import mmdl
 from mmdl import products
+from mmdl.cli import main
 from mmdl.interchange import export_seed
 from mmdl.pipeline.presets import load_preset
 from mmdl.pipeline.run import generate
@@ -208,3 +209,12 @@ def test_presets_refuse_unknown_optional_products(tmp_path):
     plain.write_text(TINY_PRESET.replace("optional_products = []", 'optional_products = ["cmb_b", "phi"]'))
     assert load_preset(plain).optional_products == ("phi", "cmb_b")
     assert load_preset("demo").optional_products == () == load_preset("paper").optional_products
+
+
+def test_mmdl_products_lists_the_optional_and_derived_ones(capsys):
+    assert main(["products"]) == 0
+    out = capsys.readouterr().out
+    optional = out.split("optional, stored when a preset's optional_products names them:")[1]
+    for p in products.OPTIONAL_PRODUCTS:
+        assert p.key in optional and p.reference_filename(0) in optional
+    assert "29 products" in out and "y_00000.fits" in out.split("derived on read:")[1]
