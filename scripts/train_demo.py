@@ -91,10 +91,10 @@ def main(argv=None) -> int:
     p.add_argument("--work", type=Path, required=True)
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "mmdl/data/models/demo")
     p.add_argument("--phase", choices=("data", "train", "calibrate", "all"), default="all")
-    p.add_argument("--samples", type=int, nargs=2, default=(160000, 160000), metavar=("STEP2", "STEP3"))
-    p.add_argument("--spectrum-penalty", type=float, default=0.0,
+    p.add_argument("--samples", type=int, nargs=2, default=(600000, 320000), metavar=("STEP2", "STEP3"))
+    p.add_argument("--spectrum-penalty", type=float, default=10.0,
                    help="weight of the generator's spectrum loss (mmdl.train.wgan.spectrum_loss; "
-                        "not in the paper; default 0)")
+                        "not in the paper; 0 = the paper's loss; default 10, as the shipped model)")
     p.add_argument("--threads", type=int,
                    help="torch threads (default: torch's choice; 1 on a shared machine)")
     args = p.parse_args(argv)
@@ -132,7 +132,8 @@ def main(argv=None) -> int:
         times["calibrate"] = time.perf_counter() - t
         recipe.save_model(args.out, name="demo",
                           description="demo model: small PIXGAN + VAEGAN for 64-px tiles at 4 arcmin "
-                                      "(preset 'demo')",
+                                      f"(preset 'demo'); {args.samples[0]:,} + {args.samples[1]:,} "
+                                      f"samples (steps 2, 3), spectrum_penalty {args.spectrum_penalty:g}",
                           trained_on=TRAINED_ON, calibration=calibration)
         (args.out / "calibration_report.json").write_text(json.dumps(report, indent=1))
         for f in ("step2/metrics.jsonl", "step3/metrics.jsonl", "step3/all/metrics.jsonl"):
