@@ -302,8 +302,8 @@ def _cmd_generate(args) -> int:
         try:
             summary = generate(args.seed, preset=args.preset, root=args.root, model=args.model,
                                kappa=args.kappa, patch=args.patch, skip_vaegan=args.skip_vaegan,
-                               force=args.force, threads=args.threads, wait=args.wait,
-                               lease_timeout=args.lease_timeout)
+                               release=args.release, force=args.force, threads=args.threads,
+                               wait=args.wait, lease_timeout=args.lease_timeout)
         except (SeedHeld, LeaseLost) as err:
             print(f"mmdl: {_error_text(err)}", file=sys.stderr)
             return 75  # EX_TEMPFAIL: another run has the seed; try again later
@@ -340,7 +340,7 @@ def _generate_job(args) -> int:
             return 0
         # build and check the configuration (the model's files too) before any cluster starts
         Realization(seeds[0], args.preset, args.root, args.model, args.kappa, args.patch, args.skip_vaegan,
-                    threads=args.threads).check()
+                    args.release, threads=args.threads).check()
         plan = None
         if not args.scheduler and slurm is None:
             plan = cluster.local_plan(args.workers, args.threads_per_worker, seed_memory=seed_memory)
@@ -375,9 +375,9 @@ def _run_generate_job(args, cluster, run_job, seeds, slurm, plan, dashboard, see
                              timeout=args.connect_timeout, seed_memory=seed_memory) as (client, desc):
         print(desc, file=sys.stderr)
         return run_job(seeds, args.preset, args.root, args.model, client, kappa=args.kappa, patch=args.patch,
-                       skip_vaegan=args.skip_vaegan, threads=args.threads, force=args.force,
-                       retries=args.retries, seed_memory=seed_memory, max_in_flight=args.max_seeds,
-                       lease_timeout=args.lease_timeout, log=args.log or True,
+                       skip_vaegan=args.skip_vaegan, release=args.release, threads=args.threads,
+                       force=args.force, retries=args.retries, seed_memory=seed_memory,
+                       max_in_flight=args.max_seeds, lease_timeout=args.lease_timeout, log=args.log or True,
                        progress=not args.no_progress, cluster=desc)
 
 
@@ -606,6 +606,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only this RA/Dec box [degrees]")
     p.add_argument("--threads", type=int,
                    help="torch/ducc0 threads per worker (default: its share of the cores)")
+    p.add_argument("--release", default="mmdl",
+                   help="release to write (default mmdl); one release per model keeps several models' "
+                        "realizations side by side (docs/data-model.md)")
     p.add_argument("--force", action="store_true", help="regenerate committed seeds")
     p.add_argument("--wait", action="store_true",
                    help="one seed: wait while another run generates it (default: exit 75 naming that run)")

@@ -12,6 +12,7 @@ from skies import TINY_PRESET, write_realization
 import mmdl
 from mmdl import nets
 from mmdl.catalog import UNKNOWN_MODEL, check_intake_yaml, commit
+from mmdl.cli import main
 from mmdl.pipeline.model import save_model_dir
 from mmdl.pipeline.run import generate
 
@@ -70,8 +71,11 @@ def test_two_models_side_by_side(tmp_path):
     preset.write_text(TINY_PRESET)
     root = tmp_path / "root"
     model_a, model_b = _model(tmp_path, "tiny-a", 0), _model(tmp_path, "tiny-b", 1)
-    for seed, model, release in ((0, model_a, "a"), (1, model_a, "a"), (0, model_b, "b")):
-        generate(seed, preset=preset, root=root, model=model, patch=BOX, release=release, progress=False)
+    for seed in (0, 1):
+        generate(seed, preset=preset, root=root, model=model_a, patch=BOX, release="a", progress=False)
+    # the second model through the command line, as a user would put it beside the first
+    assert main(["generate", "--preset", str(preset), "--root", str(root), "--model", str(model_b),
+                 "--seed", "0", "--patch", *map(str, BOX), "--release", "b"]) == 0
     write_realization(root, 5)  # a record without a model, as stores written before the facet
     cat = mmdl.open_catalog(root)
     assert sorted(set(cat.search(model="tiny-b").release)) == ["b"]
