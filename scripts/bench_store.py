@@ -104,43 +104,48 @@ def peak_rss_gb():
 """
 
 
-def unchecked_copy(path: Path, out: Path, component: str = "kappa") -> None:
-    """``component`` of the group at ``path`` rewritten without the CRC-32C codecs (blosc only)."""
-    import xarray as xr
+def kappa_copy(path: Path, out: Path, checked: bool) -> None:
+    """The kappa map of the group at ``path`` rewritten into a one-array group at ``out``, with the
+    group's and the array's attributes, consolidated: with the store's CRC-32C chunk codec
+    (``checked``) or blosc alone, so that the two copies differ only in the checks."""
     import zarr
 
     from mmdl.store import CHUNK_COMPRESSORS
 
-    src = zarr.open_group(str(path), mode="r")[component]
-    g = zarr.open_group(str(out), mode="w", zarr_format=3)
-    a = g.create_array(component, shape=src.shape, chunks=src.chunks, shards=src.shards, dtype=src.dtype,
+    src_group = zarr.open_group(str(path), mode="r")
+    src = src_group["kappa"]
+    g = zarr.open_group(str(out), mode="w", zarr_format=3, attributes=dict(src_group.attrs))
+    a = g.create_array("kappa", shape=src.shape, chunks=src.chunks, shards=src.shards, dtype=src.dtype,
                        fill_value=src.fill_value, dimension_names=src.metadata.dimension_names,
-                       compressors=CHUNK_COMPRESSORS[:1], config={"write_empty_chunks": True})
+                       compressors=CHUNK_COMPRESSORS if checked else CHUNK_COMPRESSORS[:1],
+                       attributes=dict(src.attrs), config={"write_empty_chunks": True})
     for sl in range(0, src.shape[0], src.shards[0]):
         a[sl:sl + src.shards[0]] = src[sl:sl + src.shards[0]]
-    xr.open_zarr(out, consolidated=False)  # opens as a plain dataset
+    zarr.consolidate_metadata(str(out))
 
 
 def read_checks(work: Path, repeats: int = 7) -> None:
-    """Median times of whole-map and 1-degree reads: checked (the store's own group through
-    ``mmdl.store.strict_store``: CRC-32C verified, missing chunks raise) vs an unchecked copy read by
-    plain ``xarray.open_zarr``; both opened on every read, as a user would."""
+    """Median times of whole-map and 1-degree reads of two copies of one map that differ only in
+    the checks: CRC-32C chunk codec, read through ``mmdl.store.strict_store`` (missing chunks
+    raise), against blosc alone read by plain ``xarray.open_zarr``; same attributes, both
+    consolidated and opened on every read, as a user would."""
     import xarray as xr
 
     from mmdl.store import group_path, strict_store
 
     path = group_path(work, "mmdl", 0, "car")
-    base = work / "unchecked.zarr"
-    unchecked_copy(path, base)
+    checked_path, base = work / "checked.zarr", work / "unchecked.zarr"
+    kappa_copy(path, checked_path, checked=True)
+    kappa_copy(path, base, checked=False)
     ny, _nx = zarr_shape(path)
     res = 180 * 60 / ny
     cut = (slice(ny // 2 - round(30 / res), ny // 2 + round(30 / res)), slice(0, round(60 / res)))
 
     def checked(sel):
-        return xr.open_zarr(strict_store(path), consolidated=True)["kappa"][sel].values
+        return xr.open_zarr(strict_store(checked_path), consolidated=True)["kappa"][sel].values
 
     def plain(sel):
-        return xr.open_zarr(base, consolidated=False)["kappa"][sel].values
+        return xr.open_zarr(base, consolidated=True)["kappa"][sel].values
 
     whole = (slice(None), slice(None))
     assert np.array_equal(checked(whole), plain(whole))
