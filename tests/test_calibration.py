@@ -12,7 +12,8 @@ def test_the_shipped_demo_calibration_round_trips(tmp_path):
     demo = load_model("demo").calibration
     path = demo.write(tmp_path / "calibration.npz")
     with np.load(path) as f, np.load(load_model("demo").path / "calibration.npz") as g:
-        assert sorted(f.files) == demo.keys() == sorted([*g.files, "tile_extraction"])  # shipped without it
+        # a file written before the tile-extraction modes lacks the key; it is written back with it
+        assert sorted(f.files) == demo.keys() == sorted({*g.files, "tile_extraction"})
         assert str(f["tile_extraction"]) == "exact"
         for key in g.files:
             np.testing.assert_array_equal(f[key], g[key])
