@@ -39,8 +39,8 @@ def realization_maps(seed, res=RES):
     return maps, shape, wcs
 
 
-def write_maps(root, seed, maps, geom, release="mmdl", pixelization="car"):
-    writer = GroupWriter(root, release, seed, geom, attrs={"model": "test sky"})
+def write_maps(root, seed, maps, geom, release="mmdl", pixelization="car", overwrite=False):
+    writer = GroupWriter(root, release, seed, geom, attrs={"model": "test sky"}, overwrite=overwrite)
     for comp in products.COMPONENTS:
         axis, labels = component_axis(comp)
         for i, label in enumerate(labels or [None]):
@@ -77,8 +77,9 @@ optional_products = []
 """
 
 
-def tiny_model_and_preset(base):
-    """A random-weight 32-px model directory and the 16' preset that runs it: (model, preset) paths."""
+def tiny_model_and_preset(base, calibration=None):
+    """A random-weight 32-px model directory and the 16' preset that runs it: (model, preset) paths.
+    With ``calibration`` (arrays, e.g. :func:`tiny_calibration`) the model carries it."""
     import torch
 
     from mmdl import nets
@@ -87,7 +88,12 @@ def tiny_model_and_preset(base):
     torch.manual_seed(0)
     pix = nets.UNetGenerator(base=8, depth=5, max_width=32, tile=32).eval()
     vae = nets.VAEGANGenerator(base=8, depth=4, tile=32).eval()
-    model = save_model_dir(base / "model", pix, vae, name="tiny-random", trained_on="nothing: random weights")
+    if calibration is None:
+        model = save_model_dir(base / "model", pix, vae, name="tiny-random",
+                               trained_on="nothing: random weights")
+    else:
+        model = save_model_dir(base / "model", pix, vae, name="tiny-calibrated", trained_on="nothing",
+                               calibration=calibration)
     preset = base / "tiny.toml"
     preset.write_text(TINY_PRESET)
     return model, preset

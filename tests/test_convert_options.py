@@ -14,14 +14,14 @@ import pytest
 from astropy import units as u
 from astropy.coordinates import SkyCoord
 from pixell import curvedsky, enmap
-from skies import realization_maps, write_realization
+from skies import realization_maps, write_maps, write_realization
 
 import mmdl
 from mmdl import geometry, products
 from mmdl.cli import main
 from mmdl.convert import persist
 from mmdl.readers.zarr_group import StaleProductWarning
-from mmdl.store import GroupWriter, MapGeometry, component_axis, group_path
+from mmdl.store import MapGeometry, group_path
 
 
 def flat_car(shape, wcs, lmax, seed):
@@ -37,27 +37,13 @@ def car_variance(m, shape, wcs):
     return float((m**2 * area).sum() / area.sum())
 
 
-def write_group(root, seed, maps, geom, release="mmdl", overwrite=False):
-    writer = GroupWriter(root, release, seed, geom, overwrite=overwrite)
-    for comp in products.COMPONENTS:
-        axis, labels = component_axis(comp)
-        for i, label in enumerate(labels or [None]):
-            key = products.product(comp, label if axis == "freq" else None,
-                                   label if axis == "stokes" else None).key
-            writer.write(comp, maps[key], index=i if axis else None)
-    writer.commit()
-    from mmdl.catalog import commit
-
-    commit(root, release, seed, geom.pixelization)
-
-
 @pytest.fixture(scope="module")
 def flat_sky(tmp_path_factory):
     """A 16' realization whose tsz (148 GHz) has a white spectrum to l = 640 (CAR band limit 675)."""
     root = tmp_path_factory.mktemp("flat")
     maps, shape, wcs = realization_maps(6)
     maps["tsz_148"] = flat_car(shape, wcs, 640, 61).astype(np.float32)
-    write_group(root, 6, maps, MapGeometry.car(shape, wcs))
+    write_maps(root, 6, maps, MapGeometry.car(shape, wcs))
     return root, maps, shape, wcs
 
 
@@ -80,7 +66,7 @@ def test_healpix_to_car_keeps_variance_and_works_at_low_nside(tmp_path):
         alm = hp.synalm(cl, lmax=lmax, new=True)
         hmap = hp.alm2map(alm, nside, lmax=lmax).astype(np.float32)
         maps = {p.key: hmap for p in products.PRODUCTS}
-        write_group(tmp_path, nside, maps, MapGeometry.healpix(nside), release="hp")
+        write_maps(tmp_path, nside, maps, MapGeometry.healpix(nside), release="hp", pixelization="healpix")
         car = mmdl.open_product(nside, "kappa", pixelization="car", root=tmp_path, release="hp")
         shape = car.shape
         assert shape[0] == int(np.ceil(180 * 60 / (0.5 * 8192 / nside)))  # whole rows, no coarser
@@ -140,7 +126,7 @@ def test_caches_follow_the_content_of_their_source(tmp_path, recwarn):
     before = mmdl.open_product(9, "kappa", pixelization="healpix", root=tmp_path).values
     persist(tmp_path, "mmdl", 9, "healpix")
     new = dict(maps, kappa=(3 * maps["kappa"]).astype(np.float32))
-    write_group(tmp_path, 9, new, MapGeometry.car(shape, wcs), overwrite=True)  # generate --force
+    write_maps(tmp_path, 9, new, MapGeometry.car(shape, wcs), overwrite=True)  # generate --force
     after = mmdl.open_product(9, "kappa", root=tmp_path, pixelization="car")
     np.testing.assert_array_equal(after.values, new["kappa"])
     alm_dir = group_path(tmp_path, "mmdl", 9, "car").parent / "alm"

@@ -13,12 +13,10 @@ Compared to float32 rounding, so that other CPUs' arithmetic passes.
 import json
 
 import numpy as np
-import torch
-from skies import TINY_PRESET, tiny_calibration
+from skies import tiny_calibration, tiny_model_and_preset
 
 import mmdl
-from mmdl import nets, products
-from mmdl.pipeline.model import save_model_dir
+from mmdl import products
 from mmdl.pipeline.run import generate
 
 RECORD = "data/tiny_products.json"
@@ -37,13 +35,7 @@ def summary(root) -> dict:
 
 
 def tiny_calibrated_run(base) -> dict:
-    torch.manual_seed(0)
-    pix = nets.UNetGenerator(base=8, depth=5, max_width=32, tile=32).eval()
-    vae = nets.VAEGANGenerator(base=8, depth=4, tile=32).eval()
-    model = save_model_dir(base / "model", pix, vae, name="tiny-calibrated", trained_on="nothing",
-                           calibration=tiny_calibration())
-    preset = base / "tiny.toml"
-    preset.write_text(TINY_PRESET)
+    model, preset = tiny_model_and_preset(base, tiny_calibration())
     generate(SEED, preset=preset, root=base, model=model, progress=False)
     return summary(base)
 

@@ -5,13 +5,11 @@ import os
 
 import numpy as np
 import pytest
-import torch
-from skies import TINY_PRESET, tiny_calibration
+from skies import TINY_PRESET, tiny_calibration, tiny_model_and_preset
 
 import mmdl
-from mmdl import nets, products
+from mmdl import products
 from mmdl.pipeline.bands import cached_runner
-from mmdl.pipeline.model import save_model_dir
 from mmdl.pipeline.run import generate
 from mmdl.readers.derived import compton_y
 
@@ -23,13 +21,7 @@ EQUATOR = [10.0, 20.0, -5.0, 5.0]
 def tiny(tmp_path_factory):
     """The regression test's calibrated tiny model (every kind of correction) and its preset."""
     base = tmp_path_factory.mktemp("simulate")
-    torch.manual_seed(0)
-    pix = nets.UNetGenerator(base=8, depth=5, max_width=32, tile=32).eval()
-    vae = nets.VAEGANGenerator(base=8, depth=4, tile=32).eval()
-    model = save_model_dir(base / "model", pix, vae, name="tiny-calibrated", trained_on="nothing",
-                           calibration=tiny_calibration())
-    preset = base / "tiny.toml"
-    preset.write_text(TINY_PRESET)
+    model, preset = tiny_model_and_preset(base, tiny_calibration())
     return {"base": base, "model": str(model), "preset": str(preset)}
 
 
