@@ -18,7 +18,6 @@ functions alone (in ell, cut at the preset's lmax); ``model.json`` says so (``im
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import shutil
 import zipfile
@@ -34,6 +33,7 @@ from mmdl.nets.cosmikyu import from_cosmikyu_state_dict
 from mmdl.pipeline.calibration import Calibration, read_cosmikyu_transfer
 from mmdl.pipeline.model import Model, load_model
 from mmdl.pipeline.presets import load_preset
+from mmdl.pipeline.provenance import sha256_file
 from mmdl.products import SMOOTH_FIELDS
 from mmdl.sky.normalization import read_cosmikyu_normalization
 
@@ -87,15 +87,6 @@ def find_reference_files(directory, roles=tuple(REFERENCE_FILES)) -> dict[str, P
     if missing:
         raise FileNotFoundError(f"reference file(s) missing: {'; '.join(missing)}. {WHERE}")
     return found
-
-
-def sha256(path) -> str:
-    """The hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _check_exists(files: dict[str, Path]) -> None:
@@ -209,10 +200,10 @@ def _write_model_dir(build: Path, files: dict[str, Path], nets: list[ImportedNet
     sources = {}
     for role, path in files.items():
         sources[role] = {"file": path.name, "path": str(path), "bytes": path.stat().st_size,
-                         "sha256": sha256(path)}
+                         "sha256": sha256_file(path)}
     for net in nets:
         shutil.copyfile(files[net.role], build / net.file)
-        if sha256(build / net.file) != sources[net.role]["sha256"]:
+        if sha256_file(build / net.file) != sources[net.role]["sha256"]:
             raise OSError(f"the copy of {files[net.role]} in {build} differs from it")
     reference_calibration(files["transfer_1d"], files.get("transfer_2d")).write(build / "calibration.npz")
     table = read_cosmikyu_normalization(files["normalization"])
