@@ -8,8 +8,10 @@ uK_RJ, at one frequency or integrated over a bandpass, as PySM's own components 
 ``utils.bandpass_unit_conversion`` turns a uK_CMB map into uK_RJ over the band, ``pysm3.units``'
 ``cmb_equivalencies`` convert single frequencies. Frequencies are taken in 20-1000 GHz.
 
-Each component's frequency dependence, from the stored products (read lazily, converted to HEALPix
-at ``nside`` by :mod:`mmdl.convert` where the store holds CAR):
+Each component's frequency dependence, from the stored products at ``nside``: the store's HEALPix
+maps where they are at ``nside`` (RING, equatorial), else converted from its CAR by :mod:`mmdl.convert`
+(as ``open_product`` converts), else (HEALPix at another nside only) re-synthesised from their alm;
+so any nside is served, whatever conversion the store has persisted:
 
 - ``tsz``: the 148 GHz map times f(nu) / f(148) in uK_CMB, exactly (non-relativistic f(x));
 - ``ksz`` and ``cmb`` (lensed T, Q, U; HEALPix COSMO polarization, as healpy and PySM): blackbody,
@@ -37,12 +39,14 @@ from pysm3 import utils
 
 from mmdl import products
 from mmdl.catalog import open_catalog
+from mmdl.convert import ConversionOptions
 from mmdl.geometry import col_ra, row_dec, row_pixel_area
 from mmdl.readers.api import open_product
-from mmdl.readers.stored import seed_rows
+from mmdl.readers.converted import converted_product
+from mmdl.readers.stored import open_stored, seed_rows
 from mmdl.sky.tsz import tsz_ratio
 from mmdl.sky.units import uk_to_jysr
-from mmdl.store import DEFAULT_RELEASE, MapGeometry
+from mmdl.store import DEFAULT_RELEASE, MapGeometry, component_axis
 
 SERVED = ("cmb", "ksz", "tsz", "cib", "radio")
 FREQUENCY_RANGE_GHZ = (20.0, 1000.0)
@@ -58,23 +62,61 @@ class Component(pysm3.Model):
             raise ValueError(f"mmdl.pysm serves {', '.join(SERVED)}; got {component!r} (kappa and y are "
                              "not emission; total is a Sky of the five)")
         whole = isinstance(nside, int | np.integer) and not isinstance(nside, bool)
-        if not whole or nside < 1 or nside & (nside - 1):
-            raise ValueError(f"nside must be a power of two; got {nside!r}")
+        if not whole or nside < 1 or nside & (nside - 1) or nside > hp.pixelfunc.max_nside:
+            raise ValueError(f"nside must be a power of two from 1 to {hp.pixelfunc.max_nside} (healpy's "
+                             f"range); got {nside!r}")
         if map_dist is not None:
             raise ValueError("mmdl.pysm serves full-sky maps only (map_dist must be None)")
         super().__init__(nside=int(nside), max_nside=max_nside)
         self.component, self.seed = component, int(seed)
         self.root, self.release = root, release or DEFAULT_RELEASE
         rows = seed_rows(open_catalog(root), self.release, self.seed, component)  # ValueError if absent
-        stored = sorted(set(rows.pixelization))
-        self.source_pixelization = "car" if "car" in stored else stored[0]
+        self.stored = sorted(set(rows.pixelization))
+        self.source_pixelization = "car" if "car" in self.stored else self.stored[0]
         self._maps = None
 
     # ------------------------------------------------------------------ inputs, read on first use
 
-    def _healpix(self, comp, frequency=None, stokes=None) -> np.ndarray:
-        return open_product(self.seed, comp, frequency, "healpix", stokes, self.root, self.release,
-                            nside=self.nside).values.astype(np.float64)
+    def _stored_healpix(self) -> bool:
+        """Whether the store holds this seed's HEALPix maps as served: RING, equatorial, at ``nside``."""
+        if "healpix" not in self.stored:
+            return False
+        axis, labels = component_axis(self.component)
+        first = open_stored(self.root, self.release, self.seed, self.component,
+                            labels[0] if axis == "freq" else None, labels[0] if axis == "stokes" else None,
+                            "healpix")
+        geom = MapGeometry.from_attrs(first.attrs["geometry"])
+        return geom.nside == self.nside and geom.ordering == "RING" and geom.coordsys == "C"
+
+    def _smooth(self, comp, frequency=None, stokes="T") -> dict:
+        """{stokes: map} [uK_CMB] of a smooth component at ``nside`` (RING): the stored HEALPix maps
+        when they are at ``nside``, else converted from CAR (:mod:`mmdl.convert`, as ``open_product``
+        does), else (HEALPix stored at another nside) re-synthesised from healpy's alm of the stored
+        maps at the lower of the two band limits."""
+        labels = list(stokes)
+        if self._stored_healpix():
+            return {s: open_stored(self.root, self.release, self.seed, comp, frequency,
+                                   s if comp == "cmb" else None, "healpix").values.astype(np.float64)
+                    for s in labels}
+        if "car" in self.stored:
+            options = ConversionOptions(nside=self.nside)
+            return {s: converted_product(self.root, self.release, self.seed, comp, frequency,
+                                         s if comp == "cmb" else None, source="car", target="healpix",
+                                         options=options).values.astype(np.float64) for s in labels}
+        maps = []
+        for s in labels:
+            da = open_stored(self.root, self.release, self.seed, comp, frequency,
+                             s if comp == "cmb" else None, "healpix")
+            geom = MapGeometry.from_attrs(da.attrs["geometry"])
+            m = da.values.astype(np.float64)
+            maps.append(hp.reorder(m, n2r=True) if geom.ordering == "NEST" else m)
+        if geom.coordsys != "C":
+            raise ValueError(f"seed {self.seed} is stored only as HEALPix in the {geom.coordsys} frame; "
+                             "mmdl.pysm serves equatorial maps (store a CAR or an equatorial HEALPix copy)")
+        lmax = min(3 * geom.nside, 3 * self.nside) - 1
+        alm = hp.map2alm(np.array(maps) if len(maps) == 3 else maps[0], lmax=lmax, iter=3, pol=len(maps) == 3)
+        out = np.atleast_2d(hp.alm2map(alm, self.nside, lmax=lmax, pol=len(maps) == 3))
+        return dict(zip(labels, out))
 
     def maps(self) -> dict:
         """The inputs at ``nside``: {"T" [, "Q", "U"]} maps [uK_CMB] of the smooth components (tsz at
@@ -82,11 +124,11 @@ class Component(pysm3.Model):
         its flux [Jy] at the six frequencies (n, 6)."""
         if self._maps is None:
             if self.component == "cmb":
-                self._maps = {s: self._healpix("cmb", stokes=s) for s in "TQU"}
+                self._maps = self._smooth("cmb", stokes="TQU")
             elif self.component == "ksz":
-                self._maps = {"T": self._healpix("ksz")}
+                self._maps = self._smooth("ksz")
             elif self.component == "tsz":
-                self._maps = {"T": self._healpix("tsz", products.REFERENCE_FREQUENCY_GHZ)}
+                self._maps = self._smooth("tsz", products.REFERENCE_FREQUENCY_GHZ)
             else:
                 self._maps = self._source_pixels()
         return self._maps

@@ -8,14 +8,18 @@ import pysm3
 import pysm3.units as u
 import pytest
 from scipy.interpolate import interp1d
+from skies import write_maps, write_realization
 
 import mmdl
 from mmdl import products
+from mmdl.convert import ConversionOptions, persist
 from mmdl.geometry import col_ra, fullsky_geometry, row_dec, row_pixel_area
 from mmdl.mock import MockConfig, SourceModel, mock_sky, store_mock
 from mmdl.pysm import Component
+from mmdl.readers.converted import converted_product
 from mmdl.sky.tsz import tsz_ratio
 from mmdl.sky.units import uk_to_jysr
+from mmdl.store import MapGeometry
 
 NSIDE = 64
 FAST = MockConfig(cib=SourceModel(60.0, 0.05, 300.0, 2.5, 1.5))
@@ -61,6 +65,8 @@ def test_inside_sky_with_pysm_units_and_a_delta_bandpass(two_seeds):
                                + stored(root, "ksz"), rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(m[1].value, stored(root, "cmb", stokes="Q"), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(m[2].value, stored(root, "cmb", stokes="U"), rtol=1e-4, atol=1e-5)
+    delta = sky.get_emission([148.0] * u.GHz, np.ones(1))  # PySM's one-frequency (delta) bandpass
+    np.testing.assert_allclose(delta.value, m.value, rtol=1e-6, atol=1e-6 * np.abs(m.value).max())
     narrow = sky.get_emission(np.linspace(147.95, 148.05, 5) * u.GHz, np.ones(5))
     np.testing.assert_allclose(narrow.value, m.value, rtol=1e-5, atol=1e-5 * np.abs(m.value).max())
     rj = pysm3.Sky(nside=NSIDE, component_objects=comps).get_emission(148 * u.GHz)
@@ -124,8 +130,9 @@ def test_bad_input_is_refused(two_seeds):
         Component("dust", seed=0, root=root, nside=NSIDE)
     with pytest.raises(ValueError, match="serves"):
         Component("kappa", seed=0, root=root, nside=NSIDE)
-    with pytest.raises(ValueError, match="power of two"):
-        Component("tsz", seed=0, root=root, nside=100)
+    for nside in (100, 0, -64, 64.0, True, None, 2**30):
+        with pytest.raises(ValueError, match="power of two"):
+            Component("tsz", seed=0, root=root, nside=nside)
     with pytest.raises(ValueError, match="seed 7"):
         Component("tsz", seed=7, root=root, nside=NSIDE)
     comp = Component("tsz", seed=0, root=root, nside=NSIDE)
@@ -138,3 +145,66 @@ def test_bad_input_is_refused(two_seeds):
         comp.get_emission(148)
     with pytest.raises(AssertionError, match="same NSIDE"):
         pysm3.Sky(nside=2 * NSIDE, component_objects=[comp])
+
+
+@pytest.fixture(scope="module")
+def persisted_root(tmp_path_factory):
+    """One stored realization (CAR, 16') with its HEALPix conversion persisted at nside 32."""
+    root = tmp_path_factory.mktemp("pysm-persisted")
+    write_realization(root, 0)
+    persist(root, "mmdl", 0, "healpix", options=ConversionOptions(nside=32))
+    return root
+
+
+def as_stored(m, comp, nu):
+    """A PySM map [uK_RJ] in the stored uK_CMB: sources via Jy/sr and mmdl's dB/dT, smooth maps by PySM."""
+    if comp in ("cib", "radio"):
+        return m.to_value(u.Jy / u.sr, equivalencies=u.cmb_equivalencies(nu * u.GHz)) / uk_to_jysr(nu)
+    return to_cmb(m, nu)
+
+
+def test_another_nside_than_the_persisted_conversion(persisted_root):
+    root = persisted_root
+    for comp in ("tsz", "cmb", "cib"):
+        freq, stokes = (None, "T") if comp == "cmb" else (148, None)
+        at32 = Component(comp, seed=0, root=root, nside=32).get_emission(148 * u.GHz)
+        at64 = pysm3.Sky(nside=NSIDE, component_objects=[Component(comp, seed=0, root=root, nside=NSIDE)],
+                         output_unit="uK_RJ").get_emission(148 * u.GHz)
+        assert at64.shape == (3, 12 * NSIDE**2)
+        # the CAR product converted at nside 64, as open_product does in a store without the conversion
+        want = converted_product(root, "mmdl", 0, comp, freq, stokes, options=ConversionOptions(nside=NSIDE))
+        np.testing.assert_allclose(as_stored(at64[0], comp, 148), want.values, rtol=1e-4,
+                                   atol=1e-5 * np.abs(want.values).max())
+        # at nside 32, the persisted maps
+        stored32 = mmdl.open_product(0, comp, freq, "healpix", stokes, root).values
+        np.testing.assert_allclose(as_stored(at32[0], comp, 148), stored32, rtol=1e-4,
+                                   atol=1e-5 * np.abs(stored32).max())
+
+
+def test_a_healpix_only_store_served_at_another_nside(tmp_path):
+    """Band-limited (l <= 60) HEALPix maps stored at nside 64 only, served at 32: healpy's synthesis
+    of the same alm at 32 (T, and Q/U with spin 2)."""
+    lmax, rng = 60, np.random.default_rng(3)
+    ell = np.arange(lmax + 1.0)
+    cl = np.where(ell >= 2, 1 / np.maximum(ell, 1) ** 2, 0.0)
+    alm = {k: hp.synalm(cl, lmax=lmax) for k in ("tsz", "E", "B", "T")}
+    maps, npix = {}, 12 * NSIDE**2
+    for p in products.PRODUCTS:
+        if p.component in ("cib", "radio"):
+            maps[p.key] = ((rng.random(npix) < 1e-3) * 10.0).astype(np.float32)
+        elif p.component == "tsz":
+            maps[p.key] = (hp.alm2map(alm["tsz"], NSIDE) * tsz_ratio(p.frequency)).astype(np.float32)
+        elif p.component not in ("total", "cmb"):
+            maps[p.key] = hp.alm2map(alm["T"], NSIDE).astype(np.float32)
+    teb = np.array([alm["T"], alm["E"], alm["B"]])
+    for s, m in zip("TQU", hp.alm2map(teb, NSIDE, pol=True)):
+        maps[f"cmb_{s}"] = m.astype(np.float32)
+    for nu in products.FREQUENCIES_GHZ:
+        maps[f"total_{nu:03d}"] = sum(maps[k] for k in ("cmb_T", "ksz", f"tsz_{nu:03d}", f"cib_{nu:03d}",
+                                                         f"radio_{nu:03d}"))
+    write_maps(tmp_path, 0, maps, MapGeometry.healpix(NSIDE), pixelization="healpix")
+    tsz = Component("tsz", seed=0, root=tmp_path, nside=32).get_emission(148 * u.GHz)
+    np.testing.assert_allclose(to_cmb(tsz[0], 148), hp.alm2map(alm["tsz"], 32) * tsz_ratio(148), rtol=0,
+                               atol=1e-4 * np.abs(tsz[0].value).max())
+    cmb = to_cmb(Component("cmb", seed=0, root=tmp_path, nside=32).get_emission(148 * u.GHz), 148)
+    np.testing.assert_allclose(cmb, hp.alm2map(teb, 32, pol=True), rtol=0, atol=1e-4 * np.abs(cmb).max())
