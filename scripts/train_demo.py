@@ -40,9 +40,10 @@ gaussian_res_arcmin = 4.0
 gaussian_lmax = 1250
 metrics_batch = 256
 seed = 0
+curriculum_split = {split}
 samples = {{"1" = 0, "2" = {s2}, "3" = {s3}}}
 variance_penalty = {{"1" = 0.0, "2" = 100.0, "3" = 100.0}}
-wgan = {{checkpoint_every = 3200, metrics_every = 6400, spectrum_penalty = {spectrum}}}
+wgan = {{checkpoint_every = 3200, metrics_every = 6400, spectrum_penalty = {spectrum}, pdf_penalty = {pdf}}}
 
 [nets]
 tile = 64
@@ -95,6 +96,12 @@ def main(argv=None) -> int:
     p.add_argument("--spectrum-penalty", type=float, default=10.0,
                    help="weight of the generator's spectrum loss (mmdl.train.wgan.spectrum_loss; "
                         "not in the paper; 0 = the paper's loss; default 10, as the shipped model)")
+    p.add_argument("--pdf-penalty", type=float, default=0.0,
+                   help="weight of the generator's one-point term (mmdl.train.wgan.pdf_loss, the pixel "
+                        "values' 1-D Wasserstein distance; not in the paper; default 0)")
+    p.add_argument("--curriculum-split", type=float, default=0.5,
+                   help="share of the step-3 samples on the bottom 80 %% of patches by tSZ variance "
+                        "(default 0.5; a resumed step 3 whose first phase is done keeps it at that count)")
     p.add_argument("--threads", type=int,
                    help="torch threads (default: torch's choice; 1 on a shared machine)")
     args = p.parse_args(argv)
@@ -114,7 +121,8 @@ def main(argv=None) -> int:
 
     cfg_path = args.work / "recipe.toml"
     cfg_path.write_text(RECIPE.format(primary=primary, fresh=fresh, s2=args.samples[0], s3=args.samples[1],
-                                        spectrum=args.spectrum_penalty))
+                                        spectrum=args.spectrum_penalty, pdf=args.pdf_penalty,
+                                        split=args.curriculum_split))
     recipe = Recipe(args.work / "recipe", RecipeConfig.from_toml(cfg_path))
     if args.phase in ("train", "all"):
         t = time.perf_counter()
@@ -133,9 +141,11 @@ def main(argv=None) -> int:
         recipe.save_model(args.out, name="demo",
                           description="demo model: small PIXGAN + VAEGAN for 64-px tiles at 4 arcmin "
                                       f"(preset 'demo'); {args.samples[0]:,} + {args.samples[1]:,} "
-                                      f"samples (steps 2, 3), spectrum_penalty {args.spectrum_penalty:g}",
+                                      f"samples (steps 2, 3), spectrum_penalty {args.spectrum_penalty:g}, "
+                                      f"pdf_penalty {args.pdf_penalty:g}",
                           trained_on=TRAINED_ON, calibration=calibration)
         (args.out / "calibration_report.json").write_text(json.dumps(report, indent=1))
+        (args.out / "training_recipe.json").write_text((args.work / "recipe" / "config.json").read_text())
         for f in ("step2/metrics.jsonl", "step3/metrics.jsonl", "step3/all/metrics.jsonl"):
             src = args.work / "recipe" / f
             if src.is_file():

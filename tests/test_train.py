@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 from pixell import curvedsky, enmap
+from scipy.stats import wasserstein_distance
 from torch import nn
 
 from mmdl import nets
@@ -14,7 +15,15 @@ from mmdl.sky.sources import map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train import calibrate
 from mmdl.train.recipe import tsz_curriculum
-from mmdl.train.wgan import Trainer, WGANConfig, gradient_penalty, spectrum_bins, spectrum_loss, variance_loss
+from mmdl.train.wgan import (
+    Trainer,
+    WGANConfig,
+    gradient_penalty,
+    pdf_loss,
+    spectrum_bins,
+    spectrum_loss,
+    variance_loss,
+)
 
 T = 16
 
@@ -107,6 +116,48 @@ def test_spectrum_loss_measures_power_ratios_and_lost_correlation():
     assert spectrum_loss(real, anisotropic, radial) < 0.05
     assert spectrum_loss(real, anisotropic, bins) > 0.15
     assert spectrum_loss(real[:, :1], 3 * real[:, :1], bins) == pytest.approx(np.log(9.0))  # kappa alone
+
+
+def test_pdf_loss_is_the_one_point_wasserstein_distance():
+    gen = torch.Generator().manual_seed(0)
+    real = torch.randn(8, 3, 16, 16, generator=gen)
+    assert pdf_loss(real, real).item() == 0.0
+    # one-point only: the same pixel values in other places and other samples cost nothing
+    perm = torch.randperm(real[:, 0].numel(), generator=gen)
+    shuffled = real.transpose(0, 1).flatten(1)[:, perm].reshape(3, 8, 16, 16).transpose(0, 1)
+    assert pdf_loss(real, shuffled).item() == 0.0
+    # a shift by c_i in channel i: the mean of |c_i|
+    c = torch.tensor([0.5, -1.5, 0.0]).view(1, 3, 1, 1)
+    torch.testing.assert_close(pdf_loss(real, real + c), torch.tensor(2.0 / 3))
+    # a scale by a: |a - 1| E|x|, exactly, since sort(a x) = a sort(x)
+    torch.testing.assert_close(pdf_loss(real, 3 * real), 2 * real.abs().mean())
+    # against scipy's W1 of two different samples, per channel
+    fake = 0.5 + 2 * torch.randn(8, 3, 16, 16, generator=gen).exp()
+    want = np.mean([wasserstein_distance(real[:, i].ravel().numpy(), fake[:, i].ravel().numpy())
+                    for i in range(3)])
+    assert pdf_loss(real, fake).item() == pytest.approx(want, rel=1e-5)
+    # a sparse map (95 % zeros, 5 % ones) against a diffuse one of the same mean (0.05 everywhere)
+    sparse = torch.zeros(1, 1, 20, 20)
+    sparse.view(-1)[:20] = 1.0
+    assert pdf_loss(sparse, torch.full_like(sparse, 0.05)).item() == pytest.approx(0.95 * 0.05 + 0.05 * 0.95)
+    # the gradient is finite: sign(fake - real) / (pixels per channel x channels) after sorting
+    x = (real + c).requires_grad_(True)
+    pdf_loss(real, x).backward()
+    n = real[:, 0].numel() * 3
+    want = torch.sign(c).expand_as(real) / n
+    torch.testing.assert_close(x.grad, want)
+    with pytest.raises(ValueError, match="one shape"):
+        pdf_loss(real, real[:4])
+
+
+def test_trainer_adds_the_pdf_term_only_when_asked():
+    data = _data()
+    paper = _pixgan_trainer(data).step()
+    assert "pdf_w1" not in paper
+    out = _pixgan_trainer(data, pdf_penalty=5.0).step()
+    assert out["pdf_w1"] > 0
+    # the generator loss carries 5 x the term on top of the paper's (same seed, same first batch)
+    assert out["generator"] == pytest.approx(paper["generator"] + 5.0 * out["pdf_w1"], rel=1e-5)
 
 
 def test_one_critic_step_decreases_the_critic_loss_on_a_fixed_batch():

@@ -6,6 +6,8 @@
   paper's variance penalty; gamma = 100 for PIXGAN and VAEGAN, 0 for the DCWGAN-GP);
 - optionally (not in the paper; ``spectrum_penalty``, default 0) + w ``spectrum_loss``: the batch's
   binned power spectra and cross-correlations with kappa, fake against real;
+- optionally (not in the paper; ``pdf_penalty``, default 0) + w ``pdf_loss``: the per-channel 1-D
+  Wasserstein distance of the batch's pixel values, fake against real (sparsity and tails);
 - one critic step per batch, a generator step every ``n_critic`` = 5 batches (reusing that batch);
   Adam lr 1e-4, betas (0.5, 0.9), batch 32, random flips.
 
@@ -42,6 +44,7 @@ class WGANConfig:
     gp_lambda: float = 10.0
     variance_penalty: float = 0.0  # gamma
     spectrum_penalty: float = 0.0  # w of spectrum_loss; 0 = the paper's generator loss
+    pdf_penalty: float = 0.0  # w of pdf_loss; 0 = the paper's generator loss
     flips: bool = True
     seed: int = 0
     checkpoint_every: int = 100_000  # samples
@@ -103,6 +106,22 @@ def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor) ->
     rr = cr / torch.sqrt(ar[1:] * ar[:1] + tiny)
     rf = cf / torch.sqrt(af[1:] * af[:1] + tiny)
     return dlnp + (rf - rr).abs().mean()
+
+
+def pdf_loss(real: torch.Tensor, fake: torch.Tensor) -> torch.Tensor:
+    """Mean over channels of the 1-D Wasserstein distance W1 of the pixel values of (N, C, T, T)
+    fake and real batches (normalised units): mean |sort(fake) - sort(real)| per channel.
+
+    The one-point distribution of the whole batch, so a diffuse field where the real maps are sparse
+    (a point mass at the zero-flux value and a bright tail) costs what it should. Differentiable
+    through ``torch.sort``; 0 for batches with equal pixel distributions, |c| for a shift by c.
+    """
+    if real.shape != fake.shape:
+        raise ValueError(f"pdf_loss needs batches of one shape; got {tuple(real.shape)} and "
+                         f"{tuple(fake.shape)}")
+    r = real.transpose(0, 1).flatten(1).sort(dim=1).values
+    f = fake.transpose(0, 1).flatten(1).sort(dim=1).values
+    return (f - r).abs().mean()
 
 
 def flip_batch(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
@@ -207,6 +226,10 @@ class Trainer:
                 spec = spectrum_loss(real, fake, self.bins)
                 loss_g = loss_g + self.cfg.spectrum_penalty * spec
                 out["spectrum"] = spec.item()
+            if self.cfg.pdf_penalty:
+                pdf = pdf_loss(real, fake)
+                loss_g = loss_g + self.cfg.pdf_penalty * pdf
+                out["pdf_w1"] = pdf.item()
             self.opt_g.zero_grad(set_to_none=True)
             loss_g.backward()
             self.opt_g.step()
