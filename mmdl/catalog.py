@@ -20,7 +20,11 @@ conversion) takes the model of its seed's other records, else ``"unknown"`` (ing
 skies, stores written before the facet). Realizations of several models live side by side as
 releases of one store (``store/<release>/<seed>``), and a lookup picks one by ``model``.
 Derived products (``y``) are listed wherever their source is, with ``derived_from`` set; they are
-computed on read (``mmdl.open_product``) and are not in the intake YAML.
+computed on read (``mmdl.open_product``) and are not in the intake YAML. A group that stores only
+the base fields (``mmdl generate`` without ``--materialize``) still lists all 29 maps; the record's
+``arrays`` (read from the group at commit) say which are stored, and the rows of the others have no
+``array`` and ``on_read`` True: ``open_product`` computes them, the intake YAML (plain zarr) has
+only the stored ones (``mmdl materialize`` writes the rest).
 """
 
 from __future__ import annotations
@@ -77,21 +81,51 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def product_rows(release: str, seed: int, pixelization: str, components) -> list[dict]:
-    """Catalogue rows of a group: one per product map, with its array name and index."""
+BASE_OF = {spec.base_of: name for name, spec in products.BASE.items()}
+"""component -> its stored 148 GHz base array (``[base.*]`` in ``data/products.toml``)."""
+
+
+def map_array(comp: str, frequency, arrays) -> str | None:
+    """The array of a group holding ``arrays`` that stores map ``comp`` at ``frequency`` (None:
+    computed on read): the component's own array, else its base array at 148 GHz. ``arrays`` None:
+    a record from before base-only groups, every map stored."""
+    if arrays is None or comp in arrays:
+        return comp
+    if frequency == products.REFERENCE_FREQUENCY_GHZ and BASE_OF.get(comp) in arrays:
+        return BASE_OF[comp]
+    return None
+
+
+def product_rows(release: str, seed: int, pixelization: str, components, arrays=None) -> list[dict]:
+    """Catalogue rows of a group: one per product map of ``components``, with the array holding it
+    (None and ``on_read`` True where it is computed on read from a base-only group's ``arrays``) and
+    its index along the component's axis."""
     rows = []
     for comp in components:
         axis, labels = component_axis(comp)
         for i, label in enumerate(labels or [None]):
+            array = map_array(comp, label if axis == "freq" else None, arrays)
             rows.append({
                 "release": release, "seed": int(seed), "component": comp,
                 "frequency": label if axis == "freq" else NONE,
                 "stokes": label if axis == "stokes" else NONE,
                 "pixelization": pixelization,
-                "array": comp, "index": i if axis else None,
-                "units": products.component(comp).units,
+                "array": array, "index": i if axis else None,
+                "units": products.component(comp).units, "on_read": array is None,
             })
     return rows
+
+
+def group_arrays(path) -> list[str]:
+    """The product and base arrays a committed group at ``path`` holds (read from the group)."""
+    names = (*products.COMPONENTS, *products.OPTIONAL, *products.BASE)
+    return [name for name in names if (Path(path) / name / "zarr.json").is_file()]
+
+
+def stored_arrays(rec: dict) -> list[str]:
+    """The arrays a manifest record's group holds (``verify`` checks these): its ``arrays``, or, for
+    a record from before base-only groups, its components."""
+    return list(rec.get("arrays") or rec["components"])
 
 
 def commit(root, release: str, seed: int, pixelization: str, components=None, provenance=None) -> Path:
@@ -106,7 +140,7 @@ def commit(root, release: str, seed: int, pixelization: str, components=None, pr
     record = {
         "release": release, "seed": int(seed), "pixelization": pixelization,
         "store": str(path.relative_to(root_dir(root))),
-        "components": components,
+        "components": components, "arrays": group_arrays(path),
         "provenance": dict(provenance or {}),
         "mmdl_version": __version__,
     }
@@ -146,7 +180,7 @@ def derived_rows(rec: dict) -> list[dict]:
             rows.append({"release": rec["release"], "seed": int(rec["seed"]), "component": p.component,
                          "frequency": NONE, "stokes": NONE, "pixelization": rec["pixelization"],
                          "array": None, "index": None, "units": p.units, "store": rec["store"],
-                         "derived_from": p.spec.derived_from})
+                         "derived_from": p.spec.derived_from, "on_read": True})
     return rows
 
 
@@ -180,7 +214,8 @@ def table(root=None) -> pd.DataFrame:
     recs = records(root)
     for rec, model in zip(recs, record_models(recs)):
         files = rec.get("files")
-        for row in product_rows(rec["release"], rec["seed"], rec["pixelization"], rec["components"]):
+        for row in product_rows(rec["release"], rec["seed"], rec["pixelization"], rec["components"],
+                                rec.get("arrays")):
             row["model"] = model
             row["store"] = rec["store"]
             if files:
@@ -191,7 +226,7 @@ def table(root=None) -> pd.DataFrame:
                 row["geometry"] = json.dumps(rec["geometry"])
             rows.append(row)
         rows += [dict(row, model=model) for row in derived_rows(rec)]
-    cols = list(FACETS) + ["units", "store", "array", "index", "file", "geometry", "derived_from"]
+    cols = list(FACETS) + ["units", "store", "array", "index", "file", "geometry", "derived_from", "on_read"]
     df = pd.DataFrame(rows, columns=cols)
     return df.astype({"seed": "int64"}) if len(df) else df
 
@@ -208,13 +243,15 @@ STORE_URL = re.compile(r"\{CATALOG_DIR\}/\.\./store/[A-Za-z0-9_.-]+/\{seed:05d\}
 TEMPLATE_CALL = re.compile(r"\{\s*(func|import|pickle64|env|data)\s*\(")
 
 
-def _product_reader(url: str, comp: str, freq, stokes, arrays, metadata: dict):
+def _product_reader(url: str, comp: str, freq, stokes, arrays, metadata: dict, array: str | None = None):
     """An intake pipeline reading one product map as a lazy ``xarray.DataArray``: open the group with
-    only ``comp``'s array (and ``freq`` only where it has that axis), select the frequency or Stokes
-    index, the array with the group's attributes plus units, long name and component."""
+    only the map's ``array`` (default ``comp``'s own; a base array holds one map) (and ``freq`` only
+    where it has that axis), select the frequency or Stokes index, the array with the group's
+    attributes plus units, long name and component."""
     spec = products.component(comp)
-    axis, labels = component_axis(comp)
-    drop = [a for a in arrays if a != comp] + ([] if axis == "freq" else ["freq"])
+    array = array or comp
+    axis, labels = component_axis(array)
+    drop = [a for a in arrays if a != array] + ([] if axis == "freq" else ["freq"])
     reader = XArrayDatasetReader(Zarr(url=url), chunks={}, drop_variables=drop, metadata=metadata)
     if axis == "freq":
         reader = reader.isel(freq=labels.index(int(freq)))
@@ -234,8 +271,8 @@ def write_intake_catalog(root=None) -> Path:
     catalogue's ``seed`` parameter, a lazy ``xarray.DataArray`` (intake's xarray reader, then
     intake ``Method`` steps). The ``seed`` default is the smallest seed stored in every group."""
     df = table(root)
-    # FITS-by-reference and derived products (no stored array) are not in the YAML
-    df = df[df["store"].notna() & df["derived_from"].isna()] if len(df) else df
+    # FITS-by-reference products and maps computed on read (no stored array) are not in the YAML
+    df = df[df["store"].notna() & df["array"].notna()] if len(df) else df
     cat = Catalog(metadata={"description": "mmdl realizations", "mmdl_version": __version__})
     groups = {key: sorted(sub["seed"].unique().tolist())
               for key, sub in (df.groupby(["release", "pixelization"]) if len(df) else [])}
@@ -243,14 +280,15 @@ def write_intake_catalog(root=None) -> Path:
         sub = df[(df.release == release) & (df.pixelization == pix)]
         arrays = sorted(sub["array"].unique())
         url = "{CATALOG_DIR}/../store/" + release + "/{seed:05d}/" + f"{pix}.zarr"
-        for (comp, freq, stokes), _ in sub.groupby(["component", "frequency", "stokes"], sort=False):
+        for (comp, freq, stokes, array), _ in sub.groupby(["component", "frequency", "stokes", "array"],
+                                                          sort=False):
             key = products.product(comp, None if freq == NONE else int(freq),
                                    None if stokes == NONE else stokes).key
             name = f"{key}_{pix}" if release == DEFAULT_RELEASE else f"{release}_{key}_{pix}"
             meta = {"component": comp, "frequency": freq, "stokes": stokes, "pixelization": pix,
                     "release": release, "models": sorted(set(sub["model"])),
                     "units": products.component(comp).units, "seeds": seed_ranges(seeds)}
-            cat.add_entry(_product_reader(url, comp, freq, stokes, arrays, meta), name=name)
+            cat.add_entry(_product_reader(url, comp, freq, stokes, arrays, meta, array), name=name)
     if groups:
         common = set.intersection(*(set(s) for s in groups.values()))
         default = min(common) if common else min(min(s) for s in groups.values())

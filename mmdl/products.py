@@ -10,6 +10,11 @@ indices). Nothing else in mmdl hard-codes these lists.
 Compton-y map ``y`` from ``tsz_148``); they are not among the 29 stored ``PRODUCTS``, and
 :func:`component`, :func:`product` and :func:`by_key` know them.
 
+``BASE`` are the stored 148 GHz arrays of the frequency-scaled components (``tsz_148``, ``cib_148``,
+``radio_148``, each with ``base_of``): a realization stores them, and its other frequencies and
+totals are computed on read (:mod:`mmdl.readers.derived`) unless materialised; :func:`component`
+knows them (the store writes them), they are not products of their own.
+
 ``OPTIONAL`` and ``OPTIONAL_PRODUCTS`` are the products a preset may ask for beside the 29
 (``optional_products``): the unlensed CMB, the lensing potential phi, the lensed CMB's E and B
 maps. They are stored with the 29 when asked for; :func:`component`, :func:`product` and
@@ -46,6 +51,7 @@ class Component:
     stitch: str | None = None
     sum_of: tuple[str, ...] = ()
     derived_from: str | None = None
+    base_of: str | None = None
 
     @property
     def polarized(self) -> bool:
@@ -96,12 +102,14 @@ def _component(name: str, c: dict) -> Component:
         stitch=c.get("stitch"),
         sum_of=tuple(c.get("sum_of", ())),
         derived_from=c.get("derived_from"),
+        base_of=c.get("base_of"),
     )
 
 
 COMPONENTS: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC["component"].items()}
 DERIVED: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC.get("derived", {}).items()}
 OPTIONAL: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC.get("optional", {}).items()}
+BASE: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC.get("base", {}).items()}
 
 
 def _expand(comp: Component) -> list[Product]:
@@ -128,7 +136,7 @@ SOURCE_MAPS: tuple[str, ...] = tuple(c for c in NETWORK_CHANNELS if COMPONENTS[c
 def component(name: str) -> Component:
     """The spec of component ``name`` (stored, derived or optional); unknown names raise
     ``ValueError`` listing the valid ones."""
-    spec = COMPONENTS.get(name) or DERIVED.get(name) or OPTIONAL.get(name)
+    spec = COMPONENTS.get(name) or DERIVED.get(name) or OPTIONAL.get(name) or BASE.get(name)
     if spec is None:
         valid = ", ".join([*COMPONENTS, *DERIVED, *OPTIONAL])
         raise ValueError(f"unknown component {name!r}; valid components: {valid}")

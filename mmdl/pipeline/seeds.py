@@ -1,11 +1,15 @@
 """The seed layout: every random draw of a realization comes from SeedSequence([seed, code]), or,
-for draws made per product shard (the spectral indices), SeedSequence([seed, code, shard])."""
+for the spectral indices, drawn per store chunk, SeedSequence([seed, code, *chunk])
+(``mmdl.sky.spectral_index.chunk_rng``, which a reader computing one chunk alone uses too)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-SEED_LAYOUT = {"kappa": 1, "cmb": 2, "cib_index": 3, "radio_index": 4, "network": 5}
+from mmdl.sky.spectral_index import INDEX_SEED_CODES
+
+SEED_LAYOUT = {"kappa": 1, "cmb": 2, **{f"{c}_index": code for c, code in INDEX_SEED_CODES.items()},
+               "network": 5}
 """purpose -> second entry of the SeedSequence entropy (seed, code)."""
 
 
@@ -18,20 +22,14 @@ def rng_for(seed: int, purpose: str) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), SEED_LAYOUT[purpose]]))
 
 
-def shard_rng(seed: int, purpose: str, shard: int) -> np.random.Generator:
-    """The generator of ``purpose`` for product shard ``shard`` (row block) of realization ``seed``."""
-    if purpose not in SEED_LAYOUT:
-        raise ValueError(f"unknown random purpose {purpose!r}; valid: {', '.join(SEED_LAYOUT)}")
-    return np.random.default_rng(np.random.SeedSequence([int(seed), SEED_LAYOUT[purpose], int(shard)]))
-
-
-PER_SHARD = ("cib_index", "radio_index")
+PER_CHUNK = tuple(f"{c}_index" for c in INDEX_SEED_CODES)
 
 
 def layout_record() -> dict:
     """The layout as recorded in every store's attributes."""
     return {"scheme": "numpy.random.SeedSequence([seed, code])",
-            "per_shard": {"scheme": "numpy.random.SeedSequence([seed, code, shard])",
-                          "shard": "the product shard's index along the rows (store chunking)",
-                          "codes": list(PER_SHARD)},
+            "per_chunk": {"scheme": "numpy.random.SeedSequence([seed, code, *chunk])",
+                          "chunk": "the store chunk's indices in the chunk grid: (row block, column "
+                                   "block) for CAR, (pixel block,) for HEALPix; its sources in C order",
+                          "codes": list(PER_CHUNK)},
             "codes": dict(SEED_LAYOUT)}

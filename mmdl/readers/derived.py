@@ -1,23 +1,53 @@
-"""Products computed on read from a stored one (``[derived.*]`` in ``data/products.toml``), lazily:
-the derived map is a dask expression of its source, in whatever pixelization the source is opened.
+"""Products computed on read, lazily (dask), never stored unless materialised.
 
-``y``, the Compton-y parameter, from the 148 GHz tSZ map T [uK_CMB]: Delta T / T_CMB = f(x) y, so
-y = T / (T_CMB f(x_148)) with f(x) = x coth(x/2) - 4 (-0.956 at 148 GHz: the tSZ is a decrement
-there). A positive tSZ pixel (ringing of the harmonic corrections or conversion, network noise) has
-no physical y: it is set to 0, so y >= 0 in every pixel.
+Two kinds, both in ``data/products.toml``:
+
+- ``[derived.*]``, products of their own computed from a stored product (``y``, the Compton-y
+  parameter, from the 148 GHz tSZ map T [uK_CMB]: Delta T / T_CMB = f(x) y, so
+  y = T / (T_CMB f(x_148)) with f(x) = x coth(x/2) - 4, -0.956 at 148 GHz). A positive tSZ pixel
+  (ringing of the harmonic corrections or conversion, network noise) has no physical y: it is set
+  to 0, so y >= 0 in every pixel. :func:`derive` computes them.
+- The frequency maps of the 29 that follow from the stored base fields (``[base.*]``: the 148 GHz
+  tsz, cib and radio maps): tsz at nu is ``tsz_at`` (f(nu)/f(148) times the 148 GHz map, float32);
+  cib and radio at nu are ``sources_chunk``: each non-zero 148 GHz pixel of a store chunk scaled
+  with its own spectral indices, drawn from ``SeedSequence([seed, code, *chunk])``
+  (:func:`mmdl.sky.spectral_index.chunk_rng`, the preset's tables and mode, recorded in the
+  group's ``derivation`` attribute), the flux cut re-applied where the preset asks; a total is
+  ``total_of`` its parts at nu (``sum_of`` order: cmb T + ksz + tsz + cib + radio, float32). The
+  products stage writes materialised maps with these same functions on the same chunks, so a map
+  computed on read is bit-identical to the stored one.
 """
 
 from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import operator
 
 import numpy as np
 import xarray as xr
 
 from mmdl import products
+from mmdl.geometry import row_pixel_area
+from mmdl.sky import apply_flux_cut, mjy_to_uk, tsz_ratio, uk_to_mjy
+from mmdl.sky.spectral_index import chunk_indices, scale_source_temperature
 from mmdl.sky.tsz import tsz_spectral_function
 from mmdl.sky.units import T_CMB_K
+from mmdl.store import MapGeometry, content_digest
 
 Y_PER_UK_148 = 1.0 / (T_CMB_K * 1e6 * float(tsz_spectral_function(products.by_key("tsz_148").frequency)))
 """Compton-y per uK_CMB of the tSZ map at 148 GHz: 1 / (T_CMB [uK] f(x_148)) (negative)."""
+
+DERIVATION_ATTR = "derivation"
+"""The group attribute holding what the maps computed on read need beyond the base arrays."""
+
+BASE_OF = {spec.base_of: name for name, spec in products.BASE.items()}
+"""component -> the name of its stored 148 GHz base array (``tsz`` -> ``tsz_148``)."""
+
+ON_READ = (*BASE_OF, *(c.name for c in products.COMPONENTS.values() if c.scaling == "sum"))
+"""The components whose maps (all but the base field's 148 GHz map) are computed on read from a
+base-only group: the frequency-scaled ones and the totals."""
 
 
 def compton_y(tsz_148_uk):
@@ -43,3 +73,103 @@ def derive(component: str, source: xr.DataArray) -> xr.DataArray:
         attrs["source_digest"] = source.attrs["content_digest"]
     out.attrs = attrs
     return out.rename(component)
+
+
+# ----------------------------------------------------------------------------- the block math
+
+def derivation_record(seed: int, tables: str, mode: str, flux_cut_mjy: float | None) -> dict:
+    """The ``derivation`` attribute of a group: the realization's seed, the spectral-index tables and
+    mode, and the flux cut [mJy] re-applied at every frequency (None: not re-applied)."""
+    return {"seed": int(seed), "spectral_index_tables": tables, "spectral_index_mode": mode,
+            "flux_cut_mjy": None if flux_cut_mjy is None else float(flux_cut_mjy),
+            "index_draws": "per store chunk: mmdl.sky.spectral_index.chunk_rng"}
+
+
+def tsz_at(tsz_148: np.ndarray, nu_ghz: int) -> np.ndarray:
+    """The 148 GHz tSZ map [uK_CMB] at ``nu_ghz`` (non-relativistic f(x)), float32."""
+    return (np.asarray(tsz_148, np.float32) * np.float32(tsz_ratio(nu_ghz))).astype(np.float32)
+
+
+def sources_at(src_148: np.ndarray, nu_ghz: int, alphas: np.ndarray, pixel_area_sr=None,
+               flux_cut_mjy: float | None = None) -> np.ndarray:
+    """A 148 GHz source map block [uK_CMB] at ``nu_ghz``; ``alphas`` (n_sources, 5) for its non-zero
+    pixels in C order. With ``flux_cut_mjy`` the cut is re-applied at ``nu_ghz`` (pixels of
+    ``pixel_area_sr`` [sr], broadcast to the block)."""
+    out = np.zeros_like(src_148, dtype=np.float32)
+    mask = src_148 != 0
+    out[mask] = scale_source_temperature(src_148[mask], nu_ghz, alphas)
+    if flux_cut_mjy is not None and nu_ghz != products.REFERENCE_FREQUENCY_GHZ:
+        area = np.broadcast_to(pixel_area_sr, out.shape)
+        mjy = uk_to_mjy(out, nu_ghz, area)
+        out = mjy_to_uk(apply_flux_cut(mjy, flux_cut_mjy), nu_ghz, area).astype(np.float32)
+    return out
+
+
+def chunk_pixel_area(geometry: MapGeometry, rows: slice):
+    """Pixel solid angle [sr] of the map rows ``rows``: (n, 1) per CAR row, a scalar for HEALPix."""
+    if geometry.pixelization == "car":
+        return row_pixel_area(geometry.shape, geometry.wcs, np.arange(rows.start, rows.stop))[:, None]
+    return 4 * np.pi / geometry.shape[0]
+
+
+def sources_chunk(component: str, src_148: np.ndarray, nu_ghz: int, chunk, area, derivation: dict):
+    """One store chunk (grid indices ``chunk``) of source map ``component`` at ``nu_ghz`` [uK_CMB]
+    from its 148 GHz chunk, with the indices of that chunk's sources (``derivation``: the
+    ``derivation`` record; ``area``: its pixels' solid angle [sr], :func:`chunk_pixel_area`)."""
+    src_148 = np.asarray(src_148, np.float32)
+    if nu_ghz == products.REFERENCE_FREQUENCY_GHZ:
+        return src_148.copy()
+    alphas = chunk_indices(derivation["seed"], component, chunk, int(np.count_nonzero(src_148)),
+                           derivation["spectral_index_tables"], derivation["spectral_index_mode"])
+    return sources_at(src_148, nu_ghz, alphas, area, derivation["flux_cut_mjy"])
+
+
+def sources_block(component: str, src_148: np.ndarray, nu_ghz: int, geometry: MapGeometry, first_row: int,
+                  derivation: dict) -> np.ndarray:
+    """A row block of source map ``component`` at ``nu_ghz`` that starts at chunk-aligned map row
+    ``first_row`` (whole rows): :func:`sources_chunk` on each store chunk inside it."""
+    chunks = geometry.chunks()
+    out = np.empty(src_148.shape, np.float32)
+    for r0 in range(0, src_148.shape[0], chunks[0]):
+        r1 = min(r0 + chunks[0], src_148.shape[0])
+        rows = slice(first_row + r0, first_row + r1)
+        area = chunk_pixel_area(geometry, rows)
+        if len(chunks) == 1:
+            out[r0:r1] = sources_chunk(component, src_148[r0:r1], nu_ghz, (rows.start // chunks[0],), area,
+                                       derivation)
+            continue
+        for c0 in range(0, src_148.shape[1], chunks[1]):
+            c1 = min(c0 + chunks[1], src_148.shape[1])
+            out[r0:r1, c0:c1] = sources_chunk(component, src_148[r0:r1, c0:c1], nu_ghz,
+                                              (rows.start // chunks[0], c0 // chunks[1]), area, derivation)
+    return out
+
+
+def total_of(parts):
+    """The sum of a total's parts (numpy or dask, float32), in their ``sum_of`` order."""
+    return functools.reduce(operator.add, parts)
+
+
+def on_read_digest(group_path, key: str) -> str:
+    """Content digest (sha256, 16 hex digits) of the map ``key`` computed on read from the group at
+    ``group_path``: of the digests of its base arrays, the derivation record and the key (a base
+    field's own 148 GHz map: the digest of its stored array, as a stored map's); the key
+    of caches of it (conversions), changed whenever a base field or the derivation changes."""
+    prod = products.by_key(key)
+    spec = prod.spec
+    if prod.component in BASE_OF and prod.frequency == products.REFERENCE_FREQUENCY_GHZ:
+        return content_digest(group_path, BASE_OF[prod.component])  # the stored base field itself
+    parts = list(spec.sum_of) if spec.scaling == "sum" else [prod.component]
+    bases = {c: content_digest(group_path, BASE_OF[c]) for c in parts if c in BASE_OF}
+    others = {c: content_digest(group_path, c, 0 if products.component(c).stokes else None)
+              for c in parts if c not in BASE_OF}
+    derivation = group_attrs(group_path).get(DERIVATION_ATTR)
+    record = {"key": key, "bases": bases, "others": others, "derivation": derivation}
+    text = json.dumps(record, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def group_attrs(group_path) -> dict:
+    """The attributes of the Zarr group at ``group_path`` (its ``zarr.json``)."""
+    with open(f"{group_path}/zarr.json") as fh:
+        return json.load(fh).get("attributes", {})

@@ -15,8 +15,9 @@ import xarray as xr
 from zarr.codecs import Crc32cCodec
 
 from mmdl import products
+from mmdl.readers.derived import on_read_digest
 from mmdl.readers.fits import file_digest
-from mmdl.store import component_axis, content_digest, digest_of_checksums, strict_store
+from mmdl.store import component_axis, content_digest, digest_of_checksums, recorded_checksums, strict_store
 
 
 class UncheckedStoreWarning(UserWarning):
@@ -57,7 +58,7 @@ def open_array(root: Path, rows: pd.DataFrame, component: str, frequency, stokes
     elif axis == "stokes":
         index = labels.index(stokes)
         da = da.isel(stokes=index).assign_coords(stokes=stokes)
-    da.attrs["content_digest"] = digest_of_checksums(da.attrs.get("shard_crc32", {}), index)
+    da.attrs["content_digest"] = digest_of_checksums(recorded_checksums(da.attrs), index)
     key = products.product(component, frequency, stokes).key
     recorded = (ds.attrs.get("conversion") or {}).get("source_digests", {}).get(key)
     if recorded is not None and recorded != source_digest(root, rows, ds.attrs["converted_from"], component,
@@ -65,6 +66,7 @@ def open_array(root: Path, rows: pd.DataFrame, component: str, frequency, stokes
         warnings.warn(f"{path}: {key} was converted from a {ds.attrs['converted_from']} map that has "
                       "changed since; rerun `mmdl convert --force`", StaleProductWarning, stacklevel=3)
     da.attrs.pop("shard_crc32", None)
+    da.attrs.pop("shard_crc32c", None)
     da.attrs.pop("stokes", None)
     da.attrs.update({key: ds.attrs[key] for key in ("geometry", "seed", "release")})
     for key in GROUP_ATTRS:
@@ -81,4 +83,9 @@ def source_digest(root: Path, rows: pd.DataFrame, pixelization: str, component: 
     row = stored.iloc[0] if index is None else stored[stored["index"] == index].iloc[0]
     if isinstance(row.get("file"), str):
         return file_digest(row["file"])
-    return content_digest(Path(root) / row["store"], component, index)
+    path = Path(root) / row["store"]
+    if not (path / component / "zarr.json").is_file():  # a base-only group: the map is computed on read
+        axis, labels = component_axis(component)
+        key = products.product(component, labels[index] if axis == "freq" else None).key
+        return on_read_digest(path, key)
+    return content_digest(path, component, index)

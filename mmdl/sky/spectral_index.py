@@ -7,6 +7,12 @@ flux at nu is S_148 (nu / 148)^alpha_nu. Two ways to draw it (a preset's ``spect
 - ``reference``: as the reference code: one standard normal z per source, reused at every frequency,
   alpha_nu = mean_nu + sqrt(cov_nu,nu) z (the diagonal only; the frequencies perfectly correlated).
 
+The draws of one realization are keyed by store chunk: the sources of chunk ``chunk`` (its index in
+the store's chunk grid, (row block, column block) for CAR, (pixel block,) for HEALPix) of component
+``c`` take their indices, in C order of their pixels inside the chunk, from
+``SeedSequence([seed, INDEX_SEED_CODES[c], *chunk])`` (``chunk_rng``), so any chunk of a scaled map
+is computed alone, by the products stage or by a reader, with the same numbers.
+
 The tables (a preset's ``spectral_index_tables``): "mmdl" = ``mmdl/data/spectral_indices.json``,
 "reference" = the reference code's ``cib_spectra_indexv3.npz`` and ``radio_spectra_indexv2.npz``
 (``mmdl/data/reference``).
@@ -27,6 +33,8 @@ from mmdl.sky.units import jysr_to_uk, uk_to_jysr
 _TABLE = json.loads(resources.files("mmdl.data").joinpath("spectral_indices.json").read_text())
 SPECTRAL_INDEX_FREQUENCIES_GHZ: tuple[int, ...] = tuple(_TABLE["frequencies_ghz"])
 SPECTRAL_INDEX_MODES = ("full", "reference")
+INDEX_SEED_CODES = {"cib": 3, "radio": 4}
+"""component -> second entry of the SeedSequence entropy of its per-chunk index draws."""
 # the file each table choice reads per component, by its name under mmdl/data
 SPECTRAL_INDEX_FILES = {
     "mmdl": {"cib": "spectral_indices.json", "radio": "spectral_indices.json"},
@@ -80,6 +88,26 @@ def draw_spectral_indices(n_sources: int, component: str, rng: np.random.Generat
     chol = np.linalg.cholesky(np.asarray(cov, float)).astype(dtype)
     z = rng.standard_normal((int(n_sources), len(mean)), dtype=dtype)
     return np.asarray(mean, dtype) + z @ chol.T
+
+
+def chunk_rng(seed: int, component: str, chunk) -> np.random.Generator:
+    """The generator of the spectral indices of ``component``'s sources in store chunk ``chunk``
+    (tuple of chunk-grid indices) of realization ``seed``."""
+    if component not in INDEX_SEED_CODES:
+        raise ValueError(f"no spectral-index draws for {component!r}; valid: {', '.join(INDEX_SEED_CODES)}")
+    if int(seed) < 0:
+        raise ValueError(f"seeds are non-negative integers; got {seed}")
+    entropy = [int(seed), INDEX_SEED_CODES[component], *(int(c) for c in chunk)]
+    return np.random.default_rng(np.random.SeedSequence(entropy))
+
+
+def chunk_indices(seed: int, component: str, chunk, n_sources: int, tables: str = "mmdl",
+                  mode: str = "full") -> np.ndarray:
+    """Index vectors (n_sources, 5) float32 of the sources of one store chunk (``chunk_rng``), from
+    the ``tables`` ("mmdl" or "reference") by ``mode`` ("full" or "reference")."""
+    mean, cov = spectral_index_table(component, tables)
+    return draw_spectral_indices(n_sources, component, chunk_rng(seed, component, chunk), mean, cov,
+                                 dtype=np.float32, mode=mode)
 
 
 def index_column(nu_ghz: float) -> int:
