@@ -128,24 +128,29 @@ def test_pdf_loss_is_the_one_point_wasserstein_distance():
     assert pdf_loss(real, shuffled).item() == 0.0
     # a shift by c_i in channel i: the mean of |c_i|
     c = torch.tensor([0.5, -1.5, 0.0]).view(1, 3, 1, 1)
-    torch.testing.assert_close(pdf_loss(real, real + c), torch.tensor(2.0 / 3))
+    torch.testing.assert_close(pdf_loss(real, real + c, floor=False), torch.tensor(2.0 / 3))
+    torch.testing.assert_close(pdf_loss(real, real + c.abs()), torch.tensor(2.0 / 3))
     # a scale by a: |a - 1| E|x|, exactly, since sort(a x) = a sort(x)
-    torch.testing.assert_close(pdf_loss(real, 3 * real), 2 * real.abs().mean())
+    torch.testing.assert_close(pdf_loss(real, 3 * real, floor=False), 2 * real.abs().mean())
     # against scipy's W1 of two different samples, per channel
     fake = 0.5 + 2 * torch.randn(8, 3, 16, 16, generator=gen).exp()
     want = np.mean([wasserstein_distance(real[:, i].ravel().numpy(), fake[:, i].ravel().numpy())
                     for i in range(3)])
-    assert pdf_loss(real, fake).item() == pytest.approx(want, rel=1e-5)
+    assert pdf_loss(real, fake, floor=False).item() == pytest.approx(want, rel=1e-5)
     # a sparse map (95 % zeros, 5 % ones) against a diffuse one of the same mean (0.05 everywhere)
     sparse = torch.zeros(1, 1, 20, 20)
     sparse.view(-1)[:20] = 1.0
     assert pdf_loss(sparse, torch.full_like(sparse, 0.05)).item() == pytest.approx(0.95 * 0.05 + 0.05 * 0.95)
+    # with the floor, values below the real minimum (a negative flux: zero once clipped) cost nothing
+    below = sparse.clone()
+    below.view(-1)[20:] = -torch.rand(380, generator=gen)
+    assert pdf_loss(sparse, below).item() == 0.0
+    assert pdf_loss(sparse, below, floor=False).item() > 0.4
     # the gradient is finite: sign(fake - real) / (pixels per channel x channels) after sorting
     x = (real + c).requires_grad_(True)
-    pdf_loss(real, x).backward()
+    pdf_loss(real, x, floor=False).backward()
     n = real[:, 0].numel() * 3
-    want = torch.sign(c).expand_as(real) / n
-    torch.testing.assert_close(x.grad, want)
+    torch.testing.assert_close(x.grad, torch.sign(c).expand_as(real) / n)
     with pytest.raises(ValueError, match="one shape"):
         pdf_loss(real, real[:4])
 

@@ -108,17 +108,22 @@ def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor) ->
     return dlnp + (rf - rr).abs().mean()
 
 
-def pdf_loss(real: torch.Tensor, fake: torch.Tensor) -> torch.Tensor:
+def pdf_loss(real: torch.Tensor, fake: torch.Tensor, floor: bool = True) -> torch.Tensor:
     """Mean over channels of the 1-D Wasserstein distance W1 of the pixel values of (N, C, T, T)
     fake and real batches (normalised units): mean |sort(fake) - sort(real)| per channel.
 
     The one-point distribution of the whole batch, so a diffuse field where the real maps are sparse
-    (a point mass at the zero-flux value and a bright tail) costs what it should. Differentiable
-    through ``torch.sort``; 0 for batches with equal pixel distributions, |c| for a shift by c.
+    (a point mass at the zero-flux value and a bright tail) costs what it should. With ``floor``,
+    fake values below the real batch's minimum of their channel count as that minimum: a source
+    map's real minimum is its zero flux, and the pipeline clips negative fluxes to zero.
+    Differentiable through ``torch.sort``; 0 for batches with equal pixel distributions, |c| for a
+    shift by c (c > 0 with ``floor``).
     """
     if real.shape != fake.shape:
         raise ValueError(f"pdf_loss needs batches of one shape; got {tuple(real.shape)} and "
                          f"{tuple(fake.shape)}")
+    if floor:
+        fake = torch.maximum(fake, real.detach().amin(dim=(0, 2, 3), keepdim=True))
     r = real.transpose(0, 1).flatten(1).sort(dim=1).values
     f = fake.transpose(0, 1).flatten(1).sort(dim=1).values
     return (f - r).abs().mean()
