@@ -169,8 +169,8 @@ def _cmd_ls(args) -> int:
 
     cat = open_catalog(args.root)
     facets = {k: v for k, v in (("release", args.release), ("component", args.component),
-                                ("frequency", args.frequency), ("pixelization", args.pixelization))
-              if v is not None}
+                                ("frequency", args.frequency), ("pixelization", args.pixelization),
+                                ("model", args.model)) if v is not None}
     if args.seeds is not None:
         facets["seed"] = _seeds(args.seeds)
     if not len(cat):
@@ -178,14 +178,14 @@ def _cmd_ls(args) -> int:
         return 0
     df = cat.search(**facets)
     if args.products:
-        print(df[["release", "seed", "component", "frequency", "stokes", "pixelization", "units"]]
+        print(df[["release", "seed", "component", "frequency", "stokes", "pixelization", "units", "model"]]
               .to_string(index=False))
     else:
-        groups = df.groupby(["release", "pixelization"])["seed"].unique()
+        groups = df.groupby(["release", "pixelization", "model"])["seed"].unique()
         from mmdl.catalog import seed_ranges
 
-        for (release, pix), seeds in groups.items():
-            print(f"{release:<12} {pix:<8} {len(seeds):>5} seeds: {seed_ranges(seeds)}")
+        for (release, pix, model), seeds in groups.items():
+            print(f"{release:<12} {pix:<8} {len(seeds):>5} seeds: {seed_ranges(seeds)}  (model {model})")
     print(f"{len(df)} product maps")
     return 0
 
@@ -252,7 +252,7 @@ def _cmd_verify(args) -> int:
     """Check every committed group (and FITS file registered by reference); exit 1 listing the bad."""
     from pathlib import Path
 
-    from mmdl.catalog import records
+    from mmdl.catalog import records, stored_arrays
     from mmdl.readers.stored import stale_products
     from mmdl.store import check_group, root_dir
 
@@ -267,7 +267,7 @@ def _cmd_verify(args) -> int:
         checked += 1
         label = f"{rec['release']} seed {rec['seed']} {rec['pixelization']}"
         if rec.get("store"):
-            problems = check_group(root / rec["store"], rec["components"])
+            problems = check_group(root / rec["store"], stored_arrays(rec))
             problems += stale_products(root, rec["release"], rec["seed"], rec["pixelization"])
         else:
             problems = [f"{f}: missing" for f in rec.get("files", {}).values() if not Path(f).is_file()]
@@ -291,7 +291,32 @@ def _cmd_clean(args) -> int:
     return 0
 
 
+def _cmd_materialize(args) -> int:
+    """Store the maps base-only groups compute on read (for plain zarr clients); idempotent."""
+    from mmdl.pipeline.products import materialize
+
+    start, seeds, groups = time.perf_counter(), _seeds(args.seeds), []
+    _check_stored(args.root, args.release, seeds)
+    with _bar(args, len(seeds), "materialize", "seed") as bar:
+        for seed in seeds:
+            groups.append(materialize(args.root, args.release, seed, force=args.force))
+            bar.update(1)
+    print(_summary("materialize", f"{len(seeds)} seed(s), the 29 maps stored", groups,
+                   time.perf_counter() - start))
+    return 0
+
+
 def _cmd_generate(args) -> int:
+    rc = _generate(args)
+    if rc == 0 and args.materialize and not args.dry_run:
+        from mmdl.pipeline.products import materialize
+
+        for seed in _seeds(args.seeds if args.seeds is not None else str(args.seed)):
+            _say(f"seed {seed}: materialised in {materialize(args.root, args.release, seed)}")
+    return rc
+
+
+def _generate(args) -> int:
     bulk = (args.seeds is not None or args.workers is not None or args.scheduler or args.slurm
             or args.dry_run or args.slurm_config)
     if not bulk:  # one seed, in this process, no cluster, under the seed's lease as bulk jobs take it
@@ -610,6 +635,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="release to write (default mmdl); one release per model keeps several models' "
                         "realizations side by side (docs/data-model.md)")
     p.add_argument("--force", action="store_true", help="regenerate committed seeds")
+    p.add_argument("--materialize", action="store_true",
+                   help="also store the 21 maps computed on read (as `mmdl materialize`), for plain zarr "
+                        "clients (default: only the 8 base fields)")
     p.add_argument("--wait", action="store_true",
                    help="one seed: wait while another run generates it (default: exit 75 naming that run)")
     p.add_argument("--lease-timeout", type=float, default=120.0,
@@ -655,6 +683,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--component")
     p.add_argument("--frequency", type=int)
     p.add_argument("--pixelization", choices=("car", "healpix"))
+    p.add_argument("--model", help="only the realizations of this model (the catalogue's model facet)")
     p.add_argument("--products", action="store_true", help="one line per product map")
     p.set_defaults(func=_cmd_ls)
 
@@ -688,6 +717,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coord", default="equatorial", choices=("equatorial", "galactic"),
                    help="frame of the target map")
     p.set_defaults(func=_cmd_convert)
+
+    p = progressive(rooted(sub.add_parser(
+        "materialize", help="store the maps computed on read (tsz, cib, radio at every frequency, the "
+                            "totals) as ordinary arrays, for plain zarr clients")))
+    p.add_argument("--seeds", "--seed", dest="seeds", required=True, help="e.g. 0 or 0-9")
+    p.add_argument("--release", default="mmdl")
+    p.add_argument("--force", action="store_true", help="rewrite groups already materialised")
+    p.set_defaults(func=_cmd_materialize)
 
     p = rooted(sub.add_parser("verify", help="check every stored shard against its checksums; exit 1 "
                                              "listing the bad products"))

@@ -1,0 +1,197 @@
+"""Maps computed on read (issue 18 item 4): a realization stores its 8 base fields; the other 21 of
+the 29 maps are computed on read, bit-identical to the materialised ones, chunk by chunk."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import scipy.constants as const
+import zarr
+from astropy.io import fits
+from pixell import enmap
+from skies import realization_maps, tiny_calibration, tiny_model_and_preset
+
+import mmdl
+from mmdl import cutouts, products
+from mmdl.catalog import commit, open_catalog, records
+from mmdl.cli import main
+from mmdl.interchange import export_seed
+from mmdl.pipeline.products import materialize
+from mmdl.pipeline.run import generate
+from mmdl.readers.derived import DERIVATION_ATTR, chunk_pixel_area, derivation_record, sources_chunk
+from mmdl.sky.spectral_index import chunk_indices, spectral_index_table
+from mmdl.sky.tsz import tsz_ratio
+from mmdl.sky.units import T_CMB_K
+from mmdl.store import STAGING, GroupWriter, MapGeometry, group_path
+
+SEED = 3
+BASE_ARRAYS = {"kappa", "ksz", "cmb", "tsz_148", "cib_148", "radio_148"}
+FULL_ARRAYS = {"tsz", "cib", "radio", "total"}
+
+
+def arrays_of(root, seed=SEED):
+    names = set(zarr.open_group(str(group_path(root, "mmdl", seed, "car")), mode="r").array_keys())
+    return names - {"dec", "ra", "freq"}
+
+
+def every_map(root, seed=SEED) -> dict:
+    return {p.key: mmdl.open_product(seed, p.component, p.frequency, stokes=p.stokes, root=root).values
+            for p in products.PRODUCTS}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Seed 3 of the tiny calibrated model: base-only (``generate``'s default), and a copy materialised."""
+    base = tmp_path_factory.mktemp("derived")
+    model, preset = tiny_model_and_preset(base, tiny_calibration())
+    generate(SEED, preset=preset, root=base / "base", model=model, progress=False)
+    shutil.copytree(base / "base", base / "mat")
+    materialize(base / "mat", "mmdl", SEED)
+    return {"base": base / "base", "mat": base / "mat", "tmp": base}
+
+
+def test_generate_stores_the_eight_base_fields_and_the_catalogue_lists_the_29(runs):
+    assert arrays_of(runs["base"]) == BASE_ARRAYS  # kappa, ksz, cmb T/Q/U, tsz/cib/radio at 148: 8 maps
+    assert arrays_of(runs["mat"]) == BASE_ARRAYS | FULL_ARRAYS
+    for root in (runs["base"], runs["mat"]):
+        df = open_catalog(root).df
+        maps = df[df.derived_from.isna()]
+        assert len(maps) == 29 and len(df) == 30  # and y
+        assert ({(r.component, r.frequency, r.stokes) for r in maps.itertuples()}
+                == {(p.component, p.frequency or "none", p.stokes or "none") for p in products.PRODUCTS})
+    df = open_catalog(runs["base"]).df
+    assert int(df[df.derived_from.isna()].on_read.sum()) == 21
+    assert not open_catalog(runs["mat"]).df[lambda d: d.derived_from.isna()].on_read.any()
+
+
+def test_maps_computed_on_read_equal_the_materialised_ones_bit_for_bit(runs):
+    lazy, stored = every_map(runs["base"]), every_map(runs["mat"])
+    group = zarr.open_group(str(group_path(runs["mat"], "mmdl", SEED, "car")), mode="r")
+    for p in products.PRODUCTS:
+        assert lazy[p.key].dtype == np.float32
+        assert np.array_equal(lazy[p.key], stored[p.key]), p.key
+        if p.frequency is not None:  # what a plain zarr client reads
+            raw = group[p.component][products.FREQUENCIES_GHZ.index(p.frequency)]
+            assert np.array_equal(raw, lazy[p.key]), p.key
+    assert np.array_equal(mmdl.open_product(SEED, "y", root=runs["base"]).values,
+                          mmdl.open_product(SEED, "y", root=runs["mat"]).values)
+
+
+def test_tsz_scales_by_the_analytic_f_x_ratio_and_totals_are_the_sums_of_their_parts(runs):
+    maps = every_map(runs["base"])
+
+    def f(nu_ghz):  # non-relativistic tSZ spectral function, from CODATA constants
+        x = const.h * nu_ghz * 1e9 / (const.k * T_CMB_K)
+        return x / np.tanh(x / 2) - 4
+
+    t148 = maps["tsz_148"]
+    assert np.count_nonzero(t148) > 1000
+    for nu in products.FREQUENCIES_GHZ:
+        assert tsz_ratio(nu) == pytest.approx(f(nu) / f(148), rel=1e-12)
+        np.testing.assert_array_equal(maps[f"tsz_{nu:03d}"], t148 * np.float32(f(nu) / f(148)))
+        parts = [maps["cmb_T"], maps["ksz"], maps[f"tsz_{nu:03d}"], maps[f"cib_{nu:03d}"],
+                 maps[f"radio_{nu:03d}"]]
+        total = parts[0] + parts[1] + parts[2] + parts[3] + parts[4]
+        np.testing.assert_array_equal(maps[f"total_{nu:03d}"], total)
+        for comp in products.SOURCE_MAPS:
+            assert maps[f"{comp}_{nu:03d}"].min() >= 0, (comp, nu)
+            # a source is where it is at 148 GHz, at every frequency but where the flux cut drops it
+            assert not np.any(maps[f"{comp}_{nu:03d}"][maps[f"{comp}_148"] == 0])
+    assert f(217) == pytest.approx(0, abs=0.02)  # the null near 217 GHz (a sanity check of f itself)
+
+
+def test_a_chunk_computed_alone_equals_that_region_of_the_full_map(runs):
+    root = runs["base"]
+    rec = json.loads(json.dumps(dict(zarr.open_group(str(group_path(root, "mmdl", SEED, "car"))).attrs)))
+    geom = MapGeometry.from_attrs(rec["geometry"])
+    ny, nx = geom.chunks()
+    assert geom.shape[1] // nx == 2  # two chunks per row at 16'
+    for comp in ("cib", "radio", "tsz", "total"):
+        da = mmdl.open_product(SEED, comp, 90, root=root)
+        assert da.data.chunks == ((ny,), (nx, nx))  # one dask task per store chunk
+        whole = da.values
+        alone = da.data.blocks[0, 1].compute()
+        np.testing.assert_array_equal(alone, whole[:, nx:])
+    # the block function itself, on the stored 148 GHz chunk: the draws keyed by (seed, cib, chunk)
+    base = mmdl.open_product(SEED, "cib", 148, root=root).values[:, nx:]
+    area = chunk_pixel_area(geom, slice(0, ny))
+    got = sources_chunk("cib", base, 90, (0, 1), area, rec[DERIVATION_ATTR])
+    np.testing.assert_array_equal(got, mmdl.open_product(SEED, "cib", 90, root=root).values[:, nx:])
+    # a cutout inside the second chunk column builds no task of the first
+    cut = cutouts.cutout(mmdl.open_product(SEED, "cib", 90, root=root), box=(100, 120, -10, 10))
+    np.testing.assert_array_equal(cut.values, cutouts.cutout(
+        mmdl.open_product(SEED, "cib", 90, root=runs["mat"]), box=(100, 120, -10, 10)).values)
+
+
+def test_materialize_is_idempotent_and_leaves_nothing_on_failure(runs):
+    root = runs["tmp"] / "again"
+    shutil.copytree(runs["base"], root)
+    path = group_path(root, "mmdl", SEED, "car")
+    before = records(root)
+
+    def fail(_):
+        raise RuntimeError("killed mid-way")
+
+    with pytest.raises(RuntimeError, match="killed"):
+        materialize(root, "mmdl", SEED, progress=fail)
+    assert arrays_of(root) == BASE_ARRAYS and records(root) == before  # the old group, whole
+    assert not [p for p in (root / "store" / STAGING).iterdir() if p.suffix == ".zarr"]
+    assert main(["materialize", "--root", str(root), "--seed", str(SEED), "--no-progress"]) == 0
+    assert arrays_of(root) == BASE_ARRAYS | FULL_ARRAYS
+    stamp = (path / "zarr.json").stat().st_mtime_ns
+    assert materialize(root, "mmdl", SEED) == path  # already materialised: untouched
+    assert (path / "zarr.json").stat().st_mtime_ns == stamp
+    assert main(["verify", "--root", str(root)]) == 0
+    assert main(["verify", "--root", str(runs["base"])]) == 0
+
+
+def test_export_writes_the_29_maps_and_y_as_fits(runs, tmp_path):
+    files = export_seed(runs["base"], SEED, tmp_path)
+    names = {p.reference_filename(SEED) for p in products.PRODUCTS}
+    assert len(files) == 30 and {f.name for f in files} >= names
+    for key in ("cib_090", "total_030", "tsz_350"):
+        p = products.by_key(key)
+        want = mmdl.open_product(SEED, p.component, p.frequency, root=runs["base"]).values
+        with fits.open(tmp_path / f"{SEED:05d}" / p.reference_filename(SEED)) as hdul:  # astropy
+            assert hdul[0].header["PRODUCT"] == key
+            np.testing.assert_array_equal(hdul[0].data, want)
+        path = tmp_path / f"{SEED:05d}" / p.reference_filename(SEED)
+        np.testing.assert_array_equal(enmap.read_map(str(path)), want)
+
+
+def _base_group(root, seed, mode, tables, cut):
+    """A base-only group of the 16' test sky with the ``derivation`` of ``mode``/``tables``/``cut``."""
+    maps, shape, wcs = realization_maps(seed)
+    geom = MapGeometry.car(shape, wcs)
+    names = ["kappa", "ksz", "cmb", "tsz_148", "cib_148", "radio_148"]
+    writer = GroupWriter(root, "mmdl", seed, geom, components=names,
+                         attrs={DERIVATION_ATTR: derivation_record(seed, tables, mode, cut)})
+    writer.write("kappa", maps["kappa"])
+    writer.write("ksz", maps["ksz"])
+    for i, s in enumerate("TQU"):
+        writer.write("cmb", maps[f"cmb_{s}"], index=i)
+    for comp in ("tsz", "cib", "radio"):
+        writer.write(f"{comp}_148", maps[f"{comp}_148"])
+    writer.commit()
+    commit(root, "mmdl", seed, "car", components=list(products.COMPONENTS))
+
+
+@pytest.mark.parametrize(("mode", "tables", "cut"), [("reference", "reference", 7.0), ("full", "mmdl", None)])
+def test_both_index_modes_read_equal_to_materialised(tmp_path, mode, tables, cut):
+    _base_group(tmp_path / "a", 5, mode, tables, cut)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    materialize(tmp_path / "b", "mmdl", 5)
+    lazy, stored = every_map(tmp_path / "a", 5), every_map(tmp_path / "b", 5)
+    for key in lazy:
+        assert np.array_equal(lazy[key], stored[key]), key
+    # the draws of one chunk: reference mode reuses one normal per source (alpha = mean + sigma z)
+    alphas = chunk_indices(5, "radio", (0, 1), 1000, tables, mode)
+    mean, cov = spectral_index_table("radio", tables)
+    z = (alphas - mean) / np.sqrt(np.diag(cov))
+    if mode == "reference":
+        np.testing.assert_allclose(z, np.repeat(z[:, :1], 5, axis=1), atol=1e-4)
+    else:
+        assert np.corrcoef(z.T)[0, 4] < 0.99
+    assert not np.array_equal(alphas, chunk_indices(5, "radio", (0, 0), 1000, tables, mode))
+    assert np.array_equal(alphas, chunk_indices(5, "radio", (0, 1), 1000, tables, mode))
