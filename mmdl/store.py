@@ -1,4 +1,4 @@
-"""Zarr v3 stores of realizations: layout, chunking, attributes, staged writes, verification.
+"""Zarr v3 stores of realizations: layout, chunking, codecs, attributes, staged writes, verification.
 
 Layout (``root`` holds ``store/`` and ``catalog/``)::
 
@@ -9,17 +9,24 @@ Layout (``root`` holds ``store/`` and ``catalog/``)::
 
 A CAR array is (..., dec, ra) with square chunks (1080 px = 9 deg at 0.5') and shards of one chunk
 row across the full RA range; a HEALPix (RING) array is (..., pix) with 4^9-pixel chunks and
-64-chunk shards. So a full-sky 0.5' group is ~20 shard files per map. Arrays are float32,
-blosc-lz4 with byte shuffle (fast; point-source maps, mostly zeros, shrink many-fold), then a
-CRC-32C (zarr's ``crc32c`` codec) on every chunk and on every shard index, so any zarr v3 client
-checks each chunk it reads. NaN fill and every chunk written; read through :func:`open_group`, a
-missing chunk or shard raises :class:`MissingChunkError` instead of reading as fill.
-Writes go shard by shard into a staging group; ``commit`` checks every shard against the checksum
-taken when it was written, consolidates the metadata and renames the group into place.
+64-chunk shards. So a full-sky 0.5' group is ~20 shard files per map. Arrays are float32; the
+codec follows the kind of map (:func:`default_codec`): point-source maps (mostly zeros) blosc-lz4
+without shuffle, smooth fields uncompressed (lz4 saves them only 5-19 %); then a CRC-32C (zarr's
+``crc32c`` codec) on every chunk and on every shard index, so any zarr v3 client checks each
+chunk it reads. NaN fill and every chunk written; read through :func:`open_group`, a missing
+chunk or shard raises :class:`MissingChunkError` instead of reading as fill.
+
+Writes go shard by shard into a staging group: :class:`GroupWriter` encodes each shard itself
+(:class:`ShardEncoder`, byte-identical to zarr's sharding codec, chunks in threads), writes it once
+(fsync'd, in a background thread) and records the CRC-32C of the shard file (``shard_crc32c``);
+``commit`` reads every file back against that checksum (no decode), consolidates the metadata and
+renames the group into place. Groups written before (``shard_crc32``: CRC-32 of the decoded data)
+read and verify as before.
 """
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import os
@@ -30,12 +37,16 @@ import time
 import uuid
 import warnings
 import zlib
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import crc32c
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec, Crc32cCodec, ShardingCodec
+from numcodecs.blosc import Blosc
+from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec
+from zarr.registry import register_codec
 from zarr.storage import LocalStore, WrapperStore
 
 from mmdl import __version__, products
@@ -48,8 +59,60 @@ HEALPIX_CHUNK = 4**9
 HEALPIX_SHARD_CHUNKS = 64
 FRAME = "equatorial (ICRS); RA, Dec in degrees"
 WRITER_SUFFIX = ".writer"  # beside a staging group: {"host", "pid", "started"} of its writer
-# every chunk: blosc-lz4 then CRC-32C; the shard index gets zarr's default (bytes, crc32c)
-CHUNK_COMPRESSORS = (BloscCodec(cname="lz4", clevel=1, shuffle="shuffle"), Crc32cCodec())
+# the chunk compressors of each codec choice, before the CRC-32C every chunk gets; the shard index
+# gets zarr's default (bytes, crc32c). lz4 without shuffle: a sparse map's zeros compress best
+# unshuffled (0.12 of raw against 0.23 with shuffle, 2.8x less CPU); smooth fields stay raw
+CODECS = {
+    "none": (),
+    "lz4": (BloscCodec(cname="lz4", clevel=1, shuffle="noshuffle"),),
+    "zstd": (BloscCodec(cname="zstd", clevel=1, shuffle="noshuffle"),),
+    "lz4-shuffle": (BloscCodec(cname="lz4", clevel=1, shuffle="shuffle"),),  # the writer's before
+}
+WRITE_THREADS = min(4, os.cpu_count() or 1)
+PENDING_SHARDS = 2  # encoded shards waiting for the file writer (memory: 2 x 187 MB at 0.5' CAR)
+
+
+def default_codec(component: str) -> str:
+    """The codec of a component's maps: ``lz4`` for point-source maps (``products.SOURCE_MAPS``),
+    ``none`` (CRC-32C only) for the smooth and summed fields."""
+    return "lz4" if component in products.SOURCE_MAPS else "none"
+
+
+def chunk_compressors(codec: str) -> tuple:
+    """zarr ``compressors`` of a codec choice (see ``CODECS``): its compressor, then CRC-32C."""
+    if codec not in CODECS:
+        raise ValueError(f"unknown codec {codec!r}; valid: {', '.join(CODECS)}")
+    return (*CODECS[codec], Crc32cCodec())
+
+
+class FastCrc32cCodec(Crc32cCodec):
+    """zarr's ``crc32c`` codec (same metadata, same bytes) computed by the ``crc32c`` package,
+    which is 2-3x faster than google-crc32c here and releases the GIL; a large chunk's check runs
+    in a worker thread beside the others' reads and decodes. mmdl makes it zarr's ``crc32c``."""
+
+    def _decode_sync(self, chunk_bytes, chunk_spec):
+        data = chunk_bytes.as_numpy_array()
+        inner = data[:-4]
+        stored = bytes(data[-4:])
+        computed = crc32c.crc32c(inner).to_bytes(4, "little")
+        if computed != stored:
+            raise ValueError(f"Stored and computed checksum do not match. Stored: {stored!r}. "
+                             f"Computed: {computed!r}.")
+        return chunk_spec.prototype.buffer.from_array_like(inner)
+
+    async def _decode_single(self, chunk_bytes, chunk_spec):
+        if len(chunk_bytes) < 1 << 20:
+            return self._decode_sync(chunk_bytes, chunk_spec)
+        return await asyncio.to_thread(self._decode_sync, chunk_bytes, chunk_spec)
+
+    def _encode_sync(self, chunk_bytes, chunk_spec):
+        data = chunk_bytes.as_numpy_array()
+        crc = np.frombuffer(crc32c.crc32c(data).to_bytes(4, "little"), np.uint8)
+        return chunk_spec.prototype.buffer.from_array_like(np.concatenate([data, crc]))
+
+
+register_codec("crc32c", FastCrc32cCodec)
+zarr.config.set({"codecs.crc32c": f"{FastCrc32cCodec.__module__}.{FastCrc32cCodec.__qualname__}"})
 
 
 def root_dir(root=None) -> Path:
@@ -189,38 +252,177 @@ def component_axis(component: str) -> tuple[str | None, list]:
 
 
 def shard_checksum(block: np.ndarray) -> str:
-    """CRC-32 (hex) of a shard's float32 bytes in C order: detects damaged or swapped shard data."""
+    """CRC-32 (hex) of a shard's float32 bytes in C order: what groups written before
+    ``shard_crc32c`` recorded (``shard_crc32``); :func:`check_group` checks their decoded shards."""
     data = np.ascontiguousarray(block, dtype=np.float32)
     return f"{zlib.crc32(memoryview(data).cast('B')):08x}"
+
+
+def recorded_checksums(attrs) -> dict[str, str]:
+    """An array's recorded shard checksums: ``shard_crc32c`` (CRC-32C of each shard file, this
+    writer) or ``shard_crc32`` (CRC-32 of each shard's data, groups written before)."""
+    return dict(attrs.get("shard_crc32c") or attrs.get("shard_crc32") or {})
 
 
 def _shard_key(index: int | None, rows: slice) -> str:
     return f"{'-' if index is None else index}:{rows.start}"
 
 
+def _shard_file(path: Path, component: str, index: int | None, row0: int, geometry: MapGeometry) -> Path:
+    """The file of the shard starting at map row (CAR) or pixel (HEALPix) ``row0``."""
+    coords = (() if index is None else (index,)) + (row0 // geometry.shards()[0],)
+    coords += (0,) if geometry.pixelization == "car" else ()
+    return path / component / "c" / "/".join(map(str, coords))
+
+
+def file_crc32c(path: Path) -> str:
+    """CRC-32C (hex) of a file's bytes."""
+    with open(path, "rb") as fh:
+        return f"{crc32c.crc32c(fh.read()):08x}"
+
+
 # ----------------------------------------------------------------------------- writing
+
+_EMPTY = 2**64 - 1  # the sharding index's marker of a chunk not in the shard
+_SHUFFLE = {"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}
+
+
+class ShardEncoder:
+    """The bytes of one shard of a sharded float32 array, as zarr's sharding codec writes them:
+    the inner chunks in order, each (NaN-padded at the array's edge) through the array's codecs
+    (bytes, optional blosc, crc32c), then the index of (offset, nbytes) uint64 pairs and its CRC-32C.
+    Chunks are encoded in the threads of ``pool``; a chunk holding NaN or infinities raises."""
+
+    def __init__(self, arr: zarr.Array):
+        shard = arr.metadata.codecs[0] if arr.metadata.codecs else None
+        if not isinstance(shard, ShardingCodec) or shard.index_location.value != "end":
+            raise ValueError(f"{arr.path}: not an array with shards indexed at the end")
+        inner, index = shard.codecs, shard.index_codecs
+        if not (isinstance(inner[0], BytesCodec) and isinstance(inner[-1], Crc32cCodec)
+                and all(isinstance(c, BloscCodec) for c in inner[1:-1])):
+            raise ValueError(f"{arr.path}: chunk codecs are not (bytes, [blosc], crc32c): {inner}")
+        if not (len(index) == 2 and isinstance(index[0], BytesCodec) and isinstance(index[1], Crc32cCodec)):
+            raise ValueError(f"{arr.path}: shard index codecs are not (bytes, crc32c): {index}")
+        if any(getattr(c.endian, "value", "little") != "little" for c in (inner[0], index[0])):
+            raise ValueError(f"{arr.path}: not little-endian")
+        if arr.dtype != np.float32:
+            raise ValueError(f"{arr.path}: dtype {arr.dtype}, not float32")
+        self.shape, self.chunks, self.shards = arr.shape, arr.chunks, arr.shards
+        self.per_shard = tuple(s // c for s, c in zip(self.shards, self.chunks))
+        if sum(k > 1 for k in self.per_shard) > 1:  # then zarr's Morton order is not C order
+            raise ValueError(f"{arr.path}: shards more than one chunk wide along two axes")
+        blosc = [c for c in shard.codecs if isinstance(c, BloscCodec)]
+        self.blosc = None if not blosc else Blosc(
+            cname=blosc[0].cname.value, clevel=blosc[0].clevel, shuffle=_SHUFFLE[blosc[0].shuffle.value],
+            blocksize=blosc[0].blocksize, typesize=blosc[0].typesize)
+        self.chunk_nbytes = int(np.prod(self.chunks)) * 4
+
+    def _regions(self, coords):
+        """(index position, source slices in the shard's block, destination slices in the chunk)
+        of every chunk of shard ``coords`` that lies in the array."""
+        out = []
+        for pos, local in enumerate(np.ndindex(*self.per_shard)):
+            src, dst = [], []
+            for axis, (sc, lc) in enumerate(zip(coords, local)):
+                start = lc * self.chunks[axis]
+                stop = min(start + self.chunks[axis], self.shape[axis] - sc * self.shards[axis])
+                if stop <= start:
+                    break
+                src.append(slice(start, stop))
+                dst.append(slice(0, stop - start))
+            else:
+                out.append((pos, tuple(src), tuple(dst)))
+        return out
+
+    def _fill(self, chunk: np.ndarray, block: np.ndarray, src, dst) -> None:
+        part = block[src]
+        if part.shape != chunk.shape:
+            chunk.fill(np.nan)
+        chunk[dst] = part
+        if not np.isfinite(chunk[dst]).all():
+            raise ValueError("data holds NaN or infinite values")
+
+    def encode(self, coords: tuple[int, ...], block: np.ndarray, pool: ThreadPoolExecutor) -> np.ndarray:
+        """The shard at shard-grid ``coords`` holding ``block`` (the array's values inside it), uint8."""
+        regions = self._regions(coords)
+        n = len(regions)
+        if self.blosc is None:
+            size = self.chunk_nbytes + 4
+            out = np.empty(n * size + 16 * int(np.prod(self.per_shard)) + 4, np.uint8)
+
+            def put(i):
+                body = out[i * size:i * size + self.chunk_nbytes]
+                self._fill(body.view("<f4").reshape(self.chunks), block, *regions[i][1:])
+                out[(i + 1) * size - 4:(i + 1) * size] = np.frombuffer(
+                    crc32c.crc32c(body).to_bytes(4, "little"), np.uint8)
+
+            list(pool.map(put, range(n)))
+            sizes = [size] * n
+        else:
+            def encode_chunk(i):
+                chunk = np.empty(self.chunks, "<f4")
+                self._fill(chunk, block, *regions[i][1:])
+                data = self.blosc.encode(chunk)
+                return data + crc32c.crc32c(data).to_bytes(4, "little")
+
+            parts = list(pool.map(encode_chunk, range(n)))
+            sizes = [len(p) for p in parts]
+            out = np.empty(sum(sizes) + 16 * int(np.prod(self.per_shard)) + 4, np.uint8)
+            at = 0
+            for p in parts:
+                out[at:at + len(p)] = np.frombuffer(p, np.uint8)
+                at += len(p)
+        index = np.full((int(np.prod(self.per_shard)), 2), _EMPTY, "<u8")
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.uint64)
+        for (pos, _, _), off, nbytes in zip(regions, offsets, sizes):
+            index[pos] = (off, nbytes)
+        end = sum(sizes)
+        out[end:end + index.nbytes] = index.view(np.uint8).ravel()
+        out[-4:] = np.frombuffer(crc32c.crc32c(out[end:-4]).to_bytes(4, "little"), np.uint8)
+        return out
+
+
+def _write_file(path: Path, data: np.ndarray) -> str:
+    """Write ``data`` to ``path`` (fsync'd); returns its CRC-32C (hex)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:
+        fh.write(memoryview(data))
+        fh.flush()
+        os.fsync(fh.fileno())
+    return f"{crc32c.crc32c(data):08x}"
+
 
 class GroupWriter:
     """Write one (release, seed, pixelization) group through staging.
 
     ``write(component, data, index=None, rows=None)`` takes whole shards (``rows`` a slice of the
-    first map axis aligned to the shard shape, default the full map) and records their CRC-32;
-    ``commit()`` verifies every shard, consolidates, renames into place and returns the final path.
+    first map axis aligned to the shard shape, default the full map), encodes them (chunks in
+    threads), and queues each shard file for the background file writer, which records its
+    CRC-32C. ``commit()`` waits for the files, checks each against its checksum, consolidates,
+    renames into place and returns the final path; ``abort()`` drops the staging group.
+
+    ``codecs`` maps a component to a codec of ``CODECS`` (default :func:`default_codec`).
     """
 
     def __init__(self, root, release: str, seed: int, geometry: MapGeometry, attrs: dict | None = None,
-                 components=None, overwrite: bool = False):
+                 components=None, overwrite: bool = False, codecs: dict[str, str] | None = None):
         self.root, self.release, self.seed, self.geometry = root_dir(root), release, int(seed), geometry
         self.final = group_path(root, release, seed, geometry.pixelization)
         if self.final.exists() and not overwrite:
             raise FileExistsError(f"{self.final} is already committed; pass overwrite=True (--force) to "
                                   "replace it")
+        self.components = list(components or products.COMPONENTS)
+        unknown = set(codecs or {}) - set(self.components)
+        if unknown:
+            raise ValueError(f"codecs given for components not in this group: {', '.join(sorted(unknown))}")
+        self.codecs = {c: (codecs or {}).get(c, default_codec(c)) for c in self.components}
+        for codec in self.codecs.values():
+            chunk_compressors(codec)  # an unknown codec raises before anything is written
         staging = self.root / "store" / STAGING
         staging.mkdir(parents=True, exist_ok=True)
         self.path = (staging
                      / f"{release}-{self.seed:05d}-{geometry.pixelization}-{uuid.uuid4().hex[:12]}.zarr")
         self._writer_record = _write_writer_record(self.path)
-        self.components = list(components or products.COMPONENTS)
         self.checksums: dict[str, dict[str, str]] = {c: {} for c in self.components}
         self.group = zarr.open_group(str(self.path), mode="w", zarr_format=3)
         self.group.attrs.update({
@@ -228,8 +430,10 @@ class GroupWriter:
             "geometry": geometry.attrs(), "frame": FRAME, **(attrs or {}),
         })
         self._coordinates()
-        for comp in self.components:
-            self._create(comp)
+        self._encoders = {comp: self._create(comp) for comp in self.components}
+        self._pool = ThreadPoolExecutor(WRITE_THREADS, thread_name_prefix="mmdl-encode")
+        self._io = ThreadPoolExecutor(1, thread_name_prefix="mmdl-write")
+        self._pending: list[tuple[str, str, Future]] = []
 
     def _coordinates(self) -> None:
         for name, (_, values) in self.geometry.coords().items():
@@ -241,7 +445,7 @@ class GroupWriter:
         f[:] = products.FREQUENCIES_GHZ
         f.attrs["units"] = "GHz"
 
-    def _create(self, component: str) -> None:
+    def _create(self, component: str) -> ShardEncoder:
         g = self.geometry
         axis, labels = component_axis(component)
         lead = (len(labels),) if axis else ()
@@ -250,14 +454,15 @@ class GroupWriter:
             component, shape=lead + g.shape, chunks=(1,) * len(lead) + g.chunks(),
             shards=(1,) * len(lead) + g.shards(), dtype="float32", fill_value=np.nan,
             dimension_names=((axis,) if axis else ()) + g.dims, config={"write_empty_chunks": True},
-            compressors=CHUNK_COMPRESSORS,
+            compressors=chunk_compressors(self.codecs[component]),
         )
         arr.attrs.update({"units": spec.units, "long_name": spec.description, "component": component,
                           "stokes": labels if axis == "stokes" else None})
+        return ShardEncoder(arr)
 
     def write(self, component: str, data, index: int | None = None, rows: slice | None = None) -> None:
-        """Write whole shards of one map (``index`` along its freq/stokes axis) and record their
-        checksums."""
+        """Write whole shards of one map (``index`` along its freq/stokes axis); their files and
+        checksums follow in the background (``data`` may be reused once this returns)."""
         if component not in self.checksums:
             raise ValueError(f"component {component!r} is not part of this group "
                              f"({', '.join(self.components)})")
@@ -271,24 +476,41 @@ class GroupWriter:
         if data.shape != want:
             raise ValueError(f"{component}: data of shape {data.shape} for rows {rows.start}:{rows.stop}; "
                              f"need {want}")
-        if not np.isfinite(data).all():
-            raise ValueError(f"{component}: data holds NaN or infinite values")
         axis, labels = component_axis(component)
         if (axis is None) != (index is None) or (axis and not 0 <= index < len(labels)):
             raise ValueError(f"{component}: index must be "
                              f"{'None' if axis is None else f'0..{len(labels) - 1}'}; got {index}")
-        arr = self.group[component]
-        sel = ((index,) if axis else ()) + (rows,)
+        encoder = self._encoders[component]
         for r0 in range(rows.start, rows.stop, sh):
             r1 = min(r0 + sh, g.shape[0])
             block = data[r0 - rows.start:r1 - rows.start]
-            arr[sel[:-1] + (slice(r0, r1),)] = block
-            self.checksums[component][_shard_key(index, slice(r0, r1))] = shard_checksum(block)
+            file = _shard_file(self.path, component, index, r0, g)
+            coords = tuple(int(p) for p in file.relative_to(self.path / component / "c").parts)
+            try:
+                encoded = encoder.encode(coords, block[None] if axis else block, self._pool)
+            except ValueError as err:
+                raise ValueError(f"{component}: {err}") from None
+            self._wait(PENDING_SHARDS - 1)
+            self._pending.append((component, _shard_key(index, slice(r0, r1)),
+                                  self._io.submit(_write_file, file, encoded)))
+
+    def _wait(self, keep: int) -> None:
+        """Wait until at most ``keep`` shard files are pending; record the checksums of the rest."""
+        while len(self._pending) > keep:
+            component, key, future = self._pending.pop(0)
+            self.checksums[component][key] = future.result()
+
+    def flush(self) -> None:
+        """Wait until every queued shard file is written (a failed write raises here)."""
+        self._wait(0)
 
     def commit(self) -> Path:
-        """Verify every shard, consolidate the metadata, move the group into place."""
+        """Wait for the shard files, check each against the checksum of the bytes encoded for it,
+        consolidate the metadata, move the group into place."""
+        self.flush()
+        self._shutdown()
         for comp in self.components:
-            self.group[comp].attrs["shard_crc32"] = self.checksums[comp]
+            self.group[comp].attrs["shard_crc32c"] = self.checksums[comp]
         verify_group(self.path, self.components)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -303,8 +525,16 @@ class GroupWriter:
         return self.final
 
     def abort(self) -> None:
+        for _comp, _key, future in self._pending:
+            future.exception()  # wait; the failure, if any, is moot
+        self._pending.clear()
+        self._shutdown()
         shutil.rmtree(self.path, ignore_errors=True)
         self._writer_record.unlink(missing_ok=True)
+
+    def _shutdown(self) -> None:
+        self._pool.shutdown()
+        self._io.shutdown()
 
 
 def _write_writer_record(path: Path) -> Path:
@@ -364,9 +594,9 @@ def has_checksums(arr: zarr.Array) -> bool:
 
 
 def digest_of_checksums(shard_crc32: dict, index: int | None = None) -> str:
-    """sha256 (hex, 16 digits) of one map's recorded shard checksums (``shard_crc32`` of its array,
-    map ``index`` along freq/stokes): changes whenever the map's data changes; the key of caches
-    derived from it."""
+    """sha256 (hex, 16 digits) of one map's recorded shard checksums (:func:`recorded_checksums`
+    of its array, map ``index`` along freq/stokes): changes whenever the map's data changes; the
+    key of caches derived from it."""
     prefix = f"{'-' if index is None else index}:"
     sums = sorted((k, v) for k, v in shard_crc32.items() if k.startswith(prefix))
     if not sums:
@@ -377,22 +607,33 @@ def digest_of_checksums(shard_crc32: dict, index: int | None = None) -> str:
 def content_digest(path, component: str, index: int | None = None) -> str:
     """:func:`digest_of_checksums` of one map of the committed group at ``path``."""
     arr = zarr.open_group(str(path), mode="r")[component]
-    return digest_of_checksums(arr.attrs.get("shard_crc32", {}), index)
+    return digest_of_checksums(recorded_checksums(arr.attrs), index)
+
+
+def _check_file(where: str, file: Path, want: str) -> str | None:
+    if not file.is_file():
+        return f"{where} is missing"
+    if file_crc32c(file) != want:
+        return f"{where} does not match its checksum (corrupted)"
+    return None
 
 
 def check_group(path, components=None) -> list[str]:
-    """Every problem of a committed group: shards never written, missing, unreadable (a CRC-32C or
-    decoding failure) or not matching the checksum recorded when they were written. Empty: sound."""
+    """Every problem of a committed group: shards never written, missing, or not matching the
+    checksum recorded when they were written. A group with ``shard_crc32c`` has its shard files
+    checked against them (in threads, no decode); an older one (``shard_crc32``) has every shard
+    decoded (a CRC-32C or decoding failure: unreadable) and its data checked. Empty: sound."""
     try:
         group = open_group(path)
         geom = MapGeometry.from_attrs(group.attrs["geometry"])
     except Exception as err:  # noqa: BLE001 -- any failure to open is the finding
         return [f"{path}: cannot be opened: {err}"]
-    problems = []
+    problems, files = [], []
     stored = (*products.COMPONENTS, *products.OPTIONAL)
     for comp in components or [k for k in group.array_keys() if k in stored]:
         arr = group[comp]
-        sums = arr.attrs.get("shard_crc32", {})
+        sums = recorded_checksums(arr.attrs)
+        of_files = bool(arr.attrs.get("shard_crc32c"))
         axis, labels = component_axis(comp)
         for index in (range(len(labels)) if axis else [None]):
             for sl in geom.shard_slices():
@@ -400,18 +641,25 @@ def check_group(path, components=None) -> list[str]:
                 where = f"{path}: {comp} shard {key}"
                 if key not in sums:
                     problems.append(f"{where} was never written")
-                    continue
-                try:
-                    block = arr[((index,) if axis else ()) + sl]
-                except MissingChunkError:
-                    problems.append(f"{where} is missing")
-                    continue
-                except Exception as err:  # noqa: BLE001 -- a damaged shard fails to decode in many ways
-                    problems.append(f"{where} cannot be read (corrupted): {err}")
-                    continue
-                if shard_checksum(block) != sums[key]:
-                    problems.append(f"{where} does not match its checksum (corrupted)")
+                elif of_files:
+                    files.append((where, _shard_file(Path(path), comp, index, sl[0].start, geom), sums[key]))
+                else:
+                    problems.extend(_check_decoded(arr, where, ((index,) if axis else ()) + sl, sums[key]))
+    with ThreadPoolExecutor(WRITE_THREADS) as pool:
+        problems.extend(p for p in pool.map(lambda f: _check_file(*f), files) if p)
     return problems
+
+
+def _check_decoded(arr: zarr.Array, where: str, selection: tuple, want: str) -> list[str]:
+    try:
+        block = arr[selection]
+    except MissingChunkError:
+        return [f"{where} is missing"]
+    except Exception as err:  # noqa: BLE001 -- a damaged shard fails to decode in many ways
+        return [f"{where} cannot be read (corrupted): {err}"]
+    if shard_checksum(block) != want:
+        return [f"{where} does not match its checksum (corrupted)"]
+    return []
 
 
 def verify_group(path, components=None) -> None:

@@ -39,7 +39,7 @@ def test_round_trip_is_exact_and_attributes_are_complete(sky):
     arr = g["tsz"]
     assert arr.shape == (6,) + shape and arr.dtype == np.float32
     assert arr.metadata.dimension_names == ("freq", "dec", "ra")
-    assert len(arr.attrs["shard_crc32"]) == 6 * 1  # one 675-row shard per frequency at 16'
+    assert len(arr.attrs["shard_crc32c"]) == 6 * 1  # one 675-row shard per frequency at 16'
 
 
 def test_plain_xarray_opens_the_store(sky):

@@ -16,9 +16,19 @@ from skies import write_realization
 from zarr.codecs import BloscCodec, Crc32cCodec, ShardingCodec
 
 import mmdl
+from mmdl import products
 from mmdl.cli import main
 from mmdl.readers.zarr_group import UncheckedStoreWarning
-from mmdl.store import STAGING, WRITER_SUFFIX, MissingChunkError, clean, group_path, has_checksums
+from mmdl.store import (
+    STAGING,
+    WRITER_SUFFIX,
+    MapGeometry,
+    MissingChunkError,
+    clean,
+    group_path,
+    has_checksums,
+    shard_checksum,
+)
 
 
 @pytest.fixture
@@ -36,8 +46,11 @@ def test_every_chunk_and_shard_index_carries_crc32c(stored):
     arr = zarr.open_group(str(path), mode="r")["tsz"]
     shard = arr.metadata.codecs[0]
     assert isinstance(shard, ShardingCodec) and has_checksums(arr)
-    assert [type(c) for c in shard.codecs][-1] is Crc32cCodec  # last: it covers the compressed bytes
+    assert isinstance(shard.codecs[-1], Crc32cCodec)  # last: it covers the compressed bytes
     assert any(isinstance(c, Crc32cCodec) for c in shard.index_codecs)
+    meta = json.loads((path / "tsz" / "zarr.json").read_text())["codecs"][0]["configuration"]
+    assert [c["name"] for c in meta["codecs"]][-1] == "crc32c"  # what any zarr v3 client sees
+    assert [c["name"] for c in meta["index_codecs"]] == ["bytes", "crc32c"]
     # every inner chunk is in the shard: no index entry is the empty marker (2^64 - 1)
     n_inner = int(np.prod([s // c for s, c in zip(arr.shards, arr.chunks)]))
     raw = _shard(path, "tsz", 0, 0, 0).read_bytes()
@@ -91,7 +104,8 @@ def test_verify_lists_the_bad_products_and_exits_one(stored, capsys):
     assert main(["verify", "--root", str(root)]) == 1
     out = capsys.readouterr().out
     assert "BAD mmdl seed 3 car" in out and "radio shard 1:0 is missing" in out
-    assert "cib shard 4:0 cannot be read (corrupted)" in out and "seed 4" not in out.replace("4:0", "")
+    assert "cib shard 4:0 does not match its checksum (corrupted)" in out
+    assert "seed 4" not in out.replace("4:0", "")
     assert main(["verify", "--root", str(root), "--seeds", "4"]) == 0
 
 
@@ -127,10 +141,12 @@ def test_a_committed_writer_leaves_no_record(stored):
     assert not any((root / "store" / STAGING).iterdir())
 
 
-def _rewrite_without_checksums(path):
-    """The group as mmdl wrote it before the checksummed codecs (blosc only), same data and attrs."""
+def _rewrite_as_before(path, compressors):
+    """The group as mmdl's writer before ``shard_crc32c`` wrote it: through zarr with
+    ``compressors``, and ``shard_crc32``, the CRC-32 of each shard's decoded data; same data."""
     old = path.with_name("old.zarr")
     src = zarr.open_group(str(path), mode="r")
+    geom = MapGeometry.from_attrs(src.attrs["geometry"])
     dst = zarr.open_group(str(old), mode="w", zarr_format=3)
     dst.attrs.update(dict(src.attrs))
     for name, arr in src.arrays():
@@ -139,9 +155,14 @@ def _rewrite_without_checksums(path):
             kw = {"shards": arr.shards, "config": {"write_empty_chunks": True}}
         new = dst.create_array(name, shape=arr.shape, chunks=arr.chunks, dtype=arr.dtype,
                                fill_value=arr.fill_value, dimension_names=arr.metadata.dimension_names,
-                               compressors=BloscCodec(cname="lz4", clevel=1, shuffle="shuffle"), **kw)
+                               compressors=compressors if kw else None, **kw)
         new[...] = arr[...]
-        new.attrs.update(dict(arr.attrs))
+        attrs = {k: v for k, v in arr.attrs.items() if k != "shard_crc32c"}
+        if kw:
+            lead = [(i,) for i in range(arr.shape[0])] if arr.ndim == 3 else [()]
+            attrs["shard_crc32"] = {f"{i[0] if i else '-'}:{sl[0].start}": shard_checksum(arr[i + sl])
+                                    for i in lead for sl in geom.shard_slices()}
+        new.attrs.update(attrs)
     zarr.consolidate_metadata(str(old))
     shutil.rmtree(path)
     old.rename(path)
@@ -149,7 +170,7 @@ def _rewrite_without_checksums(path):
 
 def test_stores_written_before_the_checksums_read_with_a_warning(stored):
     root, maps, path = stored
-    _rewrite_without_checksums(path)
+    _rewrite_as_before(path, BloscCodec(cname="lz4", clevel=1, shuffle="shuffle"))
     assert not has_checksums(zarr.open_group(str(path), mode="r")["kappa"])
     with pytest.warns(UncheckedStoreWarning, match="without per-chunk checksums"):
         da = mmdl.open_product(3, "kappa", root=root)
@@ -160,3 +181,23 @@ def test_stores_written_before_the_checksums_read_with_a_warning(stored):
         _shard(path, "kappa", 0, 0).unlink()
         with pytest.raises(MissingChunkError):
             _ = mmdl.open_product(3, "kappa", root=root).values
+
+
+def test_stores_of_the_previous_writer_open_and_verify(stored, capsys):
+    """blosc-lz4 with shuffle and CRC-32C on every map, CRC-32 of the decoded shards recorded."""
+    root, maps, path = stored
+    _rewrite_as_before(path, (BloscCodec(cname="lz4", clevel=1, shuffle="shuffle"), Crc32cCodec()))
+    assert has_checksums(zarr.open_group(str(path), mode="r")["cib"])
+    for p in ("kappa", "cib_090", "cmb_U"):
+        prod = products.by_key(p)
+        np.testing.assert_array_equal(
+            mmdl.open_product(3, prod.component, prod.frequency, stokes=prod.stokes, root=root).values,
+            maps[p])
+    assert main(["verify", "--root", str(root)]) == 0
+    raw = bytearray(_shard(path, "cib", 1, 0, 0).read_bytes())
+    raw[100] ^= 0x10
+    _shard(path, "cib", 1, 0, 0).write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="checksum"):
+        _ = mmdl.open_product(3, "cib", 90, root=root).values
+    assert main(["verify", "--root", str(root)]) == 1
+    assert "cib shard 1:0 cannot be read (corrupted)" in capsys.readouterr().out
