@@ -73,9 +73,11 @@ PENDING_SHARDS = 2  # encoded shards waiting for the file writer (memory: 2 x 18
 
 
 def default_codec(component: str) -> str:
-    """The codec of a component's maps: ``lz4`` for point-source maps (``products.SOURCE_MAPS``),
-    ``none`` (CRC-32C only) for the smooth and summed fields."""
-    return "lz4" if component in products.SOURCE_MAPS else "none"
+    """The codec of a component's maps: ``lz4`` for point-source maps (``products.SOURCE_MAPS``
+    and their base fields, ``products.BASE``), ``none`` (CRC-32C only) for the smooth and summed
+    fields."""
+    kind = products.BASE[component].base_of if component in products.BASE else component
+    return "lz4" if kind in products.SOURCE_MAPS else "none"
 
 
 def chunk_compressors(codec: str) -> tuple:

@@ -67,8 +67,8 @@ def test_shards_are_byte_identical_to_zarrs(tmp_path, layout, codec):
 
 
 def test_codecs_follow_the_kind_of_map_and_plain_zarr_reads_them(tmp_path):
-    assert {default_codec(c) for c in products.SOURCE_MAPS} == {"lz4"}
-    assert {default_codec(c) for c in (*products.SMOOTH_FIELDS, "cmb", "total")} == {"none"}
+    assert {default_codec(c) for c in (*products.SOURCE_MAPS, "cib_148", "radio_148")} == {"lz4"}
+    assert {default_codec(c) for c in (*products.SMOOTH_FIELDS, "tsz_148", "cmb", "total")} == {"none"}
     geom = MapGeometry.car(*geometry.fullsky_geometry(16.0))
     smooth, sparse = _maps(geom, 7)
     w = GroupWriter(tmp_path, "mmdl", 2, geom, components=["kappa", "radio"])
