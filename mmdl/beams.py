@@ -9,7 +9,9 @@ HEALPix RING) and returns a lazy (dask) ``xarray.DataArray`` of the same geometr
   180 deg / res, HEALPix 3 nside - 1);
 - the pixel window: HEALPix ``healpy.pixwin(nside)`` w_l, multiplied into the alm (healpy reads
   it from ``pixel_window_functions/pixel_window_n<nside>.fits``, downloaded once into astropy's
-  cache, or under ``pixwin_datapath``: offline, without the file, ``pixwin=True`` is refused);
+  cache, or under ``pixwin_datapath``); offline, without the file, the temperature window is
+  computed (:func:`healpix_pixel_window`, to ~1e-4 of the table), and Q/U with ``pixwin=True``
+  are refused (the polarized window needs the file);
   CAR pixell's separable Fourier window (``enmap.calc_window``, as ``enmap.apply_window``): the RA
   factor row band by row band, the Dec factor on whole columns.
 
@@ -21,6 +23,8 @@ dimensions (a ``seed`` stack) are observed one by one. ``box`` or ``disc`` cut t
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 
 import dask
@@ -78,11 +82,68 @@ def beam_window(fwhm_arcmin: float, lmax: int, nside: int | None = None, spin: i
     try:
         window = hp.pixwin(nside, pol=True, lmax=lmax, datapath=None if datapath is None else str(datapath))
     except (OSError, ValueError) as err:  # no file and no network (urllib's URLError is an OSError)
-        raise ValueError(f"no HEALPix pixel window for nside {nside}: healpy reads it from "
+        if not spin:
+            return beam * healpix_pixel_window(nside, lmax)
+        raise ValueError(f"no polarized HEALPix pixel window for nside {nside}: healpy reads it from "
                          f"pixel_window_functions/pixel_window_n{nside:04d}.fits (downloaded once into "
-                         f"astropy's cache, or under pixwin_datapath): {err}; observe with pixwin=False "
-                         "or provide the file") from None
+                         f"astropy's cache, or under pixwin_datapath): {err}; only the temperature "
+                         "window is computed without it: observe Q/U with pixwin=False or provide the "
+                         "file") from None
     return beam * window[1 if spin else 0][: lmax + 1]
+
+
+def healpix_pixel_window(nside: int, lmax: int) -> np.ndarray:
+    """The temperature pixel window w_l of HEALPix ``nside``, l = 0..lmax, computed (no file): the
+    pixel average of w_l(p)^2 = <P_l(x_i . x_j)> over pairs of points of pixel p (HEALPix's own
+    definition, Gorski et al. 2005), the points the centres of its 4^k sub-pixels (k = 1, 2, 3)
+    and the result extrapolated to k -> infinity (Richardson, errors ~ 4^-k and 16^-k); pixels of
+    the two kinds of base pixel (polar, equatorial; the twelve are their rotations and mirrors),
+    up to ``WINDOW_PIXELS`` of each drawn with a fixed seed. Matches HEALPix's tabulated window to
+    1e-7 at l = 1 and 1.3e-4 at l = 4 nside (nside 4); read-only, cached."""
+    w2 = [_sampled_window_sq(int(nside), int(lmax), sub) for sub in (2, 4, 8)]
+    once = [b + (b - a) / 3 for a, b in itertools.pairwise(w2)]  # the 1/n term (n = 4^k points)
+    window = np.sqrt(np.maximum(once[1] + (once[1] - once[0]) / 15, 0.0))  # then the 1/n^2 term
+    window.flags.writeable = False
+    return window
+
+
+WINDOW_PIXELS = 4096  # pixels of each base-pixel kind in the computed pixel window
+WINDOW_BINS = 4096  # separation bins of the point pairs (cloud-in-cell)
+
+
+@functools.lru_cache(maxsize=16)
+def _sampled_window_sq(nside: int, lmax: int, sub: int) -> np.ndarray:
+    """Pixel-averaged mean of P_l(cos gamma) over the pairs of ``sub`` x ``sub`` sub-pixel centres."""
+    n, per_face = sub * sub, nside * nside
+    iu, ju = np.triu_indices(n, 1)
+    total = np.zeros(lmax + 1)
+    for face, copies in ((0, 8), (4, 4)):  # north polar (8 with the south's mirrors), equatorial
+        pix = np.arange(per_face)
+        if per_face > WINDOW_PIXELS:
+            pix = np.sort(np.random.default_rng(face).choice(per_face, WINDOW_PIXELS, replace=False))
+        gamma = []
+        for c in range(0, len(pix), 256):
+            nest = (face * per_face + pix[c:c + 256, None]) * n + np.arange(n)
+            v = np.stack(hp.pix2vec(nside * sub, nest.ravel(), nest=True), -1).reshape(-1, n, 3)
+            cos = np.einsum("pik,pjk->pij", v, v)[:, iu, ju].ravel()
+            gamma.append(np.arccos(np.clip(cos, -1.0, 1.0)))
+        gamma = np.concatenate(gamma)
+        top = gamma.max() * (1 + 1e-9)
+        h = (WINDOW_BINS - 1) * gamma / top
+        k = np.minimum(h.astype(np.int64), WINDOW_BINS - 2)
+        f = h - k
+        counts = np.bincount(k, 1 - f, WINDOW_BINS) + np.bincount(k + 1, f, WINDOW_BINS)
+        x = np.cos(np.linspace(0.0, top, WINDOW_BINS))
+        pair_sum = np.empty(lmax + 1)  # sum over pairs of P_l (Bonnet's recursion)
+        p_prev, p = np.ones_like(x), x
+        pair_sum[0] = counts.sum()
+        for ell in range(1, lmax + 1):
+            if ell > 1:
+                p_prev, p = p, ((2 * ell - 1) * x * p - (ell - 1) * p_prev) / ell
+            pair_sum[ell] = counts @ p
+        total += copies * (2 * pair_sum + n * len(pix)) / (n * n * len(pix))  # i != j twice, i = j once
+    return total / 12
+
 
 
 def _fullsky_geometry(da: xr.DataArray) -> MapGeometry:

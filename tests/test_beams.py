@@ -9,7 +9,7 @@ import xarray as xr
 from pixell import curvedsky, enmap
 
 import mmdl
-from mmdl.beams import ARCMIN, beam_window, observe
+from mmdl.beams import ARCMIN, beam_window, healpix_pixel_window, observe
 from mmdl.geometry import fullsky_geometry
 from mmdl.store import MapGeometry
 
@@ -56,10 +56,10 @@ def test_point_source_has_the_beams_fwhm_and_peak():
     assert v.sum() * hp.nside2pixarea(nside) == pytest.approx(flux, rel=1e-4)
 
 
-def healpy_pixwin(nside, lmax):
-    """healpy's pixel window, or None where healpy cannot fetch its file (offline)."""
+def healpy_pixwin(nside, lmax, pol=False):
+    """healpy's tabulated pixel window, or None where healpy cannot fetch its file (offline)."""
     try:
-        return hp.pixwin(nside, lmax=lmax)
+        return hp.pixwin(nside, lmax=lmax, pol=pol)
     except OSError:
         return None
 
@@ -67,17 +67,55 @@ def healpy_pixwin(nside, lmax):
 @pytest.mark.parametrize("pixwin", [False, True])
 def test_healpix_power_ratio_is_beam_times_pixel_window_squared(pixwin):
     lmax = 2 * NSIDE
-    window = healpy_pixwin(NSIDE, lmax) if pixwin else np.ones(lmax + 1)
+    window = np.ones(lmax + 1)
+    if pixwin:  # healpy's table where it can be had, else the computed window (as observe does)
+        table = healpy_pixwin(NSIDE, lmax)
+        window = healpix_pixel_window(NSIDE, lmax) if table is None else table
     m = hp.alm2map(random_alm(lmax), NSIDE)  # band-limited at 2 nside: healpy's analysis is exact there
-    if window is None:
-        with pytest.raises(ValueError, match="no HEALPix pixel window for nside 128"):
-            observe(healpix_da(m), 40.0, pixwin=True)
-        pytest.skip("healpy cannot fetch the nside-128 pixel window here (offline): refusal checked")
     out = observe(healpix_da(m), 40.0, pixwin=pixwin).values
     ratio = hp.anafast(out, lmax=lmax, iter=3) / hp.anafast(m, lmax=lmax, iter=3)
     expect = (hp.gauss_beam(40.0 * ARCMIN, lmax=lmax) * window) ** 2
     top = 3 * NSIDE // 2  # healpy's iterated analysis is accurate to 1e-4 up to here
     np.testing.assert_allclose(ratio[2:top], expect[2:top], rtol=1e-3)
+
+
+# HEALPix's tabulated temperature window of nside 4 (pixel_window_n0004.fits) at l = 1 and 16, as
+# printed by Healpix.jl's pixwin(4) docstring
+NSIDE4_TABLE = {1: 0.9942340766588788, 16: 0.4222841034207188}
+
+
+def test_computed_pixel_window_matches_healpix_tables():
+    w = healpix_pixel_window(4, 16)
+    assert w[0] == pytest.approx(1.0, abs=1e-12)
+    assert w[1] == pytest.approx(NSIDE4_TABLE[1], rel=1e-6)
+    assert w[16] == pytest.approx(NSIDE4_TABLE[16], rel=3e-4)
+    assert np.all(np.diff(w) < 0)
+    table = healpy_pixwin(NSIDE, 4 * NSIDE)
+    if table is not None:  # the whole table, where healpy can fetch it
+        np.testing.assert_allclose(healpix_pixel_window(NSIDE, 4 * NSIDE), table, rtol=3e-4)
+
+
+def test_computed_pixel_window_is_the_response_to_pixel_averaging():
+    """The cross spectrum of a map averaged over each nside-64 pixel (healpy's ud_grade of the
+    map at nside 1024: 256 sub-pixels) with the map's own alm, over its C_l: w_l (binned by 16)."""
+    nside, lmax = 64, 128
+    alm = random_alm(lmax, seed=11)
+    averaged = hp.ud_grade(hp.alm2map(alm, 16 * nside, lmax=lmax), nside)
+    got = hp.alm2cl(hp.map2alm(averaged, lmax=lmax, iter=3), alm)[2:] / hp.alm2cl(alm)[2:]
+    w = healpix_pixel_window(nside, lmax)[2:]
+    bins = np.arange(0, len(got) - 15, 16)
+    np.testing.assert_allclose(np.add.reduceat(got, bins)[:-1], np.add.reduceat(w, bins)[:-1], rtol=2e-3)
+
+
+def test_polarized_window_offline_is_refused_not_guessed():
+    qu = np.zeros((2, 12 * NSIDE**2), np.float32)
+    da = xr.concat([healpix_da(qu[0], name="cmb").assign_coords(stokes="Q"),
+                    healpix_da(qu[1], name="cmb").assign_coords(stokes="U")], dim="stokes")
+    if healpy_pixwin(NSIDE, 10, pol=True) is None:
+        with pytest.raises(ValueError, match="no polarized HEALPix pixel window for nside 128"):
+            observe(da, 40.0, pixwin=True)
+    else:
+        np.testing.assert_array_equal(observe(da, 40.0, pixwin=True).values, 0.0)
 
 
 def test_car_beam_and_pixell_window():
