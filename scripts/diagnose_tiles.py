@@ -12,7 +12,9 @@ split of the primary patches (the mock sky the model was trained on), per channe
   64 px x 4' has l = 42 |k|), network over mock;
 - the cross-correlation coefficient with the tile's own kappa per |k| bin;
 - the grid-axis power R of single tiles (``mmdl.stats.anisotropy.axis_power_ratio``; ~1 isotropic);
-- the scatter of the tile means and the fraction of non-zero pixels.
+- the scatter of the tile means, the fraction of non-zero pixels, pixel quantiles (``QUANTILES``)
+  and the 1-D Wasserstein distance of the pixel values in network units (``pdf_w1``: what
+  ``mmdl.train.wgan.pdf_loss`` trains on).
 
 A trainer checkpoint (``--pixgan-checkpoint`` / ``--vaegan-checkpoint``) replaces the model's weights,
 so a training run can be looked at while it runs. Figures: docs/validation.md.
@@ -27,6 +29,7 @@ import json
 import numpy as np
 import torch
 import zarr
+from scipy.stats import wasserstein_distance
 
 from mmdl.nets.checkpoint import load
 from mmdl.nets.inference import TileInference
@@ -37,6 +40,7 @@ from mmdl.stats.anisotropy import axis_power_ratio
 from mmdl.train.recipe import gaussian_kappa_patches
 
 K_EDGES = (0.5, 1.5, 2.5, 3.5, 5.5, 8.5, 13.5, 21.5, 32.0)
+QUANTILES = (0.001, 0.01, 0.1, 0.5, 0.9, 0.99, 0.999)
 
 
 def binned_cross(a: np.ndarray, b: np.ndarray, edges=K_EDGES) -> np.ndarray:
@@ -59,8 +63,17 @@ def tile_statistics(x: np.ndarray, n_axis: int = 256) -> dict:
         out[c] = {"power": p.tolist(), "r": (binned_cross(x[:, i], x[:, 0]) / np.sqrt(p * pk)).tolist(),
                   "axis_power": float(np.mean([axis_power_ratio(t) for t in x[:n_axis, i]])),
                   "tile_mean_std": float(x[:, i].mean(axis=(1, 2)).std()),
-                  "nonzero": float((x[:, i] != 0).mean())}
+                  "nonzero": float((x[:, i] != 0).mean()),
+                  "quantiles": np.quantile(x[:, i], QUANTILES).tolist()}
     return out
+
+
+def pixel_w1(truth: np.ndarray, net: np.ndarray, table) -> dict:
+    """Per channel: the 1-D Wasserstein distance of the pixel values of (N, 5, T, T) physical tiles
+    in network units (``normalization`` table ``table``)."""
+    return {c: float(wasserstein_distance(normalize(truth[:, i], c, table).ravel(),
+                                          normalize(net[:, i], c, table).ravel()))
+            for i, c in enumerate(NETWORK_CHANNELS)}
 
 
 def network_tiles(model_dir, n: int, pixgan_ckpt=None, vaegan_ckpt=None, seed: int = 777) -> np.ndarray:
@@ -88,11 +101,15 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     truth = np.asarray(zarr.open_array(f"{args.patches}/test", mode="r")[: args.n]).astype(float)
     net = network_tiles(args.model, len(truth), args.pixgan_checkpoint, args.vaegan_checkpoint)
-    rec = {"k_edges": list(K_EDGES), "mock": tile_statistics(truth), "network": tile_statistics(net)}
+    w1 = pixel_w1(truth, net, load_model(args.model, calibration=False).normalization)
+    rec = {"k_edges": list(K_EDGES), "quantiles": list(QUANTILES), "mock": tile_statistics(truth),
+           "network": tile_statistics(net), "pdf_w1": w1}
     for c in NETWORK_CHANNELS:
         m, n = rec["mock"][c], rec["network"][c]
         print(f"{c:>6}: R mock {m['axis_power']:.2f} network {n['axis_power']:.2f}; "
-              f"non-zero {m['nonzero']:.3f} / {n['nonzero']:.3f}")
+              f"non-zero {m['nonzero']:.3f} / {n['nonzero']:.3f}; W1 (network units) {w1[c]:.3f}")
+        print(f"        quantiles {QUANTILES}: mock {np.round(m['quantiles'], 3)}")
+        print(f"                          network {np.round(n['quantiles'], 3)}")
         print(f"        P network/mock {np.round(np.array(n['power']) / np.array(m['power']), 2)}")
         print(f"        r mock         {np.round(m['r'], 2)}")
         print(f"        r network      {np.round(n['r'], 2)}")
