@@ -126,6 +126,7 @@ def test_sources_between_frequencies_follow_the_log_log_interpolation(mock_root)
 
 def test_bad_input_is_refused(two_seeds):
     root, _ = two_seeds
+    before = sorted(root.rglob("*"))
     with pytest.raises(ValueError, match="serves cmb, ksz, tsz, cib, radio"):
         Component("dust", seed=0, root=root, nside=NSIDE)
     with pytest.raises(ValueError, match="serves"):
@@ -145,6 +146,7 @@ def test_bad_input_is_refused(two_seeds):
         comp.get_emission(148)
     with pytest.raises(AssertionError, match="same NSIDE"):
         pysm3.Sky(nside=2 * NSIDE, component_objects=[comp])
+    assert sorted(root.rglob("*")) == before  # nothing written (no conversion, no alm cache)
 
 
 @pytest.fixture(scope="module")
