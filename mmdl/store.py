@@ -344,13 +344,21 @@ class ShardEncoder:
         if not np.isfinite(chunk[dst]).all():
             raise ValueError("data holds NaN or infinite values")
 
-    def encode(self, coords: tuple[int, ...], block: np.ndarray, pool: ThreadPoolExecutor) -> np.ndarray:
-        """The shard at shard-grid ``coords`` holding ``block`` (the array's values inside it), uint8."""
+    def encode_size(self) -> int:
+        """Bytes of an uncompressed shard (codec ``none``): every chunk, its CRC-32C, the index."""
+        n = int(np.prod(self.per_shard))
+        return n * (self.chunk_nbytes + 4) + 16 * n + 4
+
+    def encode(self, coords: tuple[int, ...], block: np.ndarray, pool: ThreadPoolExecutor,
+               out: np.ndarray | None = None) -> list:
+        """The shard at shard-grid ``coords`` holding ``block`` (the array's values inside it), as
+        the buffers to write one after the other; ``out`` (uint8, :meth:`encode_size` bytes) is
+        filled and returned for an uncompressed shard (a buffer to reuse: no fresh pages)."""
         regions = self._regions(coords)
         n = len(regions)
         if self.blosc is None:
             size = self.chunk_nbytes + 4
-            out = np.empty(n * size + 16 * int(np.prod(self.per_shard)) + 4, np.uint8)
+            out = np.empty(self.encode_size(), np.uint8) if out is None else out
 
             def put(i):
                 body = out[i * size:i * size + self.chunk_nbytes]
@@ -360,6 +368,7 @@ class ShardEncoder:
 
             list(pool.map(put, range(n)))
             sizes = [size] * n
+            parts = [out[:n * size]]
         else:
             def encode_chunk(i):
                 chunk = np.empty(self.chunks, "<f4")
@@ -369,29 +378,59 @@ class ShardEncoder:
 
             parts = list(pool.map(encode_chunk, range(n)))
             sizes = [len(p) for p in parts]
-            out = np.empty(sum(sizes) + 16 * int(np.prod(self.per_shard)) + 4, np.uint8)
-            at = 0
-            for p in parts:
-                out[at:at + len(p)] = np.frombuffer(p, np.uint8)
-                at += len(p)
         index = np.full((int(np.prod(self.per_shard)), 2), _EMPTY, "<u8")
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.uint64)
         for (pos, _, _), off, nbytes in zip(regions, offsets, sizes):
             index[pos] = (off, nbytes)
-        end = sum(sizes)
-        out[end:end + index.nbytes] = index.view(np.uint8).ravel()
-        out[-4:] = np.frombuffer(crc32c.crc32c(out[end:-4]).to_bytes(4, "little"), np.uint8)
-        return out
+        tail = index.tobytes()
+        tail += crc32c.crc32c(tail).to_bytes(4, "little")
+        if self.blosc is None and len(parts[0]) + len(tail) == len(out):
+            out[len(parts[0]):] = np.frombuffer(tail, np.uint8)
+            return [out]
+        return [*parts, tail]
 
 
-def _write_file(path: Path, data: np.ndarray) -> str:
-    """Write ``data`` to ``path`` (fsync'd); returns its CRC-32C (hex)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as fh:
-        fh.write(memoryview(data))
-        fh.flush()
-        os.fsync(fh.fileno())
-    return f"{crc32c.crc32c(data):08x}"
+class _ShardFiles:
+    """The background writer of shard files: each written once, fsync'd, read back at once (from
+    the page cache) and its CRC-32C compared with that of the bytes encoded for it. ``submit``
+    returns a future of (CRC-32C hex, size); at most ``PENDING_SHARDS`` wait. Uncompressed shard
+    buffers come from and go back to a free list (``buffer``), so no shard faults in fresh pages."""
+
+    def __init__(self):
+        self._io = ThreadPoolExecutor(1, thread_name_prefix="mmdl-write")
+        self._free: dict[int, list[np.ndarray]] = {}
+        self._readback = np.empty(0, np.uint8)
+
+    def buffer(self, nbytes: int) -> np.ndarray:
+        free = self._free.setdefault(nbytes, [])
+        return free.pop() if free else np.empty(nbytes, np.uint8)
+
+    def submit(self, path: Path, parts: list, reuse: np.ndarray | None) -> Future:
+        return self._io.submit(self._write, path, parts, reuse)
+
+    def _write(self, path: Path, parts: list, reuse: np.ndarray | None) -> tuple[str, int]:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        crc, size = 0, 0
+        with open(path, "wb") as fh:
+            for part in parts:
+                fh.write(part)
+                crc, size = crc32c.crc32c(part, crc), size + len(part)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if reuse is not None:
+            self._free[len(reuse)].append(reuse)
+        if len(self._readback) < size:
+            self._readback = np.empty(size, np.uint8)
+        view = memoryview(self._readback)[:size]
+        with open(path, "rb", buffering=0) as fh:
+            got = fh.readinto(view)
+        if got != size or crc32c.crc32c(view) != crc:
+            raise ValueError(f"{path}: the shard file read back does not match the bytes written")
+        return f"{crc:08x}", size
+
+    def shutdown(self) -> None:
+        self._io.shutdown()
+        self._free.clear()
 
 
 class GroupWriter:
@@ -434,8 +473,9 @@ class GroupWriter:
         self._coordinates()
         self._encoders = {comp: self._create(comp) for comp in self.components}
         self._pool = ThreadPoolExecutor(WRITE_THREADS, thread_name_prefix="mmdl-encode")
-        self._io = ThreadPoolExecutor(1, thread_name_prefix="mmdl-write")
+        self._files = _ShardFiles()
         self._pending: list[tuple[str, str, Future]] = []
+        self._sizes: dict[str, dict[str, int]] = {c: {} for c in self.components}
 
     def _coordinates(self) -> None:
         for name, (_, values) in self.geometry.coords().items():
@@ -488,32 +528,36 @@ class GroupWriter:
             block = data[r0 - rows.start:r1 - rows.start]
             file = _shard_file(self.path, component, index, r0, g)
             coords = tuple(int(p) for p in file.relative_to(self.path / component / "c").parts)
+            self._wait(PENDING_SHARDS - 1)
+            reuse = self._files.buffer(encoder.encode_size()) if encoder.blosc is None else None
             try:
-                encoded = encoder.encode(coords, block[None] if axis else block, self._pool)
+                parts = encoder.encode(coords, block[None] if axis else block, self._pool, reuse)
             except ValueError as err:
                 raise ValueError(f"{component}: {err}") from None
-            self._wait(PENDING_SHARDS - 1)
             self._pending.append((component, _shard_key(index, slice(r0, r1)),
-                                  self._io.submit(_write_file, file, encoded)))
+                                  self._files.submit(file, parts, reuse)))
 
     def _wait(self, keep: int) -> None:
         """Wait until at most ``keep`` shard files are pending; record the checksums of the rest."""
         while len(self._pending) > keep:
             component, key, future = self._pending.pop(0)
-            self.checksums[component][key] = future.result()
+            self.checksums[component][key], self._sizes[component][key] = future.result()
 
     def flush(self) -> None:
         """Wait until every queued shard file is written (a failed write raises here)."""
         self._wait(0)
 
     def commit(self) -> Path:
-        """Wait for the shard files, check each against the checksum of the bytes encoded for it,
-        consolidate the metadata, move the group into place."""
+        """Wait for the shard files (each was read back and checked against the CRC-32C of the
+        bytes encoded for it as it was written), check that every shard is there with its size,
+        record the checksums, consolidate the metadata, move the group into place."""
         self.flush()
         self._shutdown()
+        problems = self._unwritten()
+        if problems:
+            raise ValueError("\n".join(problems))
         for comp in self.components:
             self.group[comp].attrs["shard_crc32c"] = self.checksums[comp]
-        verify_group(self.path, self.components)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             zarr.consolidate_metadata(str(self.path))
@@ -534,9 +578,27 @@ class GroupWriter:
         shutil.rmtree(self.path, ignore_errors=True)
         self._writer_record.unlink(missing_ok=True)
 
+    def _unwritten(self) -> list[str]:
+        """Shards never written, or whose file is gone or has another size than written."""
+        problems = []
+        for comp in self.components:
+            axis, labels = component_axis(comp)
+            for index in (range(len(labels)) if axis else [None]):
+                for sl in self.geometry.shard_slices():
+                    key = _shard_key(index, sl[0])
+                    where = f"{self.path}: {comp} shard {key}"
+                    file = _shard_file(self.path, comp, index, sl[0].start, self.geometry)
+                    if key not in self.checksums[comp]:
+                        problems.append(f"{where} was never written")
+                    elif not file.is_file():
+                        problems.append(f"{where} is missing")
+                    elif file.stat().st_size != self._sizes[comp][key]:
+                        problems.append(f"{where} does not match its checksum (corrupted: size changed)")
+        return problems
+
     def _shutdown(self) -> None:
         self._pool.shutdown()
-        self._io.shutdown()
+        self._files.shutdown()
 
 
 def _write_writer_record(path: Path) -> Path:

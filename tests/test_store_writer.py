@@ -12,7 +12,15 @@ import zarr
 from skies import smooth_map, source_map
 
 from mmdl import geometry, products
-from mmdl.store import CODECS, GroupWriter, MapGeometry, component_axis, default_codec, group_path
+from mmdl.store import (
+    CODECS,
+    GroupWriter,
+    MapGeometry,
+    component_axis,
+    default_codec,
+    group_path,
+    verify_group,
+)
 
 ZARR_CRC32C = {"codecs.crc32c": "zarr.codecs.crc32c_.Crc32cCodec"}  # zarr's own implementation
 
@@ -93,20 +101,30 @@ def test_codecs_follow_the_kind_of_map_and_plain_zarr_reads_them(tmp_path):
     np.testing.assert_array_equal(np.load(tmp_path / "r.npy"), sparse)
 
 
-def test_commit_checks_every_shard_file_against_what_was_encoded(tmp_path):
+def test_commit_and_verify_catch_shard_files_changed_after_writing(tmp_path):
     geom = MapGeometry.car(*geometry.fullsky_geometry(9.0))
     smooth, _ = _maps(geom, 3)
-    w = GroupWriter(tmp_path, "mmdl", 3, geom, components=["ksz"])
+    w = GroupWriter(tmp_path, "mmdl", 3, geom, components=["ksz", "kappa"])
     w.write("ksz", smooth)
-    w.flush()
+    w.write("kappa", smooth)
+    w.flush()  # every file written, read back and checked against the bytes encoded
     shard = w.path / "ksz" / "c" / "1" / "0"  # the second (partial) shard row
-    raw = bytearray(shard.read_bytes())
-    raw[-100] ^= 0x01  # inside the last chunk, after the zarr CRC-32C was computed
-    shard.write_bytes(bytes(raw))
-    with pytest.raises(ValueError, match=r"ksz shard -:1080 does not match its checksum \(corrupted\)"):
+    shard.write_bytes(shard.read_bytes()[:-1])
+    (w.path / "kappa" / "c" / "0" / "0").unlink()
+    with pytest.raises(ValueError, match=r"ksz shard -:1080 does not match its checksum \(corrupted") as err:
         w.commit()
+    assert "kappa shard -:0 is missing" in str(err.value)
     w.abort()
     assert not group_path(tmp_path, "mmdl", 3, "car").exists()
+    w = GroupWriter(tmp_path, "mmdl", 3, geom, components=["ksz"])
+    w.write("ksz", smooth)
+    path = w.commit()
+    verify_group(path)
+    raw = bytearray((path / "ksz" / "c" / "1" / "0").read_bytes())
+    raw[-100] ^= 0x01  # inside the last chunk's data
+    (path / "ksz" / "c" / "1" / "0").write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=r"ksz shard -:1080 does not match its checksum \(corrupted\)"):
+        verify_group(path)
 
 
 def test_writer_rejects_unknown_codecs_and_components(tmp_path):
