@@ -1,5 +1,8 @@
 """WGAN-GP trainer, the recipe at toy size, and calibration of the corrections."""
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +17,7 @@ from mmdl.sky import theory_spectra
 from mmdl.sky.sources import map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train import calibrate
-from mmdl.train.recipe import tsz_curriculum
+from mmdl.train.recipe import RecipeConfig, tsz_curriculum
 from mmdl.train.wgan import (
     Trainer,
     WGANConfig,
@@ -209,6 +212,20 @@ def test_learning_rate_halving_restart(tmp_path):
     recs = tr.fit(64, progress=False)
     events = [r["event"] for r in recs if "event" in r]
     assert len(events) == 1 and tr.lr == pytest.approx(5e-5)
+
+
+def test_demo_recipe_template_carries_the_extra_terms(tmp_path):
+    spec = importlib.util.spec_from_file_location(
+        "train_demo", Path(__file__).resolve().parents[1] / "scripts" / "train_demo.py")
+    train_demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train_demo)
+    path = tmp_path / "recipe.toml"
+    path.write_text(train_demo.RECIPE.format(primary="p.zarr", fresh="f.zarr", s2=1000, s3=2000,
+                                             spectrum=10.0, pdf=150.0, split=0.16))
+    cfg = RecipeConfig.from_toml(path)
+    wc = WGANConfig(**cfg.wgan)
+    assert (wc.spectrum_penalty, wc.pdf_penalty) == (10.0, 150.0)
+    assert cfg.curriculum_split == 0.16 and cfg.samples == {"1": 0, "2": 1000, "3": 2000}
 
 
 def test_tsz_curriculum_takes_the_bottom_fraction():
