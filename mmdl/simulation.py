@@ -133,7 +133,8 @@ def simulate_many(seeds: Iterable[int], preset="demo", patch=None, components=No
     (seed by seed, each seed's patches in order); arguments as :func:`simulate`. Every seed,
     patch and component is checked before the first realization; the model and its networks are
     loaded once, and each seed's input kappa is drawn once for all its patches. ``timings``: a
-    list that receives, per realization, {stage: wall seconds} (``products``: collecting them)."""
+    list that receives, per realization, {stage: {"wall": seconds, "cpu": process CPU seconds,
+    all threads}} (``products``: collecting them)."""
     seeds = [seeds] if isinstance(seeds, int | np.integer) else list(seeds)
     if not seeds:
         raise ValueError("no seeds given")
@@ -167,10 +168,10 @@ def _run(real: Realization, asked: list[str], need: list[str], timings: list | N
     for stage in IN_MEMORY_STAGES:
         if stage == "kappa" and "kappa" in real.workdir.arrays:
             continue
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         STAGE_FUNCTIONS[stage](real, opts)
-        seconds[stage] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+        seconds[stage] = {"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0}
+    t0, c0 = time.perf_counter(), time.process_time()
     geom = output_geometry(real)[2]
     writer = ArrayWriter(geom, need)
     write_shards(real, writer)
@@ -183,7 +184,7 @@ def _run(real: Realization, asked: list[str], need: list[str], timings: list | N
             src = products.by_key(source)
             ds[name] = derive(name, ds[src.component].sel(freq=src.frequency) if src.frequency
                               else ds[src.component])
-    seconds["products"] = time.perf_counter() - t0
+    seconds["products"] = {"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0}
     if timings is not None:
         timings.append(seconds)
     return ds[asked]

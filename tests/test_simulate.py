@@ -80,6 +80,7 @@ def test_a_batch_reuses_the_networks_and_each_seeds_kappa(tiny):
     assert [ds.attrs["seed"] for ds in out] == [4, 4, 5, 5]
     assert [ds.attrs["patch"] for ds in out] == [EQUATOR, WRAPPING] * 2
     assert "kappa" in timings[0] and "kappa" not in timings[1]  # the seed's kappa drawn once
+    assert timings[0]["kappa"]["wall"] > 0 and timings[0]["bands"]["cpu"] > 0
     np.testing.assert_array_equal(out[0]["kappa"].values, first["kappa"].values)
     alone = mmdl.simulate(5, tiny["preset"], WRAPPING, model=tiny["model"])
     for comp in products.COMPONENTS:
