@@ -278,7 +278,7 @@ def write_intake_catalog(root=None) -> Path:
               for key, sub in (df.groupby(["release", "pixelization"]) if len(df) else [])}
     for (release, pix), seeds in groups.items():
         sub = df[(df.release == release) & (df.pixelization == pix)]
-        arrays = sorted(sub["array"].unique())
+        arrays = [*products.COMPONENTS, *products.OPTIONAL, *products.BASE]  # all but one dropped
         url = "{CATALOG_DIR}/../store/" + release + "/{seed:05d}/" + f"{pix}.zarr"
         for (comp, freq, stokes, array), _ in sub.groupby(["component", "frequency", "stokes", "array"],
                                                           sort=False):

@@ -14,7 +14,7 @@ from skies import realization_maps, tiny_calibration, tiny_model_and_preset
 
 import mmdl
 from mmdl import cutouts, products
-from mmdl.catalog import commit, open_catalog, records
+from mmdl.catalog import commit, open_catalog, open_intake_catalog, records
 from mmdl.cli import main
 from mmdl.interchange import export_seed
 from mmdl.pipeline.products import materialize
@@ -195,3 +195,15 @@ def test_both_index_modes_read_equal_to_materialised(tmp_path, mode, tables, cut
         assert np.corrcoef(z.T)[0, 4] < 0.99
     assert not np.array_equal(alphas, chunk_indices(5, "radio", (0, 0), 1000, tables, mode))
     assert np.array_equal(alphas, chunk_indices(5, "radio", (0, 1), 1000, tables, mode))
+
+
+def test_plain_clients_see_the_stored_maps_and_conversions_serve_the_others(runs):
+    for root, n in ((runs["base"], 8), (runs["mat"], 29)):
+        cat = open_intake_catalog(root / "catalog" / "mmdl.yaml")
+        assert len([e for e in cat.entries if e.endswith("_car")]) == n  # intake: the stored maps
+        np.testing.assert_array_equal(cat(seed=SEED)["cib_148_car"].read().values,
+                                      mmdl.open_product(SEED, "cib", 148, root=root).values)
+    for comp in ("cib", "tsz"):  # the pixel and the harmonic route, lazily to HEALPix
+        lazy = mmdl.open_product(SEED, comp, 90, pixelization="healpix", root=runs["base"])
+        stored = mmdl.open_product(SEED, comp, 90, pixelization="healpix", root=runs["mat"])
+        np.testing.assert_array_equal(lazy.values, stored.values)

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 import mmdl
-from mmdl.readers import converted, fits, zarr_group
+from mmdl.readers import converted, fits
 from mmdl.readers.api import open_product
-from mmdl.readers.stored import open_stored, reader_for, seed_rows
+from mmdl.readers.stored import GroupReader, open_stored, reader_for, seed_rows
 
 
 def test_open_product_is_lazy_and_stacks_seeds(two_seeds):
@@ -32,7 +32,7 @@ def test_open_product_errors_name_the_valid_values(two_seeds):
 def test_the_catalogue_rows_pick_the_reader(two_seeds):
     root, maps = two_seeds
     rows = seed_rows(mmdl.open_catalog(root), "mmdl", 0, "tsz")
-    assert len(rows) == 6 and reader_for(rows, "car") is zarr_group and reader_for(rows, "healpix") is None
+    assert len(rows) == 6 and reader_for(rows, "car") is GroupReader and reader_for(rows, "healpix") is None
     assert not fits.can_open(rows, "car")
     da = converted.open_array(root, rows, "tsz", 90, None, "healpix")
     assert da.attrs["converted_from"] == "car" and da.dims == ("pix",)

@@ -60,10 +60,11 @@ FULL = [c.name for c in spec.COMPONENTS.values() if c.name in ON_READ]
 
 
 def frequency_maps(base: dict, fixed: dict, nu: int, geometry: MapGeometry, first_row: int,
-                   derivation: dict) -> dict:
+                   derivation: dict, drawn: dict | None = None) -> dict:
     """Every frequency-axis component at ``nu`` [GHz] on one chunk-aligned row block (whole rows from
     map row ``first_row``): the scaled ones from their 148 GHz ``base`` blocks (component -> float32
-    block), then the totals from them and the ``fixed`` blocks (cmb T as ``cmb``, ksz)."""
+    block), then the totals from them and the ``fixed`` blocks (cmb T as ``cmb``, ksz). ``drawn``:
+    the chunks' spectral indices, kept across the block's frequencies (``sources_block``)."""
     out = {}
     for comp in spec.COMPONENTS.values():
         if comp.name not in BASE_OF:
@@ -74,7 +75,7 @@ def frequency_maps(base: dict, fixed: dict, nu: int, geometry: MapGeometry, firs
         elif comp.scaling == "tsz":
             out[comp.name] = tsz_at(src, nu)
         elif comp.scaling == "spectral_index":
-            out[comp.name] = sources_block(comp.name, src, nu, geometry, first_row, derivation)
+            out[comp.name] = sources_block(comp.name, src, nu, geometry, first_row, derivation, drawn)
         else:
             raise ValueError(f"component {comp.name!r}: unknown scaling {comp.scaling!r} in products.toml")
     at_nu = {**fixed, **out}
@@ -86,9 +87,11 @@ def frequency_maps(base: dict, fixed: dict, nu: int, geometry: MapGeometry, firs
 
 def write_frequency_maps(writer, base: dict, fixed: dict, geometry: MapGeometry, rows: slice,
                          derivation: dict) -> None:
-    """The ``FULL`` arrays' rows ``rows`` (one shard), one frequency at a time."""
+    """The ``FULL`` arrays' rows ``rows`` (one shard), one frequency at a time (each chunk's
+    spectral indices drawn once)."""
+    drawn = {}
     for i, nu in enumerate(spec.FREQUENCIES_GHZ):
-        for name, block in frequency_maps(base, fixed, nu, geometry, rows.start, derivation).items():
+        for name, block in frequency_maps(base, fixed, nu, geometry, rows.start, derivation, drawn).items():
             writer.write(name, block, index=i, rows=rows)
 
 

@@ -31,7 +31,7 @@ import xarray as xr
 from mmdl import products
 from mmdl.geometry import row_pixel_area
 from mmdl.sky import apply_flux_cut, mjy_to_uk, tsz_ratio, uk_to_mjy
-from mmdl.sky.spectral_index import chunk_indices, scale_source_temperature
+from mmdl.sky.spectral_index import chunk_index_at, chunk_indices, index_column, scale_source_temperature
 from mmdl.sky.tsz import tsz_spectral_function
 from mmdl.sky.units import T_CMB_K
 from mmdl.store import MapGeometry, content_digest
@@ -92,9 +92,10 @@ def tsz_at(tsz_148: np.ndarray, nu_ghz: int) -> np.ndarray:
 
 def sources_at(src_148: np.ndarray, nu_ghz: int, alphas: np.ndarray, pixel_area_sr=None,
                flux_cut_mjy: float | None = None) -> np.ndarray:
-    """A 148 GHz source map block [uK_CMB] at ``nu_ghz``; ``alphas`` (n_sources, 5) for its non-zero
-    pixels in C order. With ``flux_cut_mjy`` the cut is re-applied at ``nu_ghz`` (pixels of
-    ``pixel_area_sr`` [sr], broadcast to the block)."""
+    """A 148 GHz source map block [uK_CMB] at ``nu_ghz``; ``alphas`` (n_sources, 5) index vectors,
+    or (n_sources,) their indices at ``nu_ghz``, of its non-zero pixels in C order. With
+    ``flux_cut_mjy`` the cut is re-applied at ``nu_ghz`` (pixels of ``pixel_area_sr`` [sr],
+    broadcast to the block)."""
     out = np.zeros_like(src_148, dtype=np.float32)
     mask = src_148 != 0
     out[mask] = scale_source_temperature(src_148[mask], nu_ghz, alphas)
@@ -112,36 +113,47 @@ def chunk_pixel_area(geometry: MapGeometry, rows: slice):
     return 4 * np.pi / geometry.shape[0]
 
 
-def sources_chunk(component: str, src_148: np.ndarray, nu_ghz: int, chunk, area, derivation: dict):
+def sources_chunk(component: str, src_148: np.ndarray, nu_ghz: int, chunk, area, derivation: dict,
+                  alphas: np.ndarray | None = None):
     """One store chunk (grid indices ``chunk``) of source map ``component`` at ``nu_ghz`` [uK_CMB]
     from its 148 GHz chunk, with the indices of that chunk's sources (``derivation``: the
-    ``derivation`` record; ``area``: its pixels' solid angle [sr], :func:`chunk_pixel_area`)."""
+    ``derivation`` record; ``area``: its pixels' solid angle [sr], :func:`chunk_pixel_area`).
+    ``alphas``: the chunk's (n, 5) :func:`~mmdl.sky.spectral_index.chunk_indices` when already
+    drawn (the same numbers; by default only the column at ``nu_ghz`` is drawn)."""
     src_148 = np.asarray(src_148, np.float32)
     if nu_ghz == products.REFERENCE_FREQUENCY_GHZ:
         return src_148.copy()
-    alphas = chunk_indices(derivation["seed"], component, chunk, int(np.count_nonzero(src_148)),
-                           derivation["spectral_index_tables"], derivation["spectral_index_mode"])
-    return sources_at(src_148, nu_ghz, alphas, area, derivation["flux_cut_mjy"])
+    if alphas is None:
+        alpha = chunk_index_at(derivation["seed"], component, chunk, int(np.count_nonzero(src_148)), nu_ghz,
+                               derivation["spectral_index_tables"], derivation["spectral_index_mode"])
+    else:
+        alpha = alphas[:, index_column(nu_ghz)]
+    return sources_at(src_148, nu_ghz, alpha, area, derivation["flux_cut_mjy"])
 
 
 def sources_block(component: str, src_148: np.ndarray, nu_ghz: int, geometry: MapGeometry, first_row: int,
-                  derivation: dict) -> np.ndarray:
+                  derivation: dict, drawn: dict | None = None) -> np.ndarray:
     """A row block of source map ``component`` at ``nu_ghz`` that starts at chunk-aligned map row
-    ``first_row`` (whole rows): :func:`sources_chunk` on each store chunk inside it."""
-    chunks = geometry.chunks()
+    ``first_row`` (whole rows): :func:`sources_chunk` on each store chunk inside it. ``drawn``: a
+    dict keeping each chunk's index vectors for the block's other frequencies (drawn once)."""
+    size = geometry.chunks()
     out = np.empty(src_148.shape, np.float32)
-    for r0 in range(0, src_148.shape[0], chunks[0]):
-        r1 = min(r0 + chunks[0], src_148.shape[0])
-        rows = slice(first_row + r0, first_row + r1)
+    d = derivation
+    for where in np.ndindex(*(-(-n // c) for n, c in zip(src_148.shape, size))):
+        local = tuple(slice(i * c, (i + 1) * c) for i, c in zip(where, size))
+        rows = slice(first_row + local[0].start, first_row + min(local[0].stop, src_148.shape[0]))
+        index = (rows.start // size[0], *where[1:])
+        block = src_148[local]
+        alphas = None
+        if drawn is not None and nu_ghz != products.REFERENCE_FREQUENCY_GHZ:
+            key = (component, index)
+            if key not in drawn:
+                n = int(np.count_nonzero(block))
+                drawn[key] = chunk_indices(d["seed"], component, index, n, d["spectral_index_tables"],
+                                           d["spectral_index_mode"])
+            alphas = drawn[key]
         area = chunk_pixel_area(geometry, rows)
-        if len(chunks) == 1:
-            out[r0:r1] = sources_chunk(component, src_148[r0:r1], nu_ghz, (rows.start // chunks[0],), area,
-                                       derivation)
-            continue
-        for c0 in range(0, src_148.shape[1], chunks[1]):
-            c1 = min(c0 + chunks[1], src_148.shape[1])
-            out[r0:r1, c0:c1] = sources_chunk(component, src_148[r0:r1, c0:c1], nu_ghz,
-                                              (rows.start // chunks[0], c0 // chunks[1]), area, derivation)
+        out[local] = sources_chunk(component, block, nu_ghz, index, area, d, alphas)
     return out
 
 

@@ -101,13 +101,47 @@ def chunk_rng(seed: int, component: str, chunk) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy))
 
 
+def _chunk_normals(rng: np.random.Generator, n_sources: int, mode: str, columns: int) -> np.ndarray:
+    """The standard normals of one chunk, float32, one row per index column: ``full`` draws row k
+    (the k-th column's own normal of every source, in C order) after rows 0..k-1, so the first k+1
+    rows are the same however many are drawn; ``reference`` draws one row, reused by every column."""
+    if mode not in SPECTRAL_INDEX_MODES:
+        raise ValueError(f"spectral_index_mode = {mode!r}; valid: {', '.join(SPECTRAL_INDEX_MODES)}")
+    return rng.standard_normal((1 if mode == "reference" else columns, int(n_sources)), dtype=np.float32)
+
+
+def _index_column(z: np.ndarray, k: int, mean, cov, mode: str) -> np.ndarray:
+    """Column ``k`` (float32) of the index vectors from the chunk normals ``z``: mean_k + sigma_k z_0
+    (``reference``), or mean_k + sum_{j<=k} L_kj z_j, summed in j order (``full``; L the lower
+    Cholesky factor of ``cov``, so column k needs rows 0..k only)."""
+    if mode == "reference":
+        sigma = np.float32(np.sqrt(np.asarray(cov, float)[k, k]))
+        return np.float32(mean[k]) + z[0] * sigma
+    chol = np.linalg.cholesky(np.asarray(cov, float)).astype(np.float32)
+    alpha = np.full(z.shape[1], np.float32(mean[k]), np.float32)
+    for j in range(k + 1):
+        alpha += z[j] * chol[k, j]
+    return alpha
+
+
 def chunk_indices(seed: int, component: str, chunk, n_sources: int, tables: str = "mmdl",
                   mode: str = "full") -> np.ndarray:
     """Index vectors (n_sources, 5) float32 of the sources of one store chunk (``chunk_rng``), from
-    the ``tables`` ("mmdl" or "reference") by ``mode`` ("full" or "reference")."""
+    the ``tables`` ("mmdl" or "reference") by ``mode`` ("full": the covariance; "reference": one
+    normal per source and the diagonal); column k equals :func:`chunk_index_at` of its frequency."""
     mean, cov = spectral_index_table(component, tables)
-    return draw_spectral_indices(n_sources, component, chunk_rng(seed, component, chunk), mean, cov,
-                                 dtype=np.float32, mode=mode)
+    z = _chunk_normals(chunk_rng(seed, component, chunk), n_sources, mode, len(mean))
+    return np.stack([_index_column(z, k, mean, cov, mode) for k in range(len(mean))], axis=1)
+
+
+def chunk_index_at(seed: int, component: str, chunk, n_sources: int, nu_ghz: int, tables: str = "mmdl",
+                   mode: str = "full") -> np.ndarray:
+    """The indices (n_sources,) float32 at ``nu_ghz`` of the sources of one store chunk, bit-equal to
+    that column of :func:`chunk_indices`, drawing only the normals that column needs."""
+    mean, cov = spectral_index_table(component, tables)
+    k = index_column(nu_ghz)
+    z = _chunk_normals(chunk_rng(seed, component, chunk), n_sources, mode, k + 1)
+    return _index_column(z, k, mean, cov, mode)
 
 
 def index_column(nu_ghz: float) -> int:
@@ -121,7 +155,8 @@ def index_column(nu_ghz: float) -> int:
 
 
 def scale_source_flux(flux_148, nu_ghz: float, alphas: np.ndarray):
-    """Flux at ``nu_ghz`` of sources with ``flux_148`` (any flux unit) and index vectors ``alphas`` (n, 5).
+    """Flux at ``nu_ghz`` of sources with ``flux_148`` (any flux unit) and index vectors ``alphas`` (n, 5)
+    (or (n,): their indices at ``nu_ghz``).
 
     At the reference frequency (148 GHz) the flux is returned unchanged. Computed in the input's
     precision (float32 stays float32).
@@ -130,7 +165,8 @@ def scale_source_flux(flux_148, nu_ghz: float, alphas: np.ndarray):
     flux = flux.astype(np.result_type(flux.dtype, np.float32), copy=False)
     if int(nu_ghz) == REFERENCE_FREQUENCY_GHZ:
         return flux.copy()
-    alpha = np.asarray(alphas)[..., index_column(nu_ghz)]
+    alphas = np.asarray(alphas)
+    alpha = alphas if alphas.ndim == 1 else alphas[..., index_column(nu_ghz)]
     return flux * np.exp(alpha * alpha.dtype.type(np.log(nu_ghz / REFERENCE_FREQUENCY_GHZ)))
 
 
