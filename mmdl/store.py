@@ -16,12 +16,13 @@ without shuffle, smooth fields uncompressed (lz4 saves them only 5-19 %); then a
 chunk it reads. NaN fill and every chunk written; read through :func:`open_group`, a missing
 chunk or shard raises :class:`MissingChunkError` instead of reading as fill.
 
-Writes go shard by shard into a staging group: :class:`GroupWriter` encodes each shard itself
-(:class:`ShardEncoder`, byte-identical to zarr's sharding codec, chunks in threads), writes it once
-(fsync'd, in a background thread) and records the CRC-32C of the shard file (``shard_crc32c``);
-``commit`` reads every file back against that checksum (no decode), consolidates the metadata and
-renames the group into place. Groups written before (``shard_crc32``: CRC-32 of the decoded data)
-read and verify as before.
+Writes go shard by shard into a staging group: :class:`GroupWriter` writes each shard file once
+(:class:`ShardEncoder`: byte-identical to zarr's sharding codec, chunks in threads, the shard never
+whole in memory); a background thread fsyncs it, reads it straight back and checks every chunk
+against the CRC-32C of the bytes encoded (no decode), and records the shard's digest
+(``shard_crc32c``, :func:`_digest`); ``commit`` checks every shard is there, consolidates the
+metadata and renames the group into place. Groups written before (``shard_crc32``: CRC-32 of the
+decoded data) read and verify as before.
 """
 
 from __future__ import annotations
@@ -29,10 +30,12 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
+import mmap
 import os
 import re
 import shutil
 import socket
+import threading
 import time
 import uuid
 import warnings
@@ -69,7 +72,7 @@ CODECS = {
     "lz4-shuffle": (BloscCodec(cname="lz4", clevel=1, shuffle="shuffle"),),  # the writer's before
 }
 WRITE_THREADS = min(4, os.cpu_count() or 1)
-PENDING_SHARDS = 2  # encoded shards waiting for the file writer (memory: 2 x 187 MB at 0.5' CAR)
+PENDING_SHARDS = 2  # shard files written but not yet fsync'd and read back
 
 
 def default_codec(component: str) -> str:
@@ -277,12 +280,6 @@ def _shard_file(path: Path, component: str, index: int | None, row0: int, geomet
     return path / component / "c" / "/".join(map(str, coords))
 
 
-def file_crc32c(path: Path) -> str:
-    """CRC-32C (hex) of a file's bytes."""
-    with open(path, "rb") as fh:
-        return f"{crc32c.crc32c(fh.read()):08x}"
-
-
 # ----------------------------------------------------------------------------- writing
 
 _EMPTY = 2**64 - 1  # the sharding index's marker of a chunk not in the shard
@@ -290,7 +287,7 @@ _SHUFFLE = {"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}
 
 
 class ShardEncoder:
-    """The bytes of one shard of a sharded float32 array, as zarr's sharding codec writes them:
+    """Writes one shard of a sharded float32 array as zarr's sharding codec would, byte for byte:
     the inner chunks in order, each (NaN-padded at the array's edge) through the array's codecs
     (bytes, optional blosc, crc32c), then the index of (offset, nbytes) uint64 pairs and its CRC-32C.
     Chunks are encoded in the threads of ``pool``; a chunk holding NaN or infinities raises."""
@@ -318,6 +315,7 @@ class ShardEncoder:
             cname=blosc[0].cname.value, clevel=blosc[0].clevel, shuffle=_SHUFFLE[blosc[0].shuffle.value],
             blocksize=blosc[0].blocksize, typesize=blosc[0].typesize)
         self.chunk_nbytes = int(np.prod(self.chunks)) * 4
+        self._local = threading.local()  # each encoding thread's scratch chunk
 
     def _regions(self, coords):
         """(index position, source slices in the shard's block, destination slices in the chunk)
@@ -344,103 +342,146 @@ class ShardEncoder:
         if not np.isfinite(chunk[dst]).all():
             raise ValueError("data holds NaN or infinite values")
 
-    def encode_size(self) -> int:
-        """Bytes of an uncompressed shard (codec ``none``): every chunk, its CRC-32C, the index."""
-        n = int(np.prod(self.per_shard))
-        return n * (self.chunk_nbytes + 4) + 16 * n + 4
-
-    def encode(self, coords: tuple[int, ...], block: np.ndarray, pool: ThreadPoolExecutor,
-               out: np.ndarray | None = None) -> list:
-        """The shard at shard-grid ``coords`` holding ``block`` (the array's values inside it), as
-        the buffers to write one after the other; ``out`` (uint8, :meth:`encode_size` bytes) is
-        filled and returned for an uncompressed shard (a buffer to reuse: no fresh pages)."""
+    def write(self, path: Path, coords: tuple[int, ...], block: np.ndarray,
+              pool: ThreadPoolExecutor) -> _Written:
+        """Write the shard at shard-grid ``coords`` holding ``block`` (the array's values inside
+        it) to ``path``: uncompressed chunks each copied into a thread's scratch buffer, checked,
+        checksummed and written at their place (``pwrite``), so the shard is never whole in memory;
+        compressed ones encoded in threads, then written in order. Not yet fsync'd: see
+        :func:`_settle`."""
         regions = self._regions(coords)
         n = len(regions)
-        if self.blosc is None:
-            size = self.chunk_nbytes + 4
-            out = np.empty(self.encode_size(), np.uint8) if out is None else out
-
-            def put(i):
-                body = out[i * size:i * size + self.chunk_nbytes]
-                self._fill(body.view("<f4").reshape(self.chunks), block, *regions[i][1:])
-                out[(i + 1) * size - 4:(i + 1) * size] = np.frombuffer(
-                    crc32c.crc32c(body).to_bytes(4, "little"), np.uint8)
-
-            list(pool.map(put, range(n)))
-            sizes = [size] * n
-            parts = [out[:n * size]]
-        else:
-            def encode_chunk(i):
-                chunk = np.empty(self.chunks, "<f4")
-                self._fill(chunk, block, *regions[i][1:])
-                data = self.blosc.encode(chunk)
-                return data + crc32c.crc32c(data).to_bytes(4, "little")
-
-            parts = list(pool.map(encode_chunk, range(n)))
-            sizes = [len(p) for p in parts]
-        index = np.full((int(np.prod(self.per_shard)), 2), _EMPTY, "<u8")
-        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.uint64)
-        for (pos, _, _), off, nbytes in zip(regions, offsets, sizes):
-            index[pos] = (off, nbytes)
-        tail = index.tobytes()
-        tail += crc32c.crc32c(tail).to_bytes(4, "little")
-        if self.blosc is None and len(parts[0]) + len(tail) == len(out):
-            out[len(parts[0]):] = np.frombuffer(tail, np.uint8)
-            return [out]
-        return [*parts, tail]
-
-
-class _ShardFiles:
-    """The background writer of shard files: each written once, fsync'd, read back at once (from
-    the page cache) and its CRC-32C compared with that of the bytes encoded for it. ``submit``
-    returns a future of (CRC-32C hex, size); at most ``PENDING_SHARDS`` wait. Uncompressed shard
-    buffers come from and go back to a free list (``buffer``), so no shard faults in fresh pages."""
-
-    def __init__(self):
-        self._io = ThreadPoolExecutor(1, thread_name_prefix="mmdl-write")
-        self._free: dict[int, list[np.ndarray]] = {}
-        self._readback = np.empty(0, np.uint8)
-
-    def buffer(self, nbytes: int) -> np.ndarray:
-        free = self._free.setdefault(nbytes, [])
-        return free.pop() if free else np.empty(nbytes, np.uint8)
-
-    def submit(self, path: Path, parts: list, reuse: np.ndarray | None) -> Future:
-        return self._io.submit(self._write, path, parts, reuse)
-
-    def _write(self, path: Path, parts: list, reuse: np.ndarray | None) -> tuple[str, int]:
         path.parent.mkdir(parents=True, exist_ok=True)
-        crc, size = 0, 0
-        with open(path, "wb") as fh:
-            for part in parts:
-                fh.write(part)
-                crc, size = crc32c.crc32c(part, crc), size + len(part)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if reuse is not None:
-            self._free[len(reuse)].append(reuse)
-        if len(self._readback) < size:
-            self._readback = np.empty(size, np.uint8)
-        view = memoryview(self._readback)[:size]
-        with open(path, "rb", buffering=0) as fh:
-            got = fh.readinto(view)
-        if got != size or crc32c.crc32c(view) != crc:
-            raise ValueError(f"{path}: the shard file read back does not match the bytes written")
-        return f"{crc:08x}", size
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            if self.blosc is None:
+                size = self.chunk_nbytes + 4
 
-    def shutdown(self) -> None:
-        self._io.shutdown()
-        self._free.clear()
+                def put(i):
+                    buf = getattr(self._local, "buf", None)
+                    if buf is None:
+                        buf = self._local.buf = np.empty(size, np.uint8)
+                    self._fill(buf[:-4].view("<f4").reshape(self.chunks), block, *regions[i][1:])
+                    crc = crc32c.crc32c(buf[:-4])
+                    buf[-4:] = np.frombuffer(crc.to_bytes(4, "little"), np.uint8)
+                    _pwrite_all(fd, buf, i * size)
+                    return crc
+
+                crcs = list(pool.map(put, range(n)))
+                sizes = [size] * n
+            else:
+                def encode_chunk(i):
+                    chunk = np.empty(self.chunks, "<f4")
+                    self._fill(chunk, block, *regions[i][1:])
+                    data = self.blosc.encode(chunk)
+                    return data, crc32c.crc32c(data)
+
+                parts = list(pool.map(encode_chunk, range(n)))
+                crcs = [crc for _, crc in parts]
+                sizes = [len(data) + 4 for data, _ in parts]
+                at = 0
+                for data, crc in parts:
+                    _pwrite_all(fd, data + crc.to_bytes(4, "little"), at)
+                    at += len(data) + 4
+            offsets = [0, *np.cumsum(sizes)[:-1].tolist()]
+            index = np.full((int(np.prod(self.per_shard)), 2), _EMPTY, "<u8")
+            for (pos, _, _), off, nbytes in zip(regions, offsets, sizes):
+                index[pos] = (off, nbytes)
+            tail = index.tobytes()
+            tail += crc32c.crc32c(tail).to_bytes(4, "little")
+            _pwrite_all(fd, tail, sum(sizes))
+        finally:
+            os.close(fd)
+        return _Written(path, offsets, sizes, crcs, tail)
+
+
+def _pwrite_all(fd: int, data, offset: int) -> None:
+    view = memoryview(data).cast("B")
+    while len(view):
+        done = os.pwrite(fd, view, offset)
+        view, offset = view[done:], offset + done
+
+
+@dataclass(frozen=True)
+class _Written:
+    """A shard file as written: its chunks' offsets, sizes (with their CRC-32C) and CRC-32C, in
+    file order, and its index with the index's CRC-32C (``tail``)."""
+
+    path: Path
+    offsets: list[int]
+    sizes: list[int]
+    crcs: list[int]
+    tail: bytes
+
+    @property
+    def size(self) -> int:
+        return sum(self.sizes) + len(self.tail)
+
+    def digest(self) -> str:
+        return _digest(b"".join(c.to_bytes(4, "little") for c in self.crcs), self.tail)
+
+
+def _digest(chunk_crcs: bytes, tail: bytes) -> str:
+    """The shard checksum recorded in ``shard_crc32c``: CRC-32C (hex) of the shard's chunk
+    CRC-32Cs (as stored after each chunk, in file order) followed by its index and the index's
+    CRC-32C. With every chunk's data matching its CRC-32C it covers every byte of the file."""
+    return f"{crc32c.crc32c(chunk_crcs + tail):08x}"
+
+
+def _settle(written: _Written) -> tuple[str, int]:
+    """fsync a shard file written by :meth:`ShardEncoder.write`, read it straight back (memory
+    mapped: the page cache, no copy) and check every chunk against the CRC-32C of the bytes
+    encoded for it; returns (digest, size). ``ValueError`` if anything differs."""
+    fd = os.open(written.path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+        size = os.fstat(fd).st_size
+        if size != written.size:
+            raise ValueError(f"{written.path}: {size} bytes on disk, {written.size} written")
+        flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+        with mmap.mmap(fd, size, flags=flags, prot=mmap.PROT_READ) as mm:
+            view = memoryview(mm)
+            try:
+                ok = bytes(view[size - len(written.tail):]) == written.tail
+                for off, nbytes, crc in zip(written.offsets, written.sizes, written.crcs):
+                    ok = ok and crc32c.crc32c(view[off:off + nbytes - 4]) == crc
+                    ok = ok and bytes(view[off + nbytes - 4:off + nbytes]) == crc.to_bytes(4, "little")
+            finally:
+                view.release()
+    finally:
+        os.close(fd)
+    if not ok:
+        raise ValueError(f"{written.path}: the shard file read back does not match the bytes encoded")
+    return written.digest(), size
+
+
+def shard_file_digest(file: Path, n_chunks: int) -> str:
+    """:func:`_digest` of a shard file of ``n_chunks`` index entries, after checking every chunk
+    and the index against their CRC-32C (``ValueError`` naming the first that fails)."""
+    data = np.fromfile(file, np.uint8)
+    tail = data[len(data) - 16 * n_chunks - 4:]
+    if len(tail) != 16 * n_chunks + 4 or crc32c.crc32c(tail[:-4]) != int.from_bytes(tail[-4:], "little"):
+        raise ValueError("the shard index does not match its CRC-32C")
+    index = tail[:-4].view("<u8").reshape(n_chunks, 2)
+    crcs = []
+    for off, nbytes in sorted((int(o), int(b)) for o, b in index if o != _EMPTY):
+        chunk = data[off:off + nbytes]
+        if len(chunk) != nbytes or crc32c.crc32c(chunk[:-4]) != int.from_bytes(chunk[-4:], "little"):
+            raise ValueError(f"the chunk at byte {off} does not match its CRC-32C")
+        crcs.append(bytes(chunk[-4:]))
+    return _digest(b"".join(crcs), bytes(tail))
 
 
 class GroupWriter:
     """Write one (release, seed, pixelization) group through staging.
 
     ``write(component, data, index=None, rows=None)`` takes whole shards (``rows`` a slice of the
-    first map axis aligned to the shard shape, default the full map), encodes them (chunks in
-    threads), and queues each shard file for the background file writer, which records its
-    CRC-32C. ``commit()`` waits for the files, checks each against its checksum, consolidates,
-    renames into place and returns the final path; ``abort()`` drops the staging group.
+    first map axis aligned to the shard shape, default the full map) and writes each shard file
+    once (:class:`ShardEncoder`, chunks in threads); a background thread fsyncs it, reads it back
+    and checks it against the CRC-32C of the bytes encoded, and records its digest
+    (``shard_crc32c``). ``commit()`` waits for them, checks every shard is there with its size,
+    consolidates, renames into place and returns the final path; ``abort()`` drops the staging
+    group.
 
     ``codecs`` maps a component to a codec of ``CODECS`` (default :func:`default_codec`).
     """
@@ -473,7 +514,7 @@ class GroupWriter:
         self._coordinates()
         self._encoders = {comp: self._create(comp) for comp in self.components}
         self._pool = ThreadPoolExecutor(WRITE_THREADS, thread_name_prefix="mmdl-encode")
-        self._files = _ShardFiles()
+        self._io = ThreadPoolExecutor(1, thread_name_prefix="mmdl-fsync")
         self._pending: list[tuple[str, str, Future]] = []
         self._sizes: dict[str, dict[str, int]] = {c: {} for c in self.components}
 
@@ -529,13 +570,12 @@ class GroupWriter:
             file = _shard_file(self.path, component, index, r0, g)
             coords = tuple(int(p) for p in file.relative_to(self.path / component / "c").parts)
             self._wait(PENDING_SHARDS - 1)
-            reuse = self._files.buffer(encoder.encode_size()) if encoder.blosc is None else None
             try:
-                parts = encoder.encode(coords, block[None] if axis else block, self._pool, reuse)
+                written = encoder.write(file, coords, block[None] if axis else block, self._pool)
             except ValueError as err:
                 raise ValueError(f"{component}: {err}") from None
-            self._pending.append((component, _shard_key(index, slice(r0, r1)),
-                                  self._files.submit(file, parts, reuse)))
+            key = _shard_key(index, slice(r0, r1))
+            self._pending.append((component, key, self._io.submit(_settle, written)))
 
     def _wait(self, keep: int) -> None:
         """Wait until at most ``keep`` shard files are pending; record the checksums of the rest."""
@@ -598,7 +638,7 @@ class GroupWriter:
 
     def _shutdown(self) -> None:
         self._pool.shutdown()
-        self._files.shutdown()
+        self._io.shutdown()
 
 
 def _write_writer_record(path: Path) -> Path:
@@ -674,12 +714,15 @@ def content_digest(path, component: str, index: int | None = None) -> str:
     return digest_of_checksums(recorded_checksums(arr.attrs), index)
 
 
-def _check_file(where: str, file: Path, want: str) -> str | None:
+def _check_file(where: str, file: Path, want: str, n_chunks: int) -> str | None:
     if not file.is_file():
         return f"{where} is missing"
-    if file_crc32c(file) != want:
-        return f"{where} does not match its checksum (corrupted)"
-    return None
+    try:
+        if shard_file_digest(file, n_chunks) == want:
+            return None
+    except ValueError as err:
+        return f"{where} does not match its checksum (corrupted: {err})"
+    return f"{where} does not match its checksum (corrupted)"
 
 
 def check_group(path, components=None) -> list[str]:
@@ -698,6 +741,7 @@ def check_group(path, components=None) -> list[str]:
         arr = group[comp]
         sums = recorded_checksums(arr.attrs)
         of_files = bool(arr.attrs.get("shard_crc32c"))
+        n_chunks = int(np.prod([s // c for s, c in zip(arr.shards or arr.shape, arr.chunks)]))
         axis, labels = component_axis(comp)
         for index in (range(len(labels)) if axis else [None]):
             for sl in geom.shard_slices():
@@ -706,7 +750,8 @@ def check_group(path, components=None) -> list[str]:
                 if key not in sums:
                     problems.append(f"{where} was never written")
                 elif of_files:
-                    files.append((where, _shard_file(Path(path), comp, index, sl[0].start, geom), sums[key]))
+                    file = _shard_file(Path(path), comp, index, sl[0].start, geom)
+                    files.append((where, file, sums[key], n_chunks))
                 else:
                     problems.extend(_check_decoded(arr, where, ((index,) if axis else ()) + sl, sums[key]))
     with ThreadPoolExecutor(WRITE_THREADS) as pool:

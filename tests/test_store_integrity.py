@@ -104,7 +104,7 @@ def test_verify_lists_the_bad_products_and_exits_one(stored, capsys):
     assert main(["verify", "--root", str(root)]) == 1
     out = capsys.readouterr().out
     assert "BAD mmdl seed 3 car" in out and "radio shard 1:0 is missing" in out
-    assert "cib shard 4:0 does not match its checksum (corrupted)" in out
+    assert "cib shard 4:0 does not match its checksum (corrupted: the chunk at byte" in out
     assert "seed 4" not in out.replace("4:0", "")
     assert main(["verify", "--root", str(root), "--seeds", "4"]) == 0
 

@@ -123,7 +123,7 @@ def test_commit_and_verify_catch_shard_files_changed_after_writing(tmp_path):
     raw = bytearray((path / "ksz" / "c" / "1" / "0").read_bytes())
     raw[-100] ^= 0x01  # inside the last chunk's data
     (path / "ksz" / "c" / "1" / "0").write_bytes(bytes(raw))
-    with pytest.raises(ValueError, match=r"ksz shard -:1080 does not match its checksum \(corrupted\)"):
+    with pytest.raises(ValueError, match=r"ksz shard -:1080 does not match its checksum \(corrupted: the"):
         verify_group(path)
 
 
