@@ -7,7 +7,8 @@
 2. the bytes on disk of one realization's group, base-only vs materialised;
 3. a cutout (``--box`` degrees) of a map computed on read vs the same map stored, through
    ``mmdl.open_product`` + ``mmdl.cutout``, freshly opened each time, alternated, medians of 7:
-   cib and radio at 90 GHz (spectral indices drawn per chunk), tsz at 90 GHz, total at 90 GHz.
+   tsz at 90 GHz, radio and cib at 90 GHz and cib at 350 GHz (spectral indices drawn per chunk: the
+   first two and all five rows of normals), total at 90 GHz (five maps read, cib and radio drawn).
 
 The inputs: smooth Gaussian fields (kappa, ksz, tsz, cmb T/Q/U: white noise smoothed over ~10
 pixels, scaled to their usual amplitudes) and source maps (CIB: a flux in every pixel, as the
@@ -114,13 +115,13 @@ def main() -> None:
     print(f"\ncutout {args.box} [deg], medians of 7 (fresh open each time)\n")
     print("| map | computed on read [ms] | stored [ms] | ratio |")
     print("|---|---|---|---|")
-    for comp in ("cib", "radio", "tsz", "total"):
+    for comp, nu in (("tsz", 90), ("radio", 90), ("cib", 90), ("cib", 350), ("total", 90)):
         got = {"base": [], "mat": []}
         for _ in range(7):
             for kind, root in roots.items():
-                got[kind].append(cutout_seconds(root, comp, 90, args.box))
+                got[kind].append(cutout_seconds(root, comp, nu, args.box))
         on_read, stored = statistics.median(got["base"]), statistics.median(got["mat"])
-        print(f"| {comp}_090 | {on_read * 1e3:.1f} | {stored * 1e3:.1f} | {on_read / stored:.2f}x |")
+        print(f"| {comp}_{nu:03d} | {on_read * 1e3:.1f} | {stored * 1e3:.1f} | {on_read / stored:.2f}x |")
     if not args.workdir:
         shutil.rmtree(work, ignore_errors=True)
 
