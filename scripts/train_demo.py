@@ -43,7 +43,13 @@ seed = 0
 curriculum_split = {split}
 samples = {{"1" = 0, "2" = {s2}, "3" = {s3}}}
 variance_penalty = {{"1" = 0.0, "2" = 100.0, "3" = 100.0}}
-wgan = {{checkpoint_every = 3200, metrics_every = 6400, spectrum_penalty = {spectrum}, pdf_penalty = {pdf}}}
+
+[wgan]
+checkpoint_every = 3200
+metrics_every = 6400
+spectrum_penalty = {spectrum}
+pdf_penalty = {pdf}
+pdf_within_tile = {within}
 
 [nets]
 tile = 64
@@ -99,6 +105,9 @@ def main(argv=None) -> int:
     p.add_argument("--pdf-penalty", type=float, default=0.0,
                    help="weight of the generator's one-point term (mmdl.train.wgan.pdf_loss, the pixel "
                         "values' 1-D Wasserstein distance; not in the paper; default 0)")
+    p.add_argument("--pdf-within-tile", action="store_true",
+                   help="the one-point term compares tiles with their means removed "
+                        "(pdf_loss(within_tile=True))")
     p.add_argument("--curriculum-split", type=float, default=0.5,
                    help="share of the step-3 samples on the bottom 80 %% of patches by tSZ variance "
                         "(default 0.5; a resumed step 3 whose first phase is done keeps it at that count)")
@@ -122,6 +131,7 @@ def main(argv=None) -> int:
     cfg_path = args.work / "recipe.toml"
     cfg_path.write_text(RECIPE.format(primary=primary, fresh=fresh, s2=args.samples[0], s3=args.samples[1],
                                         spectrum=args.spectrum_penalty, pdf=args.pdf_penalty,
+                                        within=str(args.pdf_within_tile).lower(),
                                         split=args.curriculum_split))
     recipe = Recipe(args.work / "recipe", RecipeConfig.from_toml(cfg_path))
     if args.phase in ("train", "all"):
@@ -142,7 +152,8 @@ def main(argv=None) -> int:
                           description="demo model: small PIXGAN + VAEGAN for 64-px tiles at 4 arcmin "
                                       f"(preset 'demo'); {args.samples[0]:,} + {args.samples[1]:,} "
                                       f"samples (steps 2, 3), spectrum_penalty {args.spectrum_penalty:g}, "
-                                      f"pdf_penalty {args.pdf_penalty:g}",
+                                      f"pdf_penalty {args.pdf_penalty:g}"
+                                      f"{' (within tiles)' if args.pdf_within_tile else ''}",
                           trained_on=TRAINED_ON, calibration=calibration)
         (args.out / "calibration_report.json").write_text(json.dumps(report, indent=1))
         (args.out / "training_recipe.json").write_text((args.work / "recipe" / "config.json").read_text())

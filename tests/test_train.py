@@ -149,6 +149,12 @@ def test_pdf_loss_is_the_one_point_wasserstein_distance():
     below.view(-1)[20:] = -torch.rand(380, generator=gen)
     assert pdf_loss(sparse, below).item() == 0.0
     assert pdf_loss(sparse, below, floor=False).item() > 0.4
+    # within tiles: offsets of whole tiles cost nothing, the shape of a tile's distribution does
+    offsets = torch.randn(8, 3, 1, 1, generator=gen)
+    assert pdf_loss(real, real + offsets, floor=False, within_tile=True).item() < 1e-6
+    assert pdf_loss(real, real + offsets, floor=False).item() > 0.1
+    assert pdf_loss(sparse, torch.full_like(sparse, 0.05), within_tile=True).item() == pytest.approx(
+        0.95 * 0.05 + 0.05 * 0.95)  # the sparse tile minus its mean 0.05 against a flat 0
     # the gradient is finite: sign(fake - real) / (pixels per channel x channels) after sorting
     x = (real + c).requires_grad_(True)
     pdf_loss(real, x, floor=False).backward()
@@ -221,10 +227,10 @@ def test_demo_recipe_template_carries_the_extra_terms(tmp_path):
     spec.loader.exec_module(train_demo)
     path = tmp_path / "recipe.toml"
     path.write_text(train_demo.RECIPE.format(primary="p.zarr", fresh="f.zarr", s2=1000, s3=2000,
-                                             spectrum=10.0, pdf=150.0, split=0.16))
+                                             spectrum=10.0, pdf=150.0, within="true", split=0.16))
     cfg = RecipeConfig.from_toml(path)
     wc = WGANConfig(**cfg.wgan)
-    assert (wc.spectrum_penalty, wc.pdf_penalty) == (10.0, 150.0)
+    assert (wc.spectrum_penalty, wc.pdf_penalty, wc.pdf_within_tile) == (10.0, 150.0, True)
     assert cfg.curriculum_split == 0.16 and cfg.samples == {"1": 0, "2": 1000, "3": 2000}
 
 

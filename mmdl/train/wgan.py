@@ -45,6 +45,7 @@ class WGANConfig:
     variance_penalty: float = 0.0  # gamma
     spectrum_penalty: float = 0.0  # w of spectrum_loss; 0 = the paper's generator loss
     pdf_penalty: float = 0.0  # w of pdf_loss; 0 = the paper's generator loss
+    pdf_within_tile: bool = False  # pdf_loss(within_tile=...): tile means removed before comparing
     flips: bool = True
     seed: int = 0
     checkpoint_every: int = 100_000  # samples
@@ -108,22 +109,29 @@ def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor) ->
     return dlnp + (rf - rr).abs().mean()
 
 
-def pdf_loss(real: torch.Tensor, fake: torch.Tensor, floor: bool = True) -> torch.Tensor:
+def pdf_loss(real: torch.Tensor, fake: torch.Tensor, floor: bool = True, within_tile: bool = False
+             ) -> torch.Tensor:
     """Mean over channels of the 1-D Wasserstein distance W1 of the pixel values of (N, C, T, T)
     fake and real batches (normalised units): mean |sort(fake) - sort(real)| per channel.
 
     The one-point distribution of the whole batch, so a diffuse field where the real maps are sparse
     (a point mass at the zero-flux value and a bright tail) costs what it should. With ``floor``,
     fake values below the real batch's minimum of their channel count as that minimum: a source
-    map's real minimum is its zero flux, and the pipeline clips negative fluxes to zero.
+    map's real minimum is its zero flux, and the pipeline clips negative fluxes to zero. With
+    ``within_tile``, each tile's mean is removed (after the floor) before the comparison: the
+    between-tile scatter, the largest scales, is left to the critic and the spectrum loss, and a
+    generator cannot match the batch's distribution by moving whole tiles.
     Differentiable through ``torch.sort``; 0 for batches with equal pixel distributions, |c| for a
-    shift by c (c > 0 with ``floor``).
+    shift by c (c > 0 with ``floor``; 0 with ``within_tile``).
     """
     if real.shape != fake.shape:
         raise ValueError(f"pdf_loss needs batches of one shape; got {tuple(real.shape)} and "
                          f"{tuple(fake.shape)}")
     if floor:
         fake = torch.maximum(fake, real.detach().amin(dim=(0, 2, 3), keepdim=True))
+    if within_tile:
+        real = real - real.mean(dim=(2, 3), keepdim=True)
+        fake = fake - fake.mean(dim=(2, 3), keepdim=True)
     r = real.transpose(0, 1).flatten(1).sort(dim=1).values
     f = fake.transpose(0, 1).flatten(1).sort(dim=1).values
     return (f - r).abs().mean()
@@ -232,7 +240,7 @@ class Trainer:
                 loss_g = loss_g + self.cfg.spectrum_penalty * spec
                 out["spectrum"] = spec.item()
             if self.cfg.pdf_penalty:
-                pdf = pdf_loss(real, fake)
+                pdf = pdf_loss(real, fake, within_tile=self.cfg.pdf_within_tile)
                 loss_g = loss_g + self.cfg.pdf_penalty * pdf
                 out["pdf_w1"] = pdf.item()
             self.opt_g.zero_grad(set_to_none=True)
