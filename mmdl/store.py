@@ -18,10 +18,10 @@ chunk or shard raises :class:`MissingChunkError` instead of reading as fill.
 
 Writes go shard by shard into a staging group: :class:`GroupWriter` writes each shard file once
 (:class:`ShardEncoder`: byte-identical to zarr's sharding codec, chunks in threads, the shard never
-whole in memory); a background thread fsyncs it, reads it straight back and checks every chunk
-against the CRC-32C of the bytes encoded (no decode), and records the shard's digest
-(``shard_crc32c``, :func:`_digest`); ``commit`` checks every shard is there, consolidates the
-metadata and renames the group into place. Groups written before (``shard_crc32``: CRC-32 of the
+whole in memory); a background thread reads it straight back and checks every chunk against the
+CRC-32C of the bytes encoded (no decode), and records the shard's digest (``shard_crc32c``,
+:func:`_digest`); ``commit`` checks every shard is there, fsyncs them, consolidates the metadata
+and renames the group into place. Groups written before (``shard_crc32``: CRC-32 of the
 decoded data) read and verify as before.
 """
 
@@ -72,7 +72,7 @@ CODECS = {
     "lz4-shuffle": (BloscCodec(cname="lz4", clevel=1, shuffle="shuffle"),),  # the writer's before
 }
 WRITE_THREADS = min(4, os.cpu_count() or 1)
-PENDING_SHARDS = 2  # shard files written but not yet fsync'd and read back
+PENDING_SHARDS = 2  # shard files written but not yet read back and checked
 
 
 def default_codec(component: str) -> str:
@@ -347,8 +347,7 @@ class ShardEncoder:
         """Write the shard at shard-grid ``coords`` holding ``block`` (the array's values inside
         it) to ``path``: uncompressed chunks each copied into a thread's scratch buffer, checked,
         checksummed and written at their place (``pwrite``), so the shard is never whole in memory;
-        compressed ones encoded in threads, then written in order. Not yet fsync'd: see
-        :func:`_settle`."""
+        compressed ones encoded in threads, then written in order. Checked by :func:`_settle`."""
         regions = self._regions(coords)
         n = len(regions)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -429,12 +428,11 @@ def _digest(chunk_crcs: bytes, tail: bytes) -> str:
 
 
 def _settle(written: _Written) -> tuple[str, int]:
-    """fsync a shard file written by :meth:`ShardEncoder.write`, read it straight back (memory
-    mapped: the page cache, no copy) and check every chunk against the CRC-32C of the bytes
-    encoded for it; returns (digest, size). ``ValueError`` if anything differs."""
+    """Read a shard file written by :meth:`ShardEncoder.write` straight back (memory mapped: the
+    page cache, no copy) and check every chunk against the CRC-32C of the bytes encoded for it;
+    returns (digest, size). ``ValueError`` if anything differs. (``commit`` fsyncs the files.)"""
     fd = os.open(written.path, os.O_RDONLY)
     try:
-        os.fsync(fd)
         size = os.fstat(fd).st_size
         if size != written.size:
             raise ValueError(f"{written.path}: {size} bytes on disk, {written.size} written")
@@ -477,9 +475,9 @@ class GroupWriter:
 
     ``write(component, data, index=None, rows=None)`` takes whole shards (``rows`` a slice of the
     first map axis aligned to the shard shape, default the full map) and writes each shard file
-    once (:class:`ShardEncoder`, chunks in threads); a background thread fsyncs it, reads it back
-    and checks it against the CRC-32C of the bytes encoded, and records its digest
-    (``shard_crc32c``). ``commit()`` waits for them, checks every shard is there with its size,
+    once (:class:`ShardEncoder`, chunks in threads); a background thread reads it back, checks it
+    against the CRC-32C of the bytes encoded and records its digest (``shard_crc32c``).
+    ``commit()`` waits for them, checks every shard is there with its size, fsyncs them,
     consolidates, renames into place and returns the final path; ``abort()`` drops the staging
     group.
 
@@ -596,6 +594,7 @@ class GroupWriter:
         problems = self._unwritten()
         if problems:
             raise ValueError("\n".join(problems))
+        self._fsync_shards()
         for comp in self.components:
             self.group[comp].attrs["shard_crc32c"] = self.checksums[comp]
         with warnings.catch_warnings():
@@ -617,6 +616,18 @@ class GroupWriter:
         self._shutdown()
         shutil.rmtree(self.path, ignore_errors=True)
         self._writer_record.unlink(missing_ok=True)
+
+    def _fsync_shards(self) -> None:
+        """Make every shard file durable before the group becomes visible: one fsync each, at the
+        end (like a single file's one fsync: the first flushes the journal for the rest)."""
+        for comp in self.components:
+            for file in (self.path / comp / "c").rglob("*"):
+                if file.is_file():
+                    fd = os.open(file, os.O_RDONLY)
+                    try:
+                        os.fsync(fd)
+                    finally:
+                        os.close(fd)
 
     def _unwritten(self) -> list[str]:
         """Shards never written, or whose file is gone or has another size than written."""
