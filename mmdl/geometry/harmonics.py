@@ -26,6 +26,19 @@ def sht_threads() -> int:
     return int(os.environ.get("DUCC0_NUM_THREADS", "0")) or (os.cpu_count() or 1)
 
 
+def car_rings(shape, wcs, y0: int, y1: int) -> tuple[dict, int]:
+    """Rows [y0, y1) of a full-sky CAR map as ducc0 rings (theta, nphi, phi0, ringstart: the keyword
+    arguments of ``ducc0.sht.synthesis``), and the column step (-1 where RA decreases with column,
+    as in pixell's full sky) that turns ducc0's pixel order (increasing longitude) into the map's:
+    ``ducc_rows[..., ::step]``."""
+    nx, n = shape[-1], y1 - y0
+    ra = col_ra(shape, wcs)
+    step = -1 if ra[-1] < ra[0] else 1
+    phi0 = np.mod(ra[-1] if step < 0 else ra[0], 2 * np.pi)
+    return {"theta": np.pi / 2 - row_dec(shape, wcs, np.arange(y0, y1)), "nphi": np.full(n, nx, np.uint64),
+            "phi0": np.full(n, phi0), "ringstart": (np.arange(n) * nx).astype(np.uint64)}, step
+
+
 def symmetric_row_bands(ny: int, band: int) -> list[np.ndarray]:
     """Row sets that pair each band of the southern half with its mirror in the northern half, so
     ducc0 transforms every ring pair (theta, pi - theta) together (half the Legendre work)."""

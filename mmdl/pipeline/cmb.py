@@ -11,30 +11,61 @@ the same output rows as the lensed CMB (work arrays named as the products):
   ``lmax_cmb``) as spin-0 maps [uK_CMB]. They need the full sky's lensed Q, U: on a patch the full
   sky is lensed once more for them.
 
-The first two come from the same ``pixell.lensing.lens_map_curved`` calls as the lensed CMB (its
-"u" and "p" outputs), which leaves the lensed maps unchanged.
+The first two come from the same lensing calls as the lensed CMB (pixell's "u" and "p" outputs,
+or ducc0 syntheses on the same rows), which leaves the lensed maps unchanged.
+
+The lensing backend is the preset's ``lensing_backend`` (``lens_rows_ducc0``: ducc0 directly, in
+few large bands; ``lens_rows_pixell``: ``pixell.lensing.lens_map_curved``, the route of the maps
+released before issue 18); they agree to float32 rounding (docs/pipeline.md, "Lensing backends").
 """
 
 from __future__ import annotations
 
 import warnings
 
+import ducc0
 import numpy as np
 from pixell import curvedsky, enmap, lensing
 
-from mmdl.geometry.harmonics import car_map2alm_bands, synthesize_car_rows
+from mmdl.geometry.harmonics import car_map2alm_bands, car_rings, sht_threads, synthesize_car_rows
 from mmdl.pipeline.corrections import corrected_kappa_alm
 from mmdl.pipeline.seeds import rng_for
 from mmdl.sky.spectra import cmb_spectra, white_alm
 
-LENS_BUDGET = 8e9  # [bytes] memory for one lensing band (``lens_band_rows``)
+# Memory of one lensing call (measured at 0.5', lmax 10000: docs/performance.md, "Lensing (issue 18
+# item 2)"): a fixed part per full-sky pixel (the T, E, B and phi alm and synthesis_general's grid:
+# 9.4 GB at 0.5') plus bytes per output pixel of the band.
+LENS_FIXED_BYTES = 11.0  # [bytes per full-sky pixel]
+LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 50}  # [bytes per band pixel]
+# [bytes] for the band part of one call; pixell's gives the bands the maps released before issue 18
+# were made in (1234 rows at 0.5')
+LENS_BUDGET = {"pixell": 4e9, "ducc0": 8e9}
+LENS_EPSILON = {"pixell": 1e-10, "ducc0": 1e-10}  # synthesis_general accuracy (pixell's for float64)
+DEFLECT_ROWS = 256  # rows per deflection sub-band inside a ducc0 lensing band
 
 
-def lens_band_rows(nx: int, budget_bytes: float = LENS_BUDGET) -> int:
-    """Rows lensed per call: pixell's lensing holds ~150 bytes per output pixel (measured: 17.0 GB
-    peak for 2480 rows at 0.5'), kept within ``budget_bytes``. Each call also costs about one
-    full-sky transform at lmax, so fewer, larger bands are faster."""
-    return max(1, int(budget_bytes // (150 * nx)))
+def lens_band_rows(nx: int, backend: str = "ducc0") -> int:
+    """Rows lensed per call by ``backend``: ``LENS_BUDGET`` over its bytes per band pixel. Each call
+    costs about one full-sky transform at lmax (~100 CPU-s at lmax 10000) beside the rows' own
+    work, so fewer, larger bands are faster. At 0.5': pixell 1234 rows (18 calls, its route as the
+    maps released before issue 18 were made), ducc0 3703 rows (6 calls)."""
+    return max(1, int(LENS_BUDGET[backend] // (LENS_BYTES_PER_PIXEL[backend] * nx)))
+
+
+def lensing_memory(shape, backend: str = "ducc0") -> float:
+    """Peak memory [bytes] of lensing a full sky of ``shape`` (ny, nx) by ``backend`` in its bands
+    (interpreter not included). At 0.5': pixell 14.3 GB (13.4 measured), ducc0 18.3 GB (16.6)."""
+    ny, nx = shape[-2:]
+    band = min(lens_band_rows(nx, backend), ny) * nx
+    return LENS_FIXED_BYTES * ny * nx + band * LENS_BYTES_PER_PIXEL[backend]
+
+
+def lensing_settings(preset, nx: int) -> dict:
+    """How ``preset`` lenses the CMB: backend, synthesis accuracy (epsilon), lmax and rows per call
+    (the provenance of the lensed maps)."""
+    backend = preset.lensing_backend
+    return {"backend": backend, "epsilon": LENS_EPSILON[backend], "lmax": preset.lmax_cmb,
+            "band_rows": lens_band_rows(nx, backend)}
 
 
 def write_lensed_cmb(real, opts=None) -> None:
@@ -53,15 +84,15 @@ def write_lensed_cmb(real, opts=None) -> None:
         extra["unlensed"] = real.workdir.array("cmb_unlensed", (3, ny, shape[1]))
     if "phi" in asked:
         extra["phi"] = real.workdir.array("phi", (ny, shape[1]))
-    band_rows = lens_band_rows(shape[1])
-    lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=out, rows=rows, band_rows=band_rows, spectra=spectra,
-               **extra)
+    how = lensing_settings(real.preset, shape[1])
+    band = {"band_rows": how["band_rows"], "backend": how["backend"], "spectra": spectra}
+    lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=out, rows=rows, **band, **extra)
     modes = [name for name in ("cmb_e", "cmb_b") if name in asked]
     if modes:
         full = out
         if real.patch:
             full = real.workdir.array("cmb_fullsky", (3,) + tuple(shape))
-            lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=full, band_rows=band_rows, spectra=spectra)
+            lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=full, **band)
         eb = lensed_eb_alm(full, shape, real.stored_wcs, lmax)
         for name in modes:
             alm = eb[("cmb_e", "cmb_b").index(name)][None]
@@ -99,16 +130,19 @@ def unlensed_teb(seed: int, lmax: int, spectra: dict | None = None) -> np.ndarra
 
 def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None, rows=None,
                band_rows: int | None = None, spectra: dict | None = None, unlensed=None,
-               phi=None) -> np.ndarray:
+               phi=None, backend: str = "ducc0") -> np.ndarray:
     """Lensed T, Q, U [uK_CMB] float32 on a CAR geometry from kappa_alm (up to lmax), the unlensed
     CMB drawn from ``spectra`` (``unlensed_teb``).
 
     ``rows`` (y0, y1) restricts the output to those rows (a patch); the rows are lensed in bands of
-    ``band_rows`` (default: all at once), each a separate ``pixell.lensing.lens_map_curved`` call on
-    the band's geometry, so memory holds one band. ``out`` (3, y1 - y0, nx) receives the maps;
-    ``unlensed`` (3, y1 - y0, nx) the unlensed T, Q, U [uK_CMB] and ``phi`` (y1 - y0, nx) the
-    lensing potential (dimensionless), when given.
+    ``band_rows`` (default: all at once), each a separate call of ``backend`` ("pixell":
+    ``pixell.lensing.lens_map_curved``; "ducc0": ``lens_rows_ducc0``) on the band's rows, so memory
+    holds one band. ``out`` (3, y1 - y0, nx) receives the maps; ``unlensed`` (3, y1 - y0, nx) the
+    unlensed T, Q, U [uK_CMB] and ``phi`` (y1 - y0, nx) the lensing potential (dimensionless),
+    when given.
     """
+    if backend not in LENS_EPSILON:
+        raise ValueError(f"unknown lensing backend {backend!r}; valid: {', '.join(LENS_EPSILON)}")
     ell = np.arange(lmax + 1.0)
     to_phi = np.zeros(lmax + 1)
     to_phi[1:] = 2.0 / (ell[1:] * (ell[1:] + 1))
@@ -118,18 +152,77 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
     if out is None:
         out = np.zeros((3, y1 - y0, shape[-1]), np.float32)
     step = band_rows or (y1 - y0)
+    lens = lens_rows_ducc0 if backend == "ducc0" else lens_rows_pixell
     for a in range(y0, y1, step):
         b = min(a + step, y1)
-        bshape, bwcs = enmap.slice_geometry(tuple(shape[-2:]), wcs, (slice(a, b), slice(None)))
-        outputs = "l" + ("u" if unlensed is not None else "") + ("p" if phi is not None else "")
-        with warnings.catch_warnings():  # pixell announces a future switch of its default backend
-            warnings.simplefilter("ignore", UserWarning)
-            maps = lensing.lens_map_curved((3,) + tuple(bshape[-2:]), bwcs, phi_alm, teb, dtype=np.float32,
-                                           output=outputs, method="pixell")
-        maps = dict(zip(outputs, maps if isinstance(maps, tuple) else (maps,)))
-        out[:, a - y0:b - y0] = np.asarray(maps["l"])
+        maps = lens(phi_alm, teb, lmax, shape, wcs, a, b, unlensed=unlensed is not None, phi=phi is not None)
+        out[:, a - y0:b - y0] = maps["l"]
         if unlensed is not None:
-            unlensed[:, a - y0:b - y0] = np.asarray(maps["u"])
+            unlensed[:, a - y0:b - y0] = maps["u"]
         if phi is not None:
-            phi[a - y0:b - y0] = np.asarray(maps["p"])
+            phi[a - y0:b - y0] = maps["p"]
     return out
+
+
+def lens_rows_pixell(phi_alm, teb, lmax: int, shape, wcs, y0: int, y1: int, unlensed: bool = False,
+                     phi: bool = False) -> dict:
+    """Rows [y0, y1) lensed by one ``pixell.lensing.lens_map_curved`` call (its default accuracy:
+    epsilon 1e-10 for float64 alm): {"l": lensed T, Q, U [uK_CMB], "u": unlensed T, Q, U, "p": phi}
+    (the last two when asked), float32 arrays (3 or 1, y1 - y0, nx)."""
+    bshape, bwcs = enmap.slice_geometry(tuple(shape[-2:]), wcs, (slice(y0, y1), slice(None)))
+    outputs = "l" + ("u" if unlensed else "") + ("p" if phi else "")
+    with warnings.catch_warnings():  # pixell announces a future switch of its default backend
+        warnings.simplefilter("ignore", UserWarning)
+        maps = lensing.lens_map_curved((3,) + tuple(bshape[-2:]), bwcs, phi_alm, teb, dtype=np.float32,
+                                       output=outputs, method="pixell")
+    return {k: np.asarray(m) for k, m in zip(outputs, maps if isinstance(maps, tuple) else (maps,))}
+
+
+def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, y0: int, y1: int, unlensed: bool = False,
+                    phi: bool = False, epsilon: float = LENS_EPSILON["ducc0"]) -> dict:
+    """Rows [y0, y1) lensed with ducc0 directly, as ``pixell.lensing.lens_map_curved`` does: the
+    deflection grad phi on the rows (a spin-1 "DERIV1" synthesis), the deflected positions and the
+    polarization rotation (``ducc0.misc.get_deflected_angles``, geodesic), the T (spin 0) and E, B
+    (spin 2) alm evaluated there (``ducc0.sht.synthesis_general``, accuracy ``epsilon``) and Q + iU
+    rotated (``ducc0.misc.lensing_rotate``). The deflection is computed in sub-bands of
+    ``DEFLECT_ROWS``; the band holds ~45 bytes per pixel. Returns what ``lens_rows_pixell`` does."""
+    nx, n, threads = shape[-1], y1 - y0, sht_threads()
+    npix = n * nx
+    loc, gamma = np.empty((npix, 2)), np.empty(npix)
+    res = {}
+    if unlensed:
+        res["u"] = np.empty((3, n, nx), np.float32)
+    if phi:
+        res["p"] = np.empty((1, n, nx), np.float32)
+    for a in range(y0, y1, DEFLECT_ROWS):
+        b = min(a + DEFLECT_ROWS, y1)
+        rings, step = car_rings(shape, wcs, a, b)
+        kw = {"lmax": lmax, "nthreads": threads, **rings}
+        grad = ducc0.sht.synthesis(alm=phi_alm[None], spin=1, mode="DERIV1", **kw)
+        ptg = ducc0.misc.get_deflected_angles(deflect=grad.T, calc_rotation=True, **rings, nthreads=threads)
+        pix = slice((a - y0) * nx, (b - y0) * nx)
+        loc[pix], gamma[pix] = ptg[:, :2], ptg[:, 2]
+        del grad, ptg
+        rows = slice(a - y0, b - y0)
+        if unlensed:
+            t = ducc0.sht.synthesis(alm=teb[:1], spin=0, **kw)
+            qu = ducc0.sht.synthesis(alm=teb[1:], spin=2, **kw)
+            res["u"][:, rows] = np.concatenate([t, qu]).reshape(3, b - a, nx)[..., ::step]
+        if phi:
+            p = ducc0.sht.synthesis(alm=phi_alm[None], spin=0, **kw)
+            res["p"][0, rows] = p.reshape(b - a, nx)[:, ::step]
+    loc[:, 1] %= 2 * np.pi  # ducc0 wants longitudes in [0, 2 pi)
+    general = {"lmax": lmax, "loc": loc, "epsilon": epsilon, "nthreads": threads}
+    lensed = np.empty((3, n, nx), np.float32)
+    t = ducc0.sht.experimental.synthesis_general(alm=teb[:1], spin=0, **general)
+    lensed[0] = t.reshape(n, nx)[:, ::step]
+    del t
+    qu = np.empty(npix, np.complex128)  # Q + iU, written by ducc0 through a (2, npix) real view
+    ducc0.sht.experimental.synthesis_general(alm=teb[1:], spin=2, map=qu.view(np.float64).reshape(npix, 2).T,
+                                             **general)
+    del loc
+    ducc0.misc.lensing_rotate(qu, gamma, 2, threads)
+    qu = qu.reshape(n, nx)[:, ::step]
+    lensed[1], lensed[2] = qu.real, qu.imag
+    res["l"] = lensed
+    return res

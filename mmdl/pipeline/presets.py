@@ -19,6 +19,9 @@ INPUT_CHOICES = {
     "spectral_index_mode": ("full", "reference"),
     "tile_extraction": ("exact", "reference"),
 }
+# how the CMB is lensed (``mmdl.pipeline.cmb``): pixell's ``lens_map_curved`` (the route of the maps
+# released before issue 18) or ducc0's ``synthesis_general`` called directly (fewer, larger bands)
+LENSING_BACKENDS = ("pixell", "ducc0")
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,9 @@ class Preset:
     ``optional_products``: the optional products (``mmdl.products.OPTIONAL``: ``cmb_unlensed``,
     ``phi``, ``cmb_e``, ``cmb_b``) stored beside the 29, in the spec's order; may be left out of a
     preset file (none).
+
+    ``lensing_backend``: how the CMB is lensed (``LENSING_BACKENDS``; may be left out: "ducc0").
+    The two agree to ~1e-7 of the maps' rms; "pixell" reproduces maps made before issue 18.
     """
 
     name: str
@@ -53,8 +59,12 @@ class Preset:
     spectral_index_mode: str
     tile_extraction: str
     optional_products: tuple[str, ...] = ()
+    lensing_backend: str = "ducc0"
 
     def __post_init__(self):
+        if self.lensing_backend not in LENSING_BACKENDS:
+            raise ValueError(f"preset {self.name}: lensing_backend = {self.lensing_backend!r}; "
+                             f"valid: {', '.join(LENSING_BACKENDS)}")
         asked = self.optional_products
         if isinstance(asked, str) or not all(isinstance(n, str) for n in asked):
             raise ValueError(f"preset {self.name}: optional_products is a list of names; got {asked!r}")

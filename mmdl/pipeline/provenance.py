@@ -10,6 +10,10 @@
 - a user kappa map given as a file (``kappa_map``), by its file name.
 
 Digests are computed once per process for each file (keyed by path, size and modification time).
+
+``portable_preset_record(real)`` (the products' ``preset`` attribute) carries, under ``lensing``,
+how the lensed CMB was made (``lensing_record``): the backend, its accuracy (epsilon), lmax, rows
+per lensing call, and the versions of the libraries that did it.
 """
 
 from __future__ import annotations
@@ -20,6 +24,10 @@ import json
 import os
 from pathlib import Path
 
+import ducc0
+import pixell
+
+from mmdl.pipeline.cmb import lensing_settings
 from mmdl.sky.spectra import CMB_SPECTRA_FILES, KAPPA_SPECTRUM_FILES, data_file
 from mmdl.sky.spectral_index import SPECTRAL_INDEX_FILES
 
@@ -72,14 +80,22 @@ def inputs_record(real) -> dict:
     return out
 
 
+def lensing_record(real) -> dict:
+    """{"backend", "epsilon", "lmax", "band_rows", "versions"} of the lensing of realization ``real``
+    (``mmdl.pipeline.cmb.lensing_settings``; versions of ducc0, which both backends run on, and pixell)."""
+    return lensing_settings(real.preset, real.shape[1]) | {
+        "versions": {"ducc0": ducc0.__version__, "pixell": pixell.__version__}}
+
+
 def portable_model_record(real) -> dict:
     """The model's record without its directory (a path of the machine that ran it)."""
     return {k: v for k, v in real.model.record().items() if k != "path"}
 
 
 def portable_preset_record(real) -> dict:
-    """The preset's record, its ``model`` reduced to a name when the preset gave a directory path."""
-    rec = real.preset.record()
+    """The preset's record, its ``model`` reduced to a name when the preset gave a directory path,
+    with the lensing settings it implies (``lensing``: ``lensing_record``)."""
+    rec = real.preset.record() | {"lensing": lensing_record(real)}
     if os.sep in rec["model"] or Path(rec["model"]).is_absolute():
         rec["model"] = Path(rec["model"]).name
     return rec

@@ -42,7 +42,7 @@ from mmdl import __version__
 from mmdl.catalog import commit, record_path
 from mmdl.geometry import fullsky_geometry, patch_selection, tiling_for
 from mmdl.pipeline.bands import assemble_raw, check_tile_extraction, infer_bands, run_band, todo_bands
-from mmdl.pipeline.cmb import lens_band_rows, write_lensed_cmb
+from mmdl.pipeline.cmb import lensing_memory, write_lensed_cmb
 from mmdl.pipeline.corrections import correct_maps
 from mmdl.pipeline.kappa import read_kappa, write_kappa
 from mmdl.pipeline.lease import DEFAULT_TIMEOUT, fs_now, held
@@ -104,11 +104,10 @@ def _kappa_identity(source, data) -> str:
 def memory_estimate(preset) -> float:
     """Peak memory of one seed's heaviest task [bytes] for a preset (name, file or ``Preset``), from
     the measured figures (docs/performance.md): ~0.4 GB of interpreter, torch and model, plus the
-    lensing band (~100 B per output pixel) and pixell's full-sky lensing grid (~11 B per pixel).
-    Demo: 2.0 GB (1.8 measured); paper: 16 GB (14.2 measured)."""
+    lensing stage of its backend (``cmb.lensing_memory``: the full-sky alm and grid and one band).
+    Paper: 18.7 GB (ducc0), 14.7 GB (pixell; 14.2 measured)."""
     p = preset if isinstance(preset, Preset) else load_preset(preset)
-    ny, nx = fullsky_geometry(p.res_arcmin)[0]
-    return 0.4e9 + min(lens_band_rows(nx), ny) * nx * 100.0 + 11.0 * ny * nx
+    return 0.4e9 + lensing_memory(fullsky_geometry(p.res_arcmin)[0], p.lensing_backend)
 
 
 class Realization:

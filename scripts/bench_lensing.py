@@ -1,0 +1,108 @@
+"""Benchmark one lensing call (``mmdl.pipeline.cmb.lens_rows_pixell`` / ``lens_rows_ducc0``) per
+band size: wall and CPU time and peak RSS, each call in a fresh process.
+
+A full 0.5' sky does not fit a shared session, so the script lenses bands of equatorial rows of the
+full-sky CAR geometry at ``--res`` (default 0.5', lmax 10000: the paper preset) and fits, per
+backend, time and memory = fixed + per-row over the band sizes measured; the full sky's time is
+projected from the fit at the band size ``lens_band_rows`` gives. The alm (T, E, B from the mmdl
+spectra, phi from the mmdl kappa spectrum) are drawn in the child before the clock starts; the
+baseline RSS (interpreter and alm) is reported beside the call's own peak (VmHWM, reset before
+the call through /proc/self/clear_refs).
+
+Usage: ``python scripts/bench_lensing.py [--res 0.5] [--lmax 10000] [--runs pixell:150,pixell:300,
+ducc0:300,ducc0:1200,ducc0:1200:1e-7]`` (backend:rows[:epsilon]).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+CHILD = """
+import json, sys, time
+import numpy as np
+from pixell import curvedsky, enmap
+from mmdl.pipeline import cmb
+from mmdl.sky.spectra import kappa_spectrum
+cfg = json.loads(sys.argv[1])
+lmax = cfg["lmax"]
+shape, wcs = enmap.fullsky_geometry(res=np.deg2rad(cfg["res"] / 60), variant="fejer1")
+ell = np.arange(lmax + 1.0)
+to_phi = np.zeros(lmax + 1)
+to_phi[1:] = 2 / (ell[1:] * (ell[1:] + 1))
+phi = curvedsky.almxfl(curvedsky.rand_alm(kappa_spectrum("mmdl", lmax), seed=1).astype(np.complex128), to_phi)
+teb = cmb.unlensed_teb(1, lmax)
+y0 = shape[0] // 2 - cfg["rows"] // 2
+del to_phi
+open("/proc/self/clear_refs", "w").write("5")  # resets the peak RSS (VmHWM) to the current RSS
+status = lambda key: int(next(l for l in open("/proc/self/status") if l.startswith(key)).split()[1]) * 1024
+base = status("VmRSS")
+w, c = time.perf_counter(), time.process_time()
+if cfg["backend"] == "pixell":
+    cmb.lens_rows_pixell(phi, teb, lmax, shape, wcs, y0, y0 + cfg["rows"])
+else:
+    cmb.lens_rows_ducc0(phi, teb, lmax, shape, wcs, y0, y0 + cfg["rows"], epsilon=cfg["epsilon"])
+wall, cpu = time.perf_counter() - w, time.process_time() - c
+peak = status("VmHWM")
+print(json.dumps({"wall": wall, "cpu": cpu, "base": base, "peak": peak, "ny": int(shape[0]),
+                  "nx": int(shape[1])}))
+"""
+
+
+def run(cfg: dict) -> dict:
+    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], capture_output=True, text=True,
+                         check=False)
+    if out.returncode:
+        raise RuntimeError(f"{cfg}: exit {out.returncode}\n{out.stderr[-3000:]}")
+    return cfg | json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def fit(rows, values):
+    """(fixed, per row) of a straight line through (rows, values)."""
+    slope, fixed = np.polyfit(rows, values, 1) if len(set(rows)) > 1 else (values[0] / rows[0], 0.0)
+    return fixed, slope
+
+
+def main() -> None:
+    from mmdl.pipeline.cmb import LENS_EPSILON, lens_band_rows
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--res", type=float, default=0.5)
+    ap.add_argument("--lmax", type=int, default=10000)
+    ap.add_argument("--runs", default="pixell:150,pixell:300,ducc0:300,ducc0:1200,ducc0:1200:1e-7")
+    args = ap.parse_args()
+    results = []
+    print("| backend | rows | epsilon | wall [s] | CPU [s] | base RSS [GB] | peak RSS [GB] "
+          "| B/pixel over base |")
+    print("|---|---|---|---|---|---|---|---|")
+    for spec in args.runs.split(","):
+        backend, rows, *eps = spec.split(":")
+        epsilon = float(eps[0]) if eps else LENS_EPSILON[backend]
+        r = run({"backend": backend, "rows": int(rows), "epsilon": epsilon, "res": args.res,
+                 "lmax": args.lmax})
+        results.append(r)
+        per_pixel = (r["peak"] - r["base"]) / (r["rows"] * r["nx"])
+        print(f"| {backend} | {r['rows']} | {epsilon:g} | {r['wall']:.1f} | {r['cpu']:.1f} "
+              f"| {r['base'] / 1e9:.2f} | {r['peak'] / 1e9:.2f} | {per_pixel:.0f} |", flush=True)
+    ny, nx = results[0]["ny"], results[0]["nx"]
+    print(f"\nfit per backend (default epsilon), projected full sky ({ny} rows):")
+    for backend in dict.fromkeys(r["backend"] for r in results):
+        rs = [r for r in results if r["backend"] == backend and r["epsilon"] == LENS_EPSILON[backend]]
+        rows = [r["rows"] for r in rs]
+        cpu0, cpu1 = fit(rows, [r["cpu"] for r in rs])
+        wall0, wall1 = fit(rows, [r["wall"] for r in rs])
+        mem0, mem1 = fit(rows, [r["peak"] for r in rs])
+        band = min(lens_band_rows(nx, backend), ny)
+        calls = -(-ny // band)
+        print(f"- {backend}: fixed {cpu0:.0f} CPU-s + {cpu1 * 1000:.1f} CPU-ms/row ({wall0:.0f} s + "
+              f"{wall1 * 1000:.1f} ms/row wall); memory {mem0 / 1e9:.2f} GB + {mem1 / nx:.0f} B/pixel; "
+              f"{band} rows/call -> {calls} calls, peak {(mem0 + mem1 * band) / 1e9:.1f} GB, full sky "
+              f"{calls * cpu0 + ny * cpu1:.0f} CPU-s, {calls * wall0 + ny * wall1:.0f} s wall")
+
+
+if __name__ == "__main__":
+    main()
