@@ -67,6 +67,11 @@ def test_generate_stores_the_eight_base_fields_and_the_catalogue_lists_the_29(ru
 
 def test_maps_computed_on_read_equal_the_materialised_ones_bit_for_bit(runs):
     lazy, stored = every_map(runs["base"]), every_map(runs["mat"])
+    for key in ("cib_090", "total_350", "tsz_148"):  # one content digest (the key of conversion caches)
+        p = products.by_key(key)
+        digests = {mmdl.open_product(SEED, p.component, p.frequency, root=root).attrs["content_digest"]
+                   for root in (runs["base"], runs["mat"])}
+        assert len(digests) == 1, key
     group = zarr.open_group(str(group_path(runs["mat"], "mmdl", SEED, "car")), mode="r")
     for p in products.PRODUCTS:
         assert lazy[p.key].dtype == np.float32

@@ -24,6 +24,7 @@ import functools
 import hashlib
 import json
 import operator
+from pathlib import Path
 
 import numpy as np
 import xarray as xr
@@ -34,7 +35,7 @@ from mmdl.sky import apply_flux_cut, mjy_to_uk, tsz_ratio, uk_to_mjy
 from mmdl.sky.spectral_index import chunk_index_at, chunk_indices, index_column, scale_source_temperature
 from mmdl.sky.tsz import tsz_spectral_function
 from mmdl.sky.units import T_CMB_K
-from mmdl.store import MapGeometry, content_digest
+from mmdl.store import MapGeometry, content_digest, digest_of_checksums, recorded_checksums
 
 Y_PER_UK_148 = 1.0 / (T_CMB_K * 1e6 * float(tsz_spectral_function(products.by_key("tsz_148").frequency)))
 """Compton-y per uK_CMB of the tSZ map at 148 GHz: 1 / (T_CMB [uK] f(x_148)) (negative)."""
@@ -162,26 +163,45 @@ def total_of(parts):
     return functools.reduce(operator.add, parts)
 
 
+def from_base(group_path, component: str) -> bool:
+    """Whether the maps of ``component`` in the group at ``group_path`` follow from its base fields
+    (computed on read, or materialised from them): their digest is then :func:`on_read_digest`,
+    the same whether they are stored or not."""
+    stored = (Path(group_path) / name / "zarr.json" for name in products.BASE)
+    return component in ON_READ and all(p.is_file() for p in stored)
+
+
 def on_read_digest(group_path, key: str) -> str:
     """Content digest (sha256, 16 hex digits) of the map ``key`` computed on read from the group at
     ``group_path``: of the digests of its base arrays, the derivation record and the key (a base
     field's own 148 GHz map: the digest of its stored array, as a stored map's); the key
-    of caches of it (conversions), changed whenever a base field or the derivation changes."""
+    of caches of it (conversions), changed whenever a base field or the derivation changes, and
+    the same for the map materialised from them. Read from the group's consolidated metadata."""
     prod = products.by_key(key)
     spec = prod.spec
+    doc = _group_document(group_path)
+    arrays = (doc.get("consolidated_metadata") or {}).get("metadata", {})
+
+    def digest(name, index=None):
+        if name not in arrays:
+            return content_digest(group_path, name, index)
+        return digest_of_checksums(recorded_checksums(arrays[name].get("attributes", {})), index)
+
     if prod.component in BASE_OF and prod.frequency == products.REFERENCE_FREQUENCY_GHZ:
-        return content_digest(group_path, BASE_OF[prod.component])  # the stored base field itself
+        return digest(BASE_OF[prod.component])  # the stored base field itself
     parts = list(spec.sum_of) if spec.scaling == "sum" else [prod.component]
-    bases = {c: content_digest(group_path, BASE_OF[c]) for c in parts if c in BASE_OF}
-    others = {c: content_digest(group_path, c, 0 if products.component(c).stokes else None)
-              for c in parts if c not in BASE_OF}
-    derivation = group_attrs(group_path).get(DERIVATION_ATTR)
-    record = {"key": key, "bases": bases, "others": others, "derivation": derivation}
-    text = json.dumps(record, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    bases = {c: digest(BASE_OF[c]) for c in parts if c in BASE_OF}
+    others = {c: digest(c, 0 if products.component(c).stokes else None) for c in parts if c not in BASE_OF}
+    record = {"key": key, "bases": bases, "others": others,
+              "derivation": doc.get("attributes", {}).get(DERIVATION_ATTR)}
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _group_document(group_path) -> dict:
+    with open(Path(group_path) / "zarr.json") as fh:
+        return json.load(fh)
 
 
 def group_attrs(group_path) -> dict:
     """The attributes of the Zarr group at ``group_path`` (its ``zarr.json``)."""
-    with open(f"{group_path}/zarr.json") as fh:
-        return json.load(fh).get("attributes", {})
+    return _group_document(group_path).get("attributes", {})

@@ -35,7 +35,11 @@ class GroupReader:
                    pixelization: str) -> xr.DataArray:
         path = Path(root) / rows[rows.pixelization == pixelization].iloc[0]["store"]
         if component not in derived.ON_READ or (path / component / "zarr.json").is_file():
-            return zarr_group.open_array(root, rows, component, frequency, stokes, pixelization)
+            da = zarr_group.open_array(root, rows, component, frequency, stokes, pixelization)
+            if derived.from_base(path, component):  # materialised: the digest of the map on read
+                da.attrs["content_digest"] = derived.on_read_digest(path, products.product(component,
+                                                                                          frequency).key)
+            return da
         return _on_read(root, rows, path, component, int(frequency), pixelization)
 
 

@@ -15,7 +15,7 @@ import xarray as xr
 from zarr.codecs import Crc32cCodec
 
 from mmdl import products
-from mmdl.readers.derived import on_read_digest
+from mmdl.readers.derived import from_base, on_read_digest
 from mmdl.readers.fits import file_digest
 from mmdl.store import component_axis, content_digest, digest_of_checksums, recorded_checksums, strict_store
 
@@ -84,7 +84,7 @@ def source_digest(root: Path, rows: pd.DataFrame, pixelization: str, component: 
     if isinstance(row.get("file"), str):
         return file_digest(row["file"])
     path = Path(root) / row["store"]
-    if not (path / component / "zarr.json").is_file():  # a base-only group: the map is computed on read
+    if from_base(path, component):  # computed on read, or materialised, from the base fields
         axis, labels = component_axis(component)
         key = products.product(component, labels[index] if axis == "freq" else None).key
         return on_read_digest(path, key)
