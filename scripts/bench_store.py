@@ -381,7 +381,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     try:
         if args.read_checks:
-            read_checks(work, args.res)
+            read_checks(work, args.res, max(7, args.repeats))
             return
         if args.conversion_only:
             from mmdl.geometry import fullsky_geometry
