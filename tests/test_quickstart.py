@@ -5,7 +5,8 @@ the root, each block a test of its own.
 The one substitution, so that the tour takes a minute rather than five: the demo preset (4', the
 shipped demo model) becomes the tests' 16' preset with a random-weight model (``skies.TINY_PRESET``,
 ``skies.tiny_model_and_preset``): ``--preset demo`` -> ``--preset TINY --model MODEL`` and
-``preset="demo"`` -> ``preset="TINY", model="MODEL"``. Everything else runs as written. With
+``preset="demo"`` -> ``preset="TINY", model="MODEL"``, and ``ls --model demo`` names that model.
+Everything else runs as written. With
 ``MMDL_QUICKSTART_DEMO=1`` in the environment nothing is substituted: the tour runs on the demo
 itself, as a reader would (minutes).
 """
@@ -32,14 +33,16 @@ def blocks(text: str) -> list[tuple[str, int, str]]:
 
 TEXT = QUICKSTART.read_text()
 BLOCKS = [b for b in blocks(TEXT) if b[0] in ("python", "bash")]
-SUBSTITUTIONS = ("--preset demo", 'preset="demo"')
+SUBSTITUTIONS = ("--preset demo", 'preset="demo"', "ls --model demo")
+STAND_IN_MODEL = "tiny-random"  # the name of skies.tiny_model_and_preset's uncalibrated model
 
 
 def substituted(code: str, preset: Path, model: Path) -> str:
     if os.environ.get("MMDL_QUICKSTART_DEMO") == "1":
         return code
     return (code.replace("--preset demo", f"--preset {preset} --model {model}")
-                .replace('preset="demo"', f'preset="{preset}", model="{model}"'))
+                .replace('preset="demo"', f'preset="{preset}", model="{model}"')
+                .replace("ls --model demo", f"ls --model {STAND_IN_MODEL}"))
 
 
 @pytest.fixture(scope="module")
