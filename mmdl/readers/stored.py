@@ -68,8 +68,9 @@ def _on_read(root: Path, rows: pd.DataFrame, path: Path, component: str, nu: int
     digest = derived.on_read_digest(path, key)
     coords = {d: like.coords[d] for d in like.dims} | {"freq": np.int32(nu)}
     attrs = {k: v for k, v in like.attrs.items() if k not in ("derived_from", "source_digest")}
-    attrs.update(units=spec.units, long_name=spec.description, component=component, content_digest=digest,
-                 computed_on_read=sources)
+    attrs.update(units=spec.units, long_name=spec.description, component=component, content_digest=digest)
+    if data is not like.data:  # not a base field's own (stored) 148 GHz map
+        attrs["computed_on_read"] = sources
     return xr.DataArray(data, dims=like.dims, coords=coords, attrs=attrs, name=component)
 
 
