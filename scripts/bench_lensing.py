@@ -36,7 +36,7 @@ to_phi = np.zeros(lmax + 1)
 to_phi[1:] = 2 / (ell[1:] * (ell[1:] + 1))
 phi = curvedsky.almxfl(curvedsky.rand_alm(kappa_spectrum("mmdl", lmax), seed=1).astype(np.complex128), to_phi)
 teb = cmb.unlensed_teb(1, lmax)
-y0 = shape[0] // 2 - cfg["rows"] // 2
+y0 = shape[0] // 2 - cfg["rows"] // 2  # about the equator: rows and their mirrors, as the pipeline's bands
 del to_phi
 open("/proc/self/clear_refs", "w").write("5")  # resets the peak RSS (VmHWM) to the current RSS
 status = lambda key: int(next(l for l in open("/proc/self/status") if l.startswith(key)).split()[1]) * 1024
@@ -45,7 +45,7 @@ w, c = time.perf_counter(), time.process_time()
 if cfg["backend"] == "pixell":
     cmb.lens_rows_pixell(phi, teb, lmax, shape, wcs, y0, y0 + cfg["rows"])
 else:
-    cmb.lens_rows_ducc0(phi, teb, lmax, shape, wcs, y0, y0 + cfg["rows"], epsilon=cfg["epsilon"])
+    cmb.lens_rows_ducc0(phi, teb, lmax, shape, wcs, np.arange(y0, y0 + cfg["rows"]), epsilon=cfg["epsilon"])
 wall, cpu = time.perf_counter() - w, time.process_time() - c
 peak = status("VmHWM")
 print(json.dumps({"wall": wall, "cpu": cpu, "base": base, "peak": peak, "ny": int(shape[0]),

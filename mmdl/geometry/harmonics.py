@@ -26,17 +26,26 @@ def sht_threads() -> int:
     return int(os.environ.get("DUCC0_NUM_THREADS", "0")) or (os.cpu_count() or 1)
 
 
-def car_rings(shape, wcs, y0: int, y1: int) -> tuple[dict, int]:
-    """Rows [y0, y1) of a full-sky CAR map as ducc0 rings (theta, nphi, phi0, ringstart: the keyword
-    arguments of ``ducc0.sht.synthesis``), and the column step (-1 where RA decreases with column,
-    as in pixell's full sky) that turns ducc0's pixel order (increasing longitude) into the map's:
-    ``ducc_rows[..., ::step]``."""
-    nx, n = shape[-1], y1 - y0
+def car_rings(shape, wcs, rows) -> tuple[dict, int]:
+    """CAR rows ``rows`` (indices) of a full-sky map as ducc0 rings (theta, nphi, phi0, ringstart:
+    the keyword arguments of ``ducc0.sht.synthesis``; ring i holds pixels i*nx...), and the column
+    step (-1 where RA decreases with column, as in pixell's full sky) that turns ducc0's pixel order
+    (increasing longitude) into the map's: ``ducc_rows[..., ::step]``. ducc0 transforms a ring and
+    its mirror (theta, pi - theta) together at half the cost, so ``rows`` may pair them."""
+    rows = np.asarray(rows)
+    nx, n = shape[-1], len(rows)
     ra = col_ra(shape, wcs)
     step = -1 if ra[-1] < ra[0] else 1
     phi0 = np.mod(ra[-1] if step < 0 else ra[0], 2 * np.pi)
-    return {"theta": np.pi / 2 - row_dec(shape, wcs, np.arange(y0, y1)), "nphi": np.full(n, nx, np.uint64),
+    return {"theta": np.pi / 2 - row_dec(shape, wcs, rows), "nphi": np.full(n, nx, np.uint64),
             "phi0": np.full(n, phi0), "ringstart": (np.arange(n) * nx).astype(np.uint64)}, step
+
+
+def mirror_order(rows, ny: int) -> np.ndarray:
+    """``rows`` (indices of a ``ny``-row map) ordered by their distance from the nearer pole, so
+    that consecutive chunks hold a row and its mirror ``ny - 1 - row`` together where both are in."""
+    rows = np.asarray(rows)
+    return rows[np.argsort(np.minimum(rows, ny - 1 - rows), kind="stable")]
 
 
 def symmetric_row_bands(ny: int, band: int) -> list[np.ndarray]:

@@ -27,7 +27,13 @@ import ducc0
 import numpy as np
 from pixell import curvedsky, enmap, lensing
 
-from mmdl.geometry.harmonics import car_map2alm_bands, car_rings, sht_threads, synthesize_car_rows
+from mmdl.geometry.harmonics import (
+    car_map2alm_bands,
+    car_rings,
+    mirror_order,
+    sht_threads,
+    synthesize_car_rows,
+)
 from mmdl.pipeline.corrections import corrected_kappa_alm
 from mmdl.pipeline.seeds import rng_for
 from mmdl.sky.spectra import cmb_spectra, white_alm
@@ -152,15 +158,27 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
     if out is None:
         out = np.zeros((3, y1 - y0, shape[-1]), np.float32)
     step = band_rows or (y1 - y0)
-    lens = lens_rows_ducc0 if backend == "ducc0" else lens_rows_pixell
-    for a in range(y0, y1, step):
-        b = min(a + step, y1)
-        maps = lens(phi_alm, teb, lmax, shape, wcs, a, b, unlensed=unlensed is not None, phi=phi is not None)
-        out[:, a - y0:b - y0] = maps["l"]
-        if unlensed is not None:
-            unlensed[:, a - y0:b - y0] = maps["u"]
-        if phi is not None:
-            phi[a - y0:b - y0] = maps["p"]
+    if backend == "pixell":
+        bands = [np.arange(a, min(a + step, y1)) for a in range(y0, y1, step)]
+    else:  # rows paired with their mirrors where both are asked for (a full sky: all)
+        order = mirror_order(np.arange(y0, y1), shape[-2])
+        bands = [np.sort(order[i:i + step]) for i in range(0, len(order), step)]
+    for band in bands:
+        if backend == "pixell":
+            maps = lens_rows_pixell(phi_alm, teb, lmax, shape, wcs, int(band[0]), int(band[-1]) + 1,
+                                    unlensed=unlensed is not None, phi=phi is not None)
+        else:
+            maps = lens_rows_ducc0(phi_alm, teb, lmax, shape, wcs, band, unlensed=unlensed is not None,
+                                   phi=phi is not None)
+        done = 0
+        for run in np.split(band, np.flatnonzero(np.diff(band) != 1) + 1):
+            a, b, part = int(run[0]) - y0, int(run[-1]) + 1 - y0, slice(done, done + len(run))
+            out[:, a:b] = maps["l"][:, part]
+            if unlensed is not None:
+                unlensed[:, a:b] = maps["u"][:, part]
+            if phi is not None:
+                phi[a:b] = maps["p"][0, part]
+            done += len(run)
     return out
 
 
@@ -175,42 +193,49 @@ def lens_rows_pixell(phi_alm, teb, lmax: int, shape, wcs, y0: int, y1: int, unle
         warnings.simplefilter("ignore", UserWarning)
         maps = lensing.lens_map_curved((3,) + tuple(bshape[-2:]), bwcs, phi_alm, teb, dtype=np.float32,
                                        output=outputs, method="pixell")
-    return {k: np.asarray(m) for k, m in zip(outputs, maps if isinstance(maps, tuple) else (maps,))}
+    res = {k: np.asarray(m) for k, m in zip(outputs, maps if isinstance(maps, tuple) else (maps,))}
+    if phi:
+        res["p"] = res["p"].reshape(1, y1 - y0, -1)
+    return res
 
 
-def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, y0: int, y1: int, unlensed: bool = False,
-                    phi: bool = False, epsilon: float = LENS_EPSILON["ducc0"]) -> dict:
-    """Rows [y0, y1) lensed with ducc0 directly, as ``pixell.lensing.lens_map_curved`` does: the
-    deflection grad phi on the rows (a spin-1 "DERIV1" synthesis), the deflected positions and the
-    polarization rotation (``ducc0.misc.get_deflected_angles``, geodesic), the T (spin 0) and E, B
-    (spin 2) alm evaluated there (``ducc0.sht.synthesis_general``, accuracy ``epsilon``) and Q + iU
-    rotated (``ducc0.misc.lensing_rotate``). The deflection is computed in sub-bands of
-    ``DEFLECT_ROWS``; the band holds ~45 bytes per pixel. Returns what ``lens_rows_pixell`` does."""
-    nx, n, threads = shape[-1], y1 - y0, sht_threads()
+def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, rows, unlensed: bool = False, phi: bool = False,
+                    epsilon: float = LENS_EPSILON["ducc0"]) -> dict:
+    """Rows ``rows`` (sorted indices) lensed with ducc0 directly, as ``pixell.lensing.lens_map_curved``
+    does: the deflection grad phi on the rows (a spin-1 "DERIV1" synthesis), the deflected
+    positions and the polarization rotation (``ducc0.misc.get_deflected_angles``, geodesic), the T
+    (spin 0) and E, B (spin 2) alm evaluated there (``ducc0.sht.synthesis_general``, accuracy
+    ``epsilon``) and Q + iU rotated (``ducc0.misc.lensing_rotate``). The deflection is computed in
+    sub-bands of ``DEFLECT_ROWS`` rows, mirrored rows together (half the cost); the band holds ~50
+    bytes per pixel. Returns what ``lens_rows_pixell`` does, on the rows in the order given."""
+    rows = np.asarray(rows)
+    nx, n, threads = shape[-1], len(rows), sht_threads()
     npix = n * nx
-    loc, gamma = np.empty((npix, 2)), np.empty(npix)
+    loc, gamma = np.empty((n, nx, 2)), np.empty((n, nx))
     res = {}
     if unlensed:
         res["u"] = np.empty((3, n, nx), np.float32)
     if phi:
         res["p"] = np.empty((1, n, nx), np.float32)
-    for a in range(y0, y1, DEFLECT_ROWS):
-        b = min(a + DEFLECT_ROWS, y1)
-        rings, step = car_rings(shape, wcs, a, b)
+    order = mirror_order(rows, shape[-2])
+    for i in range(0, n, DEFLECT_ROWS):
+        sub = order[i:i + DEFLECT_ROWS]
+        at = np.searchsorted(rows, sub)  # their places in the band
+        rings, step = car_rings(shape, wcs, sub)
         kw = {"lmax": lmax, "nthreads": threads, **rings}
         grad = ducc0.sht.synthesis(alm=phi_alm[None], spin=1, mode="DERIV1", **kw)
         ptg = ducc0.misc.get_deflected_angles(deflect=grad.T, calc_rotation=True, **rings, nthreads=threads)
-        pix = slice((a - y0) * nx, (b - y0) * nx)
-        loc[pix], gamma[pix] = ptg[:, :2], ptg[:, 2]
+        ptg = ptg.reshape(len(sub), nx, 3)
+        loc[at], gamma[at] = ptg[..., :2], ptg[..., 2]
         del grad, ptg
-        rows = slice(a - y0, b - y0)
         if unlensed:
             t = ducc0.sht.synthesis(alm=teb[:1], spin=0, **kw)
             qu = ducc0.sht.synthesis(alm=teb[1:], spin=2, **kw)
-            res["u"][:, rows] = np.concatenate([t, qu]).reshape(3, b - a, nx)[..., ::step]
+            res["u"][:, at] = np.concatenate([t, qu]).reshape(3, len(sub), nx)[..., ::step]
         if phi:
             p = ducc0.sht.synthesis(alm=phi_alm[None], spin=0, **kw)
-            res["p"][0, rows] = p.reshape(b - a, nx)[:, ::step]
+            res["p"][0, at] = p.reshape(len(sub), nx)[:, ::step]
+    loc, gamma = loc.reshape(npix, 2), gamma.reshape(npix)
     loc[:, 1] %= 2 * np.pi  # ducc0 wants longitudes in [0, 2 pi)
     general = {"lmax": lmax, "loc": loc, "epsilon": epsilon, "nthreads": threads}
     lensed = np.empty((3, n, nx), np.float32)
