@@ -9,9 +9,9 @@
 2. a 1 x 1 degree cutout through ``mmdl.open_product`` + ``mmdl.cutout`` vs the same cutout from a
    FITS file (read whole, as users of the FITS release do, and pixell's ``read_map(box=...)``):
    time (median of 5) and bytes read (``rchar`` of /proc/self/io);
-3. CAR -> HEALPix (nside 8192 * 0.5' / res, lmax 10000 * 0.5' / res): ``mmdl convert`` route
-   (banded analysis, shard-wise synthesis written to the store) vs ``pixell.reproject.map2healpix``
-   on the same map, each in a fresh process: time and peak RSS.
+3. CAR -> HEALPix (nside 8192 * 0.5' / res, lmax 10000 * 0.5' / res for both): ``mmdl convert``
+   route (banded analysis, shard-wise synthesis written to the store) vs
+   ``pixell.reproject.map2healpix`` on the same map, each in a fresh process: time and peak RSS.
 4. ``--read-checks``: the cost of the checks on read (CRC-32C of every chunk and shard index, a
    missing chunk raising): a smooth and a source map read whole and as a 1-degree cutout through
    ``mmdl.store.strict_store`` against a copy without the CRC-32C codec (same chunks, shards and
@@ -199,9 +199,9 @@ def write_bench(work: Path, res: float, repeats: int, with_tensorstore: bool):
 
 CONVERT_OURS = """
 import json, sys, time
-from mmdl.convert import persist
+from mmdl.convert import ConversionOptions, persist
 t0 = time.perf_counter()
-persist(sys.argv[1], "mmdl", 0, "healpix")
+persist(sys.argv[1], "mmdl", 0, "healpix", options=ConversionOptions(lmax=int(sys.argv[2])))
 print(json.dumps({"time": time.perf_counter() - t0, "peak_rss_gb": peak_rss_gb()}))
 """
 
@@ -233,7 +233,7 @@ def conversion(work: Path, res: float, m: np.ndarray, wcs) -> None:
 
     enmap.write_map(str(work / "kappa.fits"), enmap.ndmap(m, wcs))
     nside, lmax = round(8192 * 0.5 / res), round(10000 * 0.5 / res)
-    o = run_child(CONVERT_OURS, work)
+    o = run_child(CONVERT_OURS, work, lmax)
     p = run_child(CONVERT_PIXELL, work / "kappa.fits", work / "pixell_hp.npy", nside, lmax)
     print()
     print(f"| CAR {res}' -> HEALPix nside {nside}, lmax {lmax} | time | peak RSS |")
