@@ -71,6 +71,9 @@ def test_bands_equal_one_call(sky):
     banded = lens(sky, "ducc0", band_rows=100)  # 7 calls, the last of 75 rows; 100 rows cross sub-bands
     for a, b in zip(banded, whole):
         assert rel_rms(a, b).max() < 1e-7
+    # a patch's rows across the equator (bands of rows with their mirrors) are the full sky's rows
+    patch = lensed_cmb(4, sky["kappa_alm"], sky["shape"], sky["wcs"], LMAX, rows=(290, 410), band_rows=30)
+    assert rel_rms(patch, whole[0][:, 290:410]).max() < 1e-7
 
 
 def test_an_unknown_backend_is_refused(sky):
