@@ -194,3 +194,19 @@ def test_row_pixel_area_sums_to_the_sphere_and_matches_pixell():
     area = geometry.row_pixel_area(shape, wcs)
     assert area.sum() * shape[1] == pytest.approx(4 * np.pi, rel=1e-12)
     np.testing.assert_allclose(area, np.asarray(enmap.pixsizemap(shape, wcs))[:, 0], rtol=1e-10)
+
+
+@pytest.mark.parametrize("extraction", ["exact", "reference"])
+def test_stitching_only_the_active_tiles_is_exact(sky4, extraction):
+    """A patch run stitches only its tiles: skipping zero tiles must give the same bits."""
+    _shape, _wcs, tiling = sky4
+    rng = np.random.default_rng(7)
+    active = np.arange(11, 19)
+    tiles = np.zeros((tiling.cols, 3, 128, 128), np.float32)
+    tiles[active] = rng.normal(size=(len(active), 3, 128, 128))
+    methods = ["linear", "nearest", "quintic"]
+    full = geometry.stitch_band(tiles, tiling, 4, methods, extraction=extraction)
+    part = geometry.stitch_band(tiles, tiling, 4, methods, extraction=extraction, active=active)
+    for a, b in zip(full, part):
+        np.testing.assert_array_equal(a, b)
+    assert np.count_nonzero(full[0]) > 0

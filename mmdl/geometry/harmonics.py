@@ -83,6 +83,8 @@ def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int
         for run in np.split(rows, np.flatnonzero(np.diff(rows) != 1) + 1):
             parts.append(np.asarray(read_rows(int(run[0]), int(run[-1]) + 1), dtype=np.float32))
         data = np.concatenate(parts, axis=1)[..., ::step] * weights[rows][:, None].astype(np.float32)
+        if not data.any():  # an empty band (a patch run's maps outside its rows) adds nothing
+            continue
         n = len(rows)
         part = ducc0.sht.adjoint_synthesis(
             map=data.reshape(data.shape[0], -1), theta=np.pi / 2 - dec[rows], lmax=lmax, mmax=lmax,
@@ -92,6 +94,9 @@ def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int
             alm = part
         else:
             alm += part
+    if alm is None:
+        ncomp = 2 if spin else 1
+        alm = np.zeros((ncomp, (lmax + 1) * (lmax + 2) // 2), np.complex64)
     return alm
 
 

@@ -82,12 +82,14 @@ def _gather(v: np.ndarray, k: np.ndarray) -> np.ndarray:
     return v[:, k[0]] if k.shape[0] == 1 else np.take_along_axis(v, k, 1)
 
 
-def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "exact"
+def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "exact", active=None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted contributions of one band's tiles to its CAR rows.
 
     tiles: (cols, C, tile, tile); methods: one of ``STITCH_METHODS`` per channel (or one for all);
-    ``extraction``: the sample positions the tiles were cut at ('exact' or 'reference').
+    ``extraction``: the sample positions the tiles were cut at ('exact' or 'reference');
+    ``active``: the columns whose tiles may be non-zero (None: all); the others must be zeros and are
+    skipped, which changes no sum (a patch run).
     Returns (numerator, weight), each (C, tile, nx) float32, for CAR rows ``tiling.band_rows(band)``;
     the stitched map is numerator / weight once every band touching a row has been added.
     """
@@ -126,12 +128,21 @@ def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "ex
                 taps = [(k, w * taper[k] * taper[j]) for k, w in taps]
                 wsum = np.broadcast_to(sum(w for _, w in taps), pix.shape)
             wrow = np.bincount(idx, wsum[sel], minlength=nx)
+            if active is None:
+                ataps, asel, aidx, a = taps, sel, idx, slice(None)
+            else:  # the other tiles are 0: their contributions (exact zeros) change no sum
+                a = np.asarray(active)
+                ataps = [(k if k.shape[0] == 1 else k[a], w if np.shape(w)[0] == 1 else w[a])
+                         for k, w in taps]
+                asel = sel[a]
+                aidx = (np.mod(pix, nx) if tiling.periodic else pix)[a][asel]
             for c in (c for c in range(nch) if methods[c] == mt):
-                v = tiles[:, c, j, :]
+                v = tiles[a, c, j, :]
                 if spline:
                     v = ndimage.spline_filter1d(v * taper[None, :], order=5, axis=-1, mode="mirror")
-                contrib = sum(_gather(v, k) * w for k, w in taps)
-                num[c, j] = np.bincount(idx, contrib[sel], minlength=nx)
+                contrib = sum(_gather(v, k) * w for k, w in ataps)
+                contrib = np.broadcast_to(contrib, asel.shape)
+                num[c, j] = np.bincount(aidx, contrib[asel], minlength=nx)
                 den[c, j] = wrow
     return num, den
 

@@ -115,7 +115,8 @@ def infer_band(work, kappa: np.ndarray, tiling: Tiling, band: int, runner, extra
     out = np.zeros((tiling.cols, len(products.NETWORK_CHANNELS), tiling.tile, tiling.tile), np.float32)
     sel = np.arange(tiling.cols) if cols is None else np.asarray(cols)
     out[sel] = runner(z[sel])  # tiles outside ``cols`` stay 0: a patch is exact one tile inside its margin
-    num, den = stitch_band(out, tiling, band, stitch_methods(extraction), extraction=extraction)
+    num, den = stitch_band(out, tiling, band, stitch_methods(extraction), extraction=extraction,
+                           active=None if cols is None else sel)
     ov, t = tiling.overlap, tiling.tile
     core = np.zeros_like(num[:, ov:t - ov])
     np.divide(num[:, ov:t - ov], den[:, ov:t - ov], out=core, where=den[:, ov:t - ov] > 0)
