@@ -308,7 +308,7 @@ def _cmd_materialize(args) -> int:
 
 def _cmd_generate(args) -> int:
     rc = _generate(args)
-    if rc == 0 and args.materialize and not args.dry_run:
+    if rc == 0 and args.materialize and not args.dry_run:  # bulk jobs after their commits; one seed: no-op
         from mmdl.pipeline.products import materialize
 
         for seed in _seeds(args.seeds if args.seeds is not None else str(args.seed)):
@@ -328,7 +328,8 @@ def _generate(args) -> int:
             summary = generate(args.seed, preset=args.preset, root=args.root, model=args.model,
                                kappa=args.kappa, patch=args.patch, skip_vaegan=args.skip_vaegan,
                                release=args.release, force=args.force, threads=args.threads,
-                               wait=args.wait, lease_timeout=args.lease_timeout)
+                               wait=args.wait, lease_timeout=args.lease_timeout,
+                               materialize=args.materialize)
         except (SeedHeld, LeaseLost) as err:
             print(f"mmdl: {_error_text(err)}", file=sys.stderr)
             return 75  # EX_TEMPFAIL: another run has the seed; try again later

@@ -28,6 +28,8 @@ decoded data) read and verify as before.
 from __future__ import annotations
 
 import asyncio
+import ctypes
+import errno
 import hashlib
 import json
 import mmap
@@ -40,7 +42,7 @@ import time
 import uuid
 import warnings
 import zlib
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -366,7 +368,9 @@ class ShardEncoder:
                     _pwrite_all(fd, buf, i * size)
                     return crc
 
-                crcs = list(pool.map(put, range(n)))
+                futures = [pool.submit(put, i) for i in range(n)]
+                wait(futures)  # every pwrite done before fd closes, even when one chunk fails
+                crcs = [f.result() for f in futures]
                 sizes = [size] * n
             else:
                 def encode_chunk(i):
@@ -392,6 +396,42 @@ class ShardEncoder:
         finally:
             os.close(fd)
         return _Written(path, offsets, sizes, crcs, tail)
+
+
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_metadata(group: Path) -> None:
+    """fsync a group's metadata files and every directory in it (the shard files are done already),
+    so that the rename that makes it visible cannot outlive its contents."""
+    for entry in [group, *group.rglob("*")]:
+        if entry.is_dir() or entry.name == "zarr.json":
+            _fsync_path(entry)
+
+
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+def _exchange(new: Path, old: Path) -> bool:
+    """Swap two directories in one step (Linux ``renameat2(RENAME_EXCHANGE)``), so a reader sees the
+    old group or the new one, never none. False where the call is not available."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd = -100
+    if renameat2(at_fdcwd, os.fsencode(new), at_fdcwd, os.fsencode(old), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL):  # kernel or file system without it
+        return False
+    raise OSError(err, f"cannot swap {new} and {old}: {os.strerror(err)}")
 
 
 def _pwrite_all(fd: int, data, offset: int) -> None:
@@ -600,12 +640,18 @@ class GroupWriter:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             zarr.consolidate_metadata(str(self.path))
+        _fsync_metadata(self.path)
         self.final.parent.mkdir(parents=True, exist_ok=True)
         if self.final.exists():
-            trash = self.root / "store" / STAGING / f"trash-{uuid.uuid4().hex[:12]}"
-            os.replace(self.final, trash)
-            shutil.rmtree(trash, ignore_errors=True)
-        os.replace(self.path, self.final)
+            if not _exchange(self.path, self.final):  # no atomic swap here: two renames
+                trash = self.root / "store" / STAGING / f"trash-{uuid.uuid4().hex[:12]}"
+                os.replace(self.final, trash)
+                os.replace(self.path, self.final)
+                self.path = trash
+            shutil.rmtree(self.path, ignore_errors=True)  # the old group, now out of sight
+        else:
+            os.replace(self.path, self.final)
+        _fsync_path(self.final.parent)
         self._writer_record.unlink(missing_ok=True)
         return self.final
 
@@ -747,7 +793,7 @@ def check_group(path, components=None) -> list[str]:
     except Exception as err:  # noqa: BLE001 -- any failure to open is the finding
         return [f"{path}: cannot be opened: {err}"]
     problems, files = [], []
-    stored = (*products.COMPONENTS, *products.OPTIONAL)
+    stored = (*products.COMPONENTS, *products.BASE, *products.OPTIONAL)
     for comp in components or [k for k in group.array_keys() if k in stored]:
         arr = group[comp]
         sums = recorded_checksums(arr.attrs)

@@ -17,6 +17,7 @@ from mmdl import cutouts, products
 from mmdl.catalog import commit, open_catalog, open_intake_catalog, records
 from mmdl.cli import main
 from mmdl.interchange import export_seed
+from mmdl.pipeline.lease import SeedHeld, held
 from mmdl.pipeline.products import materialize
 from mmdl.pipeline.run import generate
 from mmdl.readers.derived import DERIVATION_ATTR, chunk_pixel_area, derivation_record, sources_chunk
@@ -212,3 +213,18 @@ def test_plain_clients_see_the_stored_maps_and_conversions_serve_the_others(runs
         lazy = mmdl.open_product(SEED, comp, 90, pixelization="healpix", root=runs["base"])
         stored = mmdl.open_product(SEED, comp, 90, pixelization="healpix", root=runs["mat"])
         np.testing.assert_array_equal(lazy.values, stored.values)
+
+
+def test_generate_materialize_stores_all_maps_in_one_commit_and_materialize_takes_the_lease(runs):
+    """``generate(materialize=True)`` writes the maps computed on read in its own commit, equal to
+    ``materialize``'s; ``materialize`` refuses a seed whose lease another live run holds."""
+    tmp = runs["tmp"] / "one-commit"
+    model, preset = tiny_model_and_preset(tmp, tiny_calibration())
+    generate(SEED, preset=preset, root=tmp / "r", model=model, progress=False, materialize=True)
+    assert arrays_of(tmp / "r") == BASE_ARRAYS | FULL_ARRAYS
+    ours, theirs = every_map(tmp / "r"), every_map(runs["mat"])
+    for key in ours:
+        np.testing.assert_array_equal(ours[key], theirs[key], err_msg=key)
+    with held(runs["base"], "mmdl", SEED, "generate --seed 3"), pytest.raises(SeedHeld, match="generate"):
+        materialize(runs["base"], "mmdl", SEED)
+    assert arrays_of(runs["base"]) == BASE_ARRAYS

@@ -144,3 +144,18 @@ def test_every_component_axis_is_written_whole(tmp_path):
     path = w.commit()
     got = zarr.open_group(str(path), mode="r")["cmb"][...]
     np.testing.assert_array_equal(got, np.stack([smooth + i for i in range(3)]))
+
+
+def test_replacing_a_group_swaps_it_whole_and_leaves_no_copy(tmp_path):
+    """A commit over a committed group swaps the two in one step (renameat2 RENAME_EXCHANGE on
+    Linux): the new values are there, the old group is gone, nothing is left in staging."""
+    geom = MapGeometry.car(*geometry.fullsky_geometry(16.0))
+    smooth, _ = _maps(geom, 3)
+    for scale in (1.0, 2.0):
+        w = GroupWriter(tmp_path, "mmdl", 4, geom, components=["kappa"], overwrite=scale > 1)
+        w.write("kappa", smooth * scale)
+        path = w.commit()
+    np.testing.assert_array_equal(zarr.open_group(str(path), mode="r")["kappa"][...], smooth * 2)
+    verify_group(path)  # raises on any problem; the default lists every stored array
+    staging = tmp_path / "store" / "_staging"
+    assert not [p for p in staging.iterdir() if p.is_dir()]

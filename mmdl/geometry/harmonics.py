@@ -77,12 +77,13 @@ def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int
     dec, ra = row_dec(shape, wcs), col_ra(shape, wcs)
     step = -1 if ra[-1] < ra[0] else 1  # pixell's full-sky RA decreases with column
     phi0 = np.mod(ra[-1] if step < 0 else ra[0], 2 * np.pi)
-    alm = None
+    alm, ncomp = None, 2 if spin else 1
     for rows in symmetric_row_bands(ny, band):
         parts = []
         for run in np.split(rows, np.flatnonzero(np.diff(rows) != 1) + 1):
             parts.append(np.asarray(read_rows(int(run[0]), int(run[-1]) + 1), dtype=np.float32))
         data = np.concatenate(parts, axis=1)[..., ::step] * weights[rows][:, None].astype(np.float32)
+        ncomp = data.shape[0]
         if not data.any():  # an empty band (a patch run's maps outside its rows) adds nothing
             continue
         n = len(rows)
@@ -94,8 +95,7 @@ def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int
             alm = part
         else:
             alm += part
-    if alm is None:
-        ncomp = 2 if spin else 1
+    if alm is None:  # every band empty: the shape the transforms would have given
         alm = np.zeros((ncomp, (lmax + 1) * (lmax + 2) // 2), np.complex64)
     return alm
 

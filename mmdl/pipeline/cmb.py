@@ -40,7 +40,8 @@ from mmdl.sky.spectra import cmb_spectra, white_alm
 
 # Memory of one lensing call (measured at 0.5', lmax 10000: docs/performance.md, "Lensing (issue 18
 # item 2)"): a fixed part per full-sky pixel (the T, E, B and phi alm and synthesis_general's grid:
-# 9.4 GB at 0.5') plus bytes per output pixel of the band.
+# 9.4 GB measured at 0.5'; 11 B per full-sky pixel, 10.3 GB, leaves a margin) plus bytes per output
+# pixel of the band.
 LENS_FIXED_BYTES = 11.0  # [bytes per full-sky pixel]
 LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 50}  # [bytes per band pixel]
 # [bytes] for the band part of one call; pixell's gives the bands the maps released before issue 18

@@ -37,6 +37,7 @@ import numpy as np
 
 from mmdl import products as spec
 from mmdl.catalog import commit, records
+from mmdl.pipeline.lease import held
 from mmdl.pipeline.provenance import (
     inputs_record,
     portable_kappa_input,
@@ -218,10 +219,17 @@ def write_base(writer, inputs: dict, rows: slice, optional=()) -> None:
 # ----------------------------------------------------------------------------- materialise
 
 def materialize(root, release: str, seed: int, force: bool = False, progress=None) -> Path:
+    """:func:`materialize_group` under the seed's lease (a ``generate`` of the seed cannot run
+    meanwhile; held: :class:`~mmdl.pipeline.lease.SeedHeld` naming the holder)."""
+    with held(root, release, seed, f"materialize --seed {seed}"):
+        return materialize_group(root, release, seed, force, progress)
+
+
+def materialize_group(root, release: str, seed: int, force: bool = False, progress=None) -> Path:
     """Store the maps a base-only CAR group computes on read (the ``FULL`` arrays), for plain zarr
     clients: a new group with the base arrays copied and the full ones computed shard by shard with
     the functions the reader uses (bit-identical), staged, verified, committed (the group is
-    replaced whole; readers see the old one or the new one) and recorded in the catalogue.
+    swapped whole for the old one: readers see the old one or the new one) and recorded in the catalogue.
     Idempotent: a group that already stores them is left as it is unless ``force``. ``progress(1)``
     after each shard. ``ValueError`` when the seed is not committed or is not a generated group."""
     path = group_path(root, release, seed, "car")

@@ -69,12 +69,14 @@ STAGE_FUNCTIONS = dict(STAGE_TABLE)
 class RunOptions:
     """What a run passes to its stages: a dask ``client`` for the bands (None: this process),
     ``force`` (replace a committed group), ``before_commit()`` (called just before the products
-    are committed), ``progress(n)`` (n more bands, or product shards, done)."""
+    are committed), ``progress(n)`` (n more bands, or product shards, done), ``materialize`` (store
+    the maps computed on read too, in the same commit)."""
 
     client: Any = None
     force: bool = False
     before_commit: Any = None
     progress: Any = None
+    materialize: bool = False
 
 
 @dataclass
@@ -176,11 +178,13 @@ class Realization:
         """Infer, stitch and save one band (a no-op when saved before); returns a small record."""
         return run_band(self, band, threads or self.threads)
 
-    def run_stage(self, stage: str, force: bool = False, before_commit=None, client=None, progress=None):
+    def run_stage(self, stage: str, force: bool = False, before_commit=None, client=None, progress=None,
+                  materialize: bool = False):
         """Run one stage by name (``STAGES``); ``products`` returns the committed group's path."""
         if stage not in STAGE_FUNCTIONS:
             raise ValueError(f"unknown stage {stage!r}; valid: {', '.join(STAGES)}")
-        opts = RunOptions(client=client, force=force, before_commit=before_commit, progress=progress)
+        opts = RunOptions(client=client, force=force, before_commit=before_commit, progress=progress,
+                          materialize=materialize)
         return STAGE_FUNCTIONS[stage](self, opts)
 
     def check(self) -> None:
@@ -222,7 +226,7 @@ class Realization:
         return notes
 
     def run(self, client=None, force=False, stop_after=None, progress=True, wait=False,
-            lease_timeout: float = DEFAULT_TIMEOUT) -> Summary:
+            lease_timeout: float = DEFAULT_TIMEOUT, materialize: bool = False) -> Summary:
         """Every pending stage in order, under the seed's lease (see the module doc): held by another
         live run, :class:`~mmdl.pipeline.lease.SeedHeld` naming it, or with ``wait`` once that run
         ends (``lease_timeout`` [s]: a heartbeat older than this is a dead holder's). A committed seed
@@ -253,7 +257,7 @@ class Realization:
                                        "products": (shard_count(self), "shard")}.get(stage, (1, "stage"))
                         bar = tqdm(total=steps, desc=f"seed {self.seed} {stage}", unit=unit, leave=False)
                     out = self.run_stage(stage, force=force, before_commit=lease.check, client=client,
-                                         progress=bar.update if bar else None)
+                                         progress=bar.update if bar else None, materialize=materialize)
                     if stage == "products":
                         summary.path = str(out)
                     if bar is not None:
@@ -297,9 +301,10 @@ def from_spec(spec: str) -> Realization:
 
 def generate(seed: int, preset="demo", root=None, model=None, kappa=None, patch=None, skip_vaegan=False,
              release: str = DEFAULT_RELEASE, client=None, force=False, threads=None, stop_after=None,
-             progress=True, wait=False, lease_timeout: float = DEFAULT_TIMEOUT) -> Summary:
+             progress=True, wait=False, lease_timeout: float = DEFAULT_TIMEOUT, materialize: bool = False
+             ) -> Summary:
     """Generate, store and catalogue one realization; see :class:`Realization`, :meth:`Realization.run`
     and the module doc."""
     real = Realization(seed, preset, root, model, kappa, patch, skip_vaegan, release, threads)
     return real.run(client=client, force=force, stop_after=stop_after, progress=progress, wait=wait,
-                    lease_timeout=lease_timeout)
+                    lease_timeout=lease_timeout, materialize=materialize)
