@@ -87,13 +87,14 @@ BASE_OF = {spec.base_of: name for name, spec in products.BASE.items()}
 
 def map_array(comp: str, frequency, arrays) -> str | None:
     """The array of a group holding ``arrays`` that stores map ``comp`` at ``frequency`` (None:
-    computed on read): the component's own array, else its base array at 148 GHz. ``arrays`` None:
-    a record from before base-only groups, every map stored."""
-    if arrays is None or comp in arrays:
+    computed on read): at 148 GHz its base array where the group has one (materialised or not, so
+    one release's groups agree), else the component's own array. ``arrays`` None: a record from
+    before base-only groups, every map stored."""
+    if arrays is None:
         return comp
     if frequency == products.REFERENCE_FREQUENCY_GHZ and BASE_OF.get(comp) in arrays:
         return BASE_OF[comp]
-    return None
+    return comp if comp in arrays else None
 
 
 def product_rows(release: str, seed: int, pixelization: str, components, arrays=None) -> list[dict]:
@@ -276,18 +277,19 @@ def write_intake_catalog(root=None) -> Path:
     cat = Catalog(metadata={"description": "mmdl realizations", "mmdl_version": __version__})
     groups = {key: sorted(sub["seed"].unique().tolist())
               for key, sub in (df.groupby(["release", "pixelization"]) if len(df) else [])}
-    for (release, pix), seeds in groups.items():
+    for release, pix in groups:
         sub = df[(df.release == release) & (df.pixelization == pix)]
         arrays = [*products.COMPONENTS, *products.OPTIONAL, *products.BASE]  # all but one dropped
         url = "{CATALOG_DIR}/../store/" + release + "/{seed:05d}/" + f"{pix}.zarr"
-        for (comp, freq, stokes, array), _ in sub.groupby(["component", "frequency", "stokes", "array"],
-                                                          sort=False):
+        for (comp, freq, stokes, array), rows in sub.groupby(["component", "frequency", "stokes", "array"],
+                                                             sort=False):
             key = products.product(comp, None if freq == NONE else int(freq),
                                    None if stokes == NONE else stokes).key
             name = f"{key}_{pix}" if release == DEFAULT_RELEASE else f"{release}_{key}_{pix}"
             meta = {"component": comp, "frequency": freq, "stokes": stokes, "pixelization": pix,
                     "release": release, "models": sorted(set(sub["model"])),
-                    "units": products.component(comp).units, "seeds": seed_ranges(seeds)}
+                    "units": products.component(comp).units,
+                    "seeds": seed_ranges(sorted(rows["seed"].unique().tolist()))}  # the seeds storing it
             cat.add_entry(_product_reader(url, comp, freq, stokes, arrays, meta, array), name=name)
     if groups:
         common = set.intersection(*(set(s) for s in groups.values()))

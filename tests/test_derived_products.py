@@ -228,3 +228,21 @@ def test_generate_materialize_stores_all_maps_in_one_commit_and_materialize_take
     with held(runs["base"], "mmdl", SEED, "generate --seed 3"), pytest.raises(SeedHeld, match="generate"):
         materialize(runs["base"], "mmdl", SEED)
     assert arrays_of(runs["base"]) == BASE_ARRAYS
+
+
+def test_a_release_mixing_materialised_and_base_only_seeds_reads_every_intake_entry(runs, tmp_path):
+    """One release, seed 3 base-only and seed 4 materialised: the 148 GHz entries read the base
+    array for both, and an entry of a map computed on read lists only the seeds that store it."""
+    root = tmp_path / "mixed"
+    shutil.copytree(runs["base"], root)
+    src, dst = group_path(runs["mat"], "mmdl", SEED, "car"), group_path(root, "mmdl", 4, "car")
+    shutil.copytree(src, dst)
+    rec = next(r for r in records(runs["mat"]) if int(r["seed"]) == SEED)
+    attrs = zarr.open_group(str(dst), mode="r+").attrs
+    attrs["seed"] = 4
+    commit(root, "mmdl", 4, "car", components=rec["components"], provenance=rec.get("provenance"))
+    cat = open_intake_catalog(root / "catalog" / "mmdl.yaml")
+    for seed in (SEED, 4):
+        np.testing.assert_array_equal(cat["tsz_148_car"](seed=seed).read().values,
+                                      every_map(runs["base"])["tsz_148"])
+    assert json.dumps(cat["tsz_090_car"].metadata["seeds"]) == json.dumps("4")
