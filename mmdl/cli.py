@@ -204,6 +204,7 @@ def _cmd_export(args) -> int:
 
                 files = export_seed(args.root, seed, args.out, pixelization=args.pixelization,
                                     release=args.release, overwrite=args.force, progress=step)
+                files_bar.refresh()  # its last count drawn, however fast the files came
             written += files
             _say(f"seed {seed}: {len(files)} files in {files[0].parent}")
             bar.update(1)
