@@ -81,10 +81,6 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-BASE_OF = {spec.base_of: name for name, spec in products.BASE.items()}
-"""component -> its stored 148 GHz base array (``[base.*]`` in ``data/products.toml``)."""
-
-
 def map_array(comp: str, frequency, arrays) -> str | None:
     """The array of a group holding ``arrays`` that stores map ``comp`` at ``frequency`` (None:
     computed on read): at 148 GHz its base array where the group has one (materialised or not, so
@@ -92,8 +88,8 @@ def map_array(comp: str, frequency, arrays) -> str | None:
     before base-only groups, every map stored."""
     if arrays is None:
         return comp
-    if frequency == products.REFERENCE_FREQUENCY_GHZ and BASE_OF.get(comp) in arrays:
-        return BASE_OF[comp]
+    if frequency == products.REFERENCE_FREQUENCY_GHZ and products.BASE_OF.get(comp) in arrays:
+        return products.BASE_OF[comp]
     return comp if comp in arrays else None
 
 
@@ -117,7 +113,7 @@ def product_rows(release: str, seed: int, pixelization: str, components, arrays=
     return rows
 
 
-def group_arrays(path) -> list[str]:
+def arrays_in_group(path) -> list[str]:
     """The product and base arrays a committed group at ``path`` holds (read from the group)."""
     names = (*products.COMPONENTS, *products.OPTIONAL, *products.BASE)
     return [name for name in names if (Path(path) / name / "zarr.json").is_file()]
@@ -141,7 +137,7 @@ def commit(root, release: str, seed: int, pixelization: str, components=None, pr
     record = {
         "release": release, "seed": int(seed), "pixelization": pixelization,
         "store": str(path.relative_to(root_dir(root))),
-        "components": components, "arrays": group_arrays(path),
+        "components": components, "arrays": arrays_in_group(path),
         "provenance": dict(provenance or {}),
         "mmdl_version": __version__,
     }

@@ -110,6 +110,8 @@ COMPONENTS: dict[str, Component] = {name: _component(name, c) for name, c in _SP
 DERIVED: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC.get("derived", {}).items()}
 OPTIONAL: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC.get("optional", {}).items()}
 BASE: dict[str, Component] = {name: _component(name, c) for name, c in _SPEC.get("base", {}).items()}
+BASE_OF: dict[str, str] = {c.base_of: name for name, c in BASE.items()}
+"""component -> the name of its stored 148 GHz base array (``tsz`` -> ``tsz_148``)."""
 
 
 def _expand(comp: Component) -> list[Product]:

@@ -102,7 +102,7 @@ def stored_components(preset) -> list[str]:
     return [*spec.COMPONENTS, *preset.optional_products]
 
 
-def group_arrays(preset, materialize: bool = False) -> list[str]:
+def arrays_to_store(preset, materialize: bool = False) -> list[str]:
     """The arrays a group of ``preset`` stores: the components without a frequency axis, the base
     fields, the optional products; materialised, the ``FULL`` arrays too."""
     fixed = [c.name for c in spec.COMPONENTS.values() if c.name not in ON_READ]
@@ -140,7 +140,7 @@ def write_products(real, opts=None) -> Path:
     materialize = bool(getattr(opts, "materialize", False))
     before_commit = getattr(opts, "before_commit", None)
     writer = GroupWriter(real.root, real.release, real.seed, output_geometry(real)[2],
-                         attrs=product_attrs(real), components=group_arrays(real.preset, materialize),
+                         attrs=product_attrs(real), components=arrays_to_store(real.preset, materialize),
                          overwrite=force)
     try:
         write_shards(real, writer, getattr(opts, "progress", None), materialize=materialize)

@@ -43,8 +43,7 @@ Y_PER_UK_148 = 1.0 / (T_CMB_K * 1e6 * float(tsz_spectral_function(products.by_ke
 DERIVATION_ATTR = "derivation"
 """The group attribute holding what the maps computed on read need beyond the base arrays."""
 
-BASE_OF = {spec.base_of: name for name, spec in products.BASE.items()}
-"""component -> the name of its stored 148 GHz base array (``tsz`` -> ``tsz_148``)."""
+BASE_OF = products.BASE_OF
 
 ON_READ = (*BASE_OF, *(c.name for c in products.COMPONENTS.values() if c.scaling == "sum"))
 """The components whose maps (all but the base field's 148 GHz map) are computed on read from a
