@@ -495,8 +495,9 @@ def _settle(written: _Written) -> tuple[str, int]:
 
 def shard_file_digest(file: Path, n_chunks: int) -> str:
     """:func:`_digest` of a shard file of ``n_chunks`` index entries, after checking every chunk
-    and the index against their CRC-32C (``ValueError`` naming the first that fails)."""
-    data = np.fromfile(file, np.uint8)
+    and the index against their CRC-32C (``ValueError`` naming the first that fails). The file is
+    memory mapped, not read into memory (``check_group`` runs several at once)."""
+    data = np.memmap(file, np.uint8, mode="r")
     tail = data[len(data) - 16 * n_chunks - 4:]
     if len(tail) != 16 * n_chunks + 4 or crc32c.crc32c(tail[:-4]) != int.from_bytes(tail[-4:], "little"):
         raise ValueError("the shard index does not match its CRC-32C")
