@@ -36,7 +36,7 @@ from mmdl import products
 from mmdl.catalog import commit
 from mmdl.geometry import fullsky_geometry
 from mmdl.pipeline.products import FULL, fixed_parts, write_base, write_frequency_maps
-from mmdl.readers.derived import BASE_OF, DERIVATION_ATTR, derivation_record
+from mmdl.readers.derived import BASE_OF, DERIVATION_ATTR, derivation_record, index_block
 from mmdl.store import GroupWriter, MapGeometry, group_path
 
 SEED = 0
@@ -60,7 +60,7 @@ def stage(root: Path, inputs: dict, geom: MapGeometry, materialize: bool) -> flo
     """Seconds of one products stage into ``root`` (base-only or materialised)."""
     fixed = [c for c in products.COMPONENTS if c not in FULL]
     names = [*fixed, *products.BASE, *(FULL if materialize else [])]
-    derivation = derivation_record(SEED, "mmdl", "full", None)
+    derivation = derivation_record(SEED, "mmdl", "full", None, index_block(geom))
     t0 = time.perf_counter()
     writer = GroupWriter(root, "mmdl", SEED, geom, attrs={DERIVATION_ATTR: derivation}, components=names,
                          overwrite=True)

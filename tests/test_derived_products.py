@@ -1,5 +1,6 @@
 """Maps computed on read (issue 18 item 4): a realization stores its 8 base fields; the other 21 of
-the 29 maps are computed on read, bit-identical to the materialised ones, chunk by chunk."""
+the 29 maps are computed on read, bit-identical to the materialised ones, index block by index
+block."""
 
 import json
 import shutil
@@ -20,8 +21,14 @@ from mmdl.interchange import export_seed
 from mmdl.pipeline.lease import SeedHeld, held
 from mmdl.pipeline.products import materialize
 from mmdl.pipeline.run import generate
-from mmdl.readers.derived import DERIVATION_ATTR, chunk_pixel_area, derivation_record, sources_chunk
-from mmdl.sky.spectral_index import chunk_indices, spectral_index_table
+from mmdl.readers.derived import DERIVATION_ATTR, derivation_record, index_block
+from mmdl.readers.on_read import bounding_region
+from mmdl.sky.spectral_index import (
+    block_index_at,
+    block_indices,
+    scale_source_temperature,
+    spectral_index_table,
+)
 from mmdl.sky.tsz import tsz_ratio
 from mmdl.sky.units import T_CMB_K
 from mmdl.store import STAGING, GroupWriter, MapGeometry, group_path
@@ -107,27 +114,71 @@ def test_tsz_scales_by_the_analytic_f_x_ratio_and_totals_are_the_sums_of_their_p
     assert f(217) == pytest.approx(0, abs=0.02)  # the null near 217 GHz (a sanity check of f itself)
 
 
-def test_a_chunk_computed_alone_equals_that_region_of_the_full_map(runs):
+def _scaled_by_hand(src, nu, seed, comp, block, tables="mmdl", mode="full"):
+    """``src`` (148 GHz, uK_CMB) at ``nu`` with the draws keyed by ``block`` of shape (by, bx), no
+    flux cut: block (i, j)'s sources, in C order inside it, take SeedSequence([seed, code, i, j])."""
+    out = np.zeros_like(src)
+    by, bx = block
+    for i in range(-(-src.shape[0] // by)):
+        for j in range(-(-src.shape[1] // bx)):
+            sub = src[i * by:(i + 1) * by, j * bx:(j + 1) * bx]
+            mask = sub != 0
+            alpha = block_index_at(seed, comp, (i, j), int(mask.sum()), nu, tables, mode)
+            view = out[i * by:(i + 1) * by, j * bx:(j + 1) * bx]
+            view[mask] = scale_source_temperature(sub[mask], nu, alpha)
+    return out
+
+
+def test_source_maps_take_the_draws_of_their_index_blocks_and_any_region_equals_the_whole_map(runs):
     root = runs["base"]
     rec = json.loads(json.dumps(dict(zarr.open_group(str(group_path(root, "mmdl", SEED, "car"))).attrs)))
     geom = MapGeometry.from_attrs(rec["geometry"])
     ny, nx = geom.chunks()
     assert geom.shape[1] // nx == 2  # two chunks per row at 16'
+    block = tuple(rec[DERIVATION_ATTR]["index_block"])
+    assert block == index_block(geom) == (135, 135) and ny % 135 == 0  # 25 blocks per 675 x 675 chunk
+    for comp in ("cib", "radio"):
+        base = mmdl.open_product(SEED, comp, 148, root=root).values
+        whole = mmdl.open_product(SEED, comp, 90, root=root).values
+        np.testing.assert_array_equal(whole, _scaled_by_hand(base, 90, SEED, comp, block))
+    rng = np.random.default_rng(0)
     for comp in ("cib", "radio", "tsz", "total"):
         da = mmdl.open_product(SEED, comp, 90, root=root)
         assert da.data.chunks == ((ny,), (nx, nx))  # one dask task per store chunk
         whole = da.values
-        alone = da.data.blocks[0, 1].compute()
-        np.testing.assert_array_equal(alone, whole[:, nx:])
-    # the block function itself, on the stored 148 GHz chunk: the draws keyed by (seed, cib, chunk)
-    base = mmdl.open_product(SEED, "cib", 148, root=root).values[:, nx:]
-    area = chunk_pixel_area(geom, slice(0, ny))
-    got = sources_chunk("cib", base, 90, (0, 1), area, rec[DERIVATION_ATTR])
-    np.testing.assert_array_equal(got, mmdl.open_product(SEED, "cib", 90, root=root).values[:, nx:])
-    # a cutout inside the second chunk column builds no task of the first
+        np.testing.assert_array_equal(da.data.blocks[0, 1].compute(), whole[:, nx:])
+        for _ in range(5):  # boxes across block and chunk edges
+            r0, c0 = rng.integers(0, ny - 40), rng.integers(0, 2 * nx - 200)
+            box = (slice(r0, r0 + rng.integers(1, 40)), slice(c0, c0 + rng.integers(1, 200)))
+            np.testing.assert_array_equal(da.data[box].compute(), whole[box])
+        np.testing.assert_array_equal(da.isel(dec=7, ra=[3, 700, 5]).values, whole[7, [3, 700, 5]])
+    # a cutout reads equal to the materialised map's
     cut = cutouts.cutout(mmdl.open_product(SEED, "cib", 90, root=root), box=(100, 120, -10, 10))
     np.testing.assert_array_equal(cut.values, cutouts.cutout(
         mmdl.open_product(SEED, "cib", 90, root=runs["mat"]), box=(100, 120, -10, 10)).values)
+
+
+def test_a_group_written_before_index_blocks_keeps_its_draws_keyed_by_store_chunk(tmp_path):
+    record = derivation_record(5, "mmdl", "full", None, (135, 135))
+    del record["index_block"]  # as groups of the first derived-products release recorded it
+    _base_group(tmp_path, 5, "full", "mmdl", None, record=record)
+    base = mmdl.open_product(5, "radio", 148, root=tmp_path).values
+    got = mmdl.open_product(5, "radio", 277, root=tmp_path).values
+    attrs = dict(zarr.open_group(str(group_path(tmp_path, "mmdl", 5, "car"))).attrs)
+    geom = MapGeometry.from_attrs(attrs["geometry"])
+    np.testing.assert_array_equal(got, _scaled_by_hand(base, 277, 5, "radio", geom.chunks()))
+    assert not np.array_equal(got, _scaled_by_hand(base, 277, 5, "radio", (135, 135)))
+
+
+def test_bounding_region_selects_what_numpy_indexing_selects():
+    arr = np.arange(7 * 9).reshape(7, 9)
+    for key in [(slice(2, 5), slice(None)), (3, slice(1, 8, 3)), (slice(None), [8, 0, 4]),
+                (np.array([True, False] * 3 + [True]), -1), (Ellipsis, 2), (slice(5, 2),)]:
+        where, rest = bounding_region(key, arr.shape)
+        assert all(isinstance(w, slice) and w.step is None for w in where)
+        np.testing.assert_array_equal(arr[where][rest], arr[key])
+    with pytest.raises(IndexError, match="out of bounds"):
+        bounding_region((7, 0), arr.shape)
 
 
 def test_materialize_is_idempotent_and_leaves_nothing_on_failure(runs):
@@ -166,13 +217,14 @@ def test_export_writes_the_29_maps_and_y_as_fits(runs, tmp_path):
         np.testing.assert_array_equal(enmap.read_map(str(path)), want)
 
 
-def _base_group(root, seed, mode, tables, cut):
-    """A base-only group of the 16' test sky with the ``derivation`` of ``mode``/``tables``/``cut``."""
+def _base_group(root, seed, mode, tables, cut, record=None):
+    """A base-only group of the 16' test sky with the ``derivation`` of ``mode``/``tables``/``cut``
+    (or ``record``)."""
     maps, shape, wcs = realization_maps(seed)
     geom = MapGeometry.car(shape, wcs)
     names = ["kappa", "ksz", "cmb", "tsz_148", "cib_148", "radio_148"]
-    writer = GroupWriter(root, "mmdl", seed, geom, components=names,
-                         attrs={DERIVATION_ATTR: derivation_record(seed, tables, mode, cut)})
+    record = record or derivation_record(seed, tables, mode, cut, index_block(geom))
+    writer = GroupWriter(root, "mmdl", seed, geom, components=names, attrs={DERIVATION_ATTR: record})
     writer.write("kappa", maps["kappa"])
     writer.write("ksz", maps["ksz"])
     for i, s in enumerate("TQU"):
@@ -191,16 +243,16 @@ def test_both_index_modes_read_equal_to_materialised(tmp_path, mode, tables, cut
     lazy, stored = every_map(tmp_path / "a", 5), every_map(tmp_path / "b", 5)
     for key in lazy:
         assert np.array_equal(lazy[key], stored[key]), key
-    # the draws of one chunk: reference mode reuses one normal per source (alpha = mean + sigma z)
-    alphas = chunk_indices(5, "radio", (0, 1), 1000, tables, mode)
+    # the draws of one block: reference mode reuses one normal per source (alpha = mean + sigma z)
+    alphas = block_indices(5, "radio", (0, 1), 1000, tables, mode)
     mean, cov = spectral_index_table("radio", tables)
     z = (alphas - mean) / np.sqrt(np.diag(cov))
     if mode == "reference":
         np.testing.assert_allclose(z, np.repeat(z[:, :1], 5, axis=1), atol=1e-4)
     else:
         assert np.corrcoef(z.T)[0, 4] < 0.99
-    assert not np.array_equal(alphas, chunk_indices(5, "radio", (0, 0), 1000, tables, mode))
-    assert np.array_equal(alphas, chunk_indices(5, "radio", (0, 1), 1000, tables, mode))
+    assert not np.array_equal(alphas, block_indices(5, "radio", (0, 0), 1000, tables, mode))
+    assert np.array_equal(alphas, block_indices(5, "radio", (0, 1), 1000, tables, mode))
 
 
 def test_plain_clients_see_the_stored_maps_and_conversions_serve_the_others(runs):

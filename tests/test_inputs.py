@@ -27,10 +27,9 @@ from mmdl.pipeline.presets import Preset, load_preset
 from mmdl.pipeline.provenance import inputs_record, portable_kappa_input, portable_preset_record
 from mmdl.pipeline.run import Realization, generate
 from mmdl.pipeline.seeds import rng_for
-from mmdl.readers.derived import sources_at
 from mmdl.sky import T_CMB_K, draw_spectral_indices, spectral_index_table
 from mmdl.sky.spectra import cmb_spectra, data_file, kappa_spectrum, white_alm
-from mmdl.sky.spectral_index import chunk_indices
+from mmdl.sky.spectral_index import block_indices, scale_source_temperature
 
 REFERENCE = data_file("reference")
 SHIPPED = ("clkk_sim.npy", "bode_almost_wmap5_lmax_1e4_scalCls.dat", "cib_spectra_indexv3.npz",
@@ -237,13 +236,13 @@ def test_products_of_a_reference_preset_scale_each_source_with_one_normal(ref_ru
         np.testing.assert_allclose(alpha.var(0), np.diag(cov), rtol=5 * np.sqrt(2 / n))
 
 
-def test_chunk_indices_and_sources_at_in_full_mode_follow_the_covariance():
+def test_block_indices_and_their_scaling_in_full_mode_follow_the_covariance():
     cov = spectral_index_table("radio")[1]
     n = 100_000
-    alphas = chunk_indices(0, "radio", (0, 0), n, "mmdl", "full")
-    src = np.full((1, n), 50.0, np.float32)
-    ratios = [np.log(sources_at(src, nu, alphas)[0] * _flux_jysr(1.0, nu) / (50.0 * _flux_jysr(1.0, 148)))
-              / np.log(nu / 148) for nu in FREQS]
+    alphas = block_indices(0, "radio", (0, 0), n, "mmdl", "full")
+    src = np.full(n, 50.0, np.float32)
+    ratios = [np.log(scale_source_temperature(src, nu, alphas) * _flux_jysr(1.0, nu)
+                     / (50.0 * _flux_jysr(1.0, 148))) / np.log(nu / 148) for nu in FREQS]
     got = np.cov(np.array(ratios))
     se = np.sqrt((cov**2 + np.outer(np.diag(cov), np.diag(cov))) / n)
     assert np.all(np.abs(got - cov) < 5 * se + 1e-6)

@@ -6,7 +6,8 @@ What each product is comes from the spec (``mmdl/data/products.toml``), dispatch
 - ``none``: the map itself (kappa, ksz: corrected network channels; cmb: the lensed T, Q, U);
 - ``tsz``: the 148 GHz tSZ times f(nu)/f(148);
 - ``spectral_index``: each non-zero 148 GHz source pixel scaled with its own spectral indices, drawn
-  per store chunk from ``SeedSequence([seed, code, *chunk])`` (``mmdl.sky.spectral_index.chunk_rng``)
+  per index block (a 135 x 135 tile of a 1080 x 1080 store chunk) from
+  ``SeedSequence([seed, code, *block])`` (``mmdl.sky.spectral_index.block_rng``)
   from the preset's ``spectral_index_tables`` by its ``spectral_index_mode``; with the preset's
   ``flux_cut_all_frequencies`` the flux cut is applied again at each frequency; at 148 GHz the map
   is the corrected map itself;
@@ -14,11 +15,12 @@ What each product is comes from the spec (``mmdl/data/products.toml``), dispatch
 
 By default the stage stores the base fields only: kappa, ksz, the lensed T/Q/U and the 148 GHz
 tsz, cib and radio maps (arrays ``tsz_148``, ``cib_148``, ``radio_148``: ``[base.*]`` in the spec),
-8 of the 29 maps, and the ``derivation`` attribute (seed, index tables and mode, flux cut); the
+8 of the 29 maps, and the ``derivation`` attribute (seed, index tables and mode, flux cut, index
+block); the
 other 21 are computed on read (:mod:`mmdl.readers.derived`, through ``mmdl.readers.stored``).
 ``materialize`` (``mmdl generate --materialize``, ``mmdl materialize``) stores them too, as the
 full (freq, ...) arrays of ``tsz``, ``cib``, ``radio`` and ``total``, computed by the same functions
-on the same store chunks, so a materialised map equals the one computed on read bit for bit.
+on the same index blocks, so a materialised map equals the one computed on read bit for bit.
 
 The optional products the preset asks for (``optional_products``: ``cmb_unlensed``, ``phi``,
 ``cmb_e``, ``cmb_b``) are the ``cmb`` stage's work arrays of their names, written as they are
@@ -50,7 +52,8 @@ from mmdl.readers.derived import (
     DERIVATION_ATTR,
     ON_READ,
     derivation_record,
-    sources_block,
+    index_block,
+    sources_region,
     total_of,
     tsz_at,
 )
@@ -65,7 +68,7 @@ def frequency_maps(base: dict, fixed: dict, nu: int, geometry: MapGeometry, firs
     """Every frequency-axis component at ``nu`` [GHz] on one chunk-aligned row block (whole rows from
     map row ``first_row``): the scaled ones from their 148 GHz ``base`` blocks (component -> float32
     block), then the totals from them and the ``fixed`` blocks (cmb T as ``cmb``, ksz). ``drawn``:
-    the chunks' spectral indices, kept across the block's frequencies (``sources_block``)."""
+    the block's spectral indices, kept across its frequencies (``sources_region``)."""
     out = {}
     for comp in spec.COMPONENTS.values():
         if comp.name not in BASE_OF:
@@ -76,7 +79,7 @@ def frequency_maps(base: dict, fixed: dict, nu: int, geometry: MapGeometry, firs
         elif comp.scaling == "tsz":
             out[comp.name] = tsz_at(src, nu)
         elif comp.scaling == "spectral_index":
-            out[comp.name] = sources_block(comp.name, src, nu, geometry, first_row, derivation, drawn)
+            out[comp.name] = sources_region(comp.name, src, nu, geometry, (first_row, 0), derivation, drawn)
         else:
             raise ValueError(f"component {comp.name!r}: unknown scaling {comp.scaling!r} in products.toml")
     at_nu = {**fixed, **out}
@@ -88,7 +91,7 @@ def frequency_maps(base: dict, fixed: dict, nu: int, geometry: MapGeometry, firs
 
 def write_frequency_maps(writer, base: dict, fixed: dict, geometry: MapGeometry, rows: slice,
                          derivation: dict) -> None:
-    """The ``FULL`` arrays' rows ``rows`` (one shard), one frequency at a time (each chunk's
+    """The ``FULL`` arrays' rows ``rows`` (one shard), one frequency at a time (the shard's
     spectral indices drawn once)."""
     drawn = {}
     for i, nu in enumerate(spec.FREQUENCIES_GHZ):
@@ -110,10 +113,12 @@ def arrays_to_store(preset, materialize: bool = False) -> list[str]:
 
 
 def derivation_of(real) -> dict:
-    """The ``derivation`` record of ``real``'s products (its preset's index tables, mode, flux cut)."""
+    """The ``derivation`` record of ``real``'s products (its preset's index tables, mode, flux cut;
+    the index blocks of its output geometry)."""
     p = real.preset
     return derivation_record(real.seed, p.spectral_index_tables, p.spectral_index_mode,
-                             p.flux_cut_mjy if p.flux_cut_all_frequencies else None)
+                             p.flux_cut_mjy if p.flux_cut_all_frequencies else None,
+                             index_block(output_geometry(real)[2]))
 
 
 def output_geometry(real):

@@ -1,6 +1,6 @@
 """The seed layout: every random draw of a realization comes from SeedSequence([seed, code]), or,
-for the spectral indices, drawn per store chunk, SeedSequence([seed, code, *chunk])
-(``mmdl.sky.spectral_index.chunk_rng``, which a reader computing one chunk alone uses too)."""
+for the spectral indices, drawn per index block of the map, SeedSequence([seed, code, *block])
+(``mmdl.sky.spectral_index.block_rng``, which a reader computing one block alone uses too)."""
 
 from __future__ import annotations
 

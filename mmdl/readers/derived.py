@@ -1,4 +1,4 @@
-"""Products computed on read, lazily (dask), never stored unless materialised.
+"""The math of products computed on read (never stored unless materialised).
 
 Two kinds, both in ``data/products.toml``:
 
@@ -9,13 +9,16 @@ Two kinds, both in ``data/products.toml``:
   to 0, so y >= 0 in every pixel. :func:`derive` computes them.
 - The frequency maps of the 29 that follow from the stored base fields (``[base.*]``: the 148 GHz
   tsz, cib and radio maps): tsz at nu is ``tsz_at`` (f(nu)/f(148) times the 148 GHz map, float32);
-  cib and radio at nu are ``sources_chunk``: each non-zero 148 GHz pixel of a store chunk scaled
-  with its own spectral indices, drawn from ``SeedSequence([seed, code, *chunk])``
-  (:func:`mmdl.sky.spectral_index.chunk_rng`, the preset's tables and mode, recorded in the
-  group's ``derivation`` attribute), the flux cut re-applied where the preset asks; a total is
-  ``total_of`` its parts at nu (``sum_of`` order: cmb T + ksz + tsz + cib + radio, float32). The
-  products stage writes materialised maps with these same functions on the same chunks, so a map
-  computed on read is bit-identical to the stored one.
+  cib and radio at nu are ``sources_region``: each non-zero 148 GHz pixel of an *index block* (a
+  tile of the map grid, 135 x 135 pixels of a 1080 x 1080 store chunk: :func:`index_block`) scaled
+  with its own spectral indices, drawn from ``SeedSequence([seed, code, *block])``
+  (:func:`mmdl.sky.spectral_index.block_rng`, the preset's tables and mode and the block shape
+  recorded in the group's ``derivation`` attribute), the flux cut re-applied where the preset asks;
+  a total is ``total_of`` its parts at nu (``sum_of`` order: cmb T + ksz + tsz + cib + radio,
+  float32). The products stage writes materialised maps with these same functions on the same
+  blocks, so a map computed on read is bit-identical to the stored one, and a reader computes only
+  the blocks a cutout covers (:mod:`mmdl.readers.on_read`). Groups written before index blocks
+  (no ``index_block`` in their record) keep their draws keyed by store chunk.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import xarray as xr
 from mmdl import products
 from mmdl.geometry import row_pixel_area
 from mmdl.sky import apply_flux_cut, mjy_to_uk, tsz_ratio, uk_to_mjy
-from mmdl.sky.spectral_index import chunk_index_at, chunk_indices, index_column, scale_source_temperature
+from mmdl.sky.spectral_index import block_index_at, block_indices, index_column, scale_source_temperature
 from mmdl.sky.tsz import tsz_spectral_function
 from mmdl.sky.units import T_CMB_K
 from mmdl.store import MapGeometry, content_digest, digest_of_checksums, recorded_checksums
@@ -77,12 +80,35 @@ def derive(component: str, source: xr.DataArray) -> xr.DataArray:
 
 # ----------------------------------------------------------------------------- the block math
 
-def derivation_record(seed: int, tables: str, mode: str, flux_cut_mjy: float | None) -> dict:
+INDEX_BLOCK_TARGET = 150
+"""The largest side [pixels] of an index block (CAR: 135 x 135 in a 1080 x 1080 chunk); HEALPix
+blocks hold at most its square (16384 pixels of a 4**9 chunk)."""
+
+
+def index_block(geometry: MapGeometry) -> tuple[int, ...]:
+    """The index-block shape of maps of ``geometry``: per axis the chunk side over its smallest
+    divisor n with side / n <= ``INDEX_BLOCK_TARGET`` (its square for HEALPix), so blocks tile every
+    chunk and a cutout draws the sources of the few blocks it covers."""
+    target = INDEX_BLOCK_TARGET ** (2 if geometry.pixelization == "healpix" else 1)
+    return tuple(c // next(n for n in range(1, c + 1) if c % n == 0 and c // n <= target)
+                 for c in geometry.chunks())
+
+
+def derivation_record(seed: int, tables: str, mode: str, flux_cut_mjy: float | None,
+                      block: tuple[int, ...]) -> dict:
     """The ``derivation`` attribute of a group: the realization's seed, the spectral-index tables and
-    mode, and the flux cut [mJy] re-applied at every frequency (None: not re-applied)."""
+    mode, the flux cut [mJy] re-applied at every frequency (None: not re-applied) and the index-block
+    shape [pixels] (:func:`index_block`) by which the index draws are keyed."""
     return {"seed": int(seed), "spectral_index_tables": tables, "spectral_index_mode": mode,
             "flux_cut_mjy": None if flux_cut_mjy is None else float(flux_cut_mjy),
-            "index_draws": "per store chunk: mmdl.sky.spectral_index.chunk_rng"}
+            "index_block": [int(b) for b in block],
+            "index_draws": "per index block: mmdl.sky.spectral_index.block_rng"}
+
+
+def block_shape(derivation: dict, geometry: MapGeometry) -> tuple[int, ...]:
+    """The index-block shape of a group's draws: its record's, or the store chunk for groups written
+    before index blocks (their draws were keyed by chunk)."""
+    return tuple(derivation.get("index_block") or geometry.chunks())
 
 
 def tsz_at(tsz_148: np.ndarray, nu_ghz: int) -> np.ndarray:
@@ -90,70 +116,65 @@ def tsz_at(tsz_148: np.ndarray, nu_ghz: int) -> np.ndarray:
     return (np.asarray(tsz_148, np.float32) * np.float32(tsz_ratio(nu_ghz))).astype(np.float32)
 
 
-def sources_at(src_148: np.ndarray, nu_ghz: int, alphas: np.ndarray, pixel_area_sr=None,
-               flux_cut_mjy: float | None = None) -> np.ndarray:
-    """A 148 GHz source map block [uK_CMB] at ``nu_ghz``; ``alphas`` (n_sources, 5) index vectors,
-    or (n_sources,) their indices at ``nu_ghz``, of its non-zero pixels in C order. With
-    ``flux_cut_mjy`` the cut is re-applied at ``nu_ghz`` (pixels of ``pixel_area_sr`` [sr],
-    broadcast to the block)."""
-    out = np.zeros_like(src_148, dtype=np.float32)
-    mask = src_148 != 0
-    out[mask] = scale_source_temperature(src_148[mask], nu_ghz, alphas)
-    if flux_cut_mjy is not None and nu_ghz != products.REFERENCE_FREQUENCY_GHZ:
-        area = np.broadcast_to(pixel_area_sr, out.shape)
-        mjy = uk_to_mjy(out, nu_ghz, area)
-        out = mjy_to_uk(apply_flux_cut(mjy, flux_cut_mjy), nu_ghz, area).astype(np.float32)
-    return out
-
-
-def chunk_pixel_area(geometry: MapGeometry, rows: slice):
+def pixel_area(geometry: MapGeometry, rows: slice):
     """Pixel solid angle [sr] of the map rows ``rows``: (n, 1) per CAR row, a scalar for HEALPix."""
     if geometry.pixelization == "car":
         return row_pixel_area(geometry.shape, geometry.wcs, np.arange(rows.start, rows.stop))[:, None]
     return 4 * np.pi / geometry.shape[0]
 
 
-def sources_chunk(component: str, src_148: np.ndarray, nu_ghz: int, chunk, area, derivation: dict,
-                  alphas: np.ndarray | None = None):
-    """One store chunk (grid indices ``chunk``) of source map ``component`` at ``nu_ghz`` [uK_CMB]
-    from its 148 GHz chunk, with the indices of that chunk's sources (``derivation``: the
-    ``derivation`` record; ``area``: its pixels' solid angle [sr], :func:`chunk_pixel_area`).
-    ``alphas``: the chunk's (n, 5) :func:`~mmdl.sky.spectral_index.chunk_indices` when already
-    drawn (the same numbers; by default only the column at ``nu_ghz`` is drawn)."""
+def aligned_region(region: tuple[slice, ...], block: tuple[int, ...], shape: tuple[int, ...]) -> tuple:
+    """The smallest region of whole index blocks (clipped to the map ``shape``) holding ``region``
+    (unit-step slices)."""
+    return tuple(slice(r.start // b * b, min(-(-r.stop // b) * b, n))
+                 for r, b, n in zip(region, block, shape))
+
+
+def sources_region(component: str, src_148: np.ndarray, nu_ghz: int, geometry: MapGeometry,
+                   origin: tuple[int, ...], derivation: dict, drawn: dict | None = None) -> np.ndarray:
+    """Source map ``component`` at ``nu_ghz`` [uK_CMB] on a region of whole index blocks (from
+    :func:`aligned_region`) starting at map pixel ``origin``, from its 148 GHz pixels ``src_148``:
+    each non-zero pixel scaled with the indices of its block's draws (in C order inside the block),
+    the flux cut re-applied where ``derivation`` says. ``drawn``: a dict keeping the region's index
+    vectors for its other frequencies (all five columns drawn once)."""
     src_148 = np.asarray(src_148, np.float32)
     if nu_ghz == products.REFERENCE_FREQUENCY_GHZ:
         return src_148.copy()
-    if alphas is None:
-        alpha = chunk_index_at(derivation["seed"], component, chunk, int(np.count_nonzero(src_148)), nu_ghz,
-                               derivation["spectral_index_tables"], derivation["spectral_index_mode"])
+    block = block_shape(derivation, geometry)
+    if any(o % b for o, b in zip(origin, block)):
+        raise ValueError(f"a region at {origin} does not start on an index block of {block}")
+    counts = tuple(-(-n // b) for n, b in zip(src_148.shape, block))
+    padded = np.zeros([c * b for c, b in zip(counts, block)], np.float32)
+    padded[tuple(slice(0, n) for n in src_148.shape)] = src_148
+    d = len(block)
+    interleaved = [x for c, b in zip(counts, block) for x in (c, b)]
+    order = [*range(0, 2 * d, 2), *range(1, 2 * d, 2)]
+    by_block = padded.reshape(interleaved).transpose(order).reshape(int(np.prod(counts)), -1)
+    mask = by_block != 0
+    n_in = mask.sum(axis=1)
+    first = tuple(o // b for o, b in zip(origin, block))
+    grid = [tuple(f + i for f, i in zip(first, where)) for where in np.ndindex(*counts)]
+    key = (component, origin, src_148.shape)
+    seed, tables = derivation["seed"], derivation["spectral_index_tables"]
+    mode = derivation["spectral_index_mode"]
+    if drawn is not None:
+        if key not in drawn:
+            drawn[key] = np.concatenate([block_indices(seed, component, g, n, tables, mode)
+                                         for g, n in zip(grid, n_in)])
+        alpha = drawn[key][:, index_column(nu_ghz)]
     else:
-        alpha = alphas[:, index_column(nu_ghz)]
-    return sources_at(src_148, nu_ghz, alpha, area, derivation["flux_cut_mjy"])
-
-
-def sources_block(component: str, src_148: np.ndarray, nu_ghz: int, geometry: MapGeometry, first_row: int,
-                  derivation: dict, drawn: dict | None = None) -> np.ndarray:
-    """A row block of source map ``component`` at ``nu_ghz`` that starts at chunk-aligned map row
-    ``first_row`` (whole rows): :func:`sources_chunk` on each store chunk inside it. ``drawn``: a
-    dict keeping each chunk's index vectors for the block's other frequencies (drawn once)."""
-    size = geometry.chunks()
-    out = np.empty(src_148.shape, np.float32)
-    d = derivation
-    for where in np.ndindex(*(-(-n // c) for n, c in zip(src_148.shape, size))):
-        local = tuple(slice(i * c, (i + 1) * c) for i, c in zip(where, size))
-        rows = slice(first_row + local[0].start, first_row + min(local[0].stop, src_148.shape[0]))
-        index = (rows.start // size[0], *where[1:])
-        block = src_148[local]
-        alphas = None
-        if drawn is not None and nu_ghz != products.REFERENCE_FREQUENCY_GHZ:
-            key = (component, index)
-            if key not in drawn:
-                n = int(np.count_nonzero(block))
-                drawn[key] = chunk_indices(d["seed"], component, index, n, d["spectral_index_tables"],
-                                           d["spectral_index_mode"])
-            alphas = drawn[key]
-        area = chunk_pixel_area(geometry, rows)
-        out[local] = sources_chunk(component, block, nu_ghz, index, area, d, alphas)
+        alpha = np.concatenate([block_index_at(seed, component, g, n, nu_ghz, tables, mode)
+                                for g, n in zip(grid, n_in)])
+    scaled = np.zeros_like(by_block)
+    scaled[mask] = scale_source_temperature(by_block[mask], nu_ghz, alpha)
+    back = [i for pair in zip(range(d), range(d, 2 * d)) for i in pair]
+    out = scaled.reshape([*counts, *block]).transpose(back).reshape(padded.shape)
+    out = np.ascontiguousarray(out[tuple(slice(0, n) for n in src_148.shape)])
+    cut = derivation["flux_cut_mjy"]
+    if cut is not None:
+        rows = slice(origin[0], origin[0] + src_148.shape[0])
+        area = np.broadcast_to(pixel_area(geometry, rows), out.shape)
+        out = mjy_to_uk(apply_flux_cut(uk_to_mjy(out, nu_ghz, area), cut), nu_ghz, area).astype(np.float32)
     return out
 
 

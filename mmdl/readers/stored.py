@@ -2,8 +2,9 @@
 no conversion. :mod:`mmdl.convert` reads its sources here.
 
 A group holding only the base fields (``mmdl generate`` without ``--materialize``) serves the maps it
-does not hold computed on read (:class:`GroupReader`, the math in :mod:`mmdl.readers.derived`):
-lazily, one dask task per store chunk, so a cutout computes only the chunks it covers. Which maps
+does not hold computed on read (:class:`GroupReader`; :mod:`mmdl.readers.on_read`, the math in
+:mod:`mmdl.readers.derived`): lazily, one dask task per store chunk, and a cutout computes only the
+index blocks it covers. Which maps
 are stored is read from the group itself, not the catalogue, so a group materialised (or rewritten)
 while a reader looks it up is read as it is.
 """
@@ -19,7 +20,7 @@ import zarr
 
 from mmdl import products
 from mmdl.catalog import CatalogView, as_integer, open_catalog
-from mmdl.readers import derived, fits, zarr_group
+from mmdl.readers import derived, fits, on_read, zarr_group
 from mmdl.store import DEFAULT_RELEASE, MapGeometry, check_pixelization, component_axis, root_dir
 
 
@@ -48,54 +49,33 @@ READERS = (GroupReader, fits)
 
 def _on_read(root: Path, rows: pd.DataFrame, path: Path, component: str, nu: int,
              pixelization: str) -> xr.DataArray:
-    """Map ``component`` at ``nu`` [GHz] of the base-only group at ``path``, computed on read."""
+    """Map ``component`` at ``nu`` [GHz] of the base-only group at ``path``, computed on read
+    (:mod:`mmdl.readers.on_read`: a cutout computes only the index blocks it covers)."""
     spec = products.component(component)
     key = products.product(component, nu).key
-    if spec.scaling == "sum":
-        parts = [GroupReader.open_array(root, rows, part, nu if products.component(part).frequency_axis
-                                        else None, "T" if products.component(part).stokes else None,
-                                        pixelization) for part in spec.sum_of]
-        data, like = derived.total_of([p.data for p in parts]), parts[-1]
-        sources = [products.product(part, p.coords["freq"].item() if "freq" in p.coords else None,
-                                    p.coords["stokes"].item() if "stokes" in p.coords else None).key
-                   for part, p in zip(spec.sum_of, parts)]
-    else:
-        like = zarr_group.open_array(root, rows, derived.BASE_OF[component], None, None, pixelization)
-        sources = [products.product(component, products.REFERENCE_FREQUENCY_GHZ).key]
-        data = like.data
-        if nu != products.REFERENCE_FREQUENCY_GHZ:
-            data = _scaled(spec, data, nu, MapGeometry.from_attrs(like.attrs["geometry"]), path)
+    like = zarr_group.open_array(root, rows, derived.BASE_OF["radio" if spec.scaling == "sum" else component],
+                                 None, None, pixelization)
+    geometry = MapGeometry.from_attrs(like.attrs["geometry"])
+    arrays = on_read.GroupArrays(path)
+    record = derived.group_attrs(path).get(derived.DERIVATION_ATTR)
     digest = derived.on_read_digest(path, key)
     coords = {d: like.coords[d] for d in like.dims} | {"freq": np.int32(nu)}
     attrs = {k: v for k, v in like.attrs.items() if k not in ("derived_from", "source_digest")}
     attrs.update(units=spec.units, long_name=spec.description, component=component, content_digest=digest)
-    if data is not like.data:  # not a base field's own (stored) 148 GHz map
-        attrs["computed_on_read"] = sources
+    if spec.scaling != "sum" and nu == products.REFERENCE_FREQUENCY_GHZ:
+        data = like.data  # a base field's own (stored) 148 GHz map
+    else:
+        region = on_read.map_at(arrays, component, nu, geometry, record)
+        data = on_read.as_dask(region, geometry.chunks(), f"mmdl-on-read-{key}-{digest}")
+        attrs["computed_on_read"] = ([_part_key(p, nu) for p in spec.sum_of] if spec.scaling == "sum"
+                                     else [products.product(component, products.REFERENCE_FREQUENCY_GHZ).key])
     return xr.DataArray(data, dims=like.dims, coords=coords, attrs=attrs, name=component)
 
 
-def _scaled(spec: products.Component, base, nu: int, geometry: MapGeometry, path: Path):
-    """The dask map of ``spec``'s component at ``nu`` from its 148 GHz ``base`` (dask), store chunk
-    by store chunk."""
-    base = base.rechunk(geometry.chunks())
-    if spec.scaling == "tsz":
-        return base.map_blocks(derived.tsz_at, nu, dtype=np.float32)
-    if spec.scaling != "spectral_index":
-        raise ValueError(f"component {spec.name!r}: no on-read rule for scaling {spec.scaling!r}")
-    record = derived.group_attrs(path).get(derived.DERIVATION_ATTR)
-    if record is None:
-        raise ValueError(f"{path}: holds only the base fields but no {derived.DERIVATION_ATTR!r} attribute "
-                         f"(how to compute {spec.name} at {nu} GHz); regenerate it with --force")
-    size = geometry.chunks()
-
-    def chunk(block, block_info=None):
-        where = block_info[0]["array-location"]
-        rows = slice(*where[0])
-        index = tuple(start // n for (start, _), n in zip(where, size))
-        return derived.sources_chunk(spec.name, block, nu, index, derived.chunk_pixel_area(geometry, rows),
-                                     record)
-
-    return base.map_blocks(chunk, dtype=np.float32)
+def _part_key(component: str, nu: int) -> str:
+    """The product key of a total's part at ``nu`` [GHz] (the cmb's T)."""
+    spec = products.component(component)
+    return products.product(component, nu if spec.frequency_axis else None, "T" if spec.stokes else None).key
 
 
 def check_request(component: str, frequency, stokes, pixelization: str) -> None:

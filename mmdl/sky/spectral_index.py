@@ -7,11 +7,12 @@ flux at nu is S_148 (nu / 148)^alpha_nu. Two ways to draw it (a preset's ``spect
 - ``reference``: as the reference code: one standard normal z per source, reused at every frequency,
   alpha_nu = mean_nu + sqrt(cov_nu,nu) z (the diagonal only; the frequencies perfectly correlated).
 
-The draws of one realization are keyed by store chunk: the sources of chunk ``chunk`` (its index in
-the store's chunk grid, (row block, column block) for CAR, (pixel block,) for HEALPix) of component
-``c`` take their indices, in C order of their pixels inside the chunk, from
-``SeedSequence([seed, INDEX_SEED_CODES[c], *chunk])`` (``chunk_rng``), so any chunk of a scaled map
-is computed alone, by the products stage or by a reader, with the same numbers.
+The draws of one realization are keyed by *index block*, a fixed tile of the map grid (a group's
+``derivation`` record names its shape; the store chunk for groups written before sub-chunk blocks):
+the sources of block ``block`` (its index in the grid of index blocks, (row, column) for CAR,
+(pixel block,) for HEALPix) of component ``c`` take their indices, in C order of their pixels inside
+the block, from ``SeedSequence([seed, INDEX_SEED_CODES[c], *block])`` (``block_rng``), so any block
+of a scaled map is computed alone, by the products stage or by a reader, with the same numbers.
 
 The tables (a preset's ``spectral_index_tables``): "mmdl" = ``mmdl/data/spectral_indices.json``,
 "reference" = the reference code's ``cib_spectra_indexv3.npz`` and ``radio_spectra_indexv2.npz``
@@ -34,7 +35,7 @@ _TABLE = json.loads(resources.files("mmdl.data").joinpath("spectral_indices.json
 SPECTRAL_INDEX_FREQUENCIES_GHZ: tuple[int, ...] = tuple(_TABLE["frequencies_ghz"])
 SPECTRAL_INDEX_MODES = ("full", "reference")
 INDEX_SEED_CODES = {"cib": 3, "radio": 4}
-"""component -> second entry of the SeedSequence entropy of its per-chunk index draws."""
+"""component -> second entry of the SeedSequence entropy of its per-block index draws."""
 # the file each table choice reads per component, by its name under mmdl/data
 SPECTRAL_INDEX_FILES = {
     "mmdl": {"cib": "spectral_indices.json", "radio": "spectral_indices.json"},
@@ -90,19 +91,19 @@ def draw_spectral_indices(n_sources: int, component: str, rng: np.random.Generat
     return np.asarray(mean, dtype) + z @ chol.T
 
 
-def chunk_rng(seed: int, component: str, chunk) -> np.random.Generator:
-    """The generator of the spectral indices of ``component``'s sources in store chunk ``chunk``
-    (tuple of chunk-grid indices) of realization ``seed``."""
+def block_rng(seed: int, component: str, block) -> np.random.Generator:
+    """The generator of the spectral indices of ``component``'s sources in index block ``block``
+    (tuple of block-grid indices) of realization ``seed``."""
     if component not in INDEX_SEED_CODES:
         raise ValueError(f"no spectral-index draws for {component!r}; valid: {', '.join(INDEX_SEED_CODES)}")
     if int(seed) < 0:
         raise ValueError(f"seeds are non-negative integers; got {seed}")
-    entropy = [int(seed), INDEX_SEED_CODES[component], *(int(c) for c in chunk)]
+    entropy = [int(seed), INDEX_SEED_CODES[component], *(int(c) for c in block)]
     return np.random.default_rng(np.random.SeedSequence(entropy))
 
 
-def _chunk_normals(rng: np.random.Generator, n_sources: int, mode: str, columns: int) -> np.ndarray:
-    """The standard normals of one chunk, float32, one row per index column: ``full`` draws row k
+def _block_normals(rng: np.random.Generator, n_sources: int, mode: str, columns: int) -> np.ndarray:
+    """The standard normals of one index block, float32, one row per index column: ``full`` draws row k
     (the k-th column's own normal of every source, in C order) after rows 0..k-1, so the first k+1
     rows are the same however many are drawn; ``reference`` draws one row, reused by every column."""
     if mode not in SPECTRAL_INDEX_MODES:
@@ -111,7 +112,7 @@ def _chunk_normals(rng: np.random.Generator, n_sources: int, mode: str, columns:
 
 
 def _index_column(z: np.ndarray, k: int, mean, cov, mode: str) -> np.ndarray:
-    """Column ``k`` (float32) of the index vectors from the chunk normals ``z``: mean_k + sigma_k z_0
+    """Column ``k`` (float32) of the index vectors from the block normals ``z``: mean_k + sigma_k z_0
     (``reference``), or mean_k + sum_{j<=k} L_kj z_j, summed in j order (``full``; L the lower
     Cholesky factor of ``cov``, so column k needs rows 0..k only)."""
     if mode == "reference":
@@ -124,23 +125,23 @@ def _index_column(z: np.ndarray, k: int, mean, cov, mode: str) -> np.ndarray:
     return alpha
 
 
-def chunk_indices(seed: int, component: str, chunk, n_sources: int, tables: str = "mmdl",
+def block_indices(seed: int, component: str, block, n_sources: int, tables: str = "mmdl",
                   mode: str = "full") -> np.ndarray:
-    """Index vectors (n_sources, 5) float32 of the sources of one store chunk (``chunk_rng``), from
+    """Index vectors (n_sources, 5) float32 of the sources of one index block (``block_rng``), from
     the ``tables`` ("mmdl" or "reference") by ``mode`` ("full": the covariance; "reference": one
-    normal per source and the diagonal); column k equals :func:`chunk_index_at` of its frequency."""
+    normal per source and the diagonal); column k equals :func:`block_index_at` of its frequency."""
     mean, cov = spectral_index_table(component, tables)
-    z = _chunk_normals(chunk_rng(seed, component, chunk), n_sources, mode, len(mean))
+    z = _block_normals(block_rng(seed, component, block), n_sources, mode, len(mean))
     return np.stack([_index_column(z, k, mean, cov, mode) for k in range(len(mean))], axis=1)
 
 
-def chunk_index_at(seed: int, component: str, chunk, n_sources: int, nu_ghz: int, tables: str = "mmdl",
+def block_index_at(seed: int, component: str, block, n_sources: int, nu_ghz: int, tables: str = "mmdl",
                    mode: str = "full") -> np.ndarray:
-    """The indices (n_sources,) float32 at ``nu_ghz`` of the sources of one store chunk, bit-equal to
-    that column of :func:`chunk_indices`, drawing only the normals that column needs."""
+    """The indices (n_sources,) float32 at ``nu_ghz`` of the sources of one index block, bit-equal to
+    that column of :func:`block_indices`, drawing only the normals that column needs."""
     mean, cov = spectral_index_table(component, tables)
     k = index_column(nu_ghz)
-    z = _chunk_normals(chunk_rng(seed, component, chunk), n_sources, mode, k + 1)
+    z = _block_normals(block_rng(seed, component, block), n_sources, mode, k + 1)
     return _index_column(z, k, mean, cov, mode)
 
 
