@@ -124,8 +124,8 @@ def _car_box(da, geom: MapGeometry, ra0: float, span: float, dec0: float, dec1: 
         x_start, order = cut, [slice(cut, nx), slice(0, int(cols[breaks[0]]) + 1)]
     else:
         raise ValueError("the box covers disjoint column ranges of this map (it is not full-sky in RA)")
-    sub = da.isel(dec=slice(rows[0], rows[-1] + 1))
-    parts = [sub.isel(ra=s) for s in order]
+    # one isel per part, both axes at once: dask hands the whole box to a lazily computed map
+    parts = [da.isel(dec=slice(rows[0], rows[-1] + 1), ra=s) for s in order]
     out = parts[0] if len(parts) == 1 else xr.concat(parts, dim="ra", combine_attrs="override")
     wcs = geom.wcs.deepcopy()
     wcs.wcs.crpix[0] -= x_start

@@ -7,8 +7,10 @@
 2. the bytes on disk of one realization's group, base-only vs materialised;
 3. a cutout (``--box`` degrees) of a map computed on read vs the same map stored, through
    ``mmdl.open_product`` + ``mmdl.cutout``, freshly opened each time, alternated, medians of 7:
-   tsz at 90 GHz, radio and cib at 90 GHz and cib at 350 GHz (spectral indices drawn per chunk: the
-   first two and all five rows of normals), total at 90 GHz (five maps read, cib and radio drawn).
+   tsz at 90 GHz, radio and cib at 90 GHz and cib at 350 GHz (spectral indices drawn per index
+   block the box covers: the first two and all five rows of normals), total at 90 GHz (five maps
+   read, cib and radio drawn); beside them a base-only group with the record of groups written
+   before index blocks (draws keyed by store chunk: the whole chunk drawn).
 
 The inputs: smooth Gaussian fields (kappa, ksz, tsz, cmb T/Q/U: white noise smoothed over ~10
 pixels, scaled to their usual amplitudes) and source maps (CIB: a flux in every pixel, as the
@@ -56,11 +58,14 @@ def synthetic_inputs(shape, radio_density: float) -> dict:
             "cmb": np.stack([smooth(100.0), smooth(3.0), smooth(3.0)]), "cib": cib, "radio": radio}
 
 
-def stage(root: Path, inputs: dict, geom: MapGeometry, materialize: bool) -> float:
-    """Seconds of one products stage into ``root`` (base-only or materialised)."""
+def stage(root: Path, inputs: dict, geom: MapGeometry, materialize: bool, chunk_keys: bool = False) -> float:
+    """Seconds of one products stage into ``root`` (base-only or materialised; ``chunk_keys``: the
+    derivation record of groups written before index blocks, draws keyed by store chunk)."""
     fixed = [c for c in products.COMPONENTS if c not in FULL]
     names = [*fixed, *products.BASE, *(FULL if materialize else [])]
     derivation = derivation_record(SEED, "mmdl", "full", None, index_block(geom))
+    if chunk_keys:
+        del derivation["index_block"]
     t0 = time.perf_counter()
     writer = GroupWriter(root, "mmdl", SEED, geom, attrs={DERIVATION_ATTR: derivation}, components=names,
                          overwrite=True)
@@ -103,8 +108,10 @@ def main() -> None:
     for _ in range(args.repeats):
         for kind, root in roots.items():
             times[kind].append(stage(root, inputs, geom, kind == "mat"))
+    roots["chunk"] = work / "chunk"
+    stage(roots["chunk"], inputs, geom, False, chunk_keys=True)
     t_base, t_mat = statistics.median(times["base"]), statistics.median(times["mat"])
-    size = {kind: disk_bytes(group_path(root, "mmdl", SEED, "car")) for kind, root in roots.items()}
+    size = {kind: disk_bytes(group_path(roots[kind], "mmdl", SEED, "car")) for kind in times}
     print(f"{args.res:g}' full sky, {shape[0]} x {shape[1]} pixels, {geom.chunks()} chunks; "
           f"medians of {args.repeats}\n")
     print("| | base fields only (8 maps stored) | materialised (29 + base) | ratio |")
@@ -113,15 +120,17 @@ def main() -> None:
     print(f"| bytes on disk per realization | {size['base'] / 1e6:.0f} MB | {size['mat'] / 1e6:.0f} MB | "
           f"{size['mat'] / size['base']:.2f}x |")
     print(f"\ncutout {args.box} [deg], medians of 7 (fresh open each time)\n")
-    print("| map | computed on read [ms] | stored [ms] | ratio |")
-    print("|---|---|---|---|")
+    print("| map | computed on read [ms] | stored [ms] | ratio | on read, draws keyed by chunk [ms] "
+          "| ratio |")
+    print("|---|---|---|---|---|---|")
     for comp, nu in (("tsz", 90), ("radio", 90), ("cib", 90), ("cib", 350), ("total", 90)):
-        got = {"base": [], "mat": []}
+        got = {kind: [] for kind in roots}
         for _ in range(7):
             for kind, root in roots.items():
                 got[kind].append(cutout_seconds(root, comp, nu, args.box))
-        on_read, stored = statistics.median(got["base"]), statistics.median(got["mat"])
-        print(f"| {comp}_{nu:03d} | {on_read * 1e3:.1f} | {stored * 1e3:.1f} | {on_read / stored:.2f}x |")
+        t = {kind: statistics.median(v) for kind, v in got.items()}
+        print(f"| {comp}_{nu:03d} | {t['base'] * 1e3:.1f} | {t['mat'] * 1e3:.1f} "
+              f"| {t['base'] / t['mat']:.2f}x | {t['chunk'] * 1e3:.1f} | {t['chunk'] / t['mat']:.2f}x |")
     if not args.workdir:
         shutil.rmtree(work, ignore_errors=True)
 

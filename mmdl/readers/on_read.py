@@ -11,6 +11,8 @@ not of the whole chunk. Stored arrays are read through zarr with the store's che
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import dask.array as dsa
 import numpy as np
 
@@ -100,14 +102,16 @@ class SourcesAt(RegionArray):
 
 
 class Total(RegionArray):
-    """The sum of ``parts`` (region arrays, in the total's ``sum_of`` order, float32)."""
+    """The sum of ``parts`` (region arrays, in the total's ``sum_of`` order, float32); the parts are
+    read and computed in threads (zarr's reads and numpy's arithmetic release the GIL)."""
 
     def __init__(self, parts: list[RegionArray]):
         super().__init__(parts[0].shape)
         self.parts = parts
 
     def region(self, where):
-        return derived.total_of([p.region(where) for p in self.parts])
+        with ThreadPoolExecutor(len(self.parts)) as pool:
+            return derived.total_of(list(pool.map(lambda p: p.region(where), self.parts)))
 
 
 def bounding_region(key, shape: tuple[int, ...]) -> tuple[tuple[slice, ...], tuple]:
