@@ -7,7 +7,7 @@
    corrections) are measured as they are, and the lensing stage is projected from the number of
    lensing calls a full sky needs (each costs about one full-sky transform).
 
-Each run is a fresh process (peak RSS = VmHWM). Usage:
+Each run is a fresh process; peak RSS is each stage's own VmHWM (reset at the stage's start). Usage:
 ``python scripts/bench_pipeline.py [--skip-paper] [--band-deg 1.0] [--workdir DIR]``.
 """
 

@@ -48,7 +48,7 @@ from mmdl.pipeline.kappa import read_kappa, write_kappa
 from mmdl.pipeline.lease import DEFAULT_TIMEOUT, fs_now, held
 from mmdl.pipeline.model import Model, check_model, load_model
 from mmdl.pipeline.presets import Preset, load_preset
-from mmdl.pipeline.process import peak_rss_gb
+from mmdl.pipeline.process import peak_rss_gb, reset_peak_rss
 from mmdl.pipeline.products import shard_count, stored_components, write_products
 from mmdl.pipeline.workdir import WorkDir
 from mmdl.store import DEFAULT_RELEASE, STAGING, MapGeometry, clean_seed_staging, group_path, root_dir
@@ -82,7 +82,8 @@ class RunOptions:
 @dataclass
 class Summary:
     seed: int
-    stages: dict = field(default_factory=dict)  # stage -> {"seconds", "peak_rss_gb", "skipped"}
+    # stage -> {"seconds", "peak_rss_gb" (the stage's own peak on Linux, VmHWM reset at its start), "skipped"}
+    stages: dict = field(default_factory=dict)
     path: str | None = None
     skipped: bool = False
     notes: list = field(default_factory=list)  # what the run tidied first, in words
@@ -248,6 +249,7 @@ class Realization:
             state = self.workdir.state()
             for stage in STAGES:
                 t0 = time.perf_counter()
+                reset_peak_rss()  # each stage's own peak (Linux), not the process's so far
                 skipped = stage in state["done"]
                 if not skipped:
                     lease.check()
