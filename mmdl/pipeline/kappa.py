@@ -33,14 +33,22 @@ def write_kappa(real, opts=None) -> None:
     real.workdir.new_kappa(real.shape, fill)
 
 
+KAPPA_BAND_ROWS = 2160
+"""Map rows per synthesis call of the Gaussian kappa: pixell's whole-map call held 10.2-10.6 GB at
+0.5' (copies of the 3.7 GB map); per band of rows it holds one band's (the sum is the same to
+float32 rounding)."""
+
+
 def gaussian_kappa(seed: int, shape, wcs, lmax: int, out=None, cl=None) -> np.ndarray:
     """Gaussian kappa (ny, nx) float32 on a CAR geometry from ``cl`` (C_L^kk on L = 0..lmax; default
     the shipped "mmdl" spectrum), band-limited at lmax; synthesised into ``out`` (e.g. a memory map)
-    when given."""
+    when given, ``KAPPA_BAND_ROWS`` rows at a time."""
     cl = kappa_spectrum("mmdl", lmax) if cl is None else np.asarray(cl)[: lmax + 1]
-    alm = curvedsky.almxfl(white_alm(rng_for(seed, "kappa"), lmax), np.sqrt(cl))
+    alm = curvedsky.almxfl(white_alm(rng_for(seed, "kappa"), lmax), np.sqrt(cl)).astype(np.complex64)
     target = enmap.zeros(shape, wcs, dtype=np.float32) if out is None else enmap.ndmap(out, wcs)
-    return np.asarray(curvedsky.alm2map(alm.astype(np.complex64), target))
+    for y0 in range(0, shape[0], KAPPA_BAND_ROWS):
+        curvedsky.alm2map(alm, target[y0:y0 + KAPPA_BAND_ROWS])
+    return np.asarray(target)
 
 
 FITS_START = b"SIMPLE  ="  # the first card of every FITS file
