@@ -21,6 +21,8 @@ from pixell import curvedsky, enmap
 from skies import TINY_PRESET, tiny_model_and_preset
 
 import mmdl
+from mmdl.geometry import fullsky_geometry
+from mmdl.pipeline import kappa as kappa_stage
 from mmdl.pipeline.cmb import write_lensed_cmb
 from mmdl.pipeline.kappa import write_kappa
 from mmdl.pipeline.presets import Preset, load_preset
@@ -155,6 +157,16 @@ def test_gaussian_kappa_of_a_reference_preset_has_the_clkk_sim_spectrum(ref_run)
         w = 2 * ell[lo:hi] + 1
         ratio = np.sum(w * cl_map[lo:hi] / clkk[lo:hi]) / w.sum()
         assert abs(ratio - 1) < 4 * np.sqrt(2 / w.sum()), (lo, hi, ratio)
+
+
+def test_gaussian_kappa_by_bands_of_rows_equals_one_whole_map_synthesis(monkeypatch):
+    shape, wcs = fullsky_geometry(16.0)  # 675 rows: bands of 100 and a last one of 75
+    monkeypatch.setattr(kappa_stage, "KAPPA_BAND_ROWS", 100)
+    banded = kappa_stage.gaussian_kappa(7, shape, wcs, 300)
+    cl = kappa_spectrum("mmdl", 300)
+    alm = curvedsky.almxfl(white_alm(rng_for(7, "kappa"), 300), np.sqrt(cl))
+    whole = curvedsky.alm2map(alm, enmap.zeros(shape, wcs, dtype=np.float64))  # pixell, one call, float64
+    assert np.abs(banded - whole).max() < 1e-5 * whole.std()
 
 
 def test_unlensed_cmb_of_a_reference_preset_follows_the_s10_tt(ref_run):
