@@ -63,11 +63,17 @@ def test_a_stopped_patch_run_resumes_at_its_next_stage(tiny, tmp_path):
     assert skipped == {"kappa": True, "bands": True, "stitch": False}
     assert json.loads((work / "state.json").read_text())["done"] == ["kappa", "bands", "stitch"]
     after = _mtimes(work)
-    assert {k: after[k] for k in before} == before  # the kappa and the bands were not rewritten
-    assert any(k.startswith("raw_") for k in set(after) - set(before))
+    assert after["kappa.npy"] == before["kappa.npy"]  # the kappa was not rewritten
+    assert any(k.startswith("raw_") for k in after)
+    assert not any(k.startswith("bands/") for k in after)  # stitched: no later stage reads the bands
+
+    third = generate(0, stop_after="corrections", **kw)
+    assert [s for s, r in third.stages.items() if not r["skipped"]] == ["corrections"]
+    after = _mtimes(work)
+    assert any(k.startswith("corrected_") for k in after) and not any(k.startswith("raw_") for k in after)
 
     last = generate(0, **kw)
-    assert [s for s, r in last.stages.items() if not r["skipped"]] == ["corrections", "cmb", "products"]
+    assert [s for s, r in last.stages.items() if not r["skipped"]] == ["cmb", "products"]
     assert not work.exists() and [r["seed"] for r in records(tmp_path)] == [0]
 
 

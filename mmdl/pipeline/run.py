@@ -63,6 +63,9 @@ STAGE_TABLE = (
 )
 STAGES = tuple(name for name, _ in STAGE_TABLE)
 STAGE_FUNCTIONS = dict(STAGE_TABLE)
+FREED_AFTER = {"stitch": lambda work: work.drop_bands(),
+               "corrections": lambda work: work.drop_channels("raw")}
+"""stage -> what of the work no later stage reads, deleted once the stage is recorded done."""
 
 
 @dataclass
@@ -267,6 +270,8 @@ class Realization:
                         bar.close()
                     state["done"].append(stage)
                     self.workdir.save(state)
+                if stage in FREED_AFTER:  # after a resumed stage too: a run killed before freeing
+                    FREED_AFTER[stage](self.workdir)
                 summary.stages[stage] = {"seconds": time.perf_counter() - t0, "peak_rss_gb": peak_rss_gb(),
                                          "skipped": skipped}
                 if stop_after == stage:

@@ -2,7 +2,10 @@
 the record of which stages are done for which configuration, its *identity*) or in memory
 (:class:`MemoryWork`, for ``mmdl.simulate``). The stages see only the interface the two share
 (``kappa``, ``new_kappa``, ``has_band`` / ``save_band`` / ``load_band``, ``array``, ``channels``,
-``channel``, ``cached``), so both run the same code on the same values.
+``channel``, ``cached``, ``drop_bands``, ``drop_channels``), so both run the same code on the same
+values. Once a stage is done, the work no later stage reads is deleted (``run.FREED_AFTER``: the
+band files after the stitch, the raw network maps after the corrections): at 0.5' that is 29 GB and
+19 GB of the ~80 GB a realization's work would otherwise hold at once.
 
 A rerun with the same identity resumes at the first stage not recorded as done; a work directory
 of another identity is discarded. Work arrays are uncompressed zarr in 1080-row chunks rather
@@ -133,6 +136,16 @@ class WorkDir:
         with np.load(self.band_path(band)) as f:
             return {k: f[k] for k in f.files}
 
+    # -- freeing what no later stage reads
+    def drop_bands(self) -> None:
+        """Delete the band files (once the stitch stage has assembled them)."""
+        shutil.rmtree(self.path / "bands", ignore_errors=True)
+
+    def drop_channels(self, prefix: str) -> None:
+        """Delete the work arrays ``<prefix>_<channel>`` (once no later stage reads them)."""
+        for name in NETWORK_CHANNELS:
+            shutil.rmtree(self.path / f"{prefix}_{name}.zarr", ignore_errors=True)
+
     def cached(self, key, compute):
         """``compute()``: a work directory keeps no values between stages (they may run in other
         processes)."""
@@ -166,6 +179,13 @@ class MemoryWork:
 
     def load_band(self, band: int) -> dict:
         return self.bands[band]
+
+    def drop_bands(self) -> None:
+        self.bands.clear()
+
+    def drop_channels(self, prefix: str) -> None:
+        for name in NETWORK_CHANNELS:
+            self.arrays.pop(f"{prefix}_{name}", None)
 
     def array(self, name: str, shape=None, chunk_rows: int = CHUNK_ROWS) -> np.ndarray:
         if shape is not None:
