@@ -59,13 +59,36 @@ def _sample_band(rows: np.ndarray, tiling: Tiling, band: int, method: str, extra
     mode = "grid-wrap" if tiling.periodic else "mirror"
     order = SPLINE_ORDERS[method]
     coef = ndimage.spline_filter1d(rows.astype(np.float64), order=order, axis=-1, mode=mode)
-    coef = coef.reshape(rows.shape[0], -1)
     i0 = np.floor(base).astype(np.int64)
-    out = np.zeros((rows.shape[0], t, cols, t), np.float64)
-    for offset, w in bspline_weights(base - i0, order):
-        idx = flat + _wrap(i0 + offset + shift, nx, tiling.periodic)
-        out += w[None] * coef[:, idx]
-    return out.reshape(rows.shape[0], t, cols * t)
+    taps = bspline_weights(base - i0, order)
+    # the taps of a sample are order + 1 consecutive coefficients from its first one: pad the rows
+    # with `pad` wrapped (or mirrored) columns on each side, then take tap k of every sample from the
+    # flat padded rows shifted by k (a 1-D take: ~10x faster than a 2-D fancy index here)
+    pad = order + 1
+    first = i0 + shift + taps[0][0]
+    if tiling.periodic:
+        first = np.mod(first, nx)
+    elif first.min() < -pad or first.max() > nx + pad - len(taps):
+        return _sample_band_by_tap(coef, flat, i0 + shift, taps, nx, tiling.periodic)
+    padded = coef[..., _wrap(np.arange(-pad, nx + pad), nx, tiling.periodic)].reshape(coef.shape[0], -1)
+    idx = np.arange(t)[:, None, None] * (nx + 2 * pad) + (first + pad)
+    out = np.empty((coef.shape[0],) + idx.shape, np.float64)
+    for c, src in enumerate(padded):
+        acc = taps[0][1] * np.take(src, idx)
+        for k, (_, w) in enumerate(taps[1:], start=1):  # summed in tap order, as before
+            acc += w * np.take(src[k:], idx)
+        out[c] = acc
+    return out.reshape(coef.shape[0], t, cols * t)
+
+
+def _sample_band_by_tap(coef, flat, start, taps, nx: int, periodic: bool) -> np.ndarray:
+    """The spline sum one gather per tap (positions beyond the padded rows of a non-periodic map)."""
+    c, t = coef.shape[0], coef.shape[1]
+    coef = coef.reshape(c, -1)
+    out = np.zeros((c,) + np.broadcast_shapes(flat.shape, start.shape), np.float64)
+    for offset, w in taps:
+        out += w[None] * coef[:, flat + _wrap(start + offset, nx, periodic)]
+    return out.reshape(c, t, -1)
 
 
 def _area_rows(rows: np.ndarray, tiling: Tiling, band: int) -> np.ndarray:

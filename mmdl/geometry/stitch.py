@@ -69,7 +69,7 @@ def _row_pixels(tiling: Tiling, band: int, j: int, extraction: str):
     k = np.searchsorted((x + off).ravel(), (pix + off).ravel()).reshape(pix.shape)
     k = k - t * np.arange(cols)[:, None]
     k = np.clip(k, 1, t - 1)  # interp1d's bracket (k - 1, k)
-    xl, xh = np.take_along_axis(x, k - 1, 1), np.take_along_axis(x, k, 1)
+    xl, xh = _gather(x, k - 1), _gather(x, k)
     u = (k - 1) + (pix - xl) / (xh - xl)
     mid = ((x[:, 1:].astype(np.float32) + x[:, :-1].astype(np.float32)) / np.float32(2)).astype(np.float64)
     near = np.searchsorted((mid + off).ravel(), (pix + off).ravel()).reshape(pix.shape)
@@ -78,8 +78,11 @@ def _row_pixels(tiling: Tiling, band: int, j: int, extraction: str):
 
 
 def _gather(v: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """v (cols, tile) at sample indices k, (1, n) shared by all columns or (cols, n)."""
-    return v[:, k[0]] if k.shape[0] == 1 else np.take_along_axis(v, k, 1)
+    """v (cols, tile) at sample indices k, (1, n) shared by all columns or (cols, n) (a 1-D take of
+    the flat rows: several times faster than ``take_along_axis``)."""
+    if k.shape[0] == 1:
+        return v[:, k[0]]
+    return np.take(np.ascontiguousarray(v).ravel(), k + v.shape[1] * np.arange(v.shape[0])[:, None])
 
 
 def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "exact", active=None
