@@ -113,8 +113,7 @@ def main(argv=None) -> int:
     model = load_model(args.model or load_preset(args.preset).model, calibration=not args.calibration_v1)
     real = Realization(args.seed, args.preset, args.root, model)
     cal = read_v1(args.calibration_v1) if args.calibration_v1 else model.calibration
-    real.run(stop_after="stitch", progress=False)
-    seed_maps = [np.asarray(a[:]) for a in real.workdir.channels("raw")]
+    seed_maps = list(real.raw_maps())
     mock = mock_sky(args.mock_seed, real.shape, real.wcs, real.preset.lmax)
     record = {}
     table = steps(real, mock, seed_maps, cal)

@@ -17,6 +17,7 @@ import mmdl
 from mmdl import cutouts, products
 from mmdl.catalog import commit, open_catalog, open_intake_catalog, records
 from mmdl.cli import main
+from mmdl.geometry import fullsky_geometry
 from mmdl.interchange import export_seed
 from mmdl.pipeline.lease import SeedHeld, held
 from mmdl.pipeline.products import materialize
@@ -173,12 +174,52 @@ def test_a_group_written_before_index_blocks_keeps_its_draws_keyed_by_store_chun
 def test_bounding_region_selects_what_numpy_indexing_selects():
     arr = np.arange(7 * 9).reshape(7, 9)
     for key in [(slice(2, 5), slice(None)), (3, slice(1, 8, 3)), (slice(None), [8, 0, 4]),
-                (np.array([True, False] * 3 + [True]), -1), (Ellipsis, 2), (slice(5, 2),)]:
+                (np.array([True, False] * 3 + [True]), -1), (Ellipsis, 2), (slice(5, 2),),
+                (slice(None, None, 2), slice(None, None, 2)), (slice(None, None, -1), slice(None, None, -1)),
+                (slice(None, None, 2), [1, 2, 3]), (slice(1, 6, 2), slice(0, 9, 3)), (slice(5, 0, -2), 0),
+                ([], slice(None)), (slice(6, None, -3), [-1, 0])]:
         where, rest = bounding_region(key, arr.shape)
         assert all(isinstance(w, slice) and w.step is None for w in where)
         np.testing.assert_array_equal(arr[where][rest], arr[key])
-    with pytest.raises(IndexError, match="out of bounds"):
-        bounding_region((7, 0), arr.shape)
+    for bad in [(7, 0), (slice(None), [9]), (slice(None), [-10]), (0, 0, 0), (np.ones((7, 9), bool),)]:
+        with pytest.raises(IndexError):
+            bounding_region(bad, arr.shape)
+
+
+def test_strided_and_fancy_reads_of_a_map_on_read_equal_the_whole_map(runs):
+    da = mmdl.open_product(SEED, "cib", 277, root=runs["base"])
+    whole = da.values
+    np.testing.assert_array_equal(da.data[::2, ::3].compute(), whole[::2, ::3])
+    np.testing.assert_array_equal(da.data[::-4, ::-5].compute(), whole[::-4, ::-5])
+    np.testing.assert_array_equal(da.isel(dec=slice(None, None, 4), ra=[5, 900, 1300]).values,
+                                  whole[::4][:, [5, 900, 1300]])
+
+
+def test_partial_index_blocks_at_a_patch_edge_read_equal_to_materialised(tmp_path):
+    # 301 x 650 pixels of the 16' sky: 301-pixel chunks (two and a 48-column one), 43-pixel blocks,
+    # the last block column 5 pixels wide
+    crop = (slice(200, 501), slice(100, 750))
+    _base_group(tmp_path / "a", 5, "full", "mmdl", None, crop=crop)
+    geom = MapGeometry.from_attrs(dict(zarr.open_group(str(group_path(tmp_path / "a", "mmdl", 5, "car"))
+                                                       ).attrs)["geometry"])
+    assert geom.shape == (301, 650) and index_block(geom) == (43, 43)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    materialize(tmp_path / "b", "mmdl", 5)
+    for comp, nu in (("cib", 90), ("radio", 350), ("total", 30)):
+        lazy = mmdl.open_product(5, comp, nu, root=tmp_path / "a")
+        whole = lazy.values
+        np.testing.assert_array_equal(whole, mmdl.open_product(5, comp, nu, root=tmp_path / "b").values)
+        np.testing.assert_array_equal(lazy.data[250:301, 600:650].compute(), whole[250:301, 600:650])
+    base = mmdl.open_product(5, "radio", 148, root=tmp_path / "a").values
+    np.testing.assert_array_equal(mmdl.open_product(5, "radio", 350, root=tmp_path / "a").values,
+                                  _scaled_by_hand(base, 350, 5, "radio", (43, 43)))
+
+
+def test_index_blocks_of_a_chunk_side_without_a_usable_divisor_are_the_chunk():
+    _, wcs = fullsky_geometry(0.5)
+    assert index_block(MapGeometry.car((1031, 2000), wcs)) == (1031, 1031)  # a prime: whole chunks
+    assert index_block(MapGeometry.car((634, 2000), wcs)) == (634, 634)  # 2 x 317: no side in [32, 150]
+    assert index_block(MapGeometry.car((21600, 43200), wcs)) == (135, 135)
 
 
 def test_materialize_is_idempotent_and_leaves_nothing_on_failure(runs):
@@ -217,10 +258,14 @@ def test_export_writes_the_29_maps_and_y_as_fits(runs, tmp_path):
         np.testing.assert_array_equal(enmap.read_map(str(path)), want)
 
 
-def _base_group(root, seed, mode, tables, cut, record=None):
+def _base_group(root, seed, mode, tables, cut, record=None, crop=None):
     """A base-only group of the 16' test sky with the ``derivation`` of ``mode``/``tables``/``cut``
-    (or ``record``)."""
+    (or ``record``); ``crop``: (rows, cols) slices of the sky it holds (a patch)."""
     maps, shape, wcs = realization_maps(seed)
+    if crop is not None:
+        wcs = enmap.ndmap(np.zeros(shape, np.float32), wcs)[crop].wcs
+        maps = {k: np.ascontiguousarray(m[crop]) for k, m in maps.items()}
+        shape = maps["kappa"].shape
     geom = MapGeometry.car(shape, wcs)
     names = ["kappa", "ksz", "cmb", "tsz_148", "cib_148", "radio_148"]
     record = record or derivation_record(seed, tables, mode, cut, index_block(geom))

@@ -7,7 +7,8 @@ behaviour change and kept them (bit-identical arrays on the recording machine:
 ``scripts/product_digest.py``), and recorded again for the deliberate changes of issue 15 (the
 pixel tables applied last, negative source fluxes zeroed, no mixing of source maps) and of issue 18
 (spectral indices drawn per 135 x 135 index block instead of per store chunk: only the cib and
-total maps off 148 GHz moved, by 0.1-0.7 % in their sums of squares). Record them
+total maps off 148 GHz moved, by 0.1-0.7 % in their sums of squares; cmb_U in its last digits,
+the lensing's rounding). Record them
 anew only for a change meant to alter the products: ``python tests/test_pipeline_regression.py DIR``.
 Compared to float32 rounding, so that other CPUs' arithmetic passes.
 """

@@ -79,7 +79,8 @@ def _row_pixels(tiling: Tiling, band: int, j: int, extraction: str):
 
 def _gather(v: np.ndarray, k: np.ndarray) -> np.ndarray:
     """v (cols, tile) at sample indices k, (1, n) shared by all columns or (cols, n) (a 1-D take of
-    the flat rows: several times faster than ``take_along_axis``)."""
+    the flat rows: several times faster than ``take_along_axis``). k must lie in [0, tile): an index
+    past a row reads the next row, unchecked (every caller clips)."""
     if k.shape[0] == 1:
         return v[:, k[0]]
     return np.take(np.ascontiguousarray(v).ravel(), k + v.shape[1] * np.arange(v.shape[0])[:, None])

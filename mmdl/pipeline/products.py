@@ -16,8 +16,7 @@ What each product is comes from the spec (``mmdl/data/products.toml``), dispatch
 By default the stage stores the base fields only: kappa, ksz, the lensed T/Q/U and the 148 GHz
 tsz, cib and radio maps (arrays ``tsz_148``, ``cib_148``, ``radio_148``: ``[base.*]`` in the spec),
 8 of the 29 maps, and the ``derivation`` attribute (seed, index tables and mode, flux cut, index
-block); the
-other 21 are computed on read (:mod:`mmdl.readers.derived`, through ``mmdl.readers.stored``).
+block); the other 21 are computed on read (:mod:`mmdl.readers.derived`, through ``mmdl.readers.stored``).
 ``materialize`` (``mmdl generate --materialize``, ``mmdl materialize``) stores them too, as the
 full (freq, ...) arrays of ``tsz``, ``cib``, ``radio`` and ``total``, computed by the same functions
 on the same index blocks, so a materialised map equals the one computed on read bit for bit.

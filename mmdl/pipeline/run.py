@@ -229,6 +229,15 @@ class Realization:
             notes.append("work directory removed")
         return notes
 
+    def raw_maps(self, progress=False) -> np.ndarray:
+        """The stitched network maps (5, ny, nx) before any correction, running the seed up to its
+        stitch stage. A work directory that went past the corrections (which frees them) is redone:
+        call it where no other run of the seed is under way (calibration's, diagnostics' own roots)."""
+        if "corrections" in self.workdir.state()["done"]:
+            self.workdir.remove()
+        self.run(stop_after="stitch", progress=progress)
+        return np.stack([np.asarray(a[:]) for a in self.workdir.channels("raw")])
+
     def run(self, client=None, force=False, stop_after=None, progress=True, wait=False,
             lease_timeout: float = DEFAULT_TIMEOUT, materialize: bool = False) -> Summary:
         """Every pending stage in order, under the seed's lease (see the module doc): held by another

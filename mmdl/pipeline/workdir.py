@@ -5,7 +5,7 @@ the record of which stages are done for which configuration, its *identity*) or 
 ``channel``, ``cached``, ``drop_bands``, ``drop_channels``), so both run the same code on the same
 values. Once a stage is done, the work no later stage reads is deleted (``run.FREED_AFTER``: the
 band files after the stitch, the raw network maps after the corrections): at 0.5' that is 29 GB and
-19 GB of the ~80 GB a realization's work would otherwise hold at once.
+19 GB of the ~110 GB a realization's work and products would otherwise hold at once.
 
 A rerun with the same identity resumes at the first stage not recorded as done; a work directory
 of another identity is discarded. Work arrays are uncompressed zarr in 1080-row chunks rather

@@ -83,15 +83,24 @@ def derive(component: str, source: xr.DataArray) -> xr.DataArray:
 INDEX_BLOCK_TARGET = 150
 """The largest side [pixels] of an index block (CAR: 135 x 135 in a 1080 x 1080 chunk); HEALPix
 blocks hold at most its square (16384 pixels of a 4**9 chunk)."""
+INDEX_BLOCK_FLOOR = 32
+"""The smallest side [pixels] of a block smaller than its chunk: a chunk side with no divisor in
+[32, 150] (a patch 1031 rows high, a prime) keeps whole-chunk blocks, not 1 x 1 ones."""
 
 
 def index_block(geometry: MapGeometry) -> tuple[int, ...]:
     """The index-block shape of maps of ``geometry``: per axis the chunk side over its smallest
-    divisor n with side / n <= ``INDEX_BLOCK_TARGET`` (its square for HEALPix), so blocks tile every
-    chunk and a cutout draws the sources of the few blocks it covers."""
-    target = INDEX_BLOCK_TARGET ** (2 if geometry.pixelization == "healpix" else 1)
-    return tuple(c // next(n for n in range(1, c + 1) if c % n == 0 and c // n <= target)
-                 for c in geometry.chunks())
+    divisor n with side / n <= ``INDEX_BLOCK_TARGET`` (its square for HEALPix), or the chunk side
+    itself where that leaves blocks under ``INDEX_BLOCK_FLOOR``; blocks tile every chunk, and a
+    cutout draws the sources of the few blocks it covers."""
+    square = geometry.pixelization == "healpix"
+    target, floor = (INDEX_BLOCK_TARGET, INDEX_BLOCK_FLOOR) if not square else (
+        INDEX_BLOCK_TARGET ** 2, INDEX_BLOCK_FLOOR ** 2)
+    out = []
+    for c in geometry.chunks():
+        side = c // next(n for n in range(1, c + 1) if c % n == 0 and c // n <= target)
+        out.append(side if side >= min(floor, c) else c)
+    return tuple(out)
 
 
 def derivation_record(seed: int, tables: str, mode: str, flux_cut_mjy: float | None,
@@ -141,8 +150,11 @@ def sources_region(component: str, src_148: np.ndarray, nu_ghz: int, geometry: M
     if nu_ghz == products.REFERENCE_FREQUENCY_GHZ:
         return src_148.copy()
     block = block_shape(derivation, geometry)
-    if any(o % b for o, b in zip(origin, block)):
-        raise ValueError(f"a region at {origin} does not start on an index block of {block}")
+    ends = [o + n for o, n in zip(origin, src_148.shape)]
+    if any(o % b for o, b in zip(origin, block)) or any(e % b and e != n
+                                                        for e, b, n in zip(ends, block, geometry.shape)):
+        raise ValueError(f"a region at {origin} of {src_148.shape} is not whole index blocks of {block} "
+                         f"(or ending at the map's edge, {geometry.shape})")
     counts = tuple(-(-n // b) for n, b in zip(src_148.shape, block))
     padded = np.zeros([c * b for c, b in zip(counts, block)], np.float32)
     padded[tuple(slice(0, n) for n in src_148.shape)] = src_148
@@ -157,14 +169,15 @@ def sources_region(component: str, src_148: np.ndarray, nu_ghz: int, geometry: M
     key = (component, origin, src_148.shape)
     seed, tables = derivation["seed"], derivation["spectral_index_tables"]
     mode = derivation["spectral_index_mode"]
+    # each block has its own generator: an empty block draws nothing, so it is skipped
     if drawn is not None:
         if key not in drawn:
-            drawn[key] = np.concatenate([block_indices(seed, component, g, n, tables, mode)
-                                         for g, n in zip(grid, n_in)])
+            drawn[key] = np.concatenate([np.empty((0, 5), np.float32)] + [
+                block_indices(seed, component, g, n, tables, mode) for g, n in zip(grid, n_in) if n])
         alpha = drawn[key][:, index_column(nu_ghz)]
     else:
-        alpha = np.concatenate([block_index_at(seed, component, g, n, nu_ghz, tables, mode)
-                                for g, n in zip(grid, n_in)])
+        alpha = np.concatenate([np.empty(0, np.float32)] + [
+            block_index_at(seed, component, g, n, nu_ghz, tables, mode) for g, n in zip(grid, n_in) if n])
     scaled = np.zeros_like(by_block)
     scaled[mask] = scale_source_temperature(by_block[mask], nu_ghz, alpha)
     back = [i for pair in zip(range(d), range(d, 2 * d)) for i in pair]

@@ -3,14 +3,16 @@
 Each map is a small array type (``shape``, ``dtype``, ``ndim``, ``[...]`` with slices, integers or
 index arrays) that reads from the group only the stored pixels a region needs and computes only
 the index blocks the region covers. :func:`as_dask` wraps one in a dask array of the store chunks;
-dask hands a slice of it (a cutout) to ``__getitem__`` whole, so a 10 x 10 deg cutout of a CIB map
-reads one chunk of the 148 GHz map and draws the spectral indices of the few blocks it covers,
-not of the whole chunk. Stored arrays are read through zarr with the store's checks
+dask hands a slice of it (a cutout) to ``__getitem__`` whole, so a cutout of a CIB map reads the
+chunks of the 148 GHz map it touches and draws the spectral indices of the blocks it covers, not
+of the whole chunks. Stored arrays are read through zarr with the store's checks
 (:func:`mmdl.store.open_group`: CRC-32C per chunk, missing chunks raise).
 """
 
 from __future__ import annotations
 
+import functools
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import dask.array as dsa
@@ -22,25 +24,36 @@ from mmdl.store import MapGeometry, component_axis, open_group
 
 
 class GroupArrays:
-    """The zarr arrays of one committed group, opened on first use (again after unpickling, so a
-    dask worker opens the group itself)."""
+    """The zarr arrays of one committed group, opened once on first use (again after unpickling, so
+    a dask worker opens the group itself); safe to share between threads."""
 
     def __init__(self, path):
         self.path = str(path)
         self._group = None
+        self._arrays: dict = {}
+        self._lock = threading.Lock()
 
     def __getstate__(self):
-        return {"path": self.path, "_group": None}
+        return {"path": self.path}
+
+    def __setstate__(self, state):
+        self.__init__(state["path"])
+
+    def _opened(self):
+        with self._lock:
+            if self._group is None:
+                self._group = open_group(self.path)
+            return self._group
 
     def __getitem__(self, name: str):
-        if self._group is None:
-            self._group = open_group(self.path)
-        return self._group[name]
+        if name not in self._arrays:
+            array = self._opened()[name]
+            with self._lock:
+                self._arrays.setdefault(name, array)
+        return self._arrays[name]
 
     def names(self) -> set[str]:
-        if self._group is None:
-            self._group = open_group(self.path)
-        return set(self._group.array_keys())
+        return set(self._opened().array_keys())
 
 
 class RegionArray:
@@ -103,35 +116,51 @@ class SourcesAt(RegionArray):
 
 class Total(RegionArray):
     """The sum of ``parts`` (region arrays, in the total's ``sum_of`` order, float32); the parts are
-    read and computed in threads (zarr's reads and numpy's arithmetic release the GIL)."""
+    read and computed in threads of one pool per process (zarr's reads and numpy's arithmetic
+    release the GIL)."""
 
     def __init__(self, parts: list[RegionArray]):
         super().__init__(parts[0].shape)
         self.parts = parts
 
     def region(self, where):
-        with ThreadPoolExecutor(len(self.parts)) as pool:
-            return derived.total_of(list(pool.map(lambda p: p.region(where), self.parts)))
+        return derived.total_of(list(_part_pool().map(lambda p: p.region(where), self.parts)))
+
+
+@functools.lru_cache(maxsize=1)
+def _part_pool() -> ThreadPoolExecutor:
+    parts = len(products.component("total").sum_of)
+    return ThreadPoolExecutor(max_workers=parts, thread_name_prefix="mmdl-total")
 
 
 def bounding_region(key, shape: tuple[int, ...]) -> tuple[tuple[slice, ...], tuple]:
     """(the smallest box of unit-step slices holding the pixels ``key`` selects, the index that
-    selects them from that box): ``arr[key] == box_of(arr)[rest]`` for slices, integers and
-    integer arrays."""
+    selects them from that box): ``arr[key] == arr[box][rest]`` for slices (any step), integers and
+    1-D integer or boolean arrays, one per axis; ``IndexError`` for what is out of bounds or not
+    one of these."""
     key = key if isinstance(key, tuple) else (key,)
+    if sum(k is Ellipsis for k in key) > 1:
+        raise IndexError("an index can only have a single ellipsis ('...')")
     if any(k is Ellipsis for k in key):
-        i = next(i for i, k in enumerate(key) if k is Ellipsis)
+        i = key.index(Ellipsis)
         key = key[:i] + (slice(None),) * (len(shape) - len(key) + 1) + key[i + 1:]
+    if len(key) > len(shape):
+        raise IndexError(f"too many indices: {len(key)} for a map of {len(shape)} dimensions")
     key = key + (slice(None),) * (len(shape) - len(key))
     where, rest = [], []
     for k, n in zip(key, shape):
         if isinstance(k, slice):
             start, stop, step = k.indices(n)
-            if step == 1:
-                where.append(slice(start, max(stop, start)))
-                rest.append(slice(None))
+            picked = range(start, stop, step)
+            if not len(picked):
+                where.append(slice(0, 0))
+                rest.append(slice(0, 0))
                 continue
-            k = np.arange(start, stop, step)
+            lo, hi = min(picked[0], picked[-1]), max(picked[0], picked[-1])
+            end = picked[-1] - lo + (1 if step > 0 else -1)  # one past the last, in the box
+            where.append(slice(lo, hi + 1))
+            rest.append(slice(picked[0] - lo, end if end >= 0 else None, step))
+            continue
         if isinstance(k, (int, np.integer)):
             i = int(k) + n if k < 0 else int(k)
             if not 0 <= i < n:
@@ -141,8 +170,15 @@ def bounding_region(key, shape: tuple[int, ...]) -> tuple[tuple[slice, ...], tup
             continue
         k = np.asarray(k)
         if k.dtype == bool:
+            if k.shape != (n,):
+                raise IndexError(f"a boolean index of shape {k.shape} for an axis of {n}")
             k = np.flatnonzero(k)
-        k = np.where(k < 0, k + n, k)
+        if k.ndim != 1 or (k.size and not np.issubdtype(k.dtype, np.integer)):
+            raise IndexError(f"only slices, integers and 1-D integer or boolean arrays index a map; "
+                             f"got {k!r}")
+        k = np.where(k < 0, k + n, k).astype(np.int64)
+        if k.size and (k.min() < 0 or k.max() >= n):
+            raise IndexError(f"index array out of bounds for an axis of {n}")
         lo = int(k.min()) if k.size else 0
         where.append(slice(lo, int(k.max()) + 1 if k.size else 0))
         rest.append(k - lo)
@@ -179,4 +215,3 @@ def map_at(arrays: GroupArrays, component: str, nu: int | None, geometry: MapGeo
 def as_dask(array: RegionArray, chunks: tuple[int, ...], name: str):
     """``array`` as a dask array of ``chunks`` named ``name`` (unique per group content and map)."""
     return dsa.from_array(array, chunks=chunks, name=name, meta=np.empty((0,) * array.ndim, array.dtype))
-

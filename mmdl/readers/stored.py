@@ -53,8 +53,10 @@ def _on_read(root: Path, rows: pd.DataFrame, path: Path, component: str, nu: int
     (:mod:`mmdl.readers.on_read`: a cutout computes only the index blocks it covers)."""
     spec = products.component(component)
     key = products.product(component, nu).key
-    like = zarr_group.open_array(root, rows, derived.BASE_OF["radio" if spec.scaling == "sum" else component],
-                                 None, None, pixelization)
+    # the stored array whose coordinates and attributes the map takes: its base field (a total: its
+    # last part's, as when a total was the sum of its opened parts)
+    base = component if spec.scaling != "sum" else [p for p in spec.sum_of if p in derived.BASE_OF][-1]
+    like = zarr_group.open_array(root, rows, derived.BASE_OF[base], None, None, pixelization)
     geometry = MapGeometry.from_attrs(like.attrs["geometry"])
     arrays = on_read.GroupArrays(path)
     record = derived.group_attrs(path).get(derived.DERIVATION_ATTR)

@@ -298,8 +298,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     nets = []
     for seed in seeds:
         real = Realization(seed, preset=preset, root=work, model=model)
-        real.run(stop_after="stitch", progress=progress)
-        nets.append(np.stack([np.asarray(a[:]) for a in real.workdir.channels("raw")]))
+        nets.append(real.raw_maps(progress=progress))
     tf2d, tf1d, pix, src, mixes, report = {}, {}, {}, {}, {}, {}
     ik = NETWORK_CHANNELS.index("kappa")
     report["kappa"] = {}
