@@ -158,13 +158,7 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
     y0, y1 = rows if rows is not None else (0, shape[-2])
     if out is None:
         out = np.zeros((3, y1 - y0, shape[-1]), np.float32)
-    step = band_rows or (y1 - y0)
-    if backend == "pixell":
-        bands = [np.arange(a, min(a + step, y1)) for a in range(y0, y1, step)]
-    else:  # rows paired with their mirrors where both are asked for (a full sky: all)
-        order = mirror_order(np.arange(y0, y1), shape[-2])
-        bands = [np.sort(order[i:i + step]) for i in range(0, len(order), step)]
-    for band in bands:
+    for band in lens_bands(y0, y1, shape[-2], band_rows or (y1 - y0), backend):
         if backend == "pixell":
             maps = lens_rows_pixell(phi_alm, teb, lmax, shape, wcs, int(band[0]), int(band[-1]) + 1,
                                     unlensed=unlensed is not None, phi=phi is not None)
@@ -181,6 +175,16 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
                 phi[a:b] = maps["p"][0, part]
             done += len(run)
     return out
+
+
+def lens_bands(y0: int, y1: int, ny: int, step: int, backend: str = "ducc0") -> list[np.ndarray]:
+    """The map rows of each lensing call (sorted) for rows [y0, y1) of a ``ny``-row map, ``step`` per
+    call: consecutive rows for pixell; for ducc0 rows paired with their mirrors where both are asked
+    for (a full sky: all), so its bands on a full sky are two mirrored runs of rows each."""
+    if backend == "pixell":
+        return [np.arange(a, min(a + step, y1)) for a in range(y0, y1, step)]
+    order = mirror_order(np.arange(y0, y1), ny)
+    return [np.sort(order[i:i + step]) for i in range(0, len(order), step)]
 
 
 def lens_rows_pixell(phi_alm, teb, lmax: int, shape, wcs, y0: int, y1: int, unlensed: bool = False,
