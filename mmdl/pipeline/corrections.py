@@ -99,7 +99,7 @@ def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name
     ``rows`` (y0, y1) the 1-D filter's synthesis covers only the bands meeting those rows."""
     has2d, has1d = name in cal.transfer_2d, cal.transfer_1d_applies(name)
     if has2d:
-        out[:] = apply_transfer_2d(np.asarray(raw[:]), *cal.transfer_2d[name])
+        out[:] = apply_transfer_2d(raw, *cal.transfer_2d[name])
     if has1d:  # the analysis completes before the synthesis writes, so in place is safe
         apply_transfer_1d(out if has2d else raw, shape, wcs, cal.transfer_1d[name], lmax, out=out, rows=rows)
     if not (has1d or has2d):
@@ -107,15 +107,20 @@ def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name
             out[y0:y0 + BLOCK_ROWS] = raw[y0:y0 + BLOCK_ROWS]
 
 
-def apply_transfer_2d(m: np.ndarray, py: np.ndarray, px: np.ndarray) -> np.ndarray:
-    """Filter a CAR map (ny, nx) by outer(py, px) in 2-D Fourier space (numpy FFT order, symmetric)."""
+def apply_transfer_2d(m, py: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Filter a CAR map (ny, nx) (array, memmap or zarr array) by outer(py, px) in 2-D Fourier space
+    (numpy FFT order, symmetric) -> float32 (ny, nx). Holds the map and its transform, then the
+    transform and the result (2 maps' worth at once: 7.5 GB at 0.5', not 15.7), the filter applied
+    ``BLOCK_ROWS`` rows of the transform at a time."""
     ny, nx = m.shape
     if py.shape != (ny,) or px.shape != (nx,):
         raise ValueError(f"2-D transfer function of shape ({py.size}, {px.size}) "
                          f"does not fit a ({ny}, {nx}) map")
     threads = max(1, int(os.environ.get("DUCC0_NUM_THREADS", "1") or 1))  # set per worker (set_threads)
-    f = ducc0.fft.r2c(np.ascontiguousarray(m, np.float32), axes=(0, 1), nthreads=threads)
-    f *= (py[:, None] * px[None, : nx // 2 + 1]).astype(np.float32)
+    f = ducc0.fft.r2c(np.ascontiguousarray(m[:], np.float32), axes=(0, 1), nthreads=threads)
+    kx = px[None, : nx // 2 + 1]
+    for a in range(0, ny, BLOCK_ROWS):
+        f[a:a + BLOCK_ROWS] *= (py[a:a + BLOCK_ROWS, None] * kx).astype(np.float32)
     return ducc0.fft.c2r(f, axes=(0, 1), lastsize=nx, forward=False, inorm=2, nthreads=threads)
 
 
