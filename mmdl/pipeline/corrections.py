@@ -14,7 +14,7 @@ correction is the identity when absent. In order, streaming through the work arr
 4. the pixel tables of ksz and tsz, last: a monotone map of the values onto the reference's
    quantiles (a reference tSZ <= 0 gives a tSZ decrement everywhere).
 
-Only the 2-D Fourier filter holds a whole map (and its FFT) in memory.
+The 2-D Fourier filter holds one half-spectrum of a map (3.7 GB at 0.5'); the rest streams.
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name
     ``rows`` (y0, y1) the 1-D filter's synthesis covers only the bands meeting those rows."""
     has2d, has1d = name in cal.transfer_2d, cal.transfer_1d_applies(name)
     if has2d:
-        out[:] = apply_transfer_2d(raw, *cal.transfer_2d[name])
+        apply_transfer_2d(raw, *cal.transfer_2d[name], out=out)
     if has1d:  # the analysis completes before the synthesis writes, so in place is safe
         apply_transfer_1d(out if has2d else raw, shape, wcs, cal.transfer_1d[name], lmax, out=out, rows=rows)
     if not (has1d or has2d):
@@ -107,21 +107,36 @@ def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name
             out[y0:y0 + BLOCK_ROWS] = raw[y0:y0 + BLOCK_ROWS]
 
 
-def apply_transfer_2d(m, py: np.ndarray, px: np.ndarray) -> np.ndarray:
+def apply_transfer_2d(m, py: np.ndarray, px: np.ndarray, out=None) -> np.ndarray:
     """Filter a CAR map (ny, nx) (array, memmap or zarr array) by outer(py, px) in 2-D Fourier space
-    (numpy FFT order, symmetric) -> float32 (ny, nx). Holds the map and its transform, then the
-    transform and the result (2 maps' worth at once: 7.5 GB at 0.5', not 15.7), the filter applied
-    ``BLOCK_ROWS`` rows of the transform at a time."""
+    (numpy FFT order, symmetric) -> float32 (ny, nx), into ``out`` when given (any array-like).
+
+    Streamed: the real FFT along RA ``BLOCK_ROWS`` rows at a time into one half-spectrum
+    (ny, nx/2 + 1) complex64, the FFT along dec, the filter and its inverse on that in place, then
+    the inverse along RA block by block into ``out``: memory holds the half-spectrum and a block
+    (3.7 GB at 0.5', against 15.7 GB for the whole-map transform with its outer product)."""
     ny, nx = m.shape
     if py.shape != (ny,) or px.shape != (nx,):
         raise ValueError(f"2-D transfer function of shape ({py.size}, {px.size}) "
                          f"does not fit a ({ny}, {nx}) map")
     threads = max(1, int(os.environ.get("DUCC0_NUM_THREADS", "1") or 1))  # set per worker (set_threads)
-    f = ducc0.fft.r2c(np.ascontiguousarray(m[:], np.float32), axes=(0, 1), nthreads=threads)
-    kx = px[None, : nx // 2 + 1]
+    nk = nx // 2 + 1
+    f = np.empty((ny, nk), np.complex64)
     for a in range(0, ny, BLOCK_ROWS):
-        f[a:a + BLOCK_ROWS] *= (py[a:a + BLOCK_ROWS, None] * kx).astype(np.float32)
-    return ducc0.fft.c2r(f, axes=(0, 1), lastsize=nx, forward=False, inorm=2, nthreads=threads)
+        rows = np.ascontiguousarray(m[a:a + BLOCK_ROWS], np.float32)
+        ducc0.fft.r2c(rows, axes=(1,), out=f[a:a + BLOCK_ROWS], nthreads=threads)
+    kx = px[None, :nk]
+    for c in range(0, nk, BLOCK_ROWS):  # dec transforms on column blocks, filtered, inverted
+        cols = np.ascontiguousarray(f[:, c:c + BLOCK_ROWS])
+        ducc0.fft.c2c(cols, axes=(0,), out=cols, nthreads=threads)
+        cols *= (py[:, None] * kx[:, c:c + BLOCK_ROWS]).astype(np.float32)
+        ducc0.fft.c2c(cols, axes=(0,), forward=False, inorm=2, out=cols, nthreads=threads)
+        f[:, c:c + BLOCK_ROWS] = cols
+    out = np.empty((ny, nx), np.float32) if out is None else out
+    for a in range(0, ny, BLOCK_ROWS):
+        out[a:a + BLOCK_ROWS] = ducc0.fft.c2r(f[a:a + BLOCK_ROWS], axes=(1,), lastsize=nx, forward=False,
+                                              inorm=2, nthreads=threads)
+    return out
 
 
 def apply_pixel_table(m: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) -> np.ndarray:
