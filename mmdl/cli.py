@@ -330,7 +330,7 @@ def _generate(args) -> int:
                                kappa=args.kappa, patch=args.patch, skip_vaegan=args.skip_vaegan,
                                release=args.release, force=args.force, threads=args.threads,
                                wait=args.wait, lease_timeout=args.lease_timeout,
-                               materialize=args.materialize)
+                               materialize=args.materialize, progress=not args.no_progress)
         except (SeedHeld, LeaseLost) as err:
             print(f"mmdl: {_error_text(err)}", file=sys.stderr)
             return 75  # EX_TEMPFAIL: another run has the seed; try again later

@@ -66,7 +66,7 @@ def _model(base, name, seed):
     return save_model_dir(base / name, pix, vae, name=name, trained_on="nothing: random weights")
 
 
-def test_two_models_side_by_side(tmp_path):
+def test_two_models_side_by_side(tmp_path, capsys):
     preset = tmp_path / "tiny.toml"
     preset.write_text(TINY_PRESET)
     root = tmp_path / "root"
@@ -74,8 +74,11 @@ def test_two_models_side_by_side(tmp_path):
     for seed in (0, 1):
         generate(seed, preset=preset, root=root, model=model_a, patch=BOX, release="a", progress=False)
     # the second model through the command line, as a user would put it beside the first
+    capsys.readouterr()
     assert main(["generate", "--preset", str(preset), "--root", str(root), "--model", str(model_b),
-                 "--seed", "0", "--patch", *map(str, BOX), "--release", "b"]) == 0
+                 "--seed", "0", "--patch", *map(str, BOX), "--release", "b", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "bands:" not in err and "stage/s" not in err  # --no-progress: no bars
     write_realization(root, 5)  # a record without a model, as stores written before the facet
     cat = mmdl.open_catalog(root)
     assert sorted(set(cat.search(model="tiny-b").release)) == ["b"]
