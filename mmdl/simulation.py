@@ -32,7 +32,7 @@ from mmdl import __version__, products
 from mmdl.pipeline.model import Model, load_model
 from mmdl.pipeline.presets import Preset, load_preset
 from mmdl.pipeline.products import output_geometry, product_attrs, stored_components, write_shards
-from mmdl.pipeline.run import FREED_AFTER, STAGE_FUNCTIONS, STAGES, Realization, RunOptions, canonical_patch
+from mmdl.pipeline.run import STAGE_FUNCTIONS, STAGES, Realization, RunOptions, canonical_patch, free_after
 from mmdl.pipeline.workdir import MemoryWork
 from mmdl.readers.derived import derive
 from mmdl.store import FRAME, component_axis
@@ -170,8 +170,7 @@ def _run(real: Realization, asked: list[str], need: list[str], timings: list | N
             continue
         t0, c0 = time.perf_counter(), time.process_time()
         STAGE_FUNCTIONS[stage](real, opts)
-        if stage in FREED_AFTER:  # the bands once stitched, the raw maps once corrected
-            FREED_AFTER[stage](real.workdir)
+        free_after(stage, real.workdir)  # the bands once stitched, the raw maps once corrected
         seconds[stage] = {"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0}
     t0, c0 = time.perf_counter(), time.process_time()
     geom = output_geometry(real)[2]

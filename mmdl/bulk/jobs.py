@@ -48,7 +48,7 @@ from mmdl.pipeline.lease import (
     read_holder,
     stale_reason,
 )
-from mmdl.pipeline.run import FREED_AFTER, STAGES, Realization
+from mmdl.pipeline.run import STAGES, Realization, free_after
 from mmdl.store import DEFAULT_RELEASE, STAGING, root_dir
 
 STATUSES = ("committed", "skipped", "failed", "held")  # held: left to another live job (wait_held=False)
@@ -423,8 +423,7 @@ class Job:
                                f"{run.real.todo_bands()[:5]}")
         run.lease.check()
         run.real.workdir.mark_done(stage)
-        if stage in FREED_AFTER:  # what no later stage reads (the bands once stitched, ...)
-            FREED_AFTER[stage](run.real.workdir)
+        free_after(stage, run.real.workdir)  # what no later stage reads
         recs = run.records
         run.result.stages[stage] = {"seconds": time.perf_counter() - run.stage_t0,
                                     "task_seconds": sum(r["seconds"] for r in recs),

@@ -63,9 +63,13 @@ STAGE_TABLE = (
 )
 STAGES = tuple(name for name, _ in STAGE_TABLE)
 STAGE_FUNCTIONS = dict(STAGE_TABLE)
-FREED_AFTER = {"stitch": lambda work: work.drop_bands(),
-               "corrections": lambda work: work.drop_channels("raw")}
-"""stage -> what of the work no later stage reads, deleted once the stage is recorded done."""
+def free_after(stage: str, work) -> None:
+    """Delete what of ``work`` no stage after ``stage`` reads, once it is done: the band files after
+    the stitch, the raw network maps after the corrections (a WorkDir or a MemoryWork)."""
+    if stage == "stitch":
+        work.drop_bands()
+    elif stage == "corrections":
+        work.drop_channels("raw")
 
 
 @dataclass
@@ -279,8 +283,7 @@ class Realization:
                         bar.close()
                     state["done"].append(stage)
                     self.workdir.save(state)
-                if stage in FREED_AFTER:  # after a resumed stage too: a run killed before freeing
-                    FREED_AFTER[stage](self.workdir)
+                free_after(stage, self.workdir)  # after a resumed stage too: a run killed before freeing
                 summary.stages[stage] = {"seconds": time.perf_counter() - t0, "peak_rss_gb": peak_rss_gb(),
                                          "skipped": skipped}
                 if stop_after == stage:

@@ -3,7 +3,7 @@ the record of which stages are done for which configuration, its *identity*) or 
 (:class:`MemoryWork`, for ``mmdl.simulate``). The stages see only the interface the two share
 (``kappa``, ``new_kappa``, ``has_band`` / ``save_band`` / ``load_band``, ``array``, ``channels``,
 ``channel``, ``cached``, ``drop_bands``, ``drop_channels``), so both run the same code on the same
-values. Once a stage is done, the work no later stage reads is deleted (``run.FREED_AFTER``: the
+values. Once a stage is done, the work no later stage reads is deleted (``run.free_after``: the
 band files after the stitch, the raw network maps after the corrections): at 0.5' that is 29 GB and
 19 GB of the ~110 GB a realization's work and products would otherwise hold at once.
 

@@ -58,8 +58,6 @@ def _on_read(root: Path, rows: pd.DataFrame, path: Path, component: str, nu: int
     base = component if spec.scaling != "sum" else [p for p in spec.sum_of if p in derived.BASE_OF][-1]
     like = zarr_group.open_array(root, rows, derived.BASE_OF[base], None, None, pixelization)
     geometry = MapGeometry.from_attrs(like.attrs["geometry"])
-    arrays = on_read.GroupArrays(path)
-    record = derived.group_attrs(path).get(derived.DERIVATION_ATTR)
     digest = derived.on_read_digest(path, key)
     coords = {d: like.coords[d] for d in like.dims} | {"freq": np.int32(nu)}
     attrs = {k: v for k, v in like.attrs.items() if k not in ("derived_from", "source_digest")}
@@ -67,7 +65,8 @@ def _on_read(root: Path, rows: pd.DataFrame, path: Path, component: str, nu: int
     if spec.scaling != "sum" and nu == products.REFERENCE_FREQUENCY_GHZ:
         data = like.data  # a base field's own (stored) 148 GHz map
     else:
-        region = on_read.map_at(arrays, component, nu, geometry, record)
+        record = derived.group_attrs(path).get(derived.DERIVATION_ATTR)
+        region = on_read.map_at(on_read.GroupArrays(path), component, nu, geometry, record)
         data = on_read.as_dask(region, geometry.chunks(), f"mmdl-on-read-{key}-{digest}")
         attrs["computed_on_read"] = ([_part_key(p, nu) for p in spec.sum_of] if spec.scaling == "sum"
                                      else [products.product(component, products.REFERENCE_FREQUENCY_GHZ).key])
