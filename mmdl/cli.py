@@ -531,6 +531,8 @@ def _cmd_calibrate(args) -> int:
     cal, report = calibrate_model(model.path, args.work, res_arcmin=preset.res_arcmin, lmax=preset.lmax,
                                   seeds=tuple(_seeds(args.seeds)), preset=args.preset,
                                   mixing=not args.no_mixing, pixel_tables=() if args.no_mixing else ("tsz",),
+                                  modulation=not (args.no_mixing or args.no_modulation),
+                                  modulation_passes=args.modulation_passes,
                                   references=refs, progress=True, mix_beta_bound=args.mix_beta_bound)
     Calibration.coerce(cal).write(model.path / "calibration.npz")
     meta = json.loads((model.path / "model.json").read_text())
@@ -788,9 +790,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="calibrate against the S10 sky in this directory (default: fresh mock skies)")
     p.add_argument("--no-mixing", action="store_true",
                    help="only the paper's corrections (1-D transfer functions for ksz and tsz; "
-                        "no kappa mixing, no tSZ pixel table)")
+                        "no kappa mixing, no tSZ pixel table, no source modulation)")
+    p.add_argument("--no-modulation", action="store_true",
+                   help="no source modulation of cib, radio and the tSZ decrement (the rest as without it)")
+    p.add_argument("--modulation-passes", type=int, default=4,
+                   help="passes of the source modulation, each fitted to the maps the previous ones made "
+                        "(default 4)")
     p.add_argument("--mix-beta-bound", type=float, default=2.0,
-                   help="bound on the kappa mixing's gain on the network map, 0 <= beta <= BOUND (default 2)")
+                   help="bound on the kappa mixing's and the source modulation's gain on the network's "
+                        "map or contrast, 0 <= beta <= BOUND (default 2)")
     p.set_defaults(func=_cmd_calibrate)
 
     p = sub.add_parser("model", help="model directories: import the reference networks")

@@ -77,6 +77,24 @@ optional_products = []
 """
 
 
+def modulation_arrays(lmax=312, passes=2, components=("cib",)) -> dict:
+    """Calibration arrays of source modulations for the tiny preset: a gentle suppression of the
+    contrast at low ell and a kappa term, then in each pass a table that scales fluxes by 0.9.
+    A tsz modulation comes with the pixel table it follows, which makes the tSZ a decrement."""
+    ell = np.arange(lmax + 1.0)
+    beta = np.tile(1.0 - 0.5 * np.exp(-ell / 60.0), (passes, 1))
+    alpha = np.tile(3.0 * np.exp(-ell / 80.0), (passes, 1))
+    fluxes = np.tile(np.linspace(0.05, 30.0, 31), (passes, 1))
+    out = {}
+    for c in components:
+        out |= {f"mod_{c}_alpha": alpha, f"mod_{c}_beta": beta, f"mod_{c}_in": fluxes,
+                f"mod_{c}_out": 0.9 * fluxes}
+    if "tsz" in components:
+        values = np.linspace(-200.0, 200.0, 41)
+        out |= {"pix_tsz_in": values, "pix_tsz_out": np.minimum(values, 0.0)}
+    return out
+
+
 def tiny_model_and_preset(base, calibration=None):
     """A random-weight 32-px model directory and the 16' preset that runs it: (model, preset) paths.
     With ``calibration`` (arrays, e.g. :func:`tiny_calibration`) the model carries it."""

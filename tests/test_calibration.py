@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from skies import tiny_calibration
+from skies import modulation_arrays, tiny_calibration
 
 from mmdl.pipeline.calibration import Calibration
 from mmdl.pipeline.model import load_model
@@ -29,6 +29,17 @@ def test_every_kind_of_correction_is_parsed():
     assert not Calibration() and Calibration.coerce(None).keys() == []
 
 
+def test_a_source_modulation_round_trips(tmp_path):
+    from mmdl.pipeline.calibration import SourceModulation
+
+    arrays = tiny_calibration() | modulation_arrays()
+    cal = Calibration.from_arrays(arrays)
+    assert set(cal.modulation) == {"cib"} and isinstance(cal.modulation["cib"], SourceModulation)
+    back = Calibration.read(cal.write(tmp_path / "c.npz"))
+    for key, value in arrays.items():
+        np.testing.assert_array_equal(back.to_arrays()[key], value)
+
+
 @pytest.mark.parametrize("arrays, message", [
     ({"tf3d_kappa": np.ones(3)}, "unknown calibration key 'tf3d_kappa'"),
     ({"tf1d_cib": np.ones(3)}, "tf1d corrections apply to kappa, ksz, tsz"),
@@ -43,6 +54,22 @@ def test_every_kind_of_correction_is_parsed():
     ({"tf1d_ksz": np.array([1.0, np.nan])}, "must be a finite 1-D array"),
     ({"version": 2, "pix_tsz_in": np.array([1.0, 0.0]), "pix_tsz_out": np.ones(2)},
      "pix_tsz_in must be increasing"),
+    ({"version": 2, "mod_ksz_alpha": np.ones((1, 3)), "mod_ksz_beta": np.ones((1, 3)),
+      "mod_ksz_in": np.arange(3.0)[None], "mod_ksz_out": np.arange(3.0)[None]},
+     "mod corrections apply to cib, radio, tsz"),
+    ({"version": 2, "mod_tsz_alpha": np.ones((1, 3)), "mod_tsz_beta": np.ones((1, 3)),
+      "mod_tsz_in": np.arange(3.0)[None], "mod_tsz_out": np.arange(3.0)[None]},
+     "mod_tsz needs the pixel table pix_tsz"),
+    ({"version": 2, "mod_cib_alpha": np.ones(3), "mod_cib_beta": np.ones(3), "mod_cib_in": np.arange(3.0),
+      "mod_cib_out": np.arange(3.0)}, r"mod_cib_alpha' must be a finite \(passes, lmax \+ 1\)"),
+    ({"version": 2, "mod_cib_alpha": np.ones((2, 3)), "mod_cib_beta": np.ones((2, 3)),
+      "mod_cib_in": np.arange(3.0)[None], "mod_cib_out": np.arange(3.0)[None], "src_cib_in": np.arange(3.0),
+      "src_cib_out": np.arange(3.0)}, "mod_cib arrays differ in their number of passes"),
+    ({"version": 2, "mod_cib_alpha": np.ones((1, 3)), "mod_cib_beta": np.ones((1, 3)),
+      "mod_cib_in": np.arange(3.0)[None], "mod_cib_out": np.arange(3.0)[None]},
+     "mod_cib needs the quantile table"),
+    ({"version": 2, "mod_cib_alpha": np.ones((1, 3)), "mod_cib_beta": np.ones((1, 3))},
+     "mod_cib lacks _in, _out"),
 ])
 def test_bad_calibrations_are_refused_with_the_key_named(arrays, message):
     with pytest.raises(ValueError, match=message):

@@ -99,3 +99,71 @@ def test_kappa_mixing_shorter_than_lmax_is_the_identity_above_it():
     ratio = curvedsky.alm2cl(car_alm(out, shape, wcs, 200)) / curvedsky.alm2cl(car_alm(x, shape, wcs, 200))
     np.testing.assert_allclose(ratio[10:101], 4.0, rtol=1e-3)
     np.testing.assert_allclose(ratio[101:200], 1.0, rtol=1e-3)
+
+
+def _sparse_sources(shape, wcs, seed, occupancy=0.1):
+    """A positive, sparse source map [uK_CMB at 148 GHz]: Pareto fluxes (0.1 mJy up) in a fraction
+    of the pixels."""
+    from mmdl.geometry import row_pixel_area
+
+    rng = np.random.default_rng(seed)
+    mjy = np.where(rng.uniform(size=shape) < occupancy, 0.1 * (1 + rng.pareto(1.5, shape)), 0.0)
+    return mjy_to_uk(mjy, 148, row_pixel_area(shape, wcs)[:, None]).astype(np.float32)
+
+
+def test_source_modulation_is_a_positive_factor_exp_h():
+    """With beta = 1 and an identity table the modulation multiplies each pixel by exp(alpha kappa),
+    synthesised here by pixell; zeros stay zero and nothing turns negative, whatever alpha is."""
+    from mmdl.geometry import row_pixel_area
+    from mmdl.geometry.harmonics import car_alm
+    from mmdl.pipeline.calibration import SourceModulation
+    from mmdl.pipeline.corrections import MODULATION_BOUND, apply_source_modulation
+
+    shape, wcs = fullsky_geometry(30.0)
+    lmax = 120
+    s = _sparse_sources(shape, wcs, 3)
+    k = (0.05 * _band_limited(shape, wcs, lmax, seed=4) / _band_limited(shape, wcs, lmax, seed=4).std())
+    kalm = car_alm(k.astype(np.float32), shape, wcs, lmax)
+    alpha = 8.0 * np.exp(-np.arange(lmax + 1) / 40.0)
+    identity = np.array([[1e-6, 1e6]])
+    mod = SourceModulation(alpha[None], np.ones((1, lmax + 1)), identity, identity)
+
+    def area(a, b):
+        return row_pixel_area(shape, wcs, np.arange(a, b))[:, None]
+
+    out = apply_source_modulation(s, kalm, shape, wcs, mod, lmax, area, flux_cut_mjy=1e9)
+    h = np.asarray(curvedsky.alm2map(curvedsky.almxfl(kalm, alpha * (np.arange(lmax + 1) > 0)),
+                                     enmap.zeros(shape, wcs)))
+    lit = s > 0
+    assert np.all(out[~lit] == 0) and np.all(out[lit] > 0)
+    np.testing.assert_allclose(out[lit] / s[lit], np.exp(np.clip(h, -np.log(MODULATION_BOUND),
+                                                                  np.log(MODULATION_BOUND)))[lit], rtol=2e-4)
+    assert np.ptp(np.log(out[lit] / s[lit])) > 0.3  # a real modulation, not the identity
+    two_passes = np.array([-50 * alpha, 9 * alpha])
+    strong = SourceModulation(two_passes, np.full((2, lmax + 1), -3.0), identity[[0, 0]], identity[[0, 0]])
+    out = apply_source_modulation(s, kalm, shape, wcs, strong, lmax, area, flux_cut_mjy=1e9)
+    assert np.all(out >= 0) and np.array_equal(out > 0, lit)
+    ratio = out[lit] / s[lit]  # two passes, each factor within its bound
+    bound = MODULATION_BOUND ** 2
+    assert 1 / bound * (1 - 1e-5) <= ratio.min() and ratio.max() <= bound * (1 + 1e-5)
+
+
+def test_source_modulation_cuts_after_each_table():
+    from mmdl.geometry import row_pixel_area
+    from mmdl.pipeline.calibration import SourceModulation
+    from mmdl.pipeline.corrections import apply_source_modulation
+    from mmdl.sky import uk_to_mjy
+
+    shape, wcs = fullsky_geometry(30.0)
+    lmax = 60
+    s = _sparse_sources(shape, wcs, 5)
+    area_map = row_pixel_area(shape, wcs)[:, None]
+    fluxes = np.tile(np.linspace(0.01, 100.0, 50), (2, 1))
+    # h = 0 in both passes, each doubling the fluxes and cutting them
+    mod = SourceModulation(np.zeros((2, lmax + 1)), np.ones((2, lmax + 1)), fluxes, 2 * fluxes)
+    out = apply_source_modulation(s, np.zeros((lmax + 1) * (lmax + 2) // 2, np.complex128), shape, wcs, mod,
+                                  lmax, lambda a, b: area_map[a:b], flux_cut_mjy=1.0)
+    doubled = 2 * uk_to_mjy(s, 148, area_map)
+    doubled = np.where(doubled > 1.0, 0.0, doubled)
+    doubled = np.where(2 * doubled > 1.0, 0.0, 2 * doubled)
+    np.testing.assert_allclose(uk_to_mjy(out, 148, area_map), doubled, rtol=1e-5, atol=1e-9)

@@ -148,3 +148,39 @@ def test_user_kappa_skipping_vaegan(setup, tmp_path):
     eq = slice(250, 425)
     rel = np.sqrt(np.mean((out[eq] - kappa[eq]) ** 2) / np.mean(kappa[eq] ** 2))
     assert rel < 0.5  # white-noise input at the pixel scale is smoothed by the interpolations
+
+
+def test_a_source_modulation_keeps_sources_positive_and_their_zeros(tmp_path):
+    """A model whose calibration modulates the CIB and the tSZ decrement: every source pixel stays
+    >= 0 at all six frequencies, the tSZ <= 0, and the modulation (a positive factor) adds no
+    source where the same model without it has none, in a full-sky run and in a patch run."""
+    from skies import modulation_arrays, tiny_calibration
+
+    tsz_table = {k: v for k, v in modulation_arrays(components=("tsz",)).items() if k.startswith("pix_")}
+    plain, preset = tiny_model_and_preset(tmp_path / "plain", tiny_calibration() | tsz_table)
+    modulated, _ = tiny_model_and_preset(tmp_path / "mod", tiny_calibration()
+                                         | modulation_arrays(components=("cib", "tsz")))
+    # no flux cut: with one, a source above it that the modulation dims below it is kept (rightly)
+    preset.write_text(preset.read_text().replace("flux_cut_mjy = 7.0", "flux_cut_mjy = 1e9"))
+    box = (20.0, 80.0, -20.0, 20.0)
+    runs = {}
+    for name, model, patch in (("plain", plain, None), ("mod", modulated, None), ("patch", modulated, box)):
+        generate(2, preset=str(preset), root=tmp_path / name / "root", model=str(model), patch=patch,
+                 progress=False)
+        runs[name] = _maps(tmp_path / name / "root", 2)
+    for maps in runs.values():
+        for nu in products.FREQUENCIES_GHZ:
+            for comp in ("cib", "radio"):
+                assert maps[f"{comp}_{nu:03d}"].min() >= 0
+        assert maps["tsz_148"].max() <= 0
+    lit_plain, lit_mod = runs["plain"]["cib_148"] > 0, runs["mod"]["cib_148"] > 0
+    assert np.all(lit_plain[lit_mod]) and lit_mod.mean() > 0.9 * lit_plain.mean()
+    assert not np.allclose(runs["mod"]["cib_148"], runs["plain"]["cib_148"])  # it does modulate
+    dec_plain, dec_mod = runs["plain"]["tsz_148"] < 0, runs["mod"]["tsz_148"] < 0
+    assert np.all(dec_plain[dec_mod]) and dec_mod.mean() > 0.9 * dec_plain.mean() > 0.05
+    assert not np.allclose(runs["mod"]["tsz_148"], runs["plain"]["tsz_148"])
+    np.testing.assert_array_equal(runs["mod"]["radio_148"], runs["plain"]["radio_148"])  # radio: none
+    patch = mmdl.open_product(2, "cib", 148, root=tmp_path / "patch" / "root")
+    full = mmdl.open_product(2, "cib", 148, root=tmp_path / "plain" / "root").sel(dec=patch.dec, ra=patch.ra)
+    assert np.all(full.values[patch.values > 0] > 0)
+    assert patch.shape[0] < 675 and (patch.values > 0).mean() > 0.01

@@ -440,3 +440,72 @@ def test_kappa_mixing_gains_are_bounded():
     auto = alpha**2 * net[0] + 2 * alpha * beta * net[1] + beta**2 * net[2]
     np.testing.assert_allclose(cross[2:], ref[1][2:], rtol=1e-6)
     assert np.all(auto[2:] < ref[2][2:])
+
+
+def test_source_modulation_restores_the_contrast_spectrum_and_r_of_clustered_sources():
+    """Reference: sources whose density follows exp(b kappa); network: the same kind of sources with
+    an excess large-scale density field and no kappa correlation. The fitted modulation, applied
+    to the network skies, gives their contrast the reference's auto spectrum and correlation
+    with kappa (on average over the skies it was fitted to: a fit cannot know one sky's own large-scale
+    fluctuation), and leaves the zero pixels and signs alone."""
+    from mmdl.geometry import row_pixel_area
+    from mmdl.geometry.harmonics import car_alm
+    from mmdl.pipeline.corrections import apply_source_modulation, source_contrast_alm
+    from mmdl.sky import mjy_to_uk
+
+    shape, wcs = fullsky_geometry(20.0)
+    lmax = 120
+    area_map = row_pixel_area(shape, wcs)[:, None]
+
+    def area(a, b):
+        return area_map[a:b]
+
+    ell = np.arange(lmax + 1.0)
+    cl = np.r_[0.0, 0.0, 1.0 / (ell[2:] + 10.0) ** 2]
+
+    def field(seed, rms):
+        alm = curvedsky.rand_alm(cl, lmax=lmax, seed=seed)
+        m = np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs)))
+        return rms * m / m.std()
+
+    def sky(seed, kappa_bias, excess):
+        rng = np.random.default_rng(seed)
+        k = field(seed, 1.0)
+        # sources per pixel in proportion to its area (an isotropic sky on CAR); below 1 nearly everywhere
+        density = 0.3 * area_map / area_map.max() * np.exp(kappa_bias * k + field(seed + 5000, excess))
+        lit = rng.uniform(size=shape) < np.minimum(density, 1.0)
+        mjy = np.where(lit, 0.2 * (1 + rng.pareto(4.0, shape)), 0.0)
+        return k.astype(np.float32), mjy_to_uk(mjy, 148, area_map).astype(np.float32)
+
+    def stats(k, s):
+        kalm, dalm = car_alm(k, shape, wcs, lmax), source_contrast_alm(s, shape, wcs, lmax, area, 1e9)
+        sl = slice(10, 100)
+        ckk, cdd, ckd = (curvedsky.alm2cl(a, b)[sl].sum()
+                         for a, b in ((kalm, kalm), (dalm, dalm), (kalm, dalm)))
+        return cdd, ckd / np.sqrt(ckk * cdd)
+
+    nets_ = [sky(s, 0.0, 0.5) for s in range(3)]
+    refs = [sky(100 + s, 0.25, 0.0) for s in range(3)]
+    k_net = [car_alm(k, shape, wcs, lmax) for k, _ in nets_]
+    k_ref = [car_alm(k, shape, wcs, lmax) for k, _ in refs]
+    report = {}
+    mod = calibrate.fit_source_modulation([s for _, s in nets_], [s for _, s in refs], k_net, k_ref, shape,
+                                          wcs, lmax, area, 1e9, sigma_l=2.0, ell_max=2 * lmax, report=report)
+    fixed = [apply_source_modulation(s, car_alm(k, shape, wcs, lmax), shape, wcs, mod, lmax, area, 1e9)
+             for k, s in nets_]
+
+    def mean_stats(pairs):
+        return np.mean([stats(k, s) for k, s in pairs], axis=0)
+
+    ref_cdd, ref_r = mean_stats(refs)
+    net_cdd, net_r = mean_stats(nets_)
+    cdd, r = mean_stats([(k, f) for (k, _), f in zip(nets_, fixed, strict=True)])
+    assert net_cdd > 2.5 * ref_cdd and abs(net_r - ref_r) > 0.5  # the network misses both
+    assert cdd == pytest.approx(ref_cdd, rel=0.2)
+    assert r == pytest.approx(ref_r, abs=0.08)
+    k, s = sky(7, 0.0, 0.5)  # a new network realization: zeros and signs kept
+    fixed = apply_source_modulation(s, car_alm(k, shape, wcs, lmax), shape, wcs, mod, lmax, area, 1e9)
+    assert fixed.min() >= 0 and np.all(s[fixed > 0] > 0)  # no new sources (a table may drop faint ones)
+    assert mod.alpha.shape == mod.beta.shape == (calibrate.MODULATION_PASSES, lmax + 1)
+    assert report["modulation"]["beta_bound"] == [0.0, calibrate.MIX_BETA_BOUND]
+    assert 0 <= np.min(mod.beta) and np.max(mod.beta) <= calibrate.MIX_BETA_BOUND

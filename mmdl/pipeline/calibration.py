@@ -15,6 +15,13 @@ key                         meaning                                          com
 ``src_<comp>_peaks``        0/1: the table applies to collapsed peaks        source maps
 ``mix_<comp>_alpha``/       kappa mixing X' = X + synth((beta - 1) X_lm +    ksz, tsz
 ``_beta``                   alpha kappa_lm), ell = 0..lmax; replaces tf1d
+``mod_<comp>_alpha``/       source modulation S' = S exp(synth((beta - 1)     source maps, tsz
+``_beta``/``_in``/``_out``  delta_lm + alpha kappa_lm)), delta the contrast
+                            of S, then the quantile table ``_in`` ->
+                            ``_out`` [mJy] and the flux cut; one row per
+                            pass: alpha, beta (passes, lmax + 1), in, out
+                            (passes, table points); for tsz S = -tSZ,
+                            after its pixel table, with no cut
 ``version``                 the grammar's version (absent: 1)
 ``tile_extraction``         the preset ``tile_extraction`` the corrections
                             were fitted with, 'exact' or 'reference'
@@ -45,11 +52,11 @@ from mmdl.products import SMOOTH_FIELDS, SOURCE_MAPS
 
 SMOOTH_FOREGROUNDS = tuple(c for c in SMOOTH_FIELDS if c != "kappa")  # kappa is the networks' input
 VERSION = 2
-_KEY = re.compile(r"^(tf2d|tf1d|pix|src|mix)_([a-z]+)(?:_(py|px|in|out|peaks|alpha|beta))?$")
+_KEY = re.compile(r"^(tf2d|tf1d|pix|src|mix|mod)_([a-z]+)(?:_(py|px|in|out|peaks|alpha|beta))?$")
 _PARTS = {"tf2d": ("py", "px"), "tf1d": (None,), "pix": ("in", "out"), "src": ("in", "out", "peaks"),
-          "mix": ("alpha", "beta")}
+          "mix": ("alpha", "beta"), "mod": ("alpha", "beta", "in", "out")}
 _ALLOWED = {"tf2d": SMOOTH_FIELDS, "tf1d": SMOOTH_FIELDS, "pix": SMOOTH_FOREGROUNDS, "src": SOURCE_MAPS,
-            "mix": SMOOTH_FOREGROUNDS}
+            "mix": SMOOTH_FOREGROUNDS, "mod": (*SOURCE_MAPS, "tsz")}
 _RECALIBRATE = "fitted by mmdl 0.1 (calibration version 1); recalibrate with `mmdl calibrate --model DIR`"
 DEFAULT_TILE_EXTRACTION = "exact"  # of a file without the key
 
@@ -65,9 +72,23 @@ class SourceTable:
 
 
 @dataclass(frozen=True)
+class SourceModulation:
+    """A source map's positive modulation exp(synth((beta_l - 1) delta_lm + alpha_l kappa_lm)),
+    delta its contrast, then the quantile table ``flux_in`` -> ``flux_out`` [mJy at 148 GHz], in
+    passes: one row of ``alpha``, ``beta`` (passes, lmax + 1) and of the tables (passes, points)
+    each (``mmdl.pipeline.corrections.apply_source_modulation``)."""
+
+    alpha: np.ndarray
+    beta: np.ndarray
+    flux_in: np.ndarray
+    flux_out: np.ndarray
+
+
+@dataclass(frozen=True)
 class Calibration:
     """Per component: ``transfer_2d`` (py, px), ``transfer_1d`` fl, ``pixel_tables`` (in, out),
-    ``source_tables`` :class:`SourceTable`, ``mixing`` (alpha, beta). Empty: no corrections.
+    ``source_tables`` :class:`SourceTable`, ``mixing`` (alpha, beta), ``modulation``
+    :class:`SourceModulation`. Empty: no corrections.
     ``tile_extraction``: the mode they were fitted with (None: any, for an empty calibration)."""
 
     transfer_2d: dict = field(default_factory=dict)
@@ -75,6 +96,7 @@ class Calibration:
     pixel_tables: dict = field(default_factory=dict)
     source_tables: dict = field(default_factory=dict)
     mixing: dict = field(default_factory=dict)
+    modulation: dict = field(default_factory=dict)
     version: int = VERSION
     tile_extraction: str | None = None
 
@@ -86,7 +108,8 @@ class Calibration:
             object.__setattr__(self, "tile_extraction", DEFAULT_TILE_EXTRACTION)
 
     def __bool__(self) -> bool:
-        return any((self.transfer_2d, self.transfer_1d, self.pixel_tables, self.source_tables, self.mixing))
+        return any((self.transfer_2d, self.transfer_1d, self.pixel_tables, self.source_tables, self.mixing,
+                    self.modulation))
 
     def check_tile_extraction(self, preset_mode: str, model: str = "the model") -> None:
         """Refuse (``ValueError``, naming both modes) a run whose preset's ``tile_extraction`` is not
@@ -116,6 +139,9 @@ class Calibration:
             out[f"src_{comp}_peaks"] = np.int64(bool(t.peaks))
         for comp, (alpha, beta) in self.mixing.items():
             out[f"mix_{comp}_alpha"], out[f"mix_{comp}_beta"] = alpha, beta
+        for comp, mod in self.modulation.items():
+            out[f"mod_{comp}_alpha"], out[f"mod_{comp}_beta"] = mod.alpha, mod.beta
+            out[f"mod_{comp}_in"], out[f"mod_{comp}_out"] = mod.flux_in, mod.flux_out
         if out:
             out["version"] = np.int64(self.version)
             out["tile_extraction"] = np.str_(self.tile_extraction)
@@ -149,7 +175,11 @@ class Calibration:
                 raise ValueError(f"{source}: {key!r}: pixel tables were applied first in version 1, "
                                  f"last since version {VERSION}; {_RECALIBRATE}")
             arr = np.asarray(value)
-            if part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
+            if kind == "mod":  # one row per pass
+                if arr.ndim != 2 or arr.shape[1] < 2 or not np.isfinite(arr).all():
+                    raise ValueError(f"{source}: {key!r} must be a finite (passes, lmax + 1) or "
+                                     f"(passes, points) array; got shape {arr.shape}")
+            elif part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
                 raise ValueError(f"{source}: {key!r} must be a finite 1-D array; got shape {arr.shape}")
             groups.setdefault((kind, comp), {})[part] = arr
         fields: dict[str, dict] = {name: {} for name in cls.__dataclass_fields__
@@ -168,11 +198,24 @@ class Calibration:
             elif kind == "src":
                 peaks = bool(int(parts["peaks"])) if "peaks" in parts else False
                 fields["source_tables"][comp] = SourceTable(parts["in"], parts["out"], peaks)
-            else:
+            elif kind == "mix":
                 fields["mixing"][comp] = (parts["alpha"], parts["beta"])
+            else:
+                fields["modulation"][comp] = SourceModulation(parts["alpha"], parts["beta"], parts["in"],
+                                                              parts["out"])
         for comp, (table_in, _) in fields["pixel_tables"].items():
             if np.any(np.diff(table_in) < 0):
                 raise ValueError(f"{source}: pix_{comp}_in must be increasing")
+        for comp, mod in fields["modulation"].items():
+            if np.any(np.diff(mod.flux_in, axis=1) < 0):
+                raise ValueError(f"{source}: mod_{comp}_in must be increasing")
+            if mod.alpha.shape != mod.beta.shape or mod.flux_in.shape != mod.flux_out.shape \
+                    or len(mod.flux_in) != len(mod.alpha):
+                raise ValueError(f"{source}: mod_{comp} arrays differ in their number of passes or shape")
+            if comp in SOURCE_MAPS and comp not in fields["source_tables"]:
+                raise ValueError(f"{source}: mod_{comp} needs the quantile table src_{comp}")
+            if comp == "tsz" and comp not in fields["pixel_tables"]:
+                raise ValueError(f"{source}: mod_tsz needs the pixel table pix_tsz")
         return cls(**fields, version=version, tile_extraction=mode if arrays else None)
 
     @classmethod

@@ -11,8 +11,16 @@ correction is the identity when absent. In order, streaming through the work arr
    cut; no additive correction, so the maps stay non-negative and as sparse as the network made;
 3. the kappa mixing X' = X + synth((beta_l - 1) X_lm + alpha_l kappa_lm) of ksz and tsz where the
    model has one, with the corrected kappa (``mmdl.train.calibrate.kappa_mixing`` fits it);
-4. the pixel tables of ksz and tsz, last: a monotone map of the values onto the reference's
-   quantiles (a reference tSZ <= 0 gives a tSZ decrement everywhere).
+4. the source modulation of cib and radio where the model has one (before their flux cut): in
+   a few passes, the map times exp(h), h = synth((beta_l - 1) delta_lm + alpha_l kappa_lm), delta
+   the cut map's contrast S / mean(S) - 1; the mixing applied to the sources' density contrast,
+   as a positive factor, so a pixel keeps its sign and a zero stays zero; each pass ends with a
+   quantile table and the cut;
+5. the pixel tables of ksz and tsz: a monotone map of the values onto the reference's
+   quantiles (a reference tSZ <= 0 gives a tSZ decrement everywhere);
+6. the modulation of tsz where the model has one, last: the source modulation of the positive
+   field -tSZ (its tables in mJy per pixel of the decrement at 148 GHz, no cut), so the decrement
+   stays a decrement and a zero stays zero.
 
 The 2-D Fourier filter holds one half-spectrum of a map (3.7 GB at 0.5'); the rest streams.
 """
@@ -26,14 +34,21 @@ import numpy as np
 from pixell import curvedsky
 
 from mmdl.geometry import row_pixel_area
-from mmdl.geometry.harmonics import car_alm, synthesize_into
-from mmdl.pipeline.calibration import Calibration
+from mmdl.geometry.harmonics import (
+    BAND_ROWS,
+    car_alm,
+    car_map2alm_bands,
+    synthesize_car_rows,
+    synthesize_into,
+)
+from mmdl.pipeline.calibration import Calibration, SourceModulation
 from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SMOOTH_FIELDS, SOURCE_MAPS
 from mmdl.sky import apply_flux_cut, cib_flux_correction, mjy_to_uk, radio_flux_correction, uk_to_mjy
 from mmdl.sky.sources import collapse_peaks, map_fluxes
 
 BLOCK_ROWS = 1080  # rows per streamed block
 PAPER_SOURCE_CORRECTIONS = {"cib": cib_flux_correction, "radio": radio_flux_correction}
+MODULATION_BOUND = 4.0  # a source modulation's factor exp(h) within [1 / bound, bound]
 
 
 def product_rows(real) -> tuple[int, int]:
@@ -51,6 +66,22 @@ def row_blocks(ny: int, rows: tuple[int, int]) -> list[tuple[int, int, int]]:
         if y0 < y1:
             out.append((a, y0, y1))
     return out
+
+
+def patch_coverage(real):
+    """None for a full-sky run; for a patch run, covered(a, b) -> bool (b - a, nx): the pixels of
+    rows a:b inside its box (rows y0:y1, columns xs)."""
+    if not real.patch:
+        return None
+    y0, y1, xs, _ = real.cut
+    columns = np.zeros(real.shape[1], bool)
+    columns[xs] = True
+
+    def covered(a, b):
+        rows = np.arange(a, b)
+        return ((rows >= y0) & (rows < y1))[:, None] & columns[None, :]
+
+    return covered
 
 
 def corrected_kappa_alm(real, lmax: int) -> np.ndarray:
@@ -78,9 +109,12 @@ def correct_maps(real, opts=None) -> None:
     def area(a, b):
         return row_pixel_area(shape, real.wcs, np.arange(a, b))[:, None]
 
-    for start, y0, y1 in row_blocks(shape[0], rows):
-        out[ic][y0:y1], out[ir][y0:y1] = correct_source_rows(raw[ic], raw[ir], y0, y1, area,
-                                                             real.preset.flux_cut_mjy, cal, start=start)
+    cut = real.preset.flux_cut_mjy
+    # a full-sky modulation analyses the whole sky; a patch's, the patch
+    source_rows = (0, shape[0]) if cal.modulation and not real.patch else rows
+    for start, y0, y1 in row_blocks(shape[0], source_rows):
+        out[ic][y0:y1], out[ir][y0:y1] = correct_source_rows(raw[ic], raw[ir], y0, y1, area, cut, cal,
+                                                             start=start)
     mixed = [name for name in NETWORK_CHANNELS if name in cal.mixing]
     if mixed:
         kalm = corrected_kappa_alm(real, lmax)
@@ -88,10 +122,21 @@ def correct_maps(real, opts=None) -> None:
             c = NETWORK_CHANNELS.index(name)
             alpha, beta = cal.mixing[name]
             apply_kappa_mixing(out[c], kalm, shape, wcs, alpha, beta, lmax, out=out[c], rows=rows)
+    for name in SOURCE_MAPS:
+        if name in cal.modulation:
+            c = NETWORK_CHANNELS.index(name)
+            apply_source_modulation(out[c], corrected_kappa_alm(real, lmax), shape, wcs, cal.modulation[name],
+                                    lmax, area, cut, out=out[c], rows=rows, covered=patch_coverage(real))
     for name, (table_in, table_out) in cal.pixel_tables.items():
         c = NETWORK_CHANNELS.index(name)
-        for _, y0, y1 in row_blocks(shape[0], rows):
+        table_rows = (0, shape[0]) if name in cal.modulation and not real.patch else rows
+        for _, y0, y1 in row_blocks(shape[0], table_rows):
             out[c][y0:y1] = apply_pixel_table(out[c][y0:y1], table_in, table_out)
+    if "tsz" in cal.modulation:  # the decrement -tSZ, a positive field, modulated like the sources
+        c = NETWORK_CHANNELS.index("tsz")
+        apply_source_modulation(out[c], corrected_kappa_alm(real, lmax), shape, wcs, cal.modulation["tsz"],
+                                lmax, area, np.inf, out=out[c], rows=rows, covered=patch_coverage(real),
+                                sign=-1)
 
 
 def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name: str, rows=None) -> None:
@@ -174,17 +219,128 @@ def apply_kappa_mixing(m, kappa_alm: np.ndarray, shape, wcs, alpha: np.ndarray, 
     return synthesize_into(delta, lmax, shape, wcs, out, base=m, rows=rows)
 
 
+def source_contrast_alm(m, shape, wcs, lmax: int, area_of_rows, flux_cut_mjy: float,
+                        covered=None) -> np.ndarray:
+    """alm (nalm,) of the contrast S / mean(S) - 1 of a full-sky 148 GHz source map ``m``
+    (ny, nx) [uK_CMB] cut at ``flux_cut_mjy``; mean(S) is the sky average (the monopole), and the
+    contrast's monopole is zero. Read in row bands (array, memmap or zarr). ``covered(a, b)`` ->
+    bool (b - a, nx): the pixels a patch run made (default: all); then mean(S) is their
+    area-weighted mean and the contrast is zero elsewhere. A map with no flux has zero contrast."""
+    def cut_rows(a, b):
+        area = area_of_rows(a, b)
+        mjy = apply_flux_cut(uk_to_mjy(np.asarray(m[a:b], np.float64), REFERENCE_FREQUENCY_GHZ, area),
+                             flux_cut_mjy)
+        return mjy_to_uk(mjy, REFERENCE_FREQUENCY_GHZ, area)
+
+    if covered is None:
+        alm = car_map2alm_bands(lambda a, b: cut_rows(a, b)[None], shape, wcs, lmax)[0]
+        mean = alm[0].real / np.sqrt(4 * np.pi)
+    else:
+        total = weight = 0.0
+        for a in range(0, shape[0], BAND_ROWS):
+            b = min(a + BAND_ROWS, shape[0])
+            inside = covered(a, b) * area_of_rows(a, b)
+            total, weight = total + float(np.sum(cut_rows(a, b) * inside)), weight + float(np.sum(inside))
+        mean = total / weight if weight > 0 else 0.0
+        if mean > 0:
+            alm = car_map2alm_bands(lambda a, b: np.where(covered(a, b), cut_rows(a, b) - mean, 0.0)[None],
+                                    shape, wcs, lmax)[0]
+    if not mean > 0:  # no flux: nothing to modulate (a zero contrast, so a factor of exp(alpha kappa))
+        return np.zeros((lmax + 1) * (lmax + 2) // 2, np.complex64)
+    alm = alm / mean
+    alm[0] = 0.0
+    return alm
+
+
+def modulation_alm(delta_alm: np.ndarray, kappa_alm: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
+                   lmax: int) -> np.ndarray:
+    """alm of the log-modulation h = (beta_l - 1) delta_lm + alpha_l kappa_lm (ell = 0..lmax;
+    alpha, beta padded with the identity, the monopole left out)."""
+    n = lmax + 1
+    a, b = np.zeros(n), np.ones(n)
+    a[: min(n, len(alpha))] = alpha[:n]
+    b[: min(n, len(beta))] = beta[:n]
+    a[0], b[0] = 0.0, 1.0
+    return curvedsky.almxfl(delta_alm, b - 1.0) + curvedsky.almxfl(kappa_alm, a)
+
+
+def modulated_rows(m, h_alm: np.ndarray, lmax: int, shape, wcs, y0: int, y1: int) -> np.ndarray:
+    """Rows [y0, y1) of ``m`` times exp(h), h the CAR map of ``h_alm``, the factor held within
+    [1 / MODULATION_BOUND, MODULATION_BOUND] -> float64 (y1 - y0, nx)."""
+    h = synthesize_car_rows(h_alm[None], lmax, shape, wcs, y0, y1)[0]
+    bound = np.log(MODULATION_BOUND)
+    return np.asarray(m[y0:y1], np.float64) * np.exp(np.clip(h, -bound, bound))
+
+
+def modulate(m, h_alm: np.ndarray, lmax: int, shape, wcs, out=None, rows=None, finish=None) -> np.ndarray:
+    """``m`` (ny, nx) times exp(h) (:func:`modulated_rows`) in synthesis bands, into ``out`` (default
+    new float32; may be ``m``: a band reads and writes only its own rows); ``finish(values, y0, y1)``
+    maps each band's values before they are written; with ``rows`` (y0, y1) only the bands meeting
+    them."""
+    out = np.empty(shape, np.float32) if out is None else out
+    lo, hi = rows if rows is not None else (0, shape[0])
+    for y0 in range(0, shape[0], BAND_ROWS):
+        y1 = min(y0 + BAND_ROWS, shape[0])
+        if y1 > lo and y0 < hi:
+            values = modulated_rows(m, h_alm, lmax, shape, wcs, y0, y1)
+            out[y0:y1] = values if finish is None else finish(values, y0, y1)
+    return out
+
+
+class Negated:
+    """Rows of an array read with their sign flipped: a tSZ decrement as the positive field -tSZ."""
+
+    def __init__(self, m):
+        self.m, self.shape = m, m.shape
+
+    def __getitem__(self, key):
+        return -np.asarray(self.m[key])
+
+
+def apply_source_modulation(m, kappa_alm: np.ndarray, shape, wcs, mod: SourceModulation, lmax: int,
+                            area_of_rows, flux_cut_mjy: float, out=None, rows=None, covered=None,
+                            sign: int = 1) -> np.ndarray:
+    """The source modulation of a full-sky 148 GHz map ``m`` (ny, nx) [uK_CMB] of a positive field
+    (a source map, quantile-mapped and not yet cut; with ``sign`` = -1 the field is -m, a tSZ
+    decrement): for each of ``mod``'s passes, times exp(h), h from the current map's cut
+    contrast (:func:`source_contrast_alm`) and the corrected kappa's alm (:func:`modulation_alm`),
+    then the pass's quantile table [mJy per pixel at 148 GHz; of -m for sign -1] and the flux cut.
+    Into ``out`` (may be ``m``: each pass's analysis completes before it writes; the passes before
+    the last write every row); with ``rows`` (y0, y1) the last pass writes only the bands meeting
+    them. ``covered``: a patch run's pixels (:func:`source_contrast_alm`): its factor is made of
+    the patch's own sources, so it equals the full sky's only approximately, far inside a patch
+    larger than the modulation's scales. Zero stays zero and no pixel changes sign."""
+    out = np.empty(shape, np.float32) if out is None else out
+    signed = Negated if sign < 0 else (lambda a: a)
+    current = signed(m)
+    for n in range(len(mod.alpha)):
+        def finish(values, y0, y1, n=n):
+            area = area_of_rows(y0, y1)
+            mjy = uk_to_mjy(values, REFERENCE_FREQUENCY_GHZ, area)
+            mjy = map_fluxes(mjy, mod.flux_in[n], mod.flux_out[n])
+            return sign * mjy_to_uk(apply_flux_cut(mjy, flux_cut_mjy), REFERENCE_FREQUENCY_GHZ, area)
+
+        delta = source_contrast_alm(current, shape, wcs, lmax, area_of_rows, flux_cut_mjy, covered)
+        h_alm = modulation_alm(delta, kappa_alm, mod.alpha[n], mod.beta[n], lmax)
+        modulate(current, h_alm, lmax, shape, wcs, out=out, rows=rows if n == len(mod.alpha) - 1 else None,
+                 finish=finish)
+        current = signed(out)
+    return out
+
+
 def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,
                     calibration: Calibration | None = None):
     """148 GHz source maps [uK_CMB] -> corrected and cut [uK_CMB], >= 0; ``pixel_area_sr``
-    broadcasts (rows, 1). Negative network fluxes count as zero.
+    broadcasts (rows, 1). Negative network fluxes count as zero. A map the calibration modulates
+    is not cut here: :func:`apply_source_modulation` cuts it after the modulation.
 
     A model calibrated by ``mmdl.train.calibrate`` carries quantile tables [mJy], used instead of
     the paper's fixed corrections (which were fitted to the paper's networks), and, where the table
     says so, applied to the network's blobs collapsed to single pixels
     (:func:`mmdl.sky.sources.collapse_peaks`; pass whole rows, with one halo row above and below a
     block of the map, as :func:`correct_source_rows` does)."""
-    tables = (calibration or Calibration()).source_tables
+    calibration = calibration or Calibration()
+    tables = calibration.source_tables
     out = []
     for comp, m in zip(SOURCE_MAPS, (cib_uk, radio_uk)):
         mjy = np.maximum(uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, pixel_area_sr), 0.0)  # fluxes are >= 0
@@ -195,7 +351,7 @@ def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.
             mjy = map_fluxes(mjy, table.flux_in, table.flux_out)
         else:
             mjy = PAPER_SOURCE_CORRECTIONS[comp](mjy)
-        out.append(apply_flux_cut(mjy, flux_cut_mjy))
+        out.append(mjy if comp in calibration.modulation else apply_flux_cut(mjy, flux_cut_mjy))
     cib, radio = out
     return (mjy_to_uk(cib, REFERENCE_FREQUENCY_GHZ, pixel_area_sr).astype(np.float32),
             mjy_to_uk(radio, REFERENCE_FREQUENCY_GHZ, pixel_area_sr).astype(np.float32))

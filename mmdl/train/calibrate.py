@@ -17,7 +17,11 @@ its gain on the network map bounded: 0 <= beta <= MIX_BETA_BOUND) gives
 the reference's cross spectrum with kappa and, within the bound, its auto spectrum, and a pixel table
 (:func:`pixel_table`), fitted and applied last, maps the tSZ values onto the reference's at equal
 quantiles, so that a reference with Compton-y >= 0 gives a tSZ decrement everywhere. Source maps
-get no additive correction: they stay non-negative and as sparse as the network made them.
+get no additive correction: they stay non-negative and as sparse as the network made them. Beyond
+the paper too, their *source modulation* (:func:`fit_source_modulation`) is the same mixing fitted
+to their density contrast and applied as a positive factor exp(h), followed by a second quantile
+table: it gives the contrast the reference's spectrum and cross spectrum with kappa, and every pixel
+keeps its sign and its zero.
 Everything is returned as a :class:`mmdl.pipeline.calibration.Calibration`, the record a model
 directory's ``calibration.npz`` holds, with a report of the fitted gains and their bounds.
 """
@@ -31,21 +35,32 @@ from scipy.ndimage import gaussian_filter1d
 from mmdl.geometry import fullsky_geometry, row_pixel_area
 from mmdl.geometry.harmonics import car_alm
 from mmdl.mock import mock_sky
-from mmdl.pipeline.calibration import SMOOTH_FOREGROUNDS, Calibration, SourceTable
-from mmdl.pipeline.corrections import apply_kappa_mixing, apply_transfer_1d, apply_transfer_2d
+from mmdl.pipeline.calibration import SMOOTH_FOREGROUNDS, Calibration, SourceModulation, SourceTable
+from mmdl.pipeline.corrections import (
+    MODULATION_BOUND,
+    apply_kappa_mixing,
+    apply_pixel_table,
+    apply_transfer_1d,
+    apply_transfer_2d,
+    modulate,
+    modulation_alm,
+    source_contrast_alm,
+)
 from mmdl.pipeline.model import load_model
 from mmdl.pipeline.presets import load_preset
 from mmdl.pipeline.run import Realization
 from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
 from mmdl.s10_layout import S10Inputs
-from mmdl.sky import uk_to_mjy
-from mmdl.sky.sources import collapse_peaks
+from mmdl.sky import apply_flux_cut, mjy_to_uk, uk_to_mjy
+from mmdl.sky.sources import collapse_peaks, map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train.s10 import rotated_sky
 
 SIGMA_L = 10.0
 TF2D_BOUND = 2.0  # 2-D transfer-function gains within [1 / bound, bound]
 MIX_BETA_BOUND = 2.0  # kappa-mixing beta within [0, bound]
+MODULATION_PASSES = 4  # fits of a source modulation, each on the previous passes' maps
+TABLE_POINTS = 400  # a source modulation's quantile tables, resampled to a common length
 AXIS_TOLERANCE = 1.05  # a 2-D transfer function may leave 5 % more grid-axis power than it found
 
 
@@ -254,10 +269,84 @@ def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
                           np.concatenate([np.ravel(m) for m in refs_mjy]))
 
 
+def modulation_taper(lmax: int, ell_max: int) -> np.ndarray:
+    """Weights (lmax + 1,) of a source modulation's multipoles: 1 up to ell_max / 2, a cosine down to 0
+    at ``ell_max``, 0 above. A modulation is a smooth factor: at multipoles near the pixel scale the
+    contrast is the sources' own shot noise, and a factor made of it would rescale each source by
+    its own flux."""
+    ell = np.arange(lmax + 1)
+    lo = ell_max / 2
+    x = np.clip((ell - lo) / max(ell_max - lo, 1e-9), 0.0, 1.0)
+    return 0.5 * (1 + np.cos(np.pi * x))
+
+
+def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, area_of_rows,
+                          flux_cut_mjy: float, sigma_l: float = SIGMA_L, beta_bound: float = MIX_BETA_BOUND,
+                          ell_max: int | None = None, passes: int = MODULATION_PASSES,
+                          report: dict | None = None) -> SourceModulation:
+    """The source modulation of one source component from network maps ``net_uk`` (quantile-mapped,
+    not cut) and reference maps ``ref_uk`` (cut), each (ny, nx) [uK_CMB at 148 GHz], and the alm of
+    their kappa (``k_net``: the corrected network kappa; ``k_ref``).
+
+    The contrasts delta = S / mean(S) - 1 of the cut maps play the part of X in :func:`kappa_mixing`
+    (beta bounded to [0, ``beta_bound``]): the log-modulation h = (beta_l - 1) delta_lm +
+    alpha_l kappa_lm gives, to first order in h, the contrast the reference's auto spectrum and its
+    cross spectrum with kappa. The factor exp(h) is positive (held within [1 / MODULATION_BOUND,
+    MODULATION_BOUND]), so no pixel changes sign and zeros stay zero. The factor spreads the
+    fluxes, so a quantile table (:func:`source_table`) then maps them onto the reference's, and the
+    flux cut follows. A sparse map is far from first order (its contrast is mostly shot noise, and
+    the factor multiplies it), and the table changes the contrast too, so the fit is repeated
+    ``passes`` times, each on the maps the previous passes made, table and cut included.
+    The modulation acts up to ``ell_max`` (default lmax), tapered (:func:`modulation_taper`)."""
+    d_ref = [source_contrast_alm(m, shape, wcs, lmax, area_of_rows, flux_cut_mjy) for m in ref_uk]
+    cl_ref = pair_spectra(k_ref, d_ref)
+    ell_max = lmax if ell_max is None else ell_max
+    taper = modulation_taper(lmax, ell_max)
+    area = area_of_rows(0, shape[0])
+    ref_mjy = [uk_to_mjy(r, REFERENCE_FREQUENCY_GHZ, area) for r in ref_uk]
+    current = [np.asarray(m, np.float32) for m in net_uk]
+    rows = {"alpha": [], "beta": [], "in": [], "out": []}
+    fits = []
+    for _ in range(passes):
+        d_net = [source_contrast_alm(m, shape, wcs, lmax, area_of_rows, flux_cut_mjy) for m in current]
+        cl_net = pair_spectra(k_net, d_net)
+        free = kappa_mixing(cl_net, cl_ref, sigma_l)
+        alpha, beta = kappa_mixing(cl_net, cl_ref, sigma_l, beta_bound=beta_bound)
+        alpha, beta = alpha * taper, 1 + (beta - 1) * taper
+        modulated = [modulate(m, modulation_alm(d, k, alpha, beta, lmax), lmax, shape, wcs)
+                     for m, d, k in zip(current, d_net, k_net, strict=True)]
+        flux_in, flux_out = resample_table(*source_table(
+            [uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, area) for m in modulated], ref_mjy))
+        current = [mjy_to_uk(apply_flux_cut(map_fluxes(uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, area), flux_in,
+                                                       flux_out), flux_cut_mjy), REFERENCE_FREQUENCY_GHZ,
+                             area).astype(np.float32) for m in modulated]
+        for key, value in zip(("alpha", "beta", "in", "out"), (alpha, beta, flux_in, flux_out), strict=True):
+            rows[key].append(value)
+        fits.append({"fitted_beta_range": [float(free[1][2:].min()), float(free[1][2:].max())],
+                     "fitted_abs_alpha_max": float(np.abs(free[0]).max()),
+                     "clipped_fraction": float(np.mean((free[1] > beta_bound) | (free[1] < 0))),
+                     "abs_alpha_max": float(np.abs(alpha).max()),
+                     "median_beta_l50+": float(np.median(beta[50:]))})
+    if report is not None:
+        report["modulation"] = {"ell_max": int(ell_max), "passes": fits, "beta_bound": [0.0, beta_bound],
+                                "factor_bound_per_pass": [1 / MODULATION_BOUND, MODULATION_BOUND]}
+    return SourceModulation(*(np.array(rows[k]) for k in ("alpha", "beta", "in", "out")))
+
+
+def resample_table(table_in: np.ndarray, table_out: np.ndarray, points: int = TABLE_POINTS):
+    """A quantile table (increasing ``table_in``) resampled to ``points`` entries, linearly along its
+    index: still increasing, so a pass's table has the common length a record row needs."""
+    at = np.linspace(0, len(table_in) - 1, points)
+    index = np.arange(len(table_in))
+    return np.interp(at, index, table_in), np.interp(at, index, table_out)
+
+
 def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 301, 302),
                     mock_seeds=None, preset="demo", mixing: bool | tuple = True, references=None,
                     sigma_l: float = SIGMA_L, pixel_tables=("tsz",), progress: bool = False,
-                    mix_beta_bound: float = MIX_BETA_BOUND) -> tuple[Calibration, dict]:
+                    mix_beta_bound: float = MIX_BETA_BOUND, modulation: bool | tuple = True,
+                    modulation_ell_max: int | None = None, modulation_passes: int = MODULATION_PASSES
+                    ) -> tuple[Calibration, dict]:
     """Corrections for the model in ``model_dir`` from full-sky pipeline runs of ``seeds`` at the
     preset's resolution against reference skies; returns (the calibration, a report).
 
@@ -268,7 +357,10 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     smoothing in ell of the 1-D transfer functions and of the spectra behind the mixing.
     ``pixel_tables``: smooth foregrounds whose corrected pixel values are finally mapped onto the
     reference's at equal quantiles (:func:`pixel_table`). ``mix_beta_bound``: the mixing's bound on
-    beta (:func:`kappa_mixing`).
+    beta (:func:`kappa_mixing`), also the source modulation's. ``modulation``: the components given a
+    source modulation (:func:`fit_source_modulation`): cib, radio and, after its pixel table, the
+    decrement -tSZ (True: all three, or the first two without a tSZ pixel table; False: none),
+    acting up to ``modulation_ell_max`` (default lmax), fitted in ``modulation_passes`` passes.
 
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then the bounded
     kappa mixing in place of the 1-D one for the components ``mixing`` names (True: both, False:
@@ -282,9 +374,14 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
     mixed = SMOOTH_FOREGROUNDS if mixing is True else tuple(mixing or ())
+    modulated = ((*SOURCE_MAPS, *(c for c in ("tsz",) if c in pixel_tables)) if modulation is True
+                 else tuple(modulation or ()))
     if set(pixel_tables) - set(SMOOTH_FOREGROUNDS) or set(mixed) - set(SMOOTH_FOREGROUNDS):
         raise ValueError(f"pixel tables and the mixing are for ksz and tsz (kappa is the networks' input); "
                          f"got pixel_tables={list(pixel_tables)}, mixing={list(mixed)}")
+    if set(modulated) - {*SOURCE_MAPS, "tsz"} or ("tsz" in modulated and "tsz" not in pixel_tables):
+        raise ValueError(f"the source modulation is for {', '.join(SOURCE_MAPS)} and, after its pixel table, "
+                         f"tsz; got modulation={list(modulated)}, pixel_tables={list(pixel_tables)}")
     spec = load_preset(preset)
     cut = spec.flux_cut_mjy
     if references is None:
@@ -299,7 +396,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     for seed in seeds:
         real = Realization(seed, preset=preset, root=work, model=model)
         nets.append(real.raw_maps(progress=progress))
-    tf2d, tf1d, pix, src, mixes, report = {}, {}, {}, {}, {}, {}
+    tf2d, tf1d, pix, src, mixes, mods, report = {}, {}, {}, {}, {}, {}, {}
     ik = NETWORK_CHANNELS.index("kappa")
     report["kappa"] = {}
     fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax, sigma_l,
@@ -348,9 +445,15 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
             report[c]["median_tf1d_l50+"] = float(np.median(fit["tf1d"][50:]))
             maps = [apply_transfer_1d(apply_transfer_2d(m, fit["py"], fit["px"]), geom.shape, geom.wcs,
                                       fit["tf1d"], lmax) for m in maps]
-        if c in pixel_tables:  # last: the values end on the reference's (a tSZ decrement stays one)
+        if c in pixel_tables:  # the values end on the reference's (a tSZ decrement stays one)
             pix[c] = pixel_table(np.concatenate([np.ravel(m) for m in maps]),
                                  np.concatenate([r[i].ravel() for r in refs]))
+        if c in modulated:  # last, on the decrement -tSZ as a positive field; no flux cut
+            maps = [-apply_pixel_table(m, *pix[c]) for m in maps]
+            mods[c] = fit_source_modulation(maps, [-r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
+                                            lambda a, b: area[a:b], np.inf, sigma_l, mix_beta_bound,
+                                            ell_max=modulation_ell_max, passes=modulation_passes,
+                                            report=report[c])
     for c in SOURCE_MAPS:
         i = NETWORK_CHANNELS.index(c)
         net = [np.maximum(uk_to_mjy(n[i], REFERENCE_FREQUENCY_GHZ, area), 0.0) for n in nets]
@@ -365,8 +468,17 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                      "collapse_peaks": bool(collapse),
                      "net_p99_mjy": float(np.quantile(net[0], 0.99)),
                      "ref_p99_mjy": float(np.quantile(ref[0], 0.99))}
+        if c in modulated:
+            table = src[c]
+            tabled = [mjy_to_uk(map_fluxes(p if collapse else n, table.flux_in, table.flux_out),
+                                REFERENCE_FREQUENCY_GHZ, area) for p, n in zip(peaks, net, strict=True)]
+            mods[c] = fit_source_modulation(tabled, [r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
+                                            lambda a, b: area[a:b], cut, sigma_l, mix_beta_bound,
+                                            ell_max=modulation_ell_max, passes=modulation_passes,
+                                            report=report[c])
+    # the tiling's losses they undo are this mode's
     cal = Calibration(transfer_2d=tf2d, transfer_1d=tf1d, pixel_tables=pix, source_tables=src, mixing=mixes,
-                      tile_extraction=spec.tile_extraction)  # the tiling's losses they undo are this mode's
+                      modulation=mods, tile_extraction=spec.tile_extraction)
     return cal, report
 
 
