@@ -592,6 +592,13 @@ def _cmd_report(args) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1; got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mmdl",
                                  description="Deep-learning simulations of the millimetre-wave sky.")
@@ -793,9 +800,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "no kappa mixing, no tSZ pixel table, no source modulation)")
     p.add_argument("--no-modulation", action="store_true",
                    help="no source modulation of cib, radio and the tSZ decrement (the rest as without it)")
-    p.add_argument("--modulation-passes", type=int, default=4,
+    p.add_argument("--modulation-passes", type=_positive_int, default=3,
                    help="passes of the source modulation, each fitted to the maps the previous ones made "
-                        "(default 4)")
+                        "(default 3)")
     p.add_argument("--mix-beta-bound", type=float, default=2.0,
                    help="bound on the kappa mixing's and the source modulation's gain on the network's "
                         "map or contrast, 0 <= beta <= BOUND (default 2)")

@@ -10,8 +10,9 @@ Steps, each measured with ``mmdl.stats.grid_axis_power`` (R ~ 1 for statisticall
 2. ``tiles``: that mock map cut into the preset's tiles and stitched back, no network (what the
    tile engine, its interpolation and its taper do alone);
 3. ``network``: the model's raw stitched output for ``--seed`` (the pipeline up to ``stitch``);
-4. ``+ 2-D transfer``, ``+ 1-D transfer``, ``+ kappa mixing``, ``+ pixel table``: the model's
-   calibrated corrections (``mmdl.pipeline.corrections``), in the pipeline's order.
+4. ``+ 2-D transfer``, ``+ 1-D transfer``, ``+ kappa mixing``, ``+ pixel table``,
+   ``+ modulation``: the model's calibrated corrections (``mmdl.pipeline.corrections``), in the
+   pipeline's order.
 
 The figure shows, per field, the same 10 x 10 deg cutout (dec 0) after each step, with R in the
 title. Writes a JSON record of the ratios. ``--calibration-v1 NPZ`` applies a version-1
@@ -36,6 +37,7 @@ from mmdl.pipeline.calibration import Calibration
 from mmdl.pipeline.corrections import (
     apply_kappa_mixing,
     apply_pixel_table,
+    apply_source_modulation,
     apply_transfer_1d,
     apply_transfer_2d,
 )
@@ -94,6 +96,14 @@ def steps(real, mock, seed_maps, cal) -> dict:
         if cal.version != 1 and name in cal.pixel_tables:
             m = apply_pixel_table(m, *cal.pixel_tables[name])
             seq.append(("+ pixel table", m))
+        if name in cal.modulation:  # the tSZ decrement's, last
+
+            def area(a, b):
+                return geometry.row_pixel_area(shape, wcs, np.arange(a, b))[:, None]
+
+            m = apply_source_modulation(np.asarray(m, np.float32), corrected_kappa, shape, wcs,
+                                        cal.modulation[name], lmax, area, np.inf, sign=-1)
+            seq.append(("+ modulation", m))
         out[name] = seq
     return out
 

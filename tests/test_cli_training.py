@@ -85,11 +85,13 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     import shutil
     from dataclasses import replace
 
+    from pixell import enmap
     from skies import tiny_model_and_preset
 
     from mmdl.geometry import fullsky_geometry
     from mmdl.mock import MockConfig, mock_sky, write_s10
     from mmdl.pipeline.run import Realization
+    from mmdl.sky import uk_to_mjy
     from mmdl.train.calibrate import calibrate_model
 
     model, preset = tiny_model_and_preset(tmp_path)
@@ -109,6 +111,9 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     assert "kappa" in cal.transfer_1d and set(cal.mixing) == {"ksz", "tsz"}  # no source maps
     assert {"cib", "radio"} <= set(cal.source_tables) and "tsz" in cal.pixel_tables
     assert not cal.transfer_1d_applies("ksz") and report["radio"]["ref_nonzero_fraction"] > 0
+    assert set(cal.modulation) == {"cib", "radio", "tsz"}  # the default: both source maps and -tSZ
+    assert all(len(cal.modulation[c].alpha) == len(report[c]["modulation"]["passes"]) == 3
+               for c in cal.modulation)
     # the pipeline, run with the calibration, gives the calibration seeds the references' r and power
     calibrated = tmp_path / "calibrated"
     shutil.copytree(model, calibrated)
@@ -122,8 +127,8 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
         real.run(stop_after="corrections", progress=False)
         got.append(_r_and_power([a[:] for a in real.workdir.channels("corrected")], 312))
     # the physics the corrections keep, pixel by pixel, in the stored products of the last seed:
-    # sources >= 0 at every frequency, tSZ a decrement at 148 GHz (the mock's y >= 0, the pixel
-    # table last), totals the sum of their parts
+    # sources >= 0 at every frequency and cut at 148 GHz, tSZ a decrement at 148 GHz (the mock's
+    # y >= 0, the pixel table and then a positive factor on -tSZ), totals the sum of their parts
     real.run(progress=False)
     prod = {p.key: mmdl.open_product(1, p.component, p.frequency, stokes=p.stokes,
                                      root=tmp_path / "run").values for p in products.PRODUCTS}
@@ -133,12 +138,15 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
                  + prod[f"radio_{nu:03d}"])
         np.testing.assert_allclose(prod[f"total_{nu:03d}"], parts, rtol=1e-5, atol=1e-3)
     assert prod["tsz_148"].max() <= 0.0 and prod["tsz_148"].min() < 0
+    area = np.asarray(enmap.pixsizemap(shape, wcs))
+    for comp in ("cib", "radio"):
+        assert uk_to_mjy(prod[f"{comp}_148"], 148, area).max() <= 7.0 + 1e-4
     assert 0 < np.mean(prod["radio_148"] > 0) < 0.5  # sparse: no diffuse field added
     want = [_r_and_power(r, 312) for r in refs]
     r_got, r_want = np.mean([g[0] for g in got], 0), np.mean([w[0] for w in want], 0)
     p_got, p_want = np.mean([g[1] for g in got], 0), np.mean([w[1] for w in want], 0)
     # the linear corrections are exact: kappa's power, ksz's power and r (its mixing within bounds);
-    # tSZ ends on a pixel table and the source maps get no additive correction, so neither is forced
+    # tSZ and the source maps end on a modulation with quantile tables (non-linear), so are not forced
     assert report["ksz"]["mix"]["clipped_fraction"] == 0
     np.testing.assert_allclose(r_got[0], r_want[0], atol=0.01)
     np.testing.assert_allclose(p_got[:2] / p_want[:2], 1.0, atol=0.01)

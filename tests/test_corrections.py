@@ -167,3 +167,30 @@ def test_source_modulation_cuts_after_each_table():
     doubled = np.where(doubled > 1.0, 0.0, doubled)
     doubled = np.where(2 * doubled > 1.0, 0.0, 2 * doubled)
     np.testing.assert_allclose(uk_to_mjy(out, 148, area_map), doubled, rtol=1e-5, atol=1e-9)
+
+
+def test_the_tsz_path_modulates_the_decrement():
+    """sign = -1 modulates the positive field -m: the result is minus the modulation of -m, a
+    decrement stays a decrement and a zero stays zero."""
+    from mmdl.geometry import row_pixel_area
+    from mmdl.geometry.harmonics import car_alm
+    from mmdl.pipeline.calibration import SourceModulation
+    from mmdl.pipeline.corrections import apply_source_modulation
+
+    shape, wcs = fullsky_geometry(30.0)
+    lmax = 90
+    decrement = -_sparse_sources(shape, wcs, 8, occupancy=0.05)
+    kalm = car_alm((0.05 * _band_limited(shape, wcs, lmax, seed=9)).astype(np.float32), shape, wcs, lmax)
+    ell = np.arange(lmax + 1.0)
+    table = np.tile(np.linspace(0.01, 1e3, 20), (2, 1))
+    alpha, beta = np.tile(2 * np.exp(-ell / 30), (2, 1)), np.tile(1 - 0.4 * np.exp(-ell / 20), (2, 1))
+    mod = SourceModulation(alpha, beta, table, 0.5 * table)
+
+    def area(a, b):
+        return row_pixel_area(shape, wcs, np.arange(a, b))[:, None]
+
+    got = apply_source_modulation(decrement, kalm, shape, wcs, mod, lmax, area, np.inf, sign=-1)
+    positive = apply_source_modulation(-decrement, kalm, shape, wcs, mod, lmax, area, np.inf)
+    np.testing.assert_array_equal(got, -positive)
+    assert got.max() <= 0 and np.array_equal(got < 0, decrement < 0)
+    assert not np.allclose(got, 0.5 * decrement)  # the factor is not 1

@@ -150,6 +150,12 @@ def test_user_kappa_skipping_vaegan(setup, tmp_path):
     assert rel < 0.5  # white-noise input at the pixel scale is smoothed by the interpolations
 
 
+def _tiny_geometry():
+    from mmdl.geometry import fullsky_geometry
+
+    return fullsky_geometry(16.0)
+
+
 def test_a_source_modulation_keeps_sources_positive_and_their_zeros(tmp_path):
     """A model whose calibration modulates the CIB and the tSZ decrement: every source pixel stays
     >= 0 at all six frequencies, the tSZ <= 0, and the modulation (a positive factor) adds no
@@ -164,7 +170,8 @@ def test_a_source_modulation_keeps_sources_positive_and_their_zeros(tmp_path):
     preset.write_text(preset.read_text().replace("flux_cut_mjy = 7.0", "flux_cut_mjy = 1e9"))
     box = (20.0, 80.0, -20.0, 20.0)
     runs = {}
-    for name, model, patch in (("plain", plain, None), ("mod", modulated, None), ("patch", modulated, box)):
+    for name, model, patch in (("plain", plain, None), ("mod", modulated, None), ("patch", modulated, box),
+                               ("plain-patch", plain, box)):
         generate(2, preset=str(preset), root=tmp_path / name / "root", model=str(model), patch=patch,
                  progress=False)
         runs[name] = _maps(tmp_path / name / "root", 2)
@@ -180,7 +187,14 @@ def test_a_source_modulation_keeps_sources_positive_and_their_zeros(tmp_path):
     assert np.all(dec_plain[dec_mod]) and dec_mod.mean() > 0.9 * dec_plain.mean() > 0.05
     assert not np.allclose(runs["mod"]["tsz_148"], runs["plain"]["tsz_148"])
     np.testing.assert_array_equal(runs["mod"]["radio_148"], runs["plain"]["radio_148"])  # radio: none
-    patch = mmdl.open_product(2, "cib", 148, root=tmp_path / "patch" / "root")
-    full = mmdl.open_product(2, "cib", 148, root=tmp_path / "plain" / "root").sel(dec=patch.dec, ra=patch.ra)
-    assert np.all(full.values[patch.values > 0] > 0)
-    assert patch.shape[0] < 675 and (patch.values > 0).mean() > 0.01
+    patch = mmdl.open_product(2, "cib", 148, root=tmp_path / "patch" / "root").values
+    plain_patch = mmdl.open_product(2, "cib", 148, root=tmp_path / "plain-patch" / "root").values
+    assert np.all(plain_patch[patch > 0] > 0)  # no new sources in the patch either
+    assert patch.shape[0] < 675 and (patch > 0).mean() > 0.01
+    assert not np.allclose(patch, plain_patch)  # the patch is modulated too
+    # with the preset's 7 mJy cut the modulated sources end below it (the cut follows the modulation)
+    preset.write_text(preset.read_text().replace("flux_cut_mjy = 1e9", "flux_cut_mjy = 7.0"))
+    generate(2, preset=str(preset), root=tmp_path / "cut" / "root", model=str(modulated), progress=False)
+    area = np.asarray(enmap.pixsizemap(*_tiny_geometry()))
+    cib = mmdl.open_product(2, "cib", 148, root=tmp_path / "cut" / "root").values
+    assert uk_to_mjy(cib, 148, area).max() <= 7.0 + 1e-4 and (cib > 0).mean() > 0.01

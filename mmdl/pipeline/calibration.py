@@ -176,7 +176,7 @@ class Calibration:
                                  f"last since version {VERSION}; {_RECALIBRATE}")
             arr = np.asarray(value)
             if kind == "mod":  # one row per pass
-                if arr.ndim != 2 or arr.shape[1] < 2 or not np.isfinite(arr).all():
+                if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 2 or not np.isfinite(arr).all():
                     raise ValueError(f"{source}: {key!r} must be a finite (passes, lmax + 1) or "
                                      f"(passes, points) array; got shape {arr.shape}")
             elif part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
@@ -209,6 +209,9 @@ class Calibration:
         for comp, mod in fields["modulation"].items():
             if np.any(np.diff(mod.flux_in, axis=1) < 0):
                 raise ValueError(f"{source}: mod_{comp}_in must be increasing")
+            if np.any(np.diff(mod.flux_out, axis=1) < 0) or np.any(mod.flux_out < 0):
+                raise ValueError(f"{source}: mod_{comp}_out must be non-negative and non-decreasing "
+                                 f"(fluxes of a positive field)")
             if mod.alpha.shape != mod.beta.shape or mod.flux_in.shape != mod.flux_out.shape \
                     or len(mod.flux_in) != len(mod.alpha):
                 raise ValueError(f"{source}: mod_{comp} arrays differ in their number of passes or shape")

@@ -8,7 +8,8 @@ correction is the identity when absent. In order, streaming through the work arr
 2. point sources (cib, radio) at 148 GHz in mJy per pixel, negative network fluxes set to zero:
    the model's quantile tables (after collapsing the network's blobs to single pixels where the
    table says so) or the paper's fixed corrections (``mmdl.sky.sources``), then the preset's flux
-   cut; no additive correction, so the maps stay non-negative and as sparse as the network made;
+   cut (after step 4 for a modulated map); no additive correction, so the maps stay non-negative
+   and as sparse as the network made;
 3. the kappa mixing X' = X + synth((beta_l - 1) X_lm + alpha_l kappa_lm) of ksz and tsz where the
    model has one, with the corrected kappa (``mmdl.train.calibrate.kappa_mixing`` fits it);
 4. the source modulation of cib and radio where the model has one (before their flux cut): in
@@ -110,33 +111,29 @@ def correct_maps(real, opts=None) -> None:
         return row_pixel_area(shape, real.wcs, np.arange(a, b))[:, None]
 
     cut = real.preset.flux_cut_mjy
-    # a full-sky modulation analyses the whole sky; a patch's, the patch
-    source_rows = (0, shape[0]) if cal.modulation and not real.patch else rows
-    for start, y0, y1 in row_blocks(shape[0], source_rows):
+    for start, y0, y1 in row_blocks(shape[0], rows):
         out[ic][y0:y1], out[ir][y0:y1] = correct_source_rows(raw[ic], raw[ir], y0, y1, area, cut, cal,
                                                              start=start)
     mixed = [name for name in NETWORK_CHANNELS if name in cal.mixing]
-    if mixed:
-        kalm = corrected_kappa_alm(real, lmax)
-        for name in mixed:
-            c = NETWORK_CHANNELS.index(name)
-            alpha, beta = cal.mixing[name]
-            apply_kappa_mixing(out[c], kalm, shape, wcs, alpha, beta, lmax, out=out[c], rows=rows)
+    kalm = corrected_kappa_alm(real, lmax) if mixed or cal.modulation else None
+    for name in mixed:
+        c = NETWORK_CHANNELS.index(name)
+        alpha, beta = cal.mixing[name]
+        apply_kappa_mixing(out[c], kalm, shape, wcs, alpha, beta, lmax, out=out[c], rows=rows)
+    covered = patch_coverage(real)
     for name in SOURCE_MAPS:
         if name in cal.modulation:
             c = NETWORK_CHANNELS.index(name)
-            apply_source_modulation(out[c], corrected_kappa_alm(real, lmax), shape, wcs, cal.modulation[name],
-                                    lmax, area, cut, out=out[c], rows=rows, covered=patch_coverage(real))
+            apply_source_modulation(out[c], kalm, shape, wcs, cal.modulation[name], lmax, area, cut,
+                                    out=out[c], rows=rows, covered=covered)
     for name, (table_in, table_out) in cal.pixel_tables.items():
         c = NETWORK_CHANNELS.index(name)
-        table_rows = (0, shape[0]) if name in cal.modulation and not real.patch else rows
-        for _, y0, y1 in row_blocks(shape[0], table_rows):
+        for _, y0, y1 in row_blocks(shape[0], rows):
             out[c][y0:y1] = apply_pixel_table(out[c][y0:y1], table_in, table_out)
     if "tsz" in cal.modulation:  # the decrement -tSZ, a positive field, modulated like the sources
         c = NETWORK_CHANNELS.index("tsz")
-        apply_source_modulation(out[c], corrected_kappa_alm(real, lmax), shape, wcs, cal.modulation["tsz"],
-                                lmax, area, np.inf, out=out[c], rows=rows, covered=patch_coverage(real),
-                                sign=-1)
+        apply_source_modulation(out[c], kalm, shape, wcs, cal.modulation["tsz"], lmax, area, np.inf,
+                                out=out[c], rows=rows, covered=covered, sign=-1)
 
 
 def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name: str, rows=None) -> None:
@@ -205,16 +202,23 @@ def apply_transfer_1d(m, shape, wcs, fl: np.ndarray, lmax: int, out=None, rows=N
     return synthesize_into(alm, lmax, shape, wcs, out, rows=rows)
 
 
+def padded_mixing(alpha: np.ndarray, beta: np.ndarray, lmax: int) -> tuple[np.ndarray, np.ndarray]:
+    """(alpha, beta) of a mixing at ell = 0..lmax, the identity (0, 1) where they are shorter: a
+    mixing calibrated to a lower lmax leaves the multipoles above it alone."""
+    n = lmax + 1
+    a, b = np.zeros(n), np.ones(n)
+    a[: min(n, len(alpha))] = alpha[:n]
+    b[: min(n, len(beta))] = beta[:n]
+    return a, b
+
+
 def apply_kappa_mixing(m, kappa_alm: np.ndarray, shape, wcs, alpha: np.ndarray, beta: np.ndarray, lmax: int,
                        out=None, rows=None) -> np.ndarray:
     """m + synth((beta - 1) m_lm + alpha kappa_lm) for a full-sky CAR map ``m`` (ny, nx) and the alm
     of the corrected kappa at ``lmax`` (alpha, beta: ell = 0.., padded with the identity); band by
     band into ``out`` (may be ``m``: the analysis completes before the synthesis writes; with
     ``rows`` (y0, y1) only the bands meeting them)."""
-    n = lmax + 1  # a mixing calibrated to a lower lmax is the identity above it
-    a, b = np.zeros(n), np.ones(n)
-    a[: min(n, len(alpha))] = alpha[:n]
-    b[: min(n, len(beta))] = beta[:n]
+    a, b = padded_mixing(alpha, beta, lmax)
     delta = curvedsky.almxfl(car_alm(m, shape, wcs, lmax), b - 1.0) + curvedsky.almxfl(kappa_alm, a)
     return synthesize_into(delta, lmax, shape, wcs, out, base=m, rows=rows)
 
@@ -240,7 +244,8 @@ def source_contrast_alm(m, shape, wcs, lmax: int, area_of_rows, flux_cut_mjy: fl
         for a in range(0, shape[0], BAND_ROWS):
             b = min(a + BAND_ROWS, shape[0])
             inside = covered(a, b) * area_of_rows(a, b)
-            total, weight = total + float(np.sum(cut_rows(a, b) * inside)), weight + float(np.sum(inside))
+            total += float(np.sum(np.where(inside > 0, cut_rows(a, b), 0.0) * inside))
+            weight += float(np.sum(inside))
         mean = total / weight if weight > 0 else 0.0
         if mean > 0:
             alm = car_map2alm_bands(lambda a, b: np.where(covered(a, b), cut_rows(a, b) - mean, 0.0)[None],
@@ -256,10 +261,7 @@ def modulation_alm(delta_alm: np.ndarray, kappa_alm: np.ndarray, alpha: np.ndarr
                    lmax: int) -> np.ndarray:
     """alm of the log-modulation h = (beta_l - 1) delta_lm + alpha_l kappa_lm (ell = 0..lmax;
     alpha, beta padded with the identity, the monopole left out)."""
-    n = lmax + 1
-    a, b = np.zeros(n), np.ones(n)
-    a[: min(n, len(alpha))] = alpha[:n]
-    b[: min(n, len(beta))] = beta[:n]
+    a, b = padded_mixing(alpha, beta, lmax)
     a[0], b[0] = 0.0, 1.0
     return curvedsky.almxfl(delta_alm, b - 1.0) + curvedsky.almxfl(kappa_alm, a)
 
@@ -291,7 +293,7 @@ class Negated:
     """Rows of an array read with their sign flipped: a tSZ decrement as the positive field -tSZ."""
 
     def __init__(self, m):
-        self.m, self.shape = m, m.shape
+        self.m = m
 
     def __getitem__(self, key):
         return -np.asarray(self.m[key])
@@ -313,19 +315,30 @@ def apply_source_modulation(m, kappa_alm: np.ndarray, shape, wcs, mod: SourceMod
     out = np.empty(shape, np.float32) if out is None else out
     signed = Negated if sign < 0 else (lambda a: a)
     current = signed(m)
+    if len(mod.alpha) < 1:
+        raise ValueError("a source modulation needs at least one pass")
     for n in range(len(mod.alpha)):
         def finish(values, y0, y1, n=n):
-            area = area_of_rows(y0, y1)
-            mjy = uk_to_mjy(values, REFERENCE_FREQUENCY_GHZ, area)
-            mjy = map_fluxes(mjy, mod.flux_in[n], mod.flux_out[n])
-            return sign * mjy_to_uk(apply_flux_cut(mjy, flux_cut_mjy), REFERENCE_FREQUENCY_GHZ, area)
+            return sign * table_and_cut(values, mod.flux_in[n], mod.flux_out[n], area_of_rows(y0, y1),
+                                        flux_cut_mjy)
 
         delta = source_contrast_alm(current, shape, wcs, lmax, area_of_rows, flux_cut_mjy, covered)
         h_alm = modulation_alm(delta, kappa_alm, mod.alpha[n], mod.beta[n], lmax)
-        modulate(current, h_alm, lmax, shape, wcs, out=out, rows=rows if n == len(mod.alpha) - 1 else None,
+        # a full-sky pass before the last writes every row (the next analyses them); a patch's,
+        # only its own (the coverage masks the rest)
+        last = n == len(mod.alpha) - 1
+        modulate(current, h_alm, lmax, shape, wcs, out=out, rows=rows if last or covered else None,
                  finish=finish)
         current = signed(out)
     return out
+
+
+def table_and_cut(values_uk, flux_in: np.ndarray, flux_out: np.ndarray, area_sr, flux_cut_mjy: float
+                  ) -> np.ndarray:
+    """A positive 148 GHz map's values [uK_CMB] (rows, nx) through a quantile table of fluxes per
+    pixel [mJy] and the flux cut -> uK_CMB float64; ``area_sr`` broadcasts (rows, 1)."""
+    mjy = map_fluxes(uk_to_mjy(values_uk, REFERENCE_FREQUENCY_GHZ, area_sr), flux_in, flux_out)
+    return mjy_to_uk(apply_flux_cut(mjy, flux_cut_mjy), REFERENCE_FREQUENCY_GHZ, area_sr)
 
 
 def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,

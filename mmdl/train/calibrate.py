@@ -45,13 +45,14 @@ from mmdl.pipeline.corrections import (
     modulate,
     modulation_alm,
     source_contrast_alm,
+    table_and_cut,
 )
 from mmdl.pipeline.model import load_model
 from mmdl.pipeline.presets import load_preset
 from mmdl.pipeline.run import Realization
 from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
 from mmdl.s10_layout import S10Inputs
-from mmdl.sky import apply_flux_cut, mjy_to_uk, uk_to_mjy
+from mmdl.sky import mjy_to_uk, uk_to_mjy
 from mmdl.sky.sources import collapse_peaks, map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train.s10 import rotated_sky
@@ -59,7 +60,7 @@ from mmdl.train.s10 import rotated_sky
 SIGMA_L = 10.0
 TF2D_BOUND = 2.0  # 2-D transfer-function gains within [1 / bound, bound]
 MIX_BETA_BOUND = 2.0  # kappa-mixing beta within [0, bound]
-MODULATION_PASSES = 4  # fits of a source modulation, each on the previous passes' maps
+MODULATION_PASSES = 3  # fits of a source modulation, each on the previous passes' maps
 TABLE_POINTS = 400  # a source modulation's quantile tables, resampled to a common length
 AXIS_TOLERANCE = 1.05  # a 2-D transfer function may leave 5 % more grid-axis power than it found
 
@@ -284,9 +285,10 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
                           flux_cut_mjy: float, sigma_l: float = SIGMA_L, beta_bound: float = MIX_BETA_BOUND,
                           ell_max: int | None = None, passes: int = MODULATION_PASSES,
                           report: dict | None = None) -> SourceModulation:
-    """The source modulation of one source component from network maps ``net_uk`` (quantile-mapped,
-    not cut) and reference maps ``ref_uk`` (cut), each (ny, nx) [uK_CMB at 148 GHz], and the alm of
-    their kappa (``k_net``: the corrected network kappa; ``k_ref``).
+    """The source modulation of one positive field from network maps ``net_uk`` (a source map
+    quantile-mapped and not cut, or -tSZ after its pixel table with ``flux_cut_mjy`` = inf) and
+    reference maps ``ref_uk`` (cut), each (ny, nx) [uK_CMB at 148 GHz], and the alm of their kappa
+    (``k_net``: the corrected network kappa; ``k_ref``).
 
     The contrasts delta = S / mean(S) - 1 of the cut maps play the part of X in :func:`kappa_mixing`
     (beta bounded to [0, ``beta_bound``]): the log-modulation h = (beta_l - 1) delta_lm +
@@ -317,9 +319,8 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
                      for m, d, k in zip(current, d_net, k_net, strict=True)]
         flux_in, flux_out = resample_table(*source_table(
             [uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, area) for m in modulated], ref_mjy))
-        current = [mjy_to_uk(apply_flux_cut(map_fluxes(uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, area), flux_in,
-                                                       flux_out), flux_cut_mjy), REFERENCE_FREQUENCY_GHZ,
-                             area).astype(np.float32) for m in modulated]
+        current = [table_and_cut(m, flux_in, flux_out, area, flux_cut_mjy).astype(np.float32)
+                   for m in modulated]
         for key, value in zip(("alpha", "beta", "in", "out"), (alpha, beta, flux_in, flux_out), strict=True):
             rows[key].append(value)
         fits.append({"fitted_beta_range": [float(free[1][2:].min()), float(free[1][2:].max())],
@@ -376,6 +377,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     mixed = SMOOTH_FOREGROUNDS if mixing is True else tuple(mixing or ())
     modulated = ((*SOURCE_MAPS, *(c for c in ("tsz",) if c in pixel_tables)) if modulation is True
                  else tuple(modulation or ()))
+    if modulated and modulation_passes < 1:
+        raise ValueError(f"a source modulation needs at least one pass; got {modulation_passes}")
     if set(pixel_tables) - set(SMOOTH_FOREGROUNDS) or set(mixed) - set(SMOOTH_FOREGROUNDS):
         raise ValueError(f"pixel tables and the mixing are for ksz and tsz (kappa is the networks' input); "
                          f"got pixel_tables={list(pixel_tables)}, mixing={list(mixed)}")
