@@ -111,7 +111,8 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     assert "kappa" in cal.transfer_1d and set(cal.mixing) == {"ksz", "tsz"}  # no source maps
     assert {"cib", "radio"} <= set(cal.source_tables) and "tsz" in cal.pixel_tables
     assert not cal.transfer_1d_applies("ksz") and report["radio"]["ref_nonzero_fraction"] > 0
-    assert set(cal.modulation) == {"cib", "radio", "tsz"}  # the default: both source maps and -tSZ
+    # the default: both source maps and -tSZ, each kept unless it adds grid-axis power
+    assert all(report[c]["modulation"]["kept"] == (c in cal.modulation) for c in ("cib", "radio", "tsz"))
     assert all(len(cal.modulation[c].alpha) == len(report[c]["modulation"]["passes"]) == 3
                for c in cal.modulation)
     # the pipeline, run with the calibration, gives the calibration seeds the references' r and power

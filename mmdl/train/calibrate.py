@@ -54,6 +54,7 @@ from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
 from mmdl.s10_layout import S10Inputs
 from mmdl.sky import mjy_to_uk, uk_to_mjy
 from mmdl.sky.sources import collapse_peaks, map_fluxes
+from mmdl.stats import grid_axis_power
 from mmdl.store import MapGeometry
 from mmdl.train.s10 import rotated_sky
 
@@ -284,7 +285,7 @@ def modulation_taper(lmax: int, ell_max: int) -> np.ndarray:
 def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, area_of_rows,
                           flux_cut_mjy: float, sigma_l: float = SIGMA_L, beta_bound: float = MIX_BETA_BOUND,
                           ell_max: int | None = None, passes: int = MODULATION_PASSES,
-                          report: dict | None = None) -> SourceModulation:
+                          report: dict | None = None) -> SourceModulation | None:
     """The source modulation of one positive field from network maps ``net_uk`` (a source map
     quantile-mapped and not cut, or -tSZ after its pixel table with ``flux_cut_mjy`` = inf) and
     reference maps ``ref_uk`` (cut), each (ny, nx) [uK_CMB at 148 GHz], and the alm of their kappa
@@ -299,7 +300,14 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
     flux cut follows. A sparse map is far from first order (its contrast is mostly shot noise, and
     the factor multiplies it), and the table changes the contrast too, so the fit is repeated
     ``passes`` times, each on the maps the previous passes made, table and cut included.
-    The modulation acts up to ``ell_max`` (default lmax), tapered (:func:`modulation_taper`)."""
+    The modulation acts up to ``ell_max`` (default lmax), tapered (:func:`modulation_taper`).
+    It is dropped (None) when it would leave more power on the Fourier grid axes than both the
+    network maps and the reference have (``AXIS_TOLERANCE``), measured by the patch statistic
+    :func:`mmdl.stats.grid_axis_power` (R on |dec| < 30 deg patches). Not by the whole-map
+    :func:`fullsky_axis_ratio` of the 2-D transfer function: on a source map that ratio is
+    dominated by the networks' row-to-row jitter of the mean (modes constant along RA), and it
+    rises when the modulation lowers the off-axis power (the demo CIB's: 3.0 to 5.0, while its
+    patch R stays at 1.25)."""
     d_ref = [source_contrast_alm(m, shape, wcs, lmax, area_of_rows, flux_cut_mjy) for m in ref_uk]
     cl_ref = pair_spectra(k_ref, d_ref)
     ell_max = lmax if ell_max is None else ell_max
@@ -328,10 +336,18 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
                      "clipped_fraction": float(np.mean((free[1] > beta_bound) | (free[1] < 0))),
                      "abs_alpha_max": float(np.abs(alpha).max()),
                      "median_beta_l50+": float(np.median(beta[50:]))})
+    def patch_axis_ratio(maps):  # the patch statistic of docs/validation.md, mean over the maps
+        return float(np.mean([grid_axis_power(enmap.ndmap(np.asarray(m, np.float32), wcs))["ratio"]
+                              for m in maps]))
+
+    axis = {name: patch_axis_ratio(maps)
+            for name, maps in (("reference", ref_uk), ("network", net_uk), ("modulated", current))}
+    kept = axis["modulated"] <= AXIS_TOLERANCE * max(axis["reference"], axis["network"])
     if report is not None:
         report["modulation"] = {"ell_max": int(ell_max), "passes": fits, "beta_bound": [0.0, beta_bound],
-                                "factor_bound_per_pass": [1 / MODULATION_BOUND, MODULATION_BOUND]}
-    return SourceModulation(*(np.array(rows[k]) for k in ("alpha", "beta", "in", "out")))
+                                "factor_bound_per_pass": [1 / MODULATION_BOUND, MODULATION_BOUND],
+                                "axis_power_ratio": axis, "kept": bool(kept)}
+    return SourceModulation(*(np.array(rows[k]) for k in ("alpha", "beta", "in", "out"))) if kept else None
 
 
 def resample_table(table_in: np.ndarray, table_out: np.ndarray, points: int = TABLE_POINTS):
@@ -453,10 +469,12 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                                  np.concatenate([r[i].ravel() for r in refs]))
         if c in modulated:  # last, on the decrement -tSZ as a positive field; no flux cut
             maps = [-apply_pixel_table(m, *pix[c]) for m in maps]
-            mods[c] = fit_source_modulation(maps, [-r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
-                                            lambda a, b: area[a:b], np.inf, sigma_l, mix_beta_bound,
-                                            ell_max=modulation_ell_max, passes=modulation_passes,
-                                            report=report[c])
+            fitted = fit_source_modulation(maps, [-r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
+                                           lambda a, b: area[a:b], np.inf, sigma_l, mix_beta_bound,
+                                           ell_max=modulation_ell_max, passes=modulation_passes,
+                                           report=report[c])
+            if fitted is not None:
+                mods[c] = fitted
     for c in SOURCE_MAPS:
         i = NETWORK_CHANNELS.index(c)
         net = [np.maximum(uk_to_mjy(n[i], REFERENCE_FREQUENCY_GHZ, area), 0.0) for n in nets]
@@ -475,10 +493,12 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
             table = src[c]
             tabled = [mjy_to_uk(map_fluxes(p if collapse else n, table.flux_in, table.flux_out),
                                 REFERENCE_FREQUENCY_GHZ, area) for p, n in zip(peaks, net, strict=True)]
-            mods[c] = fit_source_modulation(tabled, [r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
-                                            lambda a, b: area[a:b], cut, sigma_l, mix_beta_bound,
-                                            ell_max=modulation_ell_max, passes=modulation_passes,
-                                            report=report[c])
+            fitted = fit_source_modulation(tabled, [r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
+                                           lambda a, b: area[a:b], cut, sigma_l, mix_beta_bound,
+                                           ell_max=modulation_ell_max, passes=modulation_passes,
+                                           report=report[c])
+            if fitted is not None:
+                mods[c] = fitted
     # the tiling's losses they undo are this mode's
     cal = Calibration(transfer_2d=tf2d, transfer_1d=tf1d, pixel_tables=pix, source_tables=src, mixing=mixes,
                       modulation=mods, tile_extraction=spec.tile_extraction)
