@@ -491,7 +491,7 @@ def test_source_modulation_restores_the_contrast_spectrum_and_r_of_clustered_sou
     report = {}
     mod = calibrate.fit_source_modulation([s for _, s in nets_], [s for _, s in refs], k_net, k_ref, shape,
                                           wcs, lmax, area, 1e9, sigma_l=2.0, ell_max=2 * lmax, passes=4,
-                                          report=report)
+                                          guard=True, report=report)
     fixed = [apply_source_modulation(s, car_alm(k, shape, wcs, lmax), shape, wcs, mod, lmax, area, 1e9)
              for k, s in nets_]
 
@@ -507,7 +507,7 @@ def test_source_modulation_restores_the_contrast_spectrum_and_r_of_clustered_sou
     k, s = sky(7, 0.0, 0.5)  # a new network realization: zeros and signs kept
     fixed = apply_source_modulation(s, car_alm(k, shape, wcs, lmax), shape, wcs, mod, lmax, area, 1e9)
     assert fixed.min() >= 0 and np.all(s[fixed > 0] > 0)  # no new sources (a table may drop faint ones)
-    assert mod is not None and report["modulation"]["kept"]  # an isotropic correction adds no axis power
+    assert mod is not None and report["modulation"]["kept"]  # on an isotropic sky the guard keeps it
     assert mod.alpha.shape == mod.beta.shape == (4, lmax + 1)
     assert report["modulation"]["beta_bound"] == [0.0, calibrate.MIX_BETA_BOUND]
     assert 0 <= np.min(mod.beta) and np.max(mod.beta) <= calibrate.MIX_BETA_BOUND

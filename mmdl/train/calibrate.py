@@ -54,7 +54,6 @@ from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
 from mmdl.s10_layout import S10Inputs
 from mmdl.sky import mjy_to_uk, uk_to_mjy
 from mmdl.sky.sources import collapse_peaks, map_fluxes
-from mmdl.stats import grid_axis_power
 from mmdl.store import MapGeometry
 from mmdl.train.s10 import rotated_sky
 
@@ -171,18 +170,19 @@ def radial_k(shape) -> np.ndarray:
     return np.hypot(ky, kx)
 
 
-def fullsky_axis_ratio(power: np.ndarray, shape) -> float:
+def fullsky_axis_ratio(power: np.ndarray, shape, k_max: float = 0.5) -> float:
     """Power on the rfft2 grid axes (|kx| <= 1 or |ky| <= 1 bins, k != 0) over the power off them in
     the same |k| annuli (mean of the annulus ratios weighted by the off-axis power), on a whole CAR
     map's FFT. Stripes and tile seams raise it; the CAR projection alone puts it near 2 for an
     isotropic full sky, so it serves as a relative guard (corrected against raw and reference),
-    not as the patch statistic ``mmdl.stats.grid_axis_power``."""
+    not as the patch statistic ``mmdl.stats.grid_axis_power``. ``k_max``: the largest |k| counted
+    [cycles per pixel] (0.5: all; :func:`band_k_max` for a band limit)."""
     ny, nx = shape
     iy = np.abs(np.fft.fftfreq(ny) * ny)[:, None]
     ix = (np.fft.rfftfreq(nx) * nx)[None, :]
     on = ((iy <= 1) | (ix <= 1)) & ~((iy == 0) & (ix == 0))
     k = radial_k(shape)
-    edges = np.geomspace(3.0 / min(ny, nx), 0.5, 25)
+    edges = np.geomspace(3.0 / min(ny, nx), k_max, 25)
     ring = np.digitize(k, edges)
     num = den = 0.0
     for r in range(1, len(edges)):
@@ -192,6 +192,11 @@ def fullsky_axis_ratio(power: np.ndarray, shape) -> float:
             num += a.mean() / b.mean() * b.sum()
             den += b.sum()
     return float(num / den) if den else 1.0
+
+
+def band_k_max(lmax: int, wcs) -> float:
+    """The |k| [cycles per pixel] of multipole ``lmax`` on a CAR grid of pixel side |cdelt|."""
+    return float(lmax * np.radians(abs(wcs.wcs.cdelt[0])) / (2 * np.pi))
 
 
 def isotropic_part(ratio: np.ndarray, weight: np.ndarray, shape) -> np.ndarray:
@@ -285,7 +290,7 @@ def modulation_taper(lmax: int, ell_max: int) -> np.ndarray:
 def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, area_of_rows,
                           flux_cut_mjy: float, sigma_l: float = SIGMA_L, beta_bound: float = MIX_BETA_BOUND,
                           ell_max: int | None = None, passes: int = MODULATION_PASSES,
-                          report: dict | None = None) -> SourceModulation | None:
+                          guard: bool = False, report: dict | None = None) -> SourceModulation | None:
     """The source modulation of one positive field from network maps ``net_uk`` (a source map
     quantile-mapped and not cut, or -tSZ after its pixel table with ``flux_cut_mjy`` = inf) and
     reference maps ``ref_uk`` (cut), each (ny, nx) [uK_CMB at 148 GHz], and the alm of their kappa
@@ -301,13 +306,11 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
     the factor multiplies it), and the table changes the contrast too, so the fit is repeated
     ``passes`` times, each on the maps the previous passes made, table and cut included.
     The modulation acts up to ``ell_max`` (default lmax), tapered (:func:`modulation_taper`).
-    It is dropped (None) when it would leave more power on the Fourier grid axes than both the
-    network maps and the reference have (``AXIS_TOLERANCE``), measured by the patch statistic
-    :func:`mmdl.stats.grid_axis_power` (R on |dec| < 30 deg patches). Not by the whole-map
-    :func:`fullsky_axis_ratio` of the 2-D transfer function: on a source map that ratio is
-    dominated by the networks' row-to-row jitter of the mean (modes constant along RA), and it
-    rises when the modulation lowers the off-axis power (the demo CIB's: 3.0 to 5.0, while its
-    patch R stays at 1.25)."""
+    With ``guard`` (a smooth field: tsz) it is dropped (None), like the 2-D transfer function, when
+    it would leave more power on the Fourier grid axes than both the network maps and the reference
+    have (:func:`fullsky_axis_ratio` up to lmax, ``AXIS_TOLERANCE``). The ratio is reported for
+    source maps too, unguarded: on them it follows the networks' RA-stretched polar blobs, which the
+    modulation brightens where the networks thinned them out (``docs/validation.md``)."""
     d_ref = [source_contrast_alm(m, shape, wcs, lmax, area_of_rows, flux_cut_mjy) for m in ref_uk]
     cl_ref = pair_spectra(k_ref, d_ref)
     ell_max = lmax if ell_max is None else ell_max
@@ -336,17 +339,14 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
                      "clipped_fraction": float(np.mean((free[1] > beta_bound) | (free[1] < 0))),
                      "abs_alpha_max": float(np.abs(alpha).max()),
                      "median_beta_l50+": float(np.median(beta[50:]))})
-    def patch_axis_ratio(maps):  # the patch statistic of docs/validation.md, mean over the maps
-        return float(np.mean([grid_axis_power(enmap.ndmap(np.asarray(m, np.float32), wcs))["ratio"]
-                              for m in maps]))
-
-    axis = {name: patch_axis_ratio(maps)
+    k_max = band_k_max(lmax, wcs)
+    axis = {name: fullsky_axis_ratio(two_d_power(maps), shape, k_max)
             for name, maps in (("reference", ref_uk), ("network", net_uk), ("modulated", current))}
-    kept = axis["modulated"] <= AXIS_TOLERANCE * max(axis["reference"], axis["network"])
+    kept = not guard or axis["modulated"] <= AXIS_TOLERANCE * max(axis["reference"], axis["network"])
     if report is not None:
         report["modulation"] = {"ell_max": int(ell_max), "passes": fits, "beta_bound": [0.0, beta_bound],
                                 "factor_bound_per_pass": [1 / MODULATION_BOUND, MODULATION_BOUND],
-                                "axis_power_ratio": axis, "kept": bool(kept)}
+                                "axis_power_ratio_to_lmax": axis, "guarded": guard, "kept": bool(kept)}
     return SourceModulation(*(np.array(rows[k]) for k in ("alpha", "beta", "in", "out"))) if kept else None
 
 
@@ -472,7 +472,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
             fitted = fit_source_modulation(maps, [-r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
                                            lambda a, b: area[a:b], np.inf, sigma_l, mix_beta_bound,
                                            ell_max=modulation_ell_max, passes=modulation_passes,
-                                           report=report[c])
+                                           guard=True, report=report[c])
             if fitted is not None:
                 mods[c] = fitted
     for c in SOURCE_MAPS:
