@@ -275,11 +275,11 @@ def modulated_rows(m, h_alm: np.ndarray, lmax: int, shape, wcs, y0: int, y1: int
 
 
 def modulate(m, h_alm: np.ndarray, lmax: int, shape, wcs, out=None, rows=None, finish=None) -> np.ndarray:
-    """``m`` (ny, nx) times exp(h) (:func:`modulated_rows`) in synthesis bands, into ``out`` (default
-    new float32; may be ``m``: a band reads and writes only its own rows); ``finish(values, y0, y1)``
+    """``m`` (ny, nx) times exp(h) (:func:`modulated_rows`) in synthesis bands, into ``out`` (default a
+    new zeroed float32; may be ``m``: a band reads and writes only its own rows); ``finish(values, y0, y1)``
     maps each band's values before they are written; with ``rows`` (y0, y1) only the bands meeting
     them."""
-    out = np.empty(shape, np.float32) if out is None else out
+    out = np.zeros(shape, np.float32) if out is None else out
     lo, hi = rows if rows is not None else (0, shape[0])
     for y0 in range(0, shape[0], BAND_ROWS):
         y1 = min(y0 + BAND_ROWS, shape[0])
@@ -312,7 +312,7 @@ def apply_source_modulation(m, kappa_alm: np.ndarray, shape, wcs, mod: SourceMod
     them. ``covered``: a patch run's pixels (:func:`source_contrast_alm`): its factor is made of
     the patch's own sources, so it equals the full sky's only approximately, far inside a patch
     larger than the modulation's scales. Zero stays zero and no pixel changes sign."""
-    out = np.empty(shape, np.float32) if out is None else out
+    out = np.zeros(shape, np.float32) if out is None else out
     signed = Negated if sign < 0 else (lambda a: a)
     current = signed(m)
     if len(mod.alpha) < 1:
