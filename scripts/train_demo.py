@@ -22,6 +22,8 @@ import json
 import time
 from pathlib import Path
 
+from mmdl.nets.blocks import UPSAMPLING
+
 DEMO = {
     "res": 4.0, "lmax": 1250, "tile": 64,
     "primary_skies": [(s, psi, theta) for s in (100, 101, 102)
@@ -60,6 +62,7 @@ unet_depth = 6
 unet_max_width = 64
 vaegan_base = 8
 vaegan_depth = 4
+upsample = "{upsample}"
 """
 TRAINED_ON = ("the mmdl mock sky (mmdl.mock at 4 arcmin: seeds 100-102 x 4 rotations for the primary "
               "patches, seeds 200-201 x 3 rotations for step 1's fresh draws), NOT the Sehgal et al. 2010 "
@@ -111,6 +114,10 @@ def main(argv=None) -> int:
     p.add_argument("--curriculum-split", type=float, default=0.5,
                    help="share of the step-3 samples on the bottom 80 %% of patches by tSZ variance "
                         "(default 0.5; a resumed step 3 whose first phase is done keeps it at that count)")
+    p.add_argument("--upsample", choices=UPSAMPLING, default="resize",
+                   help="the generators' Up blocks (mmdl.nets.blocks.UPSAMPLING): 'resize' (nearest x2 "
+                        "then a 3x3 convolution; default, the shipped model since session 9) or "
+                        "'transpose' (the paper's stride-2 transposed convolution)")
     p.add_argument("--threads", type=int,
                    help="torch threads (default: torch's choice; 1 on a shared machine)")
     args = p.parse_args(argv)
@@ -132,7 +139,7 @@ def main(argv=None) -> int:
     cfg_path.write_text(RECIPE.format(primary=primary, fresh=fresh, s2=args.samples[0], s3=args.samples[1],
                                         spectrum=args.spectrum_penalty, pdf=args.pdf_penalty,
                                         within=str(args.pdf_within_tile).lower(),
-                                        split=args.curriculum_split))
+                                        split=args.curriculum_split, upsample=args.upsample))
     recipe = Recipe(args.work / "recipe", RecipeConfig.from_toml(cfg_path))
     if args.phase in ("train", "all"):
         t = time.perf_counter()
@@ -153,7 +160,8 @@ def main(argv=None) -> int:
                                       f"(preset 'demo'); {args.samples[0]:,} + {args.samples[1]:,} "
                                       f"samples (steps 2, 3), spectrum_penalty {args.spectrum_penalty:g}, "
                                       f"pdf_penalty {args.pdf_penalty:g}"
-                                      f"{' (within tiles)' if args.pdf_within_tile else ''}",
+                                      f"{' (within tiles)' if args.pdf_within_tile else ''}, "
+                                      f"{args.upsample} upsampling",
                           trained_on=TRAINED_ON, calibration=calibration)
         (args.out / "calibration_report.json").write_text(json.dumps(report, indent=1))
         (args.out / "training_recipe.json").write_text((args.work / "recipe" / "config.json").read_text())

@@ -48,6 +48,40 @@ def test_output_shapes_paper_and_small():
         nets.UNetGenerator(tile=96)
 
 
+def test_resize_up_block_has_no_checkerboard_and_transpose_does():
+    """On a constant input a stride-2 transposed convolution gives even and odd pixels different
+    tap sums (a 2-pixel period); nearest doubling + a 3x3 convolution gives a constant output away
+    from the border (Odena et al. 2016)."""
+    torch.manual_seed(0)
+    x = torch.ones(1, 4, 8, 8)
+    for mode, periodic in (("transpose", True), ("resize", False)):
+        up = nets.blocks.Up(4, 3, norm=False, act="none", upsample=mode)
+        torch.nn.init.normal_(up.conv.weight, 0.0, 0.02)
+        with torch.inference_mode():
+            y = up(x)[0, :, 2:-2, 2:-2]
+        assert y.shape == (3, 12, 12)
+        spread = (y.amax(dim=(1, 2)) - y.amin(dim=(1, 2))).max().item()
+        assert (spread > 1e-3) if periodic else (spread < 1e-6), (mode, spread)
+    with pytest.raises(ValueError, match="unknown upsampling 'bilinear'"):
+        nets.blocks.Up(4, 3, upsample="bilinear")
+
+
+@pytest.mark.parametrize("kind", ["pixgan", "vaegan", "dcgan"])
+def test_resize_generators_keep_shapes_and_round_trip(kind, tmp_path):
+    torch.manual_seed(1)
+    net = nets.build(kind, **small(kind), upsample="resize").eval()
+    x = torch.randn(2, 16) if kind == "dcgan" else torch.randn(2, 1 if kind == "pixgan" else 5, 32, 32)
+    with torch.inference_mode():
+        y = net(x)
+    assert y.shape == (2, 4 if kind == "pixgan" else 5, 32, 32)
+    ups = [m for m in net.modules() if isinstance(m, nets.blocks.Up)]
+    assert ups and all(isinstance(m.conv, torch.nn.Conv2d) and m.conv.kernel_size == (3, 3) for m in ups)
+    back = nets.load(nets.save(tmp_path / "net.pt", net))
+    assert back.config == net.config and back.config["upsample"] == "resize"
+    with torch.inference_mode():
+        torch.testing.assert_close(back(x), y)
+
+
 def test_scaled_tanh_range_slope_and_inverse():
     st, inv = ScaledTanh(), ScaledArcTanh()
     x = torch.linspace(-1e4, 1e4, 10001, dtype=torch.float64)

@@ -73,6 +73,19 @@ def test_folding_a_transposed_convolution_against_its_batch_norm_by_hand():
         np.testing.assert_allclose(folded(x).numpy(), y.numpy(), rtol=0, atol=1e-5)
 
 
+def test_folded_resize_generators_equal_the_modules():
+    torch.manual_seed(4)
+    pix = trained_like(nets.UNetGenerator(**SMALL["pixgan"], upsample="resize"), 4)
+    vae = trained_like(nets.VAEGANGenerator(**SMALL["vaegan"], upsample="resize"), 5)
+    kappa = kappa_tiles(5)
+    run = nets.TileInference(pix, vae, device="cpu", batch_size=2, clip_sources=False)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in run.pixgan.modules())
+    with torch.inference_mode():
+        x = torch.from_numpy(kappa)
+        z = vae(torch.cat([x, pix(x)], 1)).numpy()
+    np.testing.assert_allclose(run.normalized(kappa), z, rtol=0, atol=1e-4)
+
+
 def test_runner_equals_the_unfolded_modules_in_fp32():
     pix, vae = networks(5)
     kappa = kappa_tiles(7)

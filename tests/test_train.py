@@ -17,7 +17,7 @@ from mmdl.sky import theory_spectra
 from mmdl.sky.sources import map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train import calibrate
-from mmdl.train.recipe import RecipeConfig, tsz_curriculum
+from mmdl.train.recipe import RecipeConfig, network_builders, tsz_curriculum
 from mmdl.train.wgan import (
     Trainer,
     WGANConfig,
@@ -227,11 +227,18 @@ def test_demo_recipe_template_carries_the_extra_terms(tmp_path):
     spec.loader.exec_module(train_demo)
     path = tmp_path / "recipe.toml"
     path.write_text(train_demo.RECIPE.format(primary="p.zarr", fresh="f.zarr", s2=1000, s3=2000,
-                                             spectrum=10.0, pdf=150.0, within="true", split=0.16))
+                                             spectrum=10.0, pdf=150.0, within="true", split=0.16,
+                                             upsample="resize"))
     cfg = RecipeConfig.from_toml(path)
     wc = WGANConfig(**cfg.wgan)
     assert (wc.spectrum_penalty, wc.pdf_penalty, wc.pdf_within_tile) == (10.0, 150.0, True)
     assert cfg.curriculum_split == 0.16 and cfg.samples == {"1": 0, "2": 1000, "3": 2000}
+    assert cfg.nets.upsample == "resize"
+    pixgan = network_builders(cfg.nets)["pixgan"]()
+    assert pixgan.config["upsample"] == "resize" and isinstance(pixgan.output.conv, torch.nn.Conv2d)
+    path.write_text(path.read_text().replace('upsample = "resize"', 'upsample = "pixelshuffle"'))
+    with pytest.raises(ValueError, match="nets.upsample must be one of transpose, resize"):
+        RecipeConfig.from_toml(path)
 
 
 def test_tsz_curriculum_takes_the_bottom_fraction():

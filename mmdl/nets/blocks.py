@@ -1,6 +1,8 @@
 """Named building blocks of the MillimeterDL networks.
 
-Shapes are (N, C, H, W). Every convolution is 4x4, stride 2, padding 1 (halves or doubles H and W).
+Shapes are (N, C, H, W). Every Down convolution is 4x4, stride 2, padding 1 (halves H and W); an Up
+block doubles H and W, by the reference's 4x4 stride-2 transposed convolution or by a resize
+convolution (nearest-neighbour doubling, then a 3x3 convolution).
 """
 
 from __future__ import annotations
@@ -81,17 +83,39 @@ class Down(nn.Module):
         return self.act(self.norm(self.conv(x)))
 
 
-class Up(nn.Module):
-    """ConvTranspose2d(4, stride 2, pad 1) -> [BatchNorm2d] -> activation; doubles H and W."""
+UPSAMPLING = ("transpose", "resize")
+"""Up block kinds: the paper's ConvTranspose2d(4, 2, 1), or nearest x2 then Conv2d(3, 1, 1).
 
-    def __init__(self, cin: int, cout: int, norm: bool = True, act: str = "relu"):
+A stride-2 transposed convolution sums a different pair of kernel taps into even and odd output
+pixels, so even a constant input comes out with a 2-pixel period (the checkerboard of Odena et al.
+2016, *Deconvolution and Checkerboard Artifacts*); the resize convolution gives a constant input a
+constant output away from the border.
+"""
+
+
+class Up(nn.Module):
+    """[Upsample(x2, nearest)] -> conv -> [BatchNorm2d] -> activation; doubles H and W.
+
+    ``upsample='transpose'`` (the paper's): conv = ConvTranspose2d(4, stride 2, pad 1).
+    ``upsample='resize'``: nearest-neighbour doubling, then conv = Conv2d(3, stride 1, pad 1).
+    """
+
+    def __init__(self, cin: int, cout: int, norm: bool = True, act: str = "relu",
+                 upsample: str = "transpose"):
         super().__init__()
-        self.conv = nn.ConvTranspose2d(cin, cout, 4, 2, 1)
+        if upsample not in UPSAMPLING:
+            raise ValueError(f"unknown upsampling {upsample!r}; valid: {', '.join(UPSAMPLING)}")
+        if upsample == "transpose":
+            self.resize = nn.Identity()
+            self.conv = nn.ConvTranspose2d(cin, cout, 4, 2, 1)
+        else:
+            self.resize = nn.Upsample(scale_factor=2, mode="nearest")
+            self.conv = nn.Conv2d(cin, cout, 3, 1, 1)
         self.norm = nn.BatchNorm2d(cout) if norm else nn.Identity()
         self.act = _activation(act)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.act(self.norm(self.conv(x)))
+        return self.act(self.norm(self.conv(self.resize(x))))
 
 
 def init_weights(module: nn.Module) -> None:

@@ -25,14 +25,15 @@ PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 def inference_copy(module: nn.Module, device: torch.device | str = "cpu") -> nn.Module:
     """An eval-mode copy of ``module`` on ``device`` for inference only: every :class:`Down` and
-    :class:`Up` block's BatchNorm2d folded into its Conv2d / ConvTranspose2d with its running
+    :class:`Up` block's BatchNorm2d folded into its Conv2d or ConvTranspose2d with its running
     statistics (``torch.nn.utils.fusion.fuse_conv_bn_eval``; outputs equal the unfolded module's to
     float32 rounding), activations in place, weights channels-last. ``module`` is left as it is."""
     out = copy.deepcopy(module).eval()
     for block in out.modules():
         if isinstance(block, Down | Up):
             if isinstance(block.norm, nn.BatchNorm2d):
-                block.conv = fuse_conv_bn_eval(block.conv, block.norm, transpose=isinstance(block, Up))
+                block.conv = fuse_conv_bn_eval(block.conv, block.norm,
+                                               transpose=isinstance(block.conv, nn.ConvTranspose2d))
                 block.norm = nn.Identity()
             if isinstance(block.act, nn.LeakyReLU | nn.ReLU):
                 block.act.inplace = True

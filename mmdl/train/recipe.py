@@ -26,6 +26,7 @@ import numpy as np
 import torch
 import zarr
 
+from mmdl.nets.blocks import UPSAMPLING
 from mmdl.nets.checkpoint import load, save
 from mmdl.nets.kinds import build
 from mmdl.pipeline.kappa import gaussian_kappa
@@ -50,6 +51,7 @@ class NetSizes:
     unet_max_width: int = 512
     vaegan_base: int = 64
     vaegan_depth: int = 5
+    upsample: str = "transpose"  # the generators' Up blocks (mmdl.nets.blocks.UPSAMPLING)
 
 
 @dataclass
@@ -82,6 +84,9 @@ class RecipeConfig:
             raise ValueError(f"{path}: unknown recipe keys {sorted(unknown)}; valid: {sorted(known)}")
         nets = NetSizes(**raw.pop("nets", {}))
         cfg = cls(**raw, nets=nets)
+        if cfg.nets.upsample not in UPSAMPLING:
+            raise ValueError(f"{path}: nets.upsample must be one of {', '.join(UPSAMPLING)}; "
+                             f"got {cfg.nets.upsample!r}")
         if cfg.step1 not in ("dcgan", "fresh"):
             raise ValueError(f"{path}: step1 must be 'dcgan' or 'fresh'; got {cfg.step1!r}")
         if cfg.step1 == "fresh" and not cfg.fresh_patches:
@@ -92,14 +97,16 @@ class RecipeConfig:
         return asdict(self)
 
 
-def _networks(sizes: NetSizes) -> dict:
+def network_builders(sizes: NetSizes) -> dict:
     """{kind: a function building a new network of that kind at ``sizes``}."""
     t = sizes.tile
     configs = {
-        "dcgan": {"latent": sizes.latent, "base": sizes.dcgan_base, "depth": sizes.dcgan_depth, "tile": t},
+        "dcgan": {"latent": sizes.latent, "base": sizes.dcgan_base, "depth": sizes.dcgan_depth, "tile": t,
+                  "upsample": sizes.upsample},
         "pixgan": {"base": sizes.unet_base, "depth": sizes.unet_depth, "max_width": sizes.unet_max_width,
-                   "tile": t},
-        "vaegan": {"base": sizes.vaegan_base, "depth": sizes.vaegan_depth, "tile": t},
+                   "tile": t, "upsample": sizes.upsample},
+        "vaegan": {"base": sizes.vaegan_base, "depth": sizes.vaegan_depth, "tile": t,
+                   "upsample": sizes.upsample},
         "critic": {"in_channels": len(NETWORK_CHANNELS), "base": sizes.critic_base,
                    "depth": sizes.critic_depth, "tile": t},
     }
@@ -182,7 +189,7 @@ class Recipe:
                              f"use a new directory")
         saved.write_text(json.dumps(rec, indent=1))
         self.norm = dataset_normalization(config.primary)
-        self.make = _networks(config.nets)
+        self.make = network_builders(config.nets)
 
     # -- helpers
     def _primary(self, split="train") -> np.ndarray:
