@@ -533,6 +533,7 @@ def _cmd_calibrate(args) -> int:
                                   mixing=not args.no_mixing, pixel_tables=() if args.no_mixing else ("tsz",),
                                   modulation=not (args.no_mixing or args.no_modulation),
                                   modulation_passes=args.modulation_passes,
+                                  source_cells=not args.per_pixel_sources,
                                   references=refs, progress=True, mix_beta_bound=args.mix_beta_bound)
     Calibration.coerce(cal).write(model.path / "calibration.npz")
     meta = json.loads((model.path / "model.json").read_text())
@@ -803,6 +804,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--modulation-passes", type=_positive_int, default=3,
                    help="passes of the source modulation, each fitted to the maps the previous ones made "
                         "(default 3)")
+    p.add_argument("--per-pixel-sources", action="store_true",
+                   help="fit the source tables to CAR-pixel fluxes, as before session 9 (default: to "
+                        "fluxes gathered per tile pixel, mmdl.sky.sources.gather_cells, one table for "
+                        "every declination)")
     p.add_argument("--mix-beta-bound", type=float, default=2.0,
                    help="bound on the kappa mixing's and the source modulation's gain on the network's "
                         "map or contrast, 0 <= beta <= BOUND (default 2)")

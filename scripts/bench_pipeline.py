@@ -39,7 +39,7 @@ s = real.run(progress=False)
 print(json.dumps({"stages": s.stages, "total": time.perf_counter() - t0, "bands": len(real.bands),
                   "lens_calls": -(-real.shape[0] // lens_band_rows(real.shape[1])),
                   "rows": real.tiling.rows,
-                  "tiles": len(real.bands) * (len(real.cols) if real.cols is not None else real.tiling.cols),
+                  "tiles": real.n_tiles,
                   "cut_rows": (real.cut[1] - real.cut[0]) if real.cut else real.shape[0],
                   "ny": real.shape[0]}))
 """

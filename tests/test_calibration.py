@@ -102,3 +102,27 @@ def test_mmdl_calibrate_can_run_the_networks_of_a_refused_model(tmp_path):
 def test_a_version_1_file_keeps_its_version():
     cal = Calibration.from_arrays({"tf1d_kappa": np.ones(5)})
     assert cal.version == 1 and cal.to_arrays()["version"] == 1
+
+
+def test_source_cells_round_trip_and_need_source_tables(tmp_path):
+    tables = {"src_cib_in": np.array([0.0, 1.0]), "src_cib_out": np.array([0.0, 2.0])}
+    cal = Calibration.from_arrays(tables | {"source_cells": np.array(1)})
+    assert cal.source_cells
+    back = Calibration.read(cal.write(tmp_path / "c.npz"))
+    assert back.source_cells and int(back.to_arrays()["source_cells"]) == 1
+    assert not Calibration.from_arrays(tables).source_cells
+    assert "source_cells" not in Calibration.from_arrays(tables).to_arrays()
+    with pytest.raises(ValueError, match="source_cells applies to source tables"):
+        Calibration.from_arrays({"tf1d_kappa": np.ones(5), "source_cells": np.array(1)})
+
+
+def test_tsz_table_area_round_trips_and_needs_a_tsz_modulation(tmp_path):
+    arrays = tiny_calibration() | modulation_arrays(components=("tsz",))
+    cal = Calibration.from_arrays(arrays | {"tsz_table_area": np.str_("steradian")})
+    back = Calibration.read(cal.write(tmp_path / "c.npz"))
+    assert back.tsz_table_area == "steradian"
+    assert Calibration.from_arrays(arrays).tsz_table_area == "pixel"
+    with pytest.raises(ValueError, match="tsz_table_area 'arcmin2'; valid: pixel, steradian"):
+        Calibration.from_arrays(arrays | {"tsz_table_area": np.str_("arcmin2")})
+    with pytest.raises(ValueError, match="tsz_table_area applies to the tSZ modulation"):
+        Calibration.from_arrays(tiny_calibration() | {"tsz_table_area": np.str_("steradian")})

@@ -67,6 +67,85 @@ def test_collapse_peaks_leaves_one_pixel_per_blob_with_its_flux():
     assert np.count_nonzero(collapse_peaks(m, wrap_x=False)) == 4
 
 
+def _spread_cells(cell_flux, n_cells, nx):
+    """A row whose cells (n equal cells of nx / n pixels) hold ``cell_flux``, each spread evenly
+    over the pixels whose centres it holds: what nearest stitching does with one tile pixel per
+    cell."""
+    cell = np.minimum(((np.arange(nx) + 0.5) * n_cells / nx).astype(int), n_cells - 1)
+    return np.asarray(cell_flux)[cell] / np.bincount(cell, minlength=n_cells)[cell]
+
+
+def test_gather_cells_recovers_spread_cells_and_conserves_flux():
+    from mmdl.sky.sources import gather_cells
+
+    rng = np.random.default_rng(3)
+    nx = 120
+    stretch = np.array([1.0, 1.37, 2.0, 3.3, 11.0])
+    rows, cells = [], []
+    for s in stretch:
+        n = round(nx / s)
+        f = np.where(rng.uniform(size=n) < 0.4, rng.pareto(1.5, n), 0.0)
+        cells.append(f)
+        rows.append(_spread_cells(f, n, nx))
+    m = np.array(rows)
+    out = gather_cells(m, stretch)
+    np.testing.assert_allclose(out.sum(axis=1), m.sum(axis=1), rtol=1e-12)
+    np.testing.assert_array_equal(out[0], m[0])  # cells are pixels at stretch 1
+    for y, f in enumerate(cells):
+        # one pixel per occupied cell, holding exactly that cell's flux, inside its footprint
+        np.testing.assert_allclose(np.sort(out[y][out[y] > 0]), np.sort(f[f > 0]), rtol=1e-12)
+        owner = np.minimum(((np.arange(nx) + 0.5) * len(f) / nx).astype(int), len(f) - 1)
+        np.testing.assert_allclose(np.bincount(owner, out[y], len(f)), f, rtol=1e-12)
+
+
+def test_collapse_peaks_window_follows_the_half_widths():
+    from mmdl.sky.sources import collapse_peaks
+
+    m = np.zeros((12, 80))
+    m[2, 10:15] = [0.2, 0.5, 1.0, 0.5, 0.2]  # a blob 5 pixels wide on a row of half-width 2
+    m[8, 40:43] = [0.3, 1.0, 0.3]
+    h = np.r_[np.full(6, 2), np.full(6, 1)]
+    out = collapse_peaks(m, half_widths=h)
+    assert np.count_nonzero(out) == 2
+    assert out[2, 12] == pytest.approx(2.4) and out[8, 41] == pytest.approx(1.6)
+    assert np.count_nonzero(collapse_peaks(m)) == 2 and collapse_peaks(m)[2, 12] == pytest.approx(2.0)
+    np.testing.assert_array_equal(collapse_peaks(m, half_widths=np.ones(12)), collapse_peaks(m))
+
+
+def test_gathered_source_tables_give_the_same_mean_at_every_declination():
+    """The same tile-pixel sky near 0 and 70 deg (spread over 1 and 2.4-3.9 CAR pixels per tile pixel,
+    as nearest stitching makes it): with the fluxes gathered per tile pixel a nonlinear table gives
+    both the same flux per solid angle; per CAR pixel the high rows come out too faint (the polar
+    deficit of session 8)."""
+    from mmdl.geometry import row_pixel_area, row_stretch
+
+    shape, wcs = fullsky_geometry(15.0)  # 720 x 1440
+    nx = shape[1]
+    stretch = row_stretch(shape, wcs)
+    area = np.broadcast_to(row_pixel_area(shape, wcs)[:, None], shape)
+    bands = {"equator": np.arange(340, 381), "dec 65-75": np.arange(620, 661)}
+    rng = np.random.default_rng(5)
+    tile_area = area[360, 0] * stretch[360]  # a tile pixel's solid angle
+    flux = np.zeros(shape)
+    for y in np.concatenate(list(bands.values())):
+        n = round(nx / stretch[y])
+        tile_mjy = np.where(rng.uniform(size=n) < 0.3, 0.2 * (1 + rng.pareto(6.0, n)), 0.0)
+        flux[y] = _spread_cells(tile_mjy * (area[y, 0] * stretch[y] / tile_area), n, nx)
+    uk = mjy_to_uk(flux, 148, area).astype(np.float32)
+    table = {"src_cib_in": np.array([0.0, 0.1, 0.5, 50.0]),
+             "src_cib_out": np.array([0.0, 0.0, 0.5, 50.0]),  # fluxes under 0.1 mJy dropped
+             "src_radio_in": np.array([0.0, 50.0]), "src_radio_out": np.array([0.0, 50.0])}
+    mean = {}
+    for cells in (True, False):
+        cal = Calibration.from_arrays(table | ({"source_cells": np.array(1)} if cells else {}))
+        cib, _ = correct_sources(uk, uk, area, 1e9, cal, stretch=stretch)
+        mean[cells] = {k: float(np.sum(cib[r] * area[r]) / np.sum(area[r])) for k, r in bands.items()}
+    assert mean[True]["dec 65-75"] == pytest.approx(mean[True]["equator"], rel=0.05)
+    assert mean[False]["dec 65-75"] < 0.5 * mean[False]["equator"]
+    with pytest.raises(ValueError, match="pass the rows' stretch"):
+        correct_sources(uk, uk, area, 7.0, Calibration.from_arrays(table | {"source_cells": np.array(1)}))
+
+
 def test_source_rows_with_a_halo_equal_the_whole_map():
     from mmdl.pipeline.corrections import correct_source_rows
 
@@ -194,3 +273,33 @@ def test_the_tsz_path_modulates_the_decrement():
     np.testing.assert_array_equal(got, -positive)
     assert got.max() <= 0 and np.array_equal(got < 0, decrement < 0)
     assert not np.allclose(got, 0.5 * decrement)  # the factor is not 1
+
+
+def test_a_surface_brightness_table_treats_every_declination_alike():
+    """The tSZ modulation's tables per steradian (``tsz_table_area``): a decrement with the same
+    values at every declination keeps them; the same table on fluxes per CAR pixel (whose solid
+    angle falls as cos(dec)) drops more of the high rows (the tSZ's polar deficit of session 8)."""
+    from mmdl.geometry import row_dec, row_pixel_area
+    from mmdl.pipeline.calibration import SourceModulation
+    from mmdl.pipeline.corrections import apply_source_modulation
+    from mmdl.sky import uk_to_mjy
+
+    shape, wcs = fullsky_geometry(30.0)
+    lmax = 60
+    rng = np.random.default_rng(11)
+    decrement = -rng.exponential(1.0, shape).astype(np.float32)  # the same values on every row
+    dec = np.abs(np.degrees(row_dec(shape, wcs)))
+    area_map = row_pixel_area(shape, wcs)[:, None]
+    kalm = np.zeros((lmax + 1) * (lmax + 2) // 2, np.complex128)
+    identity = (np.zeros((1, lmax + 1)), np.ones((1, lmax + 1)))  # h = 0: only the table acts
+    means = {}
+    for name, area in (("steradian", lambda a, b: np.ones((b - a, 1))),
+                       ("pixel", lambda a, b: area_map[a:b])):
+        # fitted at the equator: the table drops values under 0.5 uK and keeps the rest
+        x0 = uk_to_mjy(0.5, 148, area(0, shape[0])[shape[0] // 2]).item()
+        table = np.array([[0.0, x0, 1.01 * x0, 1e6 * x0]])
+        mod = SourceModulation(*identity, table, np.array([[0.0, 0.0, 1.01 * x0, 1e6 * x0]]))
+        out = apply_source_modulation(decrement, kalm, shape, wcs, mod, lmax, area, np.inf, sign=-1)
+        means[name] = [float(out[(dec >= lo) & (dec < hi)].mean()) for lo, hi in ((0, 20), (60, 75))]
+    assert means["steradian"][1] == pytest.approx(means["steradian"][0], rel=0.05)
+    assert abs(means["pixel"][1]) < 0.8 * abs(means["pixel"][0])  # a shallower decrement at 60-75 deg

@@ -172,7 +172,7 @@ def test_calibration_records_its_mode_and_a_run_in_another_is_refused(tmp_path):
     assert Calibration.from_arrays(old).tile_extraction == "exact"
     assert Calibration().tile_extraction is None  # no corrections: any mode
     Calibration().check_tile_extraction("reference")
-    with pytest.raises(ValueError, match="tile_extraction 'nearest'; valid: exact, reference"):
+    with pytest.raises(ValueError, match="tile_extraction 'nearest'; valid: exact, sky, reference"):
         Calibration.from_arrays({**old, "tile_extraction": np.str_("nearest")})
     # the pipeline refuses at the bands stage, before any tile is cut
     model, preset = tiny_model_and_preset(tmp_path)

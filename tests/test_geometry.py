@@ -210,3 +210,94 @@ def test_stitching_only_the_active_tiles_is_exact(sky4, extraction):
     for a, b in zip(full, part):
         np.testing.assert_array_equal(a, b)
     assert np.count_nonzero(full[0]) > 0
+
+
+@pytest.fixture(scope="module")
+def sky4_layouts():
+    shape, wcs = geometry.fullsky_geometry(RES)
+    return shape, wcs, {c: geometry.tiling_for(shape, wcs, 64, 10, columns=c) for c in ("pixels", "sky")}
+
+
+def _coverage(tiling, band, j):
+    """How many tile columns of ``band`` span each CAR pixel of its row ``j`` (nx,)."""
+    targets, _ = geometry.tiles.row_targets(tiling.band_stretch(band)[j], tiling.tile)
+    pix = np.mod(targets[None, :] + tiling.col_offsets(band)[:, None], tiling.shape[1])
+    return np.bincount(pix.ravel(), minlength=tiling.shape[1])
+
+
+def test_sky_columns_keep_the_overlap_at_every_declination(sky4_layouts):
+    """A tile row spans tile x stretch pixels: with columns every ``stride`` pixels a pixel at 70 deg
+    lies in ~tile / stride / cos(70) = 3.5 tiles; with columns every stride x stretch pixels, in
+    1-2 at every declination, and the sky needs about 2/pi of the tiles."""
+    shape, wcs, tilings = sky4_layouts
+    dec = _dec_deg(shape, wcs)
+    mean_cover = {}
+    for name, tiling in tilings.items():
+        for b in range(1, tiling.rows - 1):
+            rows = tiling.band_rows(b)
+            j = int(np.argmin(np.abs(rows - np.clip(rows, 0, shape[0] - 1))))  # a row inside the map
+            for jj in (j, tiling.tile // 2):
+                d = abs(dec[min(rows[jj], shape[0] - 1)])
+                cover = _coverage(tiling, b, jj)
+                assert cover.min() >= 1, (name, b, jj)  # every pixel is covered
+                if d < 80:
+                    mean_cover.setdefault(name, []).append((d, cover.mean()))
+    sky = np.array(mean_cover["sky"])
+    assert sky[:, 1].max() < 2.0 and sky[:, 1].min() > 1.0
+    pixels = np.array(mean_cover["pixels"])
+    at70 = np.abs(pixels[:, 0] - 70) < 3
+    assert pixels[at70, 1].min() > 3.0
+    ratio = tilings["sky"].n_tiles / tilings["pixels"].n_tiles
+    assert 2 / np.pi < ratio < 2 / np.pi + 0.08, ratio
+    # the polar bands take their neighbours' columns, which the pole fix mirrors
+    t = tilings["sky"]
+    assert t.columns(0) == t.columns(1) and t.columns(t.rows - 1) == t.columns(t.rows - 2)
+
+
+def test_sky_columns_round_trip_an_identity_network(sky4_layouts):
+    shape, wcs, tilings = sky4_layouts
+    tiling = tilings["sky"]
+    lmax = int(180 * 60 / RES / 4)
+    ell = np.arange(lmax + 1.0)
+    cl = np.where(ell >= 2, 1.0, 0.0)
+    m = _gaussian_map(shape, wcs, cl, 3)
+    sources = np.zeros(shape)
+    rng = np.random.default_rng(6)
+    sources[rng.integers(0, shape[0], 4000), rng.integers(0, shape[1], 4000)] = rng.uniform(1, 10, 4000)
+    bands = ((b, np.stack([geometry.extract_band(m, tiling, b, method="quintic", extraction="sky"),
+                           geometry.extract_band(sources, tiling, b, method="area", extraction="sky")], 1))
+             for b in range(tiling.rows))
+    out = geometry.stitch_map(bands, tiling, ["quintic", "nearest"], extraction="sky")
+    dec = np.abs(_dec_deg(shape, wcs))
+    away = dec < 80
+    rel = np.sqrt(np.mean((out[0][away] - m[away]) ** 2) / np.mean(m[away] ** 2))
+    assert rel < 1e-3
+    area = np.asarray(enmap.pixsizemap(shape, wcs))
+    for lo, hi in ((0, 30), (30, 60), (60, 80)):
+        sel = (dec >= lo) & (dec < hi)
+        assert abs((out[1] * area)[sel].sum() / (sources * area)[sel].sum() - 1) < 2e-3, (lo, hi)
+    with pytest.raises(ValueError, match="'exact' needs a tiling with columns='pixels'; this one has 'sky'"):
+        geometry.extract_band(m, tiling, 5)  # the default 'exact' positions on a 'sky' tiling
+    with pytest.raises(ValueError, match="'sky' needs a tiling with columns='sky'"):
+        geometry.extract_band(m, tilings["pixels"], 5, extraction="sky")
+    with pytest.raises(ValueError, match="unknown tile-column layout 'rings'"):
+        geometry.tiling_for(shape, wcs, 64, 10, columns="rings")
+
+
+def test_sky_columns_average_as_few_network_outputs_at_the_poles(sky4_layouts):
+    """Tiles whose outputs are independent (a network's foregrounds, beyond what kappa fixes): the
+    stitched map is a taper-weighted mean of the tiles covering each pixel, so its variance falls
+    with their number. With columns every ``stride`` pixels it falls toward the poles (the polar
+    deficit of session 8); with sky columns it is the same at every declination."""
+    shape, wcs, tilings = sky4_layouts
+    dec = np.abs(_dec_deg(shape, wcs))
+    std = {}
+    for name, tiling in tilings.items():
+        rng = np.random.default_rng(7)
+        extraction = "sky" if name == "sky" else "exact"
+        bands = ((b, rng.standard_normal((tiling.columns(b), 1, 64, 64))) for b in range(tiling.rows))
+        out = geometry.stitch_map(bands, tiling, "quintic", extraction=extraction)[0]
+        std[name] = {k: out[sel].std() for k, sel in
+                     (("equator", dec < 20), ("60-75", (dec > 60) & (dec < 75)))}
+    assert std["sky"]["60-75"] == pytest.approx(std["sky"]["equator"], rel=0.1)
+    assert std["pixels"]["60-75"] < 0.8 * std["pixels"]["equator"]

@@ -218,8 +218,7 @@ class Job:
                         root=str(self.root), release=self.release, preset=template.preset.record(),
                         model=template.model.record(), force=self.force, cluster=self.cluster,
                         dashboard=summary.dashboard, seed_memory_gb=self.seed_memory / 1e9,
-                        tiles_per_seed=len(template.bands) * (len(template.cols) if template.cols is not None
-                                                              else template.tiling.cols))
+                        tiles_per_seed=template.n_tiles)
         if summary.dashboard:
             self.show.line(f"dask dashboard: {summary.dashboard}")
         if self.log_path:

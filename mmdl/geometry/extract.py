@@ -44,11 +44,11 @@ def _sample_band(rows: np.ndarray, tiling: Tiling, band: int, method: str, extra
                  ) -> np.ndarray:
     """Sample band rows (C, T, nx) at the tile positions -> (C, T, cols * T).
 
-    With 'exact' positions tile columns are shifted by whole strides, so the sub-pixel phase (and
+    With 'exact' or 'sky' positions tile columns are shifted by whole pixels, so the sub-pixel phase (and
     the spline weights) depend only on (row, tile pixel) and are computed once per band. On a
     periodic map the 'reference' positions are wrapped mod nx in float32, as the reference does.
     """
-    t, cols, nx = tiling.tile, tiling.cols, tiling.shape[1]
+    t, cols, nx = tiling.tile, tiling.columns(band), tiling.shape[1]
     base, shift = band_positions(tiling, band, extraction)
     if extraction == "reference" and tiling.periodic:
         base = np.mod(base.astype(np.float32), np.float32(nx)).astype(np.float64)
@@ -95,10 +95,11 @@ def _area_rows(rows: np.ndarray, tiling: Tiling, band: int) -> np.ndarray:
     """Mean of the pixels each tile sample stands for (those whose nearest sample it is, the same
     cells 'nearest' stitching fills): rows (C, T, nx) -> (C, T, cols * T). Empty cells take the
     nearest pixel."""
-    t, cols, nx = tiling.tile, tiling.cols, tiling.shape[1]
-    offsets = tiling.stride * np.arange(cols)
+    t, cols, nx = tiling.tile, tiling.columns(band), tiling.shape[1]
+    offsets = tiling.col_offsets(band)
     out = np.empty(rows.shape[:2] + (cols * t,))
-    nearest = _sample_band(rows, tiling, band, "nearest")
+    positions = "sky" if tiling.columns_layout == "sky" else "exact"
+    nearest = _sample_band(rows, tiling, band, "nearest", positions)
     for j, s in enumerate(tiling.band_stretch(band)):
         targets, u = row_targets(s, t)
         cell = np.clip(np.rint(u).astype(np.int64), 0, t - 1)
@@ -116,18 +117,20 @@ def extract_band(m, tiling: Tiling, band: int, method: str = "cubic", polefix: b
     """Cut the tiles of one band out of a CAR map.
 
     m: (ny, nx) or (C, ny, nx) map on ``tiling``'s geometry; only this band's rows are read (and
-    checked for NaN/inf). Returns (cols, tile, tile) or (cols, C, tile, tile).
+    checked for NaN/inf). Returns (columns, tile, tile) or (columns, C, tile, tile), ``columns`` =
+    ``tiling.columns(band)``.
     ``method``: 'cubic' or 'quintic' (interpolating cubic or quintic spline along each row, periodic
     on the full sky, for smooth fields), 'nearest' (value of the nearest pixel) or 'area' (mean of
     the pixels each tile pixel stands for; with 'nearest' stitching it conserves flux: for point
-    sources; 'exact' positions only). ``extraction``: the sample positions, 'exact' or 'reference'
-    (:func:`mmdl.geometry.tiles.band_positions`). ``polefix`` (default: on for full-sky tilings)
-    replaces the first and last bands by mirrored copies of their neighbours.
+    sources; not on 'reference' positions). ``extraction``: the sample positions, 'exact', 'sky' (on
+    a ``columns='sky'`` tiling) or 'reference' (:func:`mmdl.geometry.tiles.band_positions`).
+    ``polefix`` (default: on for full-sky tilings) replaces the first and last bands by mirrored
+    copies of their neighbours.
     """
     if method not in EXTRACT_METHODS:
         raise ValueError(f"unknown extraction method {method!r}; valid: {', '.join(EXTRACT_METHODS)}")
-    if check_extraction(extraction) == "reference" and method == "area":
-        raise ValueError("'area' extraction is defined on the 'exact' positions only")
+    if check_extraction(extraction, tiling) == "reference" and method == "area":
+        raise ValueError("'area' extraction is defined on the 'exact' and 'sky' positions only")
     m = np.asarray(m)
     if m.ndim not in (2, 3) or tuple(m.shape[-2:]) != tiling.shape:
         raise ValueError(f"map has shape {m.shape}, "
@@ -139,7 +142,7 @@ def extract_band(m, tiling: Tiling, band: int, method: str = "cubic", polefix: b
         tiles = extract_band(m, tiling, neighbour, method, polefix=False, dtype=dtype, extraction=extraction)
         return tiles[..., ::-1, :].copy()
     squeeze = m.ndim == 2
-    t, cols = tiling.tile, tiling.cols
+    t, cols = tiling.tile, tiling.columns(band)
     rows = check_map(band_map_rows(m.reshape((-1,) + tiling.shape), tiling, band), (t, tiling.shape[1]),
                      name=f"map rows of band {band}")
     if method == "area":

@@ -53,10 +53,10 @@ def _row_pixels(tiling: Tiling, band: int, j: int, extraction: str):
     """The CAR pixels (cols, n) that tile row ``j`` of each tile column spans (unwrapped), their
     position u (cols or 1, n) in tile samples, a (cols, n) mask of the valid ones (or None), and
     for 'reference' positions the nearest sample (cols, n) by the reference's rule."""
-    t, cols = tiling.tile, tiling.cols
-    if extraction == "exact":
+    t, cols = tiling.tile, tiling.columns(band)
+    if extraction != "reference":
         targets, u = row_targets(tiling.band_stretch(band)[j], t)
-        return targets[None, :] + tiling.stride * np.arange(cols)[:, None], u[None, :], None, None
+        return targets[None, :] + tiling.col_offsets(band)[:, None], u[None, :], None, None
     # the reference: scipy interp1d on the row's float32 x, at the integers ceil(x[0]) .. floor(x[-1])
     x = reference_positions(tiling, band, j)[0]  # (cols, t)
     lo, hi = np.ceil(x[:, 0]).astype(np.int64), np.floor(x[:, -1]).astype(np.int64)
@@ -90,15 +90,17 @@ def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "ex
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted contributions of one band's tiles to its CAR rows.
 
-    tiles: (cols, C, tile, tile); methods: one of ``STITCH_METHODS`` per channel (or one for all);
-    ``extraction``: the sample positions the tiles were cut at ('exact' or 'reference');
+    tiles: (columns, C, tile, tile) (``tiling.columns(band)``); methods: one of ``STITCH_METHODS``
+    per channel (or one for all); ``extraction``: the sample positions the tiles were cut at
+    ('exact', 'sky' or 'reference');
     ``active``: the columns whose tiles may be non-zero (None: all); the others must be zeros and are
     skipped, which changes no sum (a patch run).
     Returns (numerator, weight), each (C, tile, nx) float32, for CAR rows ``tiling.band_rows(band)``;
     the stitched map is numerator / weight once every band touching a row has been added.
     """
     tiles = np.asarray(tiles)
-    cols, t = tiling.cols, tiling.tile
+    check_extraction(extraction, tiling)
+    cols, t = tiling.columns(band), tiling.tile
     if tiles.ndim != 4 or tiles.shape[0] != cols or tiles.shape[2:] != (t, t):
         raise ValueError(f"band tiles must have shape ({cols}, C, {t}, {t}); got {tiles.shape}")
     nch = tiles.shape[1]
@@ -106,7 +108,6 @@ def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "ex
     if len(methods) != nch or any(mt not in STITCH_METHODS for mt in methods):
         raise ValueError(f"need one method per channel from {STITCH_METHODS}; "
                          f"got {methods} for {nch} channels")
-    check_extraction(extraction)
     tiling.check_band(band)
     nx = tiling.shape[1]
     taper = tiling.taper()

@@ -11,16 +11,32 @@ from pixell import enmap
 from mmdl.geometry.car import is_fullsky, row_stretch
 
 # How tiles sample CAR rows (a preset's ``tile_extraction``; docs/pipeline.md "Tile extraction"):
-# 'exact': x = centre + (k - (tile-1)/2) * stretch, quintic splines both ways (uniform in declination);
+# 'exact': x = centre + (k - (tile-1)/2) * stretch, quintic splines both ways, tile columns every
+# ``stride`` CAR pixels (the reference's layout: toward the poles a pixel lies in ever more tiles);
+# 'sky': the same positions, tile columns every ``stride`` tile pixels on the sky (the same overlap at
+# every declination; :func:`tiling_for` with ``columns='sky'``);
 # 'reference': the reference code's x-grid (:func:`reference_positions`), cubic spline in, linear out.
-TILE_EXTRACTIONS = ("exact", "reference")
-SMOOTH_METHODS = {"exact": ("quintic", "quintic"), "reference": ("cubic", "linear")}  # (extract, stitch)
+TILE_EXTRACTIONS = ("exact", "sky", "reference")
+SMOOTH_METHODS = {"exact": ("quintic", "quintic"), "sky": ("quintic", "quintic"),
+                  "reference": ("cubic", "linear")}  # (extract, stitch)
+COLUMN_LAYOUTS = ("pixels", "sky")
 
 
-def check_extraction(extraction: str) -> str:
+def check_extraction(extraction: str, tiling: Tiling | None = None) -> str:
+    """``extraction`` if it is one of ``TILE_EXTRACTIONS`` (and, given ``tiling``, the mode of its
+    column layout: 'sky' on a ``columns='sky'`` tiling, the others on a ``'pixels'`` one)."""
     if extraction not in TILE_EXTRACTIONS:
         raise ValueError(f"unknown tile extraction {extraction!r}; valid: {', '.join(TILE_EXTRACTIONS)}")
+    if tiling is not None and tiling.columns_layout != column_layout(extraction):
+        raise ValueError(f"tile extraction {extraction!r} needs a tiling with columns="
+                         f"{column_layout(extraction)!r}; this one has {tiling.columns_layout!r} "
+                         f"(tiling_for(..., columns=column_layout(extraction)))")
     return extraction
+
+
+def column_layout(extraction: str) -> str:
+    """The tile-column layout of a tile extraction mode: 'sky' for 'sky', else 'pixels'."""
+    return "sky" if extraction == "sky" else "pixels"
 
 
 def tile_grid(shape, tile: int = 128, overlap: int = 20) -> tuple[int, int]:
@@ -72,6 +88,9 @@ class Tiling:
     (``enmap.pixshapemap``: 1 + 9e-10 times stretch at 0.5'), for its positions (None: ``stretch``).
     Tile (r, c), row j, column k samples CAR row ``stride*r + j`` at
     x = ``centre(c) + (k - (tile-1)/2) * stretch``.
+    steps, counts: (rows,) per band, the CAR pixels between tile-column centres and the number of
+    columns (None: ``stride`` and ``cols`` in every band, the 'pixels' layout); ``cols`` is then the
+    largest count.
     """
 
     shape: tuple[int, int]
@@ -82,14 +101,30 @@ class Tiling:
     periodic: bool
     stretch: np.ndarray
     reference_stretch: np.ndarray | None = None
+    steps: np.ndarray | None = None
+    counts: np.ndarray | None = None
 
     @property
     def stride(self) -> int:
         return self.tile - self.overlap
 
     @property
+    def columns_layout(self) -> str:
+        return "pixels" if self.steps is None else "sky"
+
+    @property
     def n_tiles(self) -> int:
-        return self.rows * self.cols
+        return self.rows * self.cols if self.counts is None else int(np.sum(self.counts))
+
+    def columns(self, band: int) -> int:
+        """Number of tile columns of ``band``."""
+        self.check_band(band)
+        return self.cols if self.counts is None else int(self.counts[band])
+
+    def col_offsets(self, band: int) -> np.ndarray:
+        """(columns,) int64: x of each tile column of ``band`` relative to column 0 [pixels]."""
+        step = self.stride if self.steps is None else int(self.steps[band])
+        return step * np.arange(self.columns(band), dtype=np.int64)
 
     def band_rows(self, band: int) -> np.ndarray:
         """CAR row indices covered by ``band`` (may run past the map edge on the last band)."""
@@ -105,9 +140,9 @@ class Tiling:
         stretch = self.reference_stretch if reference and self.reference_stretch is not None else self.stretch
         return stretch[rows]
 
-    def centres(self) -> np.ndarray:
-        """(cols,) x of each tile column's centre [pixels]."""
-        return self.stride * np.arange(self.cols) + (self.tile - 1) / 2
+    def centres(self, band: int) -> np.ndarray:
+        """(columns,) x of each tile column's centre in ``band`` [pixels]."""
+        return self.col_offsets(band) + (self.tile - 1) / 2
 
     def check_band(self, band: int) -> None:
         if not 0 <= band < self.rows:
@@ -125,6 +160,7 @@ def reference_positions(tiling: Tiling, band: int, rows=slice(None)) -> np.ndarr
     file is.
     Steps are (2w + 1) / (tile - 1) or 2w / (tile - 1) rounded: 129/127 pixel at the equator.
     ``rows``: the tile rows wanted (an index or slice of the first axis)."""
+    check_extraction("reference", tiling)
     half = np.atleast_1d(tiling.band_stretch(band, reference=True)[rows])[:, None] * tiling.tile / 2
     xmid = (tiling.stride * np.arange(tiling.cols) + tiling.tile // 2)[None, :]
     grid = np.linspace(np.trunc(xmid - half), np.trunc(xmid + half), tiling.tile, axis=-1)
@@ -134,26 +170,36 @@ def reference_positions(tiling: Tiling, band: int, rows=slice(None)) -> np.ndarr
 def band_positions(tiling: Tiling, band: int, extraction: str = "exact") -> tuple[np.ndarray, np.ndarray]:
     """(base, shift): tile sample x [pixels] = base + shift for (tile row, tile column, tile pixel).
 
-    'exact': base (tile, 1, tile) = (tile-1)/2 + (k - (tile-1)/2) * stretch, shift (1, cols, 1) =
-    stride * c (whole pixels, so sub-pixel phases repeat in every column); 'reference':
-    base = :func:`reference_positions`, shift 0.
+    'exact' and 'sky': base (tile, 1, tile) = (tile-1)/2 + (k - (tile-1)/2) * stretch, shift
+    (1, columns, 1) = the tiling's column offsets (whole pixels, so sub-pixel phases repeat in every
+    column); 'reference': base = :func:`reference_positions`, shift 0.
     """
-    if check_extraction(extraction) == "reference":
+    if check_extraction(extraction, tiling) == "reference":
         return reference_positions(tiling, band), np.zeros((1, tiling.cols, 1), np.int64)
     t = tiling.tile
     k = np.arange(t) - (t - 1) / 2
     base = (t - 1) / 2 + k[None, :] * tiling.band_stretch(band)[:, None]
-    return base[:, None, :], (tiling.stride * np.arange(tiling.cols))[None, :, None]
+    return base[:, None, :], tiling.col_offsets(band)[None, :, None]
 
 
-def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20) -> Tiling:
+def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20, columns: str = "pixels") -> Tiling:
     """The :class:`Tiling` of a CAR geometry; full-sky geometries wrap in RA.
 
     The stretch 1/cos(dec) (and the reference's x-scale) is held at its value ``tile`` pixels from
     the pole, i.e. constant within the first and last bands of a full sky (1.07 degrees at 0.5';
     their input is mirrored from the neighbour bands anyway). Unbounded, a tile row there would
     wrap the ring up to ~100 times and cost ~50 times an equatorial band to stitch.
+
+    ``columns`` (``COLUMN_LAYOUTS``): 'pixels' puts tile columns every ``stride`` CAR pixels in
+    every band (the reference's layout), so a tile row spanning ``tile * stretch`` pixels shares each
+    pixel with ever more tiles toward the poles (about 3 at 70 deg), and the stitched maps are
+    averages of that many network outputs there. 'sky' puts them every floor(stride * s) pixels,
+    s the band's smallest stretch (the polar bands take their neighbours' layout, which the pole fix
+    mirrors), so tiles overlap by at least ``overlap`` tile pixels and rarely much more at every
+    declination; the sky takes about 2/pi of the tiles.
     """
+    if columns not in COLUMN_LAYOUTS:
+        raise ValueError(f"unknown tile-column layout {columns!r}; valid: {', '.join(COLUMN_LAYOUTS)}")
     rows, cols = tile_grid(shape, tile, overlap)
     ny, nx = (int(n) for n in shape[-2:])
     periodic = is_fullsky(shape, wcs)
@@ -163,13 +209,25 @@ def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20) -> Tiling:
     cap = min(nx / tile, dy / (dx * np.sin(np.radians((tile + 0.5) * dy))))
     stretch = row_stretch(shape, wcs, cap=cap)
     reference = np.minimum(np.radians(dy) / enmap.pixshapes_cyl((ny, nx), wcs)[1], cap)
-    return Tiling((ny, nx), int(tile), int(overlap), rows, cols, periodic, stretch, reference)
+    tiling = Tiling((ny, nx), int(tile), int(overlap), rows, cols, periodic, stretch, reference)
+    if columns == "pixels":
+        return tiling
+    stride = tile - overlap
+    smallest = np.array([tiling.band_stretch(b).min() for b in range(rows)])
+    if rows >= 3 and periodic:  # the pole fix gives the polar bands their neighbours' tiles
+        smallest[0], smallest[-1] = smallest[1], smallest[-2]
+    steps = np.maximum(np.floor(stride * smallest + 1e-9), stride).astype(np.int64)
+    counts = np.ceil(nx / steps) if periodic else np.ceil(np.maximum(nx - overlap, 1) / steps)
+    counts = np.maximum(counts.astype(np.int64), 1)
+    return Tiling((ny, nx), int(tile), int(overlap), rows, int(counts.max()), periodic, stretch, reference,
+                  steps, counts)
 
 
 def patch_selection(tiling: Tiling, shape, wcs, patch):
     """The tiles and output pixels of an RA/Dec box ``patch`` = (ra0, ra1, dec0, dec1) [deg] on a
-    full-sky CAR map: (bands, cols, (y0, y1, xs, x_start)), with one band/tile of margin; ``xs``
-    are the box's columns in the map's own order (wrapping in RA), starting at ``x_start``."""
+    full-sky CAR map: (bands, cols, (y0, y1, xs, x_start)), with one band/tile of margin; ``cols``
+    maps each band to its tile columns (int arrays); ``xs`` are the box's columns in the map's own
+    order (wrapping in RA), starting at ``x_start``."""
     ra0, ra1, dec0, dec1 = patch
     if not (-90 <= dec0 < dec1 <= 90):
         raise ValueError(f"patch declinations must satisfy -90 <= dec0 < dec1 <= 90; got {dec0}, {dec1}")
@@ -187,7 +245,8 @@ def patch_selection(tiling: Tiling, shape, wcs, patch):
     bands = list(range(b_lo, b_hi + 1))
     smax = tiling.stretch[max(y0 - tiling.tile, 0):min(y1 + tiling.tile, ny)].max()
     reach = (tiling.tile - 1) / 2 * smax + tiling.tile * smax
-    centres = tiling.centres()
-    d = np.abs(np.mod(centres[:, None] - xs[None, :] + nx / 2, nx) - nx / 2).min(axis=1)
-    cols = np.flatnonzero(d <= reach)
+    cols = {}
+    for b in bands:
+        d = np.abs(np.mod(tiling.centres(b)[:, None] - xs[None, :] + nx / 2, nx) - nx / 2).min(axis=1)
+        cols[b] = np.flatnonzero(d <= reach)
     return bands, cols, (y0, y1, xs, x_start)

@@ -50,7 +50,8 @@ def run_band(real, band: int, threads: int | None = None) -> dict:
     kappa = real.workdir.kappa()  # in a work directory, a memory map: the band's rows only are read
     threads = threads or worker_share()  # inside a dask worker: its share of the host's cores
     run = cached_runner(str(real.model.path), threads, real.preset.batch_size, real.skip_vaegan)
-    return infer_band(real.workdir, kappa, real.tiling, band, run, real.preset.tile_extraction, real.cols)
+    return infer_band(real.workdir, kappa, real.tiling, band, run, real.preset.tile_extraction,
+                      None if real.cols is None else real.cols[band])
 
 
 def infer_bands(real, opts=None) -> None:
@@ -112,8 +113,9 @@ def infer_band(work, kappa: np.ndarray, tiling: Tiling, band: int, runner, extra
     tiles_k = extract_band(kappa, tiling, band, method=SMOOTH_METHODS[check_extraction(extraction)][0],
                            extraction=extraction)
     z = normalize(tiles_k, "kappa", getattr(runner, "normalization", None))
-    out = np.zeros((tiling.cols, len(products.NETWORK_CHANNELS), tiling.tile, tiling.tile), np.float32)
-    sel = np.arange(tiling.cols) if cols is None else np.asarray(cols)
+    out = np.zeros((tiling.columns(band), len(products.NETWORK_CHANNELS), tiling.tile, tiling.tile),
+                   np.float32)
+    sel = np.arange(tiling.columns(band)) if cols is None else np.asarray(cols)
     out[sel] = runner(z[sel])  # tiles outside ``cols`` stay 0: a patch is exact one tile inside its margin
     num, den = stitch_band(out, tiling, band, stitch_methods(extraction), extraction=extraction,
                            active=None if cols is None else sel)

@@ -26,6 +26,12 @@ key                         meaning                                          com
 ``tile_extraction``         the preset ``tile_extraction`` the corrections
                             were fitted with, 'exact' or 'reference'
                             (absent: 'exact', see below)
+``source_cells``            0/1: the source maps' fluxes are gathered into   source maps
+                            one pixel per tile pixel before their tables
+                            (``mmdl.sky.sources.gather_cells``; absent: 0)
+``tsz_table_area``          the tSZ modulation's tables are of fluxes per    tsz
+                            'pixel' [mJy] (absent) or per 'steradian'
+                            [mJy/sr], a surface brightness
 ==========================  ===============================================  ===================
 
 Missing entries are the identity. The transfer functions undo the tiling's losses, which depend on
@@ -59,6 +65,7 @@ _ALLOWED = {"tf2d": SMOOTH_FIELDS, "tf1d": SMOOTH_FIELDS, "pix": SMOOTH_FOREGROU
             "mix": SMOOTH_FOREGROUNDS, "mod": (*SOURCE_MAPS, "tsz")}
 _RECALIBRATE = "fitted by mmdl 0.1 (calibration version 1); recalibrate with `mmdl calibrate --model DIR`"
 DEFAULT_TILE_EXTRACTION = "exact"  # of a file without the key
+TSZ_TABLE_AREAS = ("pixel", "steradian")
 
 
 @dataclass(frozen=True)
@@ -89,7 +96,12 @@ class Calibration:
     """Per component: ``transfer_2d`` (py, px), ``transfer_1d`` fl, ``pixel_tables`` (in, out),
     ``source_tables`` :class:`SourceTable`, ``mixing`` (alpha, beta), ``modulation``
     :class:`SourceModulation`. Empty: no corrections.
-    ``tile_extraction``: the mode they were fitted with (None: any, for an empty calibration)."""
+    ``tile_extraction``: the mode they were fitted with (None: any, for an empty calibration).
+    ``source_cells``: the source tables apply to fluxes gathered per tile pixel
+    (:func:`mmdl.sky.sources.gather_cells`), so that they see the same fluxes at every
+    declination; without it a table of CAR-pixel fluxes thins the sources toward the poles.
+    ``tsz_table_area``: the unit area of the tSZ modulation's tables (``TSZ_TABLE_AREAS``); per
+    CAR pixel (its solid angle falls as cos(dec)) they thinned the decrement toward the poles."""
 
     transfer_2d: dict = field(default_factory=dict)
     transfer_1d: dict = field(default_factory=dict)
@@ -99,8 +111,13 @@ class Calibration:
     modulation: dict = field(default_factory=dict)
     version: int = VERSION
     tile_extraction: str | None = None
+    source_cells: bool = False
+    tsz_table_area: str = "pixel"
 
     def __post_init__(self):
+        if self.tsz_table_area not in TSZ_TABLE_AREAS:
+            raise ValueError(f"calibration tsz_table_area {self.tsz_table_area!r}; "
+                             f"valid: {', '.join(TSZ_TABLE_AREAS)}")
         if self.tile_extraction is not None and self.tile_extraction not in TILE_EXTRACTIONS:
             raise ValueError(f"calibration tile_extraction {self.tile_extraction!r}; "
                              f"valid: {', '.join(TILE_EXTRACTIONS)}")
@@ -145,6 +162,10 @@ class Calibration:
         if out:
             out["version"] = np.int64(self.version)
             out["tile_extraction"] = np.str_(self.tile_extraction)
+            if self.source_cells:
+                out["source_cells"] = np.int64(1)
+            if self.tsz_table_area != "pixel":
+                out["tsz_table_area"] = np.str_(self.tsz_table_area)
         return out
 
     def keys(self) -> list[str]:
@@ -160,6 +181,10 @@ class Calibration:
         if version not in (1, VERSION):
             raise ValueError(f"{source}: calibration version {version}; this mmdl reads 1 and {VERSION}")
         mode = str(np.asarray(arrays.pop("tile_extraction", DEFAULT_TILE_EXTRACTION)))
+        cells = bool(int(np.asarray(arrays.pop("source_cells", 0))))
+        tsz_area = str(np.asarray(arrays.pop("tsz_table_area", "pixel")))
+        if tsz_area not in TSZ_TABLE_AREAS:
+            raise ValueError(f"{source}: tsz_table_area {tsz_area!r}; valid: {', '.join(TSZ_TABLE_AREAS)}")
         if mode not in TILE_EXTRACTIONS:
             raise ValueError(f"{source}: tile_extraction {mode!r}; valid: {', '.join(TILE_EXTRACTIONS)}")
         for key, value in arrays.items():
@@ -182,8 +207,8 @@ class Calibration:
             elif part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
                 raise ValueError(f"{source}: {key!r} must be a finite 1-D array; got shape {arr.shape}")
             groups.setdefault((kind, comp), {})[part] = arr
-        fields: dict[str, dict] = {name: {} for name in cls.__dataclass_fields__
-                                   if name not in ("version", "tile_extraction")}
+        scalars = ("version", "tile_extraction", "source_cells", "tsz_table_area")
+        fields: dict[str, dict] = {name: {} for name in cls.__dataclass_fields__ if name not in scalars}
         for (kind, comp), parts in groups.items():
             need = [p for p in _PARTS[kind] if p != "peaks"]
             missing = [p for p in need if p not in parts]
@@ -219,7 +244,12 @@ class Calibration:
                 raise ValueError(f"{source}: mod_{comp} needs the quantile table src_{comp}")
             if comp == "tsz" and comp not in fields["pixel_tables"]:
                 raise ValueError(f"{source}: mod_tsz needs the pixel table pix_tsz")
-        return cls(**fields, version=version, tile_extraction=mode if arrays else None)
+        if cells and not fields["source_tables"]:
+            raise ValueError(f"{source}: source_cells applies to source tables, and there are none")
+        if tsz_area != "pixel" and "tsz" not in fields["modulation"]:
+            raise ValueError(f"{source}: tsz_table_area applies to the tSZ modulation, and there is none")
+        return cls(**fields, version=version, tile_extraction=mode if arrays else None, source_cells=cells,
+                   tsz_table_area=tsz_area)
 
     @classmethod
     def coerce(cls, value) -> Calibration:

@@ -45,7 +45,7 @@ from mmdl.geometry.harmonics import (
 from mmdl.pipeline.calibration import Calibration, SourceModulation
 from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SMOOTH_FIELDS, SOURCE_MAPS
 from mmdl.sky import apply_flux_cut, cib_flux_correction, mjy_to_uk, radio_flux_correction, uk_to_mjy
-from mmdl.sky.sources import collapse_peaks, map_fluxes
+from mmdl.sky.sources import cell_half_widths, collapse_peaks, gather_cells, map_fluxes
 
 BLOCK_ROWS = 1080  # rows per streamed block
 PAPER_SOURCE_CORRECTIONS = {"cib": cib_flux_correction, "radio": radio_flux_correction}
@@ -110,10 +110,13 @@ def correct_maps(real, opts=None) -> None:
     def area(a, b):
         return row_pixel_area(shape, real.wcs, np.arange(a, b))[:, None]
 
+    def steradian(a, b):  # tables of a surface brightness: one unit area on every row
+        return np.ones((b - a, 1))
+
     cut = real.preset.flux_cut_mjy
     for start, y0, y1 in row_blocks(shape[0], rows):
         out[ic][y0:y1], out[ir][y0:y1] = correct_source_rows(raw[ic], raw[ir], y0, y1, area, cut, cal,
-                                                             start=start)
+                                                             start=start, stretch=real.tiling.stretch)
     mixed = [name for name in NETWORK_CHANNELS if name in cal.mixing]
     kalm = corrected_kappa_alm(real, lmax) if mixed or cal.modulation else None
     for name in mixed:
@@ -132,7 +135,8 @@ def correct_maps(real, opts=None) -> None:
             out[c][y0:y1] = apply_pixel_table(out[c][y0:y1], table_in, table_out)
     if "tsz" in cal.modulation:  # the decrement -tSZ, a positive field, modulated like the sources
         c = NETWORK_CHANNELS.index("tsz")
-        apply_source_modulation(out[c], kalm, shape, wcs, cal.modulation["tsz"], lmax, area, np.inf,
+        apply_source_modulation(out[c], kalm, shape, wcs, cal.modulation["tsz"], lmax,
+                                area if cal.tsz_table_area == "pixel" else steradian, np.inf,
                                 out=out[c], rows=rows, covered=covered, sign=-1)
 
 
@@ -342,7 +346,7 @@ def table_and_cut(values_uk, flux_in: np.ndarray, flux_out: np.ndarray, area_sr,
 
 
 def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.ndarray, flux_cut_mjy: float,
-                    calibration: Calibration | None = None):
+                    calibration: Calibration | None = None, stretch=None):
     """148 GHz source maps [uK_CMB] -> corrected and cut [uK_CMB], >= 0; ``pixel_area_sr``
     broadcasts (rows, 1). Negative network fluxes count as zero. A map the calibration modulates
     is not cut here: :func:`apply_source_modulation` cuts it after the modulation.
@@ -351,16 +355,24 @@ def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.
     the paper's fixed corrections (which were fitted to the paper's networks), and, where the table
     says so, applied to the network's blobs collapsed to single pixels
     (:func:`mmdl.sky.sources.collapse_peaks`; pass whole rows, with one halo row above and below a
-    block of the map, as :func:`correct_source_rows` does)."""
+    block of the map, as :func:`correct_source_rows` does). A calibration with ``source_cells``
+    first gathers each row's fluxes into one pixel per tile pixel
+    (:func:`mmdl.sky.sources.gather_cells`; ``stretch`` (rows,): the tiling's CAR pixels per tile
+    pixel on each row), and its peak collapse spans round(stretch) pixels on each side."""
     calibration = calibration or Calibration()
     tables = calibration.source_tables
+    if calibration.source_cells and stretch is None:
+        raise ValueError("this calibration gathers source fluxes per tile pixel: pass the rows' stretch")
     out = []
     for comp, m in zip(SOURCE_MAPS, (cib_uk, radio_uk)):
         mjy = np.maximum(uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, pixel_area_sr), 0.0)  # fluxes are >= 0
         if comp in tables:
             table = tables[comp]
+            if calibration.source_cells:
+                mjy = gather_cells(mjy, stretch)
             if table.peaks:
-                mjy = collapse_peaks(mjy)
+                mjy = collapse_peaks(mjy, half_widths=cell_half_widths(stretch) if calibration.source_cells
+                                     else None)
             mjy = map_fluxes(mjy, table.flux_in, table.flux_out)
         else:
             mjy = PAPER_SOURCE_CORRECTIONS[comp](mjy)
@@ -371,14 +383,15 @@ def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.
 
 
 def correct_source_rows(cib, radio, y0: int, y1: int, area_of_rows, flux_cut_mjy: float, calibration=None,
-                        start: int | None = None):
+                        start: int | None = None, stretch=None):
     """Rows [y0, y1) of the corrected 148 GHz (cib, radio) maps [uK_CMB] from full-map arrays,
     reading one halo row on each side so that the peak collapse sees every neighbour.
     ``area_of_rows(a, b)`` -> pixel areas [sr] of rows a:b, shape (b - a, 1). ``start`` (default
     y0): the first row of the streamed block the rows belong to; they are read from there, since
     the collapse's 3x3 sums (scipy's running ``uniform_filter``) depend on where a block starts,
-    so rows [y0, y1) get the values their whole block would give them."""
+    so rows [y0, y1) get the values their whole block would give them. ``stretch`` (ny,): the
+    tiling's stretch of every map row (:func:`correct_sources`)."""
     a, b = max(0, (y0 if start is None else start) - 1), min(cib.shape[0], y1 + 1)
     c, r = correct_sources(np.asarray(cib[a:b]), np.asarray(radio[a:b]), area_of_rows(a, b), flux_cut_mjy,
-                           calibration)
+                           calibration, stretch=None if stretch is None else np.asarray(stretch)[a:b])
     return c[y0 - a:y1 - a], r[y0 - a:y1 - a]

@@ -17,7 +17,7 @@ INPUT_CHOICES = {
     "cmb_spectra": ("mmdl", "reference"),
     "spectral_index_tables": ("mmdl", "reference"),
     "spectral_index_mode": ("full", "reference"),
-    "tile_extraction": ("exact", "reference"),
+    "tile_extraction": ("exact", "sky", "reference"),
 }
 # how the CMB is lensed (``mmdl.pipeline.cmb``): pixell's ``lens_map_curved`` (the route of the maps
 # released before issue 18) or ducc0's ``synthesis_general`` called directly (fewer, larger bands)

@@ -41,6 +41,7 @@ from tqdm import tqdm
 from mmdl import __version__
 from mmdl.catalog import commit, record_path
 from mmdl.geometry import fullsky_geometry, patch_selection, tiling_for
+from mmdl.geometry.tiles import column_layout
 from mmdl.pipeline.bands import assemble_raw, check_tile_extraction, infer_bands, run_band, todo_bands
 from mmdl.pipeline.cmb import lensing_memory, write_lensed_cmb
 from mmdl.pipeline.corrections import correct_maps
@@ -134,7 +135,8 @@ class Realization:
         # the WCS as the store records it (rebuilt from its FITS header): the harmonic analyses of
         # the corrections and the lensing use it, so that they equal those of the stored maps
         self.stored_wcs = MapGeometry.car(self.shape, self.wcs).wcs
-        self.tiling = tiling_for(self.shape, self.wcs, self.preset.tile, self.preset.overlap)
+        self.tiling = tiling_for(self.shape, self.wcs, self.preset.tile, self.preset.overlap,
+                                 columns=column_layout(self.preset.tile_extraction))
         self.kappa_input = None
         if kappa is not None:
             self.kappa_input = read_kappa(kappa, self.shape, self.wcs, self.preset.lmax)
@@ -174,6 +176,13 @@ class Realization:
 
     def __reduce__(self):  # pickled (for a dask worker) as its spec, never as maps
         return from_spec, (self.spec(),)
+
+    @property
+    def n_tiles(self) -> int:
+        """Tiles the networks run on for this realization (its bands' columns, or a patch's)."""
+        if self.cols is not None:
+            return sum(len(self.cols[b]) for b in self.bands)
+        return sum(self.tiling.columns(b) for b in self.bands)
 
     def memory_estimate(self) -> float:
         """Peak memory of this seed's heaviest task [bytes]; see :func:`memory_estimate`."""

@@ -51,17 +51,61 @@ def map_fluxes(flux: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) ->
     return out
 
 
-def collapse_peaks(flux: np.ndarray, wrap_x: bool = True) -> np.ndarray:
-    """Network source map (ny, nx) [any flux unit per pixel] -> point sources: each local maximum
-    of its 3x3 neighbourhood (ties kept) gets the sum of the positive flux in that neighbourhood,
-    every other pixel is zero. The networks draw a source as a blob of a few pixels; the
-    training sky's sources are single pixels. ``wrap_x``: the columns close on themselves (full-sky
-    CAR); rows are edge-padded."""
+def gather_cells(flux: np.ndarray, stretch: np.ndarray) -> np.ndarray:
+    """Network source map (ny, nx) [flux per pixel, >= 0, any unit] -> the same flux gathered into
+    one pixel per tile pixel: row y is cut into n = max(1, round(nx / stretch[y])) equal cells, the
+    footprints of the network's tile pixels on that row (a tile pixel stands for ``stretch`` CAR
+    pixels, 1 / cos(dec)); each pixel belongs to the cell holding its centre (as nearest stitching
+    gives it the tile pixel nearest its centre), and each cell's flux goes to its brightest pixel.
+    Every row keeps its total, a source becomes a point at any declination, and a row with n = nx
+    (cells are pixels: within 0.8 deg of the equator at 4') is unchanged. Returns float64 (ny, nx)."""
     flux = np.asarray(flux, np.float64)
+    ny, nx = flux.shape
+    out = flux.copy()
+    centres = np.arange(nx) + 0.5
+    for y in range(ny):
+        n = max(1, round(nx / float(stretch[y])))
+        if n >= nx:
+            continue
+        cell = np.minimum((centres * n / nx).astype(np.int64), n - 1)  # non-decreasing, each cell >= 1 pixel
+        starts = np.flatnonzero(np.diff(cell, prepend=-1))
+        total = np.add.reduceat(flux[y], starts)
+        # the brightest pixel of each cell: the last of a run sorted by (cell, flux)
+        order = np.lexsort((flux[y], cell))
+        brightest = order[np.r_[starts[1:], nx] - 1]
+        out[y] = 0.0
+        out[y, brightest] = total
+    return out
+
+
+def cell_half_widths(stretch) -> np.ndarray:
+    """The peak collapse's half-width [pixels] on each row of gathered cells: round(stretch), >= 1."""
+    return np.maximum(np.rint(np.asarray(stretch, np.float64)), 1).astype(np.int64)
+
+
+def collapse_peaks(flux: np.ndarray, wrap_x: bool = True, half_widths=None) -> np.ndarray:
+    """Network source map (ny, nx) [any flux unit per pixel] -> point sources: each local maximum
+    of its neighbourhood (ties kept) gets the sum of the positive flux in that neighbourhood,
+    every other pixel is zero. The neighbourhood of a pixel in row y is 3 rows by 2 h_y + 1
+    columns, h = ``half_widths`` (ny,) ints >= 1 (default 1: 3x3; on a map of gathered cells,
+    :func:`gather_cells`, round(stretch) keeps it 3 x 3 tile pixels at every declination). The
+    networks draw a source as a blob of a few pixels; the training sky's sources are single
+    pixels. ``wrap_x``: the columns close on themselves (full-sky CAR); rows are edge-padded."""
+    flux = np.asarray(flux, np.float64)
+    ny = flux.shape[0]
+    h = np.ones(ny, np.int64) if half_widths is None else np.maximum(np.asarray(half_widths, np.int64), 1)
     mode = ("nearest", "wrap" if wrap_x else "nearest")
-    peak = (flux >= ndimage.maximum_filter(flux, size=3, mode=mode)) & (flux > 0)
-    total = ndimage.uniform_filter(np.maximum(flux, 0.0), size=3, mode=mode) * 9.0
-    return np.where(peak, total, 0.0)
+    out = np.zeros_like(flux)
+    positive = np.maximum(flux, 0.0)
+    starts = np.flatnonzero(np.diff(h, prepend=-1))  # runs of rows with one width
+    for a, b in zip(starts, [*starts[1:], ny], strict=True):
+        lo, hi = max(0, a - 1), min(ny, b + 1)
+        size = (3, 2 * int(h[a]) + 1)
+        block = flux[lo:hi] if (lo, hi) != (0, ny) else flux
+        peak = (block >= ndimage.maximum_filter(block, size=size, mode=mode)) & (block > 0)
+        total = ndimage.uniform_filter(positive[lo:hi], size=size, mode=mode) * (size[0] * size[1])
+        out[a:b] = np.where(peak, total, 0.0)[a - lo:b - lo]
+    return out
 
 
 def pixel_index(ra_deg, dec_deg, shape, wcs) -> np.ndarray:

@@ -53,7 +53,7 @@ from mmdl.pipeline.run import Realization
 from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
 from mmdl.s10_layout import S10Inputs
 from mmdl.sky import mjy_to_uk, uk_to_mjy
-from mmdl.sky.sources import collapse_peaks, map_fluxes
+from mmdl.sky.sources import cell_half_widths, collapse_peaks, gather_cells, map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train.s10 import rotated_sky
 
@@ -362,8 +362,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                     mock_seeds=None, preset="demo", mixing: bool | tuple = True, references=None,
                     sigma_l: float = SIGMA_L, pixel_tables=("tsz",), progress: bool = False,
                     mix_beta_bound: float = MIX_BETA_BOUND, modulation: bool | tuple = True,
-                    modulation_ell_max: int | None = None, modulation_passes: int = MODULATION_PASSES
-                    ) -> tuple[Calibration, dict]:
+                    modulation_ell_max: int | None = None, modulation_passes: int = MODULATION_PASSES,
+                    source_cells: bool = True) -> tuple[Calibration, dict]:
     """Corrections for the model in ``model_dir`` from full-sky pipeline runs of ``seeds`` at the
     preset's resolution against reference skies; returns (the calibration, a report).
 
@@ -378,6 +378,11 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     source modulation (:func:`fit_source_modulation`): cib, radio and, after its pixel table, the
     decrement -tSZ (True: all three, or the first two without a tSZ pixel table; False: none),
     acting up to ``modulation_ell_max`` (default lmax), fitted in ``modulation_passes`` passes.
+    ``source_cells``: the source tables (and the modulation's) are fitted to, and applied to, fluxes
+    gathered into one pixel per tile pixel (:func:`mmdl.sky.sources.gather_cells`), in the network's
+    maps and the reference's alike, so that one table serves every declination, and the tSZ
+    modulation's tables are of a surface brightness (per steradian); False: both per CAR pixel, as
+    before session 9, which thins the sources and the decrement toward the poles.
 
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then the bounded
     kappa mixing in place of the 1-D one for the components ``mixing`` names (True: both, False:
@@ -469,17 +474,26 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                                  np.concatenate([r[i].ravel() for r in refs]))
         if c in modulated:  # last, on the decrement -tSZ as a positive field; no flux cut
             maps = [-apply_pixel_table(m, *pix[c]) for m in maps]
+            unit = (lambda a, b: np.ones((b - a, 1))) if source_cells else (lambda a, b: area[a:b])
             fitted = fit_source_modulation(maps, [-r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
-                                           lambda a, b: area[a:b], np.inf, sigma_l, mix_beta_bound,
+                                           unit, np.inf, sigma_l, mix_beta_bound,
                                            ell_max=modulation_ell_max, passes=modulation_passes,
                                            guard=True, report=report[c])
             if fitted is not None:
                 mods[c] = fitted
+    stretch = real.tiling.stretch
     for c in SOURCE_MAPS:
         i = NETWORK_CHANNELS.index(c)
         net = [np.maximum(uk_to_mjy(n[i], REFERENCE_FREQUENCY_GHZ, area), 0.0) for n in nets]
         ref = [uk_to_mjy(r[i], REFERENCE_FREQUENCY_GHZ, area) for r in refs]
-        peaks = [collapse_peaks(m) for m in net]
+        widths = None
+        if source_cells:  # both skies as one flux per tile pixel (the reference's total is kept)
+            net = [gather_cells(m, stretch) for m in net]
+            ref = [gather_cells(m, stretch) for m in ref]
+            widths = cell_half_widths(stretch)
+            for r, m in zip(refs, ref, strict=True):
+                r[i] = mjy_to_uk(m, REFERENCE_FREQUENCY_GHZ, area)
+        peaks = [collapse_peaks(m, half_widths=widths) for m in net]
         ref_occupied = float(np.mean([np.mean(m > 0) for m in ref]))
         net_peaks = float(np.mean([np.mean(m > 0) for m in peaks]))
         collapse = net_peaks >= ref_occupied
@@ -501,7 +515,9 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                 mods[c] = fitted
     # the tiling's losses they undo are this mode's
     cal = Calibration(transfer_2d=tf2d, transfer_1d=tf1d, pixel_tables=pix, source_tables=src, mixing=mixes,
-                      modulation=mods, tile_extraction=spec.tile_extraction)
+                      modulation=mods, tile_extraction=spec.tile_extraction,
+                      source_cells=bool(source_cells and src),
+                      tsz_table_area="steradian" if source_cells and "tsz" in mods else "pixel")
     return cal, report
 
 
