@@ -805,8 +805,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="passes of the source modulation, each fitted to the maps the previous ones made "
                         "(default 3)")
     p.add_argument("--per-pixel-sources", action="store_true",
-                   help="fit the source tables to CAR-pixel fluxes, as before session 9 (default: to "
-                        "fluxes gathered per tile pixel, mmdl.sky.sources.gather_cells, one table for "
+                   help="fit the source tables and the tSZ modulation's tables to fluxes per CAR "
+                        "pixel, as before session 9 (default: source fluxes gathered per tile pixel, "
+                        "mmdl.sky.sources.gather_cells, and tSZ tables per steradian: one table for "
                         "every declination)")
     p.add_argument("--mix-beta-bound", type=float, default=2.0,
                    help="bound on the kappa mixing's and the source modulation's gain on the network's "

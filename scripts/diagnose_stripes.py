@@ -32,6 +32,7 @@ from pixell import enmap
 
 from mmdl import geometry, stats
 from mmdl.geometry.harmonics import car_alm
+from mmdl.geometry.tiles import SMOOTH_METHODS
 from mmdl.mock import mock_sky
 from mmdl.pipeline.calibration import Calibration
 from mmdl.pipeline.corrections import (
@@ -40,6 +41,7 @@ from mmdl.pipeline.corrections import (
     apply_source_modulation,
     apply_transfer_1d,
     apply_transfer_2d,
+    table_area,
 )
 from mmdl.pipeline.model import load_model
 from mmdl.pipeline.presets import load_preset
@@ -48,10 +50,12 @@ from mmdl.products import NETWORK_CHANNELS, SMOOTH_FIELDS
 
 
 def tiles_round_trip(m, real) -> np.ndarray:
-    """``m`` cut into the realization's tiles and stitched back (its component's methods)."""
-    tiling = real.tiling
-    bands = ((b, geometry.extract_band(m, tiling, b, method="cubic")[:, None]) for b in range(tiling.rows))
-    return geometry.stitch_map(bands, tiling, "linear")[0]
+    """``m`` cut into the realization's tiles and stitched back (the preset's smooth-field methods)."""
+    tiling, mode = real.tiling, real.preset.tile_extraction
+    extract, stitch = SMOOTH_METHODS[mode]
+    bands = ((b, geometry.extract_band(m, tiling, b, method=extract, extraction=mode)[:, None])
+             for b in range(tiling.rows))
+    return geometry.stitch_map(bands, tiling, stitch, extraction=mode)[0]
 
 
 def read_v1(path) -> Calibration:
@@ -97,12 +101,9 @@ def steps(real, mock, seed_maps, cal) -> dict:
             m = apply_pixel_table(m, *cal.pixel_tables[name])
             seq.append(("+ pixel table", m))
         if name in cal.modulation:  # the tSZ decrement's, last
-
-            def area(a, b):
-                return geometry.row_pixel_area(shape, wcs, np.arange(a, b))[:, None]
-
             m = apply_source_modulation(np.asarray(m, np.float32), corrected_kappa, shape, wcs,
-                                        cal.modulation[name], lmax, area, np.inf, sign=-1)
+                                        cal.modulation[name], lmax, table_area(cal, name, shape, wcs),
+                                        np.inf, sign=-1)
             seq.append(("+ modulation", m))
         out[name] = seq
     return out

@@ -114,10 +114,11 @@ def main(argv=None) -> int:
     p.add_argument("--curriculum-split", type=float, default=0.5,
                    help="share of the step-3 samples on the bottom 80 %% of patches by tSZ variance "
                         "(default 0.5; a resumed step 3 whose first phase is done keeps it at that count)")
-    p.add_argument("--upsample", choices=UPSAMPLING, default="resize",
-                   help="the generators' Up blocks (mmdl.nets.blocks.UPSAMPLING): 'resize' (nearest x2 "
-                        "then a 3x3 convolution; default, the shipped model since session 9) or "
-                        "'transpose' (the paper's stride-2 transposed convolution)")
+    p.add_argument("--upsample", choices=UPSAMPLING, default="transpose",
+                   help="the generators' Up blocks (mmdl.nets.blocks.UPSAMPLING): 'transpose' (the "
+                        "paper's stride-2 transposed convolution; default, the shipped model) or 'resize' "
+                        "(nearest x2 then a 3x3 convolution: no checkerboard, but in session 9's run "
+                        "weaker correlations with kappa; docs/validation.md)")
     p.add_argument("--threads", type=int,
                    help="torch threads (default: torch's choice; 1 on a shared machine)")
     args = p.parse_args(argv)

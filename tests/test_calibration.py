@@ -12,9 +12,9 @@ def test_the_shipped_demo_calibration_round_trips(tmp_path):
     demo = load_model("demo").calibration
     path = demo.write(tmp_path / "calibration.npz")
     with np.load(path) as f, np.load(load_model("demo").path / "calibration.npz") as g:
-        # a file written before the tile-extraction modes lacks the key; it is written back with it
-        assert sorted(f.files) == demo.keys() == sorted({*g.files, "tile_extraction"})
-        assert str(f["tile_extraction"]) == "exact"
+        assert sorted(f.files) == demo.keys() == sorted(g.files)
+        assert str(f["tile_extraction"]) == "sky"
+        assert int(f["source_cells"]) == 1 and str(f["tsz_table_area"]) == "steradian"
         for key in g.files:
             np.testing.assert_array_equal(f[key], g[key])
     assert demo.source_tables["radio"].peaks and not demo.source_tables["cib"].peaks

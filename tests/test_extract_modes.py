@@ -187,6 +187,6 @@ def test_calibration_records_its_mode_and_a_run_in_another_is_refused(tmp_path):
 
 def test_shipped_calibrations_fit_their_presets():
     demo = load_model("demo").calibration
-    assert demo and demo.tile_extraction == "exact" == load_preset("demo").tile_extraction
+    assert demo and demo.tile_extraction == "sky" == load_preset("demo").tile_extraction
     with pytest.raises(ValueError, match="preset uses tile_extraction = 'reference'"):
         demo.check_tile_extraction(load_preset("paper").tile_extraction)

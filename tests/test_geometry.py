@@ -244,6 +244,14 @@ def test_sky_columns_keep_the_overlap_at_every_declination(sky4_layouts):
                     mean_cover.setdefault(name, []).append((d, cover.mean()))
     sky = np.array(mean_cover["sky"])
     assert sky[:, 1].max() < 2.0 and sky[:, 1].min() > 1.0
+    # the columns are spread evenly round the ring: no pixel, the RA seam included, lies in more
+    # tiles than the spacing allows (a last column crowding the first made a stripe of 3)
+    t = tilings["sky"]
+    for b in range(1, t.rows - 1):
+        gaps = np.diff(np.r_[t.col_offsets(b), shape[1]])
+        assert gaps.max() - gaps.min() <= 1, b
+        j = int(np.argmin(t.band_stretch(b)))  # the band's least stretched row
+        assert _coverage(t, b, j).max() <= 2, b
     pixels = np.array(mean_cover["pixels"])
     at70 = np.abs(pixels[:, 0] - 70) < 3
     assert pixels[at70, 1].min() > 3.0
@@ -282,6 +290,21 @@ def test_sky_columns_round_trip_an_identity_network(sky4_layouts):
         geometry.extract_band(m, tilings["pixels"], 5, extraction="sky")
     with pytest.raises(ValueError, match="unknown tile-column layout 'rings'"):
         geometry.tiling_for(shape, wcs, 64, 10, columns="rings")
+
+
+def test_sky_columns_cover_a_box_far_from_the_equator():
+    """A non-periodic geometry (dec 60-75 deg): the last tile column reaches the last pixel."""
+    pshape, pwcs = geometry.patch_geometry([[60, -20], [75, 20]], 2.0)
+    tiling = geometry.tiling_for(pshape, pwcs, 64, 10, columns="sky")
+    for b in range(tiling.rows):
+        for j in range(tiling.tile):
+            row = tiling.band_rows(b)[j]
+            if row >= pshape[0]:
+                continue
+            targets, _ = geometry.tiles.row_targets(tiling.band_stretch(b)[j], tiling.tile)
+            pix = (targets[None, :] + tiling.col_offsets(b)[:, None]).ravel()
+            inside = pix[(pix >= 0) & (pix < pshape[1])]
+            assert np.unique(inside).size == pshape[1], (b, j)
 
 
 def test_sky_columns_average_as_few_network_outputs_at_the_poles(sky4_layouts):

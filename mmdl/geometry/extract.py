@@ -1,5 +1,5 @@
-"""Tile extraction: sample each CAR row of a band at the stretched tile positions ('exact' or the
-reference code's, :data:`mmdl.geometry.tiles.TILE_EXTRACTIONS`)."""
+"""Tile extraction: sample each CAR row of a band at the stretched tile positions ('exact' and
+'sky', or the reference code's: :data:`mmdl.geometry.tiles.TILE_EXTRACTIONS`)."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def band_map_rows(m: np.ndarray, tiling: Tiling, band: int) -> np.ndarray:
 
 def sample_positions(tiling: Tiling, band: int, extraction: str = "exact") -> np.ndarray:
     """(tile, cols, tile) fractional x [pixels] sampled by row j, tile column c, tile pixel k of ``band``
-    (``extraction``: 'exact' or 'reference', see :func:`mmdl.geometry.tiles.band_positions`)."""
+    (``extraction``: 'exact', 'sky' or 'reference', see :func:`mmdl.geometry.tiles.band_positions`)."""
     base, shift = band_positions(tiling, band, extraction)
     return base + shift
 

@@ -88,9 +88,10 @@ class Tiling:
     (``enmap.pixshapemap``: 1 + 9e-10 times stretch at 0.5'), for its positions (None: ``stretch``).
     Tile (r, c), row j, column k samples CAR row ``stride*r + j`` at
     x = ``centre(c) + (k - (tile-1)/2) * stretch``.
-    steps, counts: (rows,) per band, the CAR pixels between tile-column centres and the number of
-    columns (None: ``stride`` and ``cols`` in every band, the 'pixels' layout); ``cols`` is then the
-    largest count.
+    steps, counts: (rows,) per band, the largest CAR-pixel spacing of tile-column centres and the
+    number of columns (None: ``stride`` and ``cols`` in every band, the 'pixels' layout; on a full
+    sky the 'sky' columns are spread evenly, :meth:`col_offsets`); ``cols`` is then the largest
+    count.
     """
 
     shape: tuple[int, int]
@@ -122,9 +123,14 @@ class Tiling:
         return self.cols if self.counts is None else int(self.counts[band])
 
     def col_offsets(self, band: int) -> np.ndarray:
-        """(columns,) int64: x of each tile column of ``band`` relative to column 0 [pixels]."""
+        """(columns,) int64: x of each tile column of ``band`` relative to column 0 [pixels]; on a
+        full sky with 'sky' columns, spread evenly round the ring (floor(c nx / columns)), so the
+        last column is no closer to the first than the others are to each other."""
+        n = self.columns(band)
+        if self.steps is not None and self.periodic:
+            return np.arange(n, dtype=np.int64) * self.shape[1] // n
         step = self.stride if self.steps is None else int(self.steps[band])
-        return step * np.arange(self.columns(band), dtype=np.int64)
+        return step * np.arange(n, dtype=np.int64)
 
     def band_rows(self, band: int) -> np.ndarray:
         """CAR row indices covered by ``band`` (may run past the map edge on the last band)."""
@@ -217,7 +223,10 @@ def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20, columns: str = "p
     if rows >= 3 and periodic:  # the pole fix gives the polar bands their neighbours' tiles
         smallest[0], smallest[-1] = smallest[1], smallest[-2]
     steps = np.maximum(np.floor(stride * smallest + 1e-9), stride).astype(np.int64)
-    counts = np.ceil(nx / steps) if periodic else np.ceil(np.maximum(nx - overlap, 1) / steps)
+    if periodic:  # evenly spread round the ring (Tiling.col_offsets), at most ``steps`` apart
+        counts = np.ceil(nx / steps)
+    else:  # the last column reaches the last pixel on the band's least stretched row
+        counts = 1 + np.ceil(np.maximum(nx - 1 - (tile - 1) / 2 * (1 + smallest), 0) / steps)
     counts = np.maximum(counts.astype(np.int64), 1)
     return Tiling((ny, nx), int(tile), int(overlap), rows, int(counts.max()), periodic, stretch, reference,
                   steps, counts)

@@ -106,8 +106,8 @@ def stitch_methods(extraction: str) -> list[str]:
 def infer_band(work, kappa: np.ndarray, tiling: Tiling, band: int, runner, extraction: str = "exact",
                cols=None) -> dict:
     """Run one band and save it in ``work`` (``mmdl.pipeline.workdir``); returns a small record.
-    ``extraction``: the tile extraction mode ('exact' or 'reference'); ``cols`` restricts the tile
-    columns (patches)."""
+    ``extraction``: the tile extraction mode ('exact', 'sky' or 'reference'); ``cols`` restricts the
+    tile columns (patches)."""
     if work.has_band(band):
         return {"band": band, "skipped": True}
     tiles_k = extract_band(kappa, tiling, band, method=SMOOTH_METHODS[check_extraction(extraction)][0],

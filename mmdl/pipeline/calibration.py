@@ -24,7 +24,7 @@ key                         meaning                                          com
                             after its pixel table, with no cut
 ``version``                 the grammar's version (absent: 1)
 ``tile_extraction``         the preset ``tile_extraction`` the corrections
-                            were fitted with, 'exact' or 'reference'
+                            were fitted with, 'exact', 'sky' or 'reference'
                             (absent: 'exact', see below)
 ``source_cells``            0/1: the source maps' fluxes are gathered into   source maps
                             one pixel per tile pixel before their tables
@@ -118,6 +118,10 @@ class Calibration:
         if self.tsz_table_area not in TSZ_TABLE_AREAS:
             raise ValueError(f"calibration tsz_table_area {self.tsz_table_area!r}; "
                              f"valid: {', '.join(TSZ_TABLE_AREAS)}")
+        if self.source_cells and not self.source_tables:
+            raise ValueError("calibration source_cells applies to source tables, and there are none")
+        if self.tsz_table_area != "pixel" and "tsz" not in self.modulation:
+            raise ValueError("calibration tsz_table_area applies to the tSZ modulation, and there is none")
         if self.tile_extraction is not None and self.tile_extraction not in TILE_EXTRACTIONS:
             raise ValueError(f"calibration tile_extraction {self.tile_extraction!r}; "
                              f"valid: {', '.join(TILE_EXTRACTIONS)}")
@@ -181,7 +185,9 @@ class Calibration:
         if version not in (1, VERSION):
             raise ValueError(f"{source}: calibration version {version}; this mmdl reads 1 and {VERSION}")
         mode = str(np.asarray(arrays.pop("tile_extraction", DEFAULT_TILE_EXTRACTION)))
-        cells = bool(int(np.asarray(arrays.pop("source_cells", 0))))
+        cells = int(np.asarray(arrays.pop("source_cells", 0)))
+        if cells not in (0, 1):
+            raise ValueError(f"{source}: source_cells must be 0 or 1; got {cells}")
         tsz_area = str(np.asarray(arrays.pop("tsz_table_area", "pixel")))
         if tsz_area not in TSZ_TABLE_AREAS:
             raise ValueError(f"{source}: tsz_table_area {tsz_area!r}; valid: {', '.join(TSZ_TABLE_AREAS)}")
@@ -247,8 +253,10 @@ class Calibration:
         if cells and not fields["source_tables"]:
             raise ValueError(f"{source}: source_cells applies to source tables, and there are none")
         if tsz_area != "pixel" and "tsz" not in fields["modulation"]:
-            raise ValueError(f"{source}: tsz_table_area applies to the tSZ modulation, and there is none")
-        return cls(**fields, version=version, tile_extraction=mode if arrays else None, source_cells=cells,
+            raise ValueError(f"{source}: tsz_table_area applies to the tSZ modulation, "
+                             f"and there is none")
+        return cls(**fields, version=version, tile_extraction=mode if arrays else None,
+                   source_cells=bool(cells),
                    tsz_table_area=tsz_area)
 
     @classmethod

@@ -92,6 +92,15 @@ def corrected_kappa_alm(real, lmax: int) -> np.ndarray:
         real.workdir.channel("corrected", "kappa"), real.shape, real.stored_wcs, lmax))
 
 
+def table_area(calibration: Calibration, comp: str, shape, wcs):
+    """``area_of_rows(a, b)`` -> (b - a, 1) [sr]: the unit area of ``comp``'s flux tables. A source
+    map's are fluxes per CAR pixel (its solid angle); the tSZ modulation's per CAR pixel or, with
+    ``tsz_table_area = 'steradian'``, per steradian (a surface brightness: the same at every row)."""
+    if comp == "tsz" and calibration.tsz_table_area == "steradian":
+        return lambda a, b: np.ones((b - a, 1))
+    return lambda a, b: row_pixel_area(shape, wcs, np.arange(a, b))[:, None]
+
+
 def correct_maps(real, opts=None) -> None:
     """The stage: work arrays ``raw_<channel>`` -> ``corrected_<channel>`` of realization ``real``.
     The corrected kappa is the full sky's (the lensing and the mixing analyse it); the other
@@ -107,11 +116,7 @@ def correct_maps(real, opts=None) -> None:
                              rows=None if name == "kappa" else rows)
     ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
 
-    def area(a, b):
-        return row_pixel_area(shape, real.wcs, np.arange(a, b))[:, None]
-
-    def steradian(a, b):  # tables of a surface brightness: one unit area on every row
-        return np.ones((b - a, 1))
+    area = table_area(cal, "cib", shape, real.wcs)
 
     cut = real.preset.flux_cut_mjy
     for start, y0, y1 in row_blocks(shape[0], rows):
@@ -136,7 +141,7 @@ def correct_maps(real, opts=None) -> None:
     if "tsz" in cal.modulation:  # the decrement -tSZ, a positive field, modulated like the sources
         c = NETWORK_CHANNELS.index("tsz")
         apply_source_modulation(out[c], kalm, shape, wcs, cal.modulation["tsz"], lmax,
-                                area if cal.tsz_table_area == "pixel" else steradian, np.inf,
+                                table_area(cal, "tsz", shape, real.wcs), np.inf,
                                 out=out[c], rows=rows, covered=covered, sign=-1)
 
 

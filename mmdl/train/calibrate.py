@@ -411,7 +411,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     if references is None:
         mock_seeds = mock_seeds or tuple(10_000 + s for s in seeds)
         references = [mock_sky(m, shape, wcs, lmax).network_maps(cut) for m in mock_seeds]
-    refs = [np.asarray(r, np.float32) for r in references]
+    refs = [np.array(r, np.float32) for r in references]  # copies: the source maps are gathered in place
     if not refs or any(r.shape != (5,) + tuple(shape) for r in refs):
         raise ValueError(f"reference skies must be (5, {shape[0]}, {shape[1]}) at {res_arcmin}'; got "
                          f"{[r.shape for r in refs]}")

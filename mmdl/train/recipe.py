@@ -97,6 +97,13 @@ class RecipeConfig:
         return asdict(self)
 
 
+def _with_defaults(record: dict) -> dict:
+    """A saved recipe record with the keys added since it was written at their defaults (a run
+    started before ``nets.upsample`` existed used transposed convolutions)."""
+    record.get("nets", {}).setdefault("upsample", "transpose")
+    return record
+
+
 def network_builders(sizes: NetSizes) -> dict:
     """{kind: a function building a new network of that kind at ``sizes``}."""
     t = sizes.tile
@@ -184,7 +191,7 @@ class Recipe:
         self.dir.mkdir(parents=True, exist_ok=True)
         saved = self.dir / "config.json"
         rec = json.loads(json.dumps(config.record()))
-        if saved.is_file() and json.loads(saved.read_text()) != rec:
+        if saved.is_file() and _with_defaults(json.loads(saved.read_text())) != rec:
             raise ValueError(f"{self.dir} was started with another configuration ({saved}); "
                              f"use a new directory")
         saved.write_text(json.dumps(rec, indent=1))
