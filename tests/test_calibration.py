@@ -126,3 +126,18 @@ def test_tsz_table_area_round_trips_and_needs_a_tsz_modulation(tmp_path):
         Calibration.from_arrays(arrays | {"tsz_table_area": np.str_("arcmin2")})
     with pytest.raises(ValueError, match="tsz_table_area applies to the tSZ modulation"):
         Calibration.from_arrays(tiny_calibration() | {"tsz_table_area": np.str_("steradian")})
+
+
+def test_a_calibration_that_could_not_be_read_back_is_refused_when_made():
+    from mmdl.pipeline.calibration import SourceTable
+
+    with pytest.raises(ValueError, match="source_cells applies to source tables"):
+        Calibration(transfer_1d={"kappa": np.ones(5)}, source_cells=True)
+    with pytest.raises(ValueError, match="tsz_table_area applies to the tSZ modulation"):
+        Calibration(transfer_1d={"kappa": np.ones(5)}, tsz_table_area="steradian")
+    with pytest.raises(ValueError, match="source_cells must be 0 or 1; got 7"):
+        Calibration.from_arrays({"src_cib_in": np.array([0.0, 1.0]), "src_cib_out": np.array([0.0, 2.0]),
+                                 "source_cells": np.array(7)})
+    cal = Calibration(source_tables={"cib": SourceTable(np.array([0.0, 1.0]), np.array([0.0, 2.0]))},
+                      source_cells=True)
+    assert Calibration.from_arrays(cal.to_arrays()).source_cells

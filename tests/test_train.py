@@ -327,6 +327,14 @@ def test_recipe_step1_trains_a_dcgan_and_writes_intermediate_product_1(tmp_path)
     assert x.shape == (20, 5, 16, 16) and np.isfinite(x).all()
     assert (tmp_path / "recipe" / "step1" / "generator.pt").is_file()
     assert len((tmp_path / "recipe" / "step1" / "metrics.jsonl").read_text().splitlines()) == 2
+    # a run recorded before nets.upsample existed resumes (it used transposed convolutions)
+    import json
+
+    saved = tmp_path / "recipe" / "config.json"
+    record = json.loads(saved.read_text())
+    del record["nets"]["upsample"]
+    saved.write_text(json.dumps(record))
+    Recipe(tmp_path / "recipe", RecipeConfig.from_toml(cfg), progress=False)
     with pytest.raises(ValueError, match="another configuration"):
         cfg.write_text(cfg.read_text().replace("ip1_count = 20", "ip1_count = 30"))
         Recipe(tmp_path / "recipe", RecipeConfig.from_toml(cfg), progress=False)
