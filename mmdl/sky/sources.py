@@ -70,9 +70,9 @@ def gather_cells(flux: np.ndarray, stretch: np.ndarray) -> np.ndarray:
         cell = np.minimum((centres * n / nx).astype(np.int64), n - 1)  # non-decreasing, each cell >= 1 pixel
         starts = np.flatnonzero(np.diff(cell, prepend=-1))
         total = np.add.reduceat(flux[y], starts)
-        # the brightest pixel of each cell: the last of a run sorted by (cell, flux)
-        order = np.lexsort((flux[y], cell))
-        brightest = order[np.r_[starts[1:], nx] - 1]
+        # the brightest pixel of each cell (the last of equals): O(nx), no sort
+        peak = np.maximum.reduceat(flux[y], starts)
+        brightest = np.maximum.reduceat(np.where(flux[y] == peak[cell], np.arange(nx), -1), starts)
         out[y] = 0.0
         out[y, brightest] = total
     return out
