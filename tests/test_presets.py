@@ -61,10 +61,11 @@ def test_preset_inputs_are_named_and_checked(tmp_path):
     assert load_preset("paper").tile_extraction == "reference"
     assert load_preset("paper").kappa_spectrum == "reference"
     assert load_preset("demo").spectral_index_mode == "full"
-    text = resources_text("demo").replace('tile_extraction = "exact"', 'tile_extraction = "nearest"')
+    text = resources_text("demo").replace('tile_extraction = "sky"', 'tile_extraction = "nearest"')
+    assert 'tile_extraction = "nearest"' in text
     bad = tmp_path / "bad.toml"
     bad.write_text(text)
-    with pytest.raises(ValueError, match="tile_extraction = 'nearest'; valid: exact, reference"):
+    with pytest.raises(ValueError, match="tile_extraction = 'nearest'; valid: exact, sky, reference"):
         load_preset(str(bad))
 
 
