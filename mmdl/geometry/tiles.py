@@ -199,10 +199,11 @@ def tiling_for(shape, wcs, tile: int = 128, overlap: int = 20, columns: str = "p
     ``columns`` (``COLUMN_LAYOUTS``): 'pixels' puts tile columns every ``stride`` CAR pixels in
     every band (the reference's layout), so a tile row spanning ``tile * stretch`` pixels shares each
     pixel with ever more tiles toward the poles (about 3 at 70 deg), and the stitched maps are
-    averages of that many network outputs there. 'sky' puts them every floor(stride * s) pixels,
-    s the band's smallest stretch (the polar bands take their neighbours' layout, which the pole fix
-    mirrors), so tiles overlap by at least ``overlap`` tile pixels and rarely much more at every
-    declination; the sky takes about 2/pi of the tiles.
+    averages of that many network outputs there. 'sky' puts them at most floor(stride * s) pixels
+    apart, s the band's smallest stretch, spread evenly round a full ring (on a map that does not
+    wrap: every floor(stride * s) pixels up to the last pixel); the polar bands take their
+    neighbours' layout, which the pole fix mirrors. Tiles then overlap by at least ``overlap`` tile
+    pixels and rarely much more at every declination, and the sky takes about 2/pi of the tiles.
     """
     if columns not in COLUMN_LAYOUTS:
         raise ValueError(f"unknown tile-column layout {columns!r}; valid: {', '.join(COLUMN_LAYOUTS)}")
