@@ -14,7 +14,9 @@ def test_the_shipped_demo_calibration_round_trips(tmp_path):
     with np.load(path) as f, np.load(load_model("demo").path / "calibration.npz") as g:
         assert sorted(f.files) == demo.keys() == sorted(g.files)
         assert str(f["tile_extraction"]) == "sky"
-        assert int(f["source_cells"]) == 1 and str(f["tsz_table_area"]) == "steradian"
+        assert int(f["source_cells"]) == 1
+        # the tSZ tables' unit is recorded with a tSZ modulation (per steradian), absent without one
+        assert ("tsz_table_area" in f.files) == ("mod_tsz_alpha" in f.files)
         for key in g.files:
             np.testing.assert_array_equal(f[key], g[key])
     assert demo.source_tables["radio"].peaks and not demo.source_tables["cib"].peaks
