@@ -102,7 +102,8 @@ def steps(real, mock, seed_maps, cal) -> dict:
             seq.append(("+ pixel table", m))
         if name in cal.modulation:  # the tSZ decrement's, last
             m = apply_source_modulation(np.asarray(m, np.float32), corrected_kappa, shape, wcs,
-                                        cal.modulation[name], lmax, table_area(cal, name, shape, wcs),
+                                        cal.modulation[name], lmax,
+                                        table_area(name, shape, wcs, cal.tsz_table_area),
                                         np.inf, sign=-1)
             seq.append(("+ modulation", m))
         out[name] = seq

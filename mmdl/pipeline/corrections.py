@@ -92,11 +92,12 @@ def corrected_kappa_alm(real, lmax: int) -> np.ndarray:
         real.workdir.channel("corrected", "kappa"), real.shape, real.stored_wcs, lmax))
 
 
-def table_area(calibration: Calibration, comp: str, shape, wcs):
+def table_area(comp: str, shape, wcs, tsz_table_area: str = "pixel"):
     """``area_of_rows(a, b)`` -> (b - a, 1) [sr]: the unit area of ``comp``'s flux tables. A source
     map's are fluxes per CAR pixel (its solid angle); the tSZ modulation's per CAR pixel or, with
-    ``tsz_table_area = 'steradian'``, per steradian (a surface brightness: the same at every row)."""
-    if comp == "tsz" and calibration.tsz_table_area == "steradian":
+    ``tsz_table_area = 'steradian'`` (a calibration's), per steradian (a surface brightness: the
+    same at every row). The calibration fits with the same areas."""
+    if comp == "tsz" and tsz_table_area == "steradian":
         return lambda a, b: np.ones((b - a, 1))
     return lambda a, b: row_pixel_area(shape, wcs, np.arange(a, b))[:, None]
 
@@ -116,7 +117,7 @@ def correct_maps(real, opts=None) -> None:
                              rows=None if name == "kappa" else rows)
     ic, ir = NETWORK_CHANNELS.index("cib"), NETWORK_CHANNELS.index("radio")
 
-    area = table_area(cal, "cib", shape, real.wcs)
+    area = table_area("cib", shape, real.wcs)
 
     cut = real.preset.flux_cut_mjy
     for start, y0, y1 in row_blocks(shape[0], rows):
@@ -141,7 +142,7 @@ def correct_maps(real, opts=None) -> None:
     if "tsz" in cal.modulation:  # the decrement -tSZ, a positive field, modulated like the sources
         c = NETWORK_CHANNELS.index("tsz")
         apply_source_modulation(out[c], kalm, shape, wcs, cal.modulation["tsz"], lmax,
-                                table_area(cal, "tsz", shape, real.wcs), np.inf,
+                                table_area("tsz", shape, real.wcs, cal.tsz_table_area), np.inf,
                                 out=out[c], rows=rows, covered=covered, sign=-1)
 
 

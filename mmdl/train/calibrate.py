@@ -46,6 +46,7 @@ from mmdl.pipeline.corrections import (
     modulation_alm,
     source_contrast_alm,
     table_and_cut,
+    table_area,
 )
 from mmdl.pipeline.model import load_model
 from mmdl.pipeline.presets import load_preset
@@ -474,7 +475,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                                  np.concatenate([r[i].ravel() for r in refs]))
         if c in modulated:  # last, on the decrement -tSZ as a positive field; no flux cut
             maps = [-apply_pixel_table(m, *pix[c]) for m in maps]
-            unit = (lambda a, b: np.ones((b - a, 1))) if source_cells else (lambda a, b: area[a:b])
+            unit = table_area(c, shape, wcs, "steradian" if source_cells else "pixel")
             fitted = fit_source_modulation(maps, [-r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
                                            unit, np.inf, sigma_l, mix_beta_bound,
                                            ell_max=modulation_ell_max, passes=modulation_passes,
