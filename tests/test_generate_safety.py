@@ -52,6 +52,33 @@ def _start(tiny, root, seed):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+# ``mmdl generate`` whose store writer, after its first product is written into the staging group,
+# touches argv[1] and sleeps: a kill then lands inside the products stage, not at a polled moment
+_HELD_WRITER = """
+import sys, time
+from pathlib import Path
+from mmdl import store
+from mmdl.cli import main
+
+write = store.GroupWriter.write
+
+def held(self, *args, **kwargs):
+    write(self, *args, **kwargs)
+    self.flush()
+    Path(sys.argv[1]).touch()
+    time.sleep(3600)
+
+store.GroupWriter.write = held
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def _start_held(tiny, root, seed, marker):
+    """``mmdl generate --seed N`` in a subprocess that stops inside its first product write."""
+    return subprocess.Popen([sys.executable, "-c", _HELD_WRITER, str(marker), *_args(tiny, root, seed)],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
 def _wait_for(condition, proc, what, timeout=120):
     deadline = time.time() + timeout
     while not condition():
@@ -96,12 +123,11 @@ def test_a_second_run_of_a_held_seed_names_the_holder_or_waits(tiny, tmp_path, c
 
 
 def test_a_killed_run_leaves_staging_that_the_next_run_removes_then_resumes(tiny, tmp_path, capsys):
-    proc = _start(tiny, tmp_path, 6)
+    marker = tmp_path / "held"
+    proc = _start_held(tiny, tmp_path, 6, marker)
     staging = tmp_path / "store" / STAGING
     try:  # SIGKILL while the products are being written into the staging group
-        _wait_for(lambda: staging.is_dir() and any(p.startswith("mmdl-00006-car-")
-                                                   for p in _staging(tmp_path)),
-                  proc, "it wrote its staging group")
+        _wait_for(marker.is_file, proc, "it wrote its first product")
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()

@@ -526,3 +526,74 @@ def test_source_modulation_restores_the_contrast_spectrum_and_r_of_clustered_sou
     assert mod.alpha.shape == mod.beta.shape == (4, lmax + 1)
     assert report["modulation"]["beta_bound"] == [0.0, calibrate.MIX_BETA_BOUND]
     assert 0 <= np.min(mod.beta) and np.max(mod.beta) <= calibrate.MIX_BETA_BOUND
+
+
+def test_a_guarded_modulation_that_adds_grid_axis_power_is_shrunk_until_it_passes():
+    """Network sources clustered along RA stripes (a density factor constant in dec) and less
+    clustered than the reference: the full modulation amplifies their contrast, stripes included,
+    beyond the guard's grid-axis limit. The guard keeps a shrunk modulation, which applied by the
+    pipeline leaves at most the limit and still moves the contrast toward the reference's."""
+    from mmdl.geometry import row_pixel_area
+    from mmdl.geometry.harmonics import car_alm
+    from mmdl.pipeline.corrections import apply_source_modulation, source_contrast_alm
+    from mmdl.sky import mjy_to_uk
+
+    shape, wcs = fullsky_geometry(20.0)
+    lmax = 120
+    area_map = row_pixel_area(shape, wcs)[:, None]
+
+    def area(a, b):
+        return area_map[a:b]
+
+    ell = np.arange(lmax + 1.0)
+    cl = np.r_[0.0, 0.0, 1.0 / (ell[2:] + 10.0) ** 2]
+    stripes = np.cos(2 * np.pi * 6 * np.arange(shape[1]) / shape[1])[None, :]
+
+    def field(seed):
+        alm = curvedsky.rand_alm(cl, lmax=lmax, seed=seed)
+        m = np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs)))
+        return m / m.std()
+
+    def sky(seed, kappa_bias, excess, stripe):
+        rng = np.random.default_rng(seed)
+        k = field(seed)
+        density = 0.3 * area_map / area_map.max() * np.exp(kappa_bias * k + excess * field(seed + 5000)
+                                                           + stripe * stripes)
+        lit = rng.uniform(size=shape) < np.minimum(density, 1.0)
+        mjy = np.where(lit, 0.2 * (1 + rng.pareto(4.0, shape)), 0.0)
+        return car_alm(k, shape, wcs, lmax), mjy_to_uk(mjy, 148, area_map).astype(np.float32)
+
+    nets_ = [sky(s, 0.0, 0.1, 0.4) for s in range(3)]
+    refs = [sky(100 + s, 0.4, 0.4, 0.0) for s in range(3)]
+
+    def fit(guard):
+        report = {}
+        mod = calibrate.fit_source_modulation([s for _, s in nets_], [s for _, s in refs],
+                                              [k for k, _ in nets_], [k for k, _ in refs], shape, wcs, lmax,
+                                              area, 1e9, sigma_l=2.0, ell_max=2 * lmax, passes=4, guard=guard,
+                                              report=report)
+        return mod, report["modulation"]
+
+    def applied(mod):
+        return [apply_source_modulation(s, k, shape, wcs, mod, lmax, area, 1e9) for k, s in nets_]
+
+    def axis(maps):
+        k_max = calibrate.band_k_max(lmax, wcs)
+        return calibrate.fullsky_axis_ratio(calibrate.two_d_power(maps), shape, k_max)
+
+    def contrast_power(maps):
+        return np.mean([curvedsky.alm2cl(source_contrast_alm(m, shape, wcs, lmax, area, 1e9))[10:100].sum()
+                        for m in maps])
+
+    full, _ = fit(guard=False)
+    shrunk, report = fit(guard=True)
+    limit = report["axis_limit"]
+    assert limit == pytest.approx(calibrate.AXIS_TOLERANCE * max(axis([s for _, s in refs]),
+                                                                  axis([s for _, s in nets_])))
+    assert axis(applied(full)) > limit  # the full modulation fails the guard
+    assert shrunk is not None and 0 < report["scale"] < 1
+    assert axis(applied(shrunk)) <= limit
+    np.testing.assert_allclose(shrunk.alpha, report["scale"] * full.alpha, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(shrunk.beta - 1, report["scale"] * (full.beta - 1), rtol=1e-5, atol=1e-7)
+    net, ref = contrast_power([s for _, s in nets_]), contrast_power([s for _, s in refs])
+    assert net < contrast_power(applied(shrunk)) < contrast_power(applied(full)) <= 1.2 * ref

@@ -63,6 +63,7 @@ TF2D_BOUND = 2.0  # 2-D transfer-function gains within [1 / bound, bound]
 MIX_BETA_BOUND = 2.0  # kappa-mixing beta within [0, bound]
 MODULATION_PASSES = 3  # fits of a source modulation, each on the previous passes' maps
 TABLE_POINTS = 400  # a source modulation's quantile tables, resampled to a common length
+MODULATION_SHRINK = (0.75, 0.5, 0.35, 0.25)  # a guarded modulation's trial scales before it is dropped
 AXIS_TOLERANCE = 1.05  # a 2-D transfer function may leave 5 % more grid-axis power than it found
 
 
@@ -307,9 +308,11 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
     the factor multiplies it), and the table changes the contrast too, so the fit is repeated
     ``passes`` times, each on the maps the previous passes made, table and cut included.
     The modulation acts up to ``ell_max`` (default lmax), tapered (:func:`modulation_taper`).
-    With ``guard`` (a smooth field: tsz) it is dropped (None), like the 2-D transfer function, when
-    it would leave more power on the Fourier grid axes than both the network maps and the reference
-    have (:func:`fullsky_axis_ratio` up to lmax, ``AXIS_TOLERANCE``). The ratio is reported for
+    With ``guard`` (a smooth field: tsz) a modulation that would leave more power on the Fourier grid
+    axes than both the network maps and the reference have (:func:`fullsky_axis_ratio` up to lmax,
+    ``AXIS_TOLERANCE``) is shrunk towards the identity (alpha and beta - 1 of every pass times the
+    first of ``MODULATION_SHRINK`` that passes, the tables refitted), and dropped (None) when none
+    does. The ratio is reported for
     source maps too, unguarded: on them it follows the networks' RA-stretched polar blobs, which the
     modulation brightens where the networks thinned them out (``docs/validation.md``)."""
     d_ref = [source_contrast_alm(m, shape, wcs, lmax, area_of_rows, flux_cut_mjy) for m in ref_uk]
@@ -318,36 +321,63 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
     taper = modulation_taper(lmax, ell_max)
     area = area_of_rows(0, shape[0])
     ref_mjy = [uk_to_mjy(r, REFERENCE_FREQUENCY_GHZ, area) for r in ref_uk]
-    current = [np.asarray(m, np.float32) for m in net_uk]
-    rows = {"alpha": [], "beta": [], "in": [], "out": []}
     fits = []
-    for _ in range(passes):
-        d_net = [source_contrast_alm(m, shape, wcs, lmax, area_of_rows, flux_cut_mjy) for m in current]
-        cl_net = pair_spectra(k_net, d_net)
-        free = kappa_mixing(cl_net, cl_ref, sigma_l)
-        alpha, beta = kappa_mixing(cl_net, cl_ref, sigma_l, beta_bound=beta_bound)
-        alpha, beta = alpha * taper, 1 + (beta - 1) * taper
-        modulated = [modulate(m, modulation_alm(d, k, alpha, beta, lmax), lmax, shape, wcs)
-                     for m, d, k in zip(current, d_net, k_net, strict=True)]
-        flux_in, flux_out = resample_table(*source_table(
-            [uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, area) for m in modulated], ref_mjy))
-        current = [table_and_cut(m, flux_in, flux_out, area, flux_cut_mjy).astype(np.float32)
-                   for m in modulated]
-        for key, value in zip(("alpha", "beta", "in", "out"), (alpha, beta, flux_in, flux_out), strict=True):
-            rows[key].append(value)
-        fits.append({"fitted_beta_range": [float(free[1][2:].min()), float(free[1][2:].max())],
-                     "fitted_abs_alpha_max": float(np.abs(free[0]).max()),
-                     "clipped_fraction": float(np.mean((free[1] > beta_bound) | (free[1] < 0))),
-                     "abs_alpha_max": float(np.abs(alpha).max()),
-                     "median_beta_l50+": float(np.median(beta[50:]))})
+
+    def run_passes(fitted=None, scale: float = 1.0):
+        """The passes on the network maps: fitted afresh (``fitted`` None) or ``fitted``'s
+        (alpha, beta) rows with alpha and beta - 1 times ``scale``; each pass's table refitted."""
+        current = [np.asarray(m, np.float32) for m in net_uk]
+        rows = {"alpha": [], "beta": [], "in": [], "out": []}
+        for p in range(passes):
+            d_net = [source_contrast_alm(m, shape, wcs, lmax, area_of_rows, flux_cut_mjy) for m in current]
+            if fitted is None:
+                cl_net = pair_spectra(k_net, d_net)
+                free = kappa_mixing(cl_net, cl_ref, sigma_l)
+                alpha, beta = kappa_mixing(cl_net, cl_ref, sigma_l, beta_bound=beta_bound)
+                alpha, beta = alpha * taper, 1 + (beta - 1) * taper
+                fits.append({"fitted_beta_range": [float(free[1][2:].min()), float(free[1][2:].max())],
+                             "fitted_abs_alpha_max": float(np.abs(free[0]).max()),
+                             "clipped_fraction": float(np.mean((free[1] > beta_bound) | (free[1] < 0))),
+                             "abs_alpha_max": float(np.abs(alpha).max()),
+                             "median_beta_l50+": float(np.median(beta[50:]))})
+            else:
+                alpha, beta = scale * fitted["alpha"][p], 1 + scale * (fitted["beta"][p] - 1)
+            modulated = [modulate(m, modulation_alm(d, k, alpha, beta, lmax), lmax, shape, wcs)
+                         for m, d, k in zip(current, d_net, k_net, strict=True)]
+            flux_in, flux_out = resample_table(*source_table(
+                [uk_to_mjy(m, REFERENCE_FREQUENCY_GHZ, area) for m in modulated], ref_mjy))
+            current = [table_and_cut(m, flux_in, flux_out, area, flux_cut_mjy).astype(np.float32)
+                       for m in modulated]
+            for key, value in zip(rows, (alpha, beta, flux_in, flux_out), strict=True):
+                rows[key].append(value)
+        return rows, current
+
     k_max = band_k_max(lmax, wcs)
-    axis = {name: fullsky_axis_ratio(two_d_power(maps), shape, k_max)
-            for name, maps in (("reference", ref_uk), ("network", net_uk), ("modulated", current))}
-    kept = not guard or axis["modulated"] <= AXIS_TOLERANCE * max(axis["reference"], axis["network"])
+
+    def axis_ratio(maps) -> float:
+        return fullsky_axis_ratio(two_d_power(maps), shape, k_max)
+
+    axis = {"reference": axis_ratio(ref_uk), "network": axis_ratio(net_uk)}
+    limit = AXIS_TOLERANCE * max(axis["reference"], axis["network"])
+    rows, current = run_passes()
+    axis["modulated"] = axis_ratio(current)
+    tried = {1.0: axis["modulated"]}
+    scale = 1.0
+    if guard and axis["modulated"] > limit:  # shrink it towards the identity until it passes
+        scale = 0.0
+        for s in MODULATION_SHRINK:
+            rows_s, current = run_passes(rows, s)
+            tried[s] = axis_ratio(current)
+            if tried[s] <= limit:
+                rows, scale = rows_s, s
+                break
+    kept = scale > 0
     if report is not None:
         report["modulation"] = {"ell_max": int(ell_max), "passes": fits, "beta_bound": [0.0, beta_bound],
                                 "factor_bound_per_pass": [1 / MODULATION_BOUND, MODULATION_BOUND],
-                                "axis_power_ratio_to_lmax": axis, "guarded": guard, "kept": bool(kept)}
+                                "axis_power_ratio_to_lmax": axis, "axis_limit": limit, "guarded": guard,
+                                "scale": scale, "axis_ratio_by_scale": {str(k): v for k, v in tried.items()},
+                                "kept": bool(kept)}
     return SourceModulation(*(np.array(rows[k]) for k in ("alpha", "beta", "in", "out"))) if kept else None
 
 
