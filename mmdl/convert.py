@@ -46,12 +46,15 @@ from mmdl import products
 from mmdl.catalog import commit, open_catalog
 from mmdl.geometry import col_ra, fullsky_geometry, row_dec, row_pixel_area
 from mmdl.geometry.harmonics import (
+    car_legendre,
     car_map2alm_bands,
+    healpix_legendre,
     healpix_map2alm,
     healpix_rings,
+    legendre_pixels,
+    legendre_rows,
     synthesize_car_rows,
     synthesize_healpix_block,
-    synthesize_healpix_ranges,
 )
 from mmdl.readers.stored import open_stored
 from mmdl.store import (
@@ -486,24 +489,26 @@ def persist(root, release: str, seed: int, target: str, source: str | None = Non
 
 
 def _ring_shards(conv: Conversion, geom: MapGeometry):
-    """(slice, values) of every shard of ``conv`` in RING (or CAR row) order; harmonic HEALPix
-    shards are synthesised with their mirror in one call."""
+    """(slice, values) of every shard of ``conv`` in RING (or CAR row) order; a harmonic map is
+    synthesised from the Legendre coefficients of all its rings, computed once
+    (:func:`mmdl.geometry.harmonics.healpix_legendre`, :func:`~mmdl.geometry.harmonics.car_legendre`)."""
     slices = [sl[0] for sl in geom.shard_slices()]
-    if conv.method == "harmonic" and geom.pixelization == "healpix":
+    if conv.method == "harmonic":
         alm, lmax, spin = conv.alm()
         row = {"Q": 0, "U": 1}.get(conv.stokes, 0) if spin else 0
-        n = len(slices)
-        for i in range((n + 1) // 2):
-            pair = [slices[i]] if i == n - 1 - i else [slices[i], slices[n - 1 - i]]
-            maps = synthesize_healpix_ranges(alm, lmax, geom.nside, [(s.start, s.stop) for s in pair], spin)
-            for sl, m in zip(pair, maps):
-                yield sl, m[row].astype(np.float32)
+        if geom.pixelization == "healpix":
+            leg = healpix_legendre(alm, lmax, geom.nside, spin)
+            for sl in slices:
+                yield sl, legendre_pixels(leg, geom.nside, sl.start, sl.stop)[row].astype(np.float32)
+        else:
+            leg = car_legendre(alm, lmax, geom.shape, geom.wcs, spin)
+            for sl in slices:
+                yield sl, legendre_rows(leg, geom.shape, geom.wcs, sl.start, sl.stop)[row].astype(np.float32)
         return
     # source reads in this thread; ducc0 threads use the cores
     with dask.config.set(scheduler="synchronous"):
-        alm_info = conv.alm() if conv.method == "harmonic" else None
         for sl in slices:
-            yield sl, conv.ring_rows(sl.start, sl.stop, alm_info)
+            yield sl, conv.ring_rows(sl.start, sl.stop)
 
 
 def _first_labels(component):

@@ -238,7 +238,7 @@ def conversion(work: Path, res: float, m: np.ndarray, wcs) -> None:
     print()
     print(f"| CAR {res}' -> HEALPix nside {nside}, lmax {lmax} | time | peak RSS |")
     print("|---|---|---|")
-    print(f"| mmdl (banded analysis, shard-wise synthesis into the store) | {o['time']:.0f} s | "
+    print(f"| mmdl (rows' and rings' Legendre coefficients, written into the store) | {o['time']:.0f} s | "
           f"{o['peak_rss_gb']:.1f} GB |")
     print(f"| pixell.reproject.map2healpix (in memory) | {p['time']:.0f} s | {p['peak_rss_gb']:.1f} GB |")
     print(f"| ratio mmdl / pixell | {o['time'] / p['time']:.2f} | "

@@ -529,10 +529,11 @@ def test_source_modulation_restores_the_contrast_spectrum_and_r_of_clustered_sou
 
 
 def test_a_guarded_modulation_that_adds_grid_axis_power_is_shrunk_until_it_passes():
-    """Network sources clustered along RA stripes (a density factor constant in dec) and less
-    clustered than the reference: the full modulation amplifies their contrast, stripes included,
-    beyond the guard's grid-axis limit. The guard keeps a shrunk modulation, which applied by the
-    pipeline leaves at most the limit and still moves the contrast toward the reference's."""
+    """Network sources in stripes (a density factor constant in dec, period 6 px) and less clustered
+    than the reference: the full modulation amplifies their contrast, stripes included, beyond the
+    guard's grid-axis limit (the patch statistic R). The guard keeps a shrunk modulation, which
+    applied by the pipeline leaves at most the limit and still moves the contrast toward the
+    reference's."""
     from mmdl.geometry import row_pixel_area
     from mmdl.geometry.harmonics import car_alm
     from mmdl.pipeline.corrections import apply_source_modulation, source_contrast_alm
@@ -547,7 +548,7 @@ def test_a_guarded_modulation_that_adds_grid_axis_power_is_shrunk_until_it_passe
 
     ell = np.arange(lmax + 1.0)
     cl = np.r_[0.0, 0.0, 1.0 / (ell[2:] + 10.0) ** 2]
-    stripes = np.cos(2 * np.pi * 6 * np.arange(shape[1]) / shape[1])[None, :]
+    stripes = np.cos(2 * np.pi * np.arange(shape[1]) / 6)[None, :]
 
     def field(seed):
         alm = curvedsky.rand_alm(cl, lmax=lmax, seed=seed)
@@ -563,7 +564,7 @@ def test_a_guarded_modulation_that_adds_grid_axis_power_is_shrunk_until_it_passe
         mjy = np.where(lit, 0.2 * (1 + rng.pareto(4.0, shape)), 0.0)
         return car_alm(k, shape, wcs, lmax), mjy_to_uk(mjy, 148, area_map).astype(np.float32)
 
-    nets_ = [sky(s, 0.0, 0.1, 0.4) for s in range(3)]
+    nets_ = [sky(s, 0.0, 0.1, 0.6) for s in range(3)]
     refs = [sky(100 + s, 0.4, 0.4, 0.0) for s in range(3)]
 
     def fit(guard):
@@ -578,8 +579,7 @@ def test_a_guarded_modulation_that_adds_grid_axis_power_is_shrunk_until_it_passe
         return [apply_source_modulation(s, k, shape, wcs, mod, lmax, area, 1e9) for k, s in nets_]
 
     def axis(maps):
-        k_max = calibrate.band_k_max(lmax, wcs)
-        return calibrate.fullsky_axis_ratio(calibrate.two_d_power(maps), shape, k_max)
+        return calibrate.patch_axis_ratio(maps, wcs)
 
     def contrast_power(maps):
         return np.mean([curvedsky.alm2cl(source_contrast_alm(m, shape, wcs, lmax, area, 1e9))[10:100].sum()

@@ -1,10 +1,11 @@
 """Spherical-harmonic transforms of CAR and HEALPix maps, band by band: one home for all of them.
 
 CAR maps are full-sky Fejer1 grids (ny, nx) given by pixell's (shape, wcs); HEALPix maps are
-RING-ordered. Analyses read the map through a row-reader so that only two bands are held at once;
-syntheses write rows or pixel ranges. Transforms run on ducc0 (analysis: adjoint synthesis with
-the Fejer1 weights; HEALPix synthesis) and pixell (CAR synthesis of row bands); alm are in
-healpy's triangular layout.
+RING-ordered. Analyses read the map through a row-reader, one band at a time; syntheses write
+rows or pixel ranges. Transforms run on ducc0: whole-sky ones go through the Legendre coefficients
+of every ring (``map2leg``/``leg2alm``, ``alm2leg``/``leg2map``, with ``theta_interpol``: the
+Legendre sums on an equidistant grid of about lmax rings, not on every ring), a few rows by
+pixell's CAR synthesis of row bands. alm are in healpy's triangular layout.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pixell import curvedsky, enmap
 from mmdl.geometry.car import col_ra, row_dec
 
 BAND_ROWS = 540  # rows per analysis/synthesis band
+LEGENDRE_ROWS_PER_L = 0.5  # syntheses of at least this many rows per multipole share one Legendre transform
 
 
 def sht_threads() -> int:
@@ -48,56 +50,71 @@ def mirror_order(rows, ny: int) -> np.ndarray:
     return rows[np.argsort(np.minimum(rows, ny - 1 - rows), kind="stable")]
 
 
-def symmetric_row_bands(ny: int, band: int) -> list[np.ndarray]:
-    """Row sets that pair each band of the southern half with its mirror in the northern half, so
-    ducc0 transforms every ring pair (theta, pi - theta) together (half the Legendre work)."""
-    half = ny // 2
-    out = []
-    for a in range(0, half, band):
-        b = min(a + band, half)
-        rows = [np.arange(a, b), np.arange(ny - b, ny - a)]
-        if ny % 2 and b == half:
-            rows.append(np.array([half]))
-        out.append(np.concatenate(rows))
-    if not out:
-        out.append(np.arange(ny))
-    return out
+def _phi_rings(rings: dict) -> dict:
+    """The ring keywords of :func:`car_rings` but theta (``ducc0`` ``map2leg``/``leg2map``)."""
+    return {k: v for k, v in rings.items() if k != "theta"}
 
 
 def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int = BAND_ROWS) -> np.ndarray:
     """alm (ncomp, nalm) complex64 of a full-sky Fejer1 CAR map read band by band (single precision,
     as the float32 products; like pixell's ``map2alm`` of a float32 map).
 
-    read_rows(y0, y1) -> (ncomp, y1 - y0, nx). The alm is the sum over row bands of the adjoint
-    synthesis weighted by the Fejer1 quadrature weights (equal to pixell's ``map2alm`` to 1e-14);
-    mirrored bands are transformed together. Memory holds two bands and the alm, never the map.
+    read_rows(y0, y1) -> (ncomp, y1 - y0, nx). The alm is the adjoint synthesis weighted by the
+    Fejer1 quadrature weights (pixell's ``map2alm``). Each band's rows are Fourier transformed along
+    RA (``ducc0`` ``map2leg``) into the Legendre coefficients of every row, (ncomp, ny, lmax + 1)
+    complex64 (1.7 GB per component at 0.5', lmax 10000), which one ``leg2alm`` call sums over an
+    equidistant intermediate grid of about lmax rings (``theta_interpol``), not over all ny rows:
+    as fast as pixell's whole-map transform, holding one band of the map.
     """
     ny, nx = shape[-2:]
-    weights = ducc0.sht.experimental.get_gridweights("F1", ny) / nx
-    dec, ra = row_dec(shape, wcs), col_ra(shape, wcs)
-    step = -1 if ra[-1] < ra[0] else 1  # pixell's full-sky RA decreases with column
-    phi0 = np.mod(ra[-1] if step < 0 else ra[0], 2 * np.pi)
-    alm, ncomp = None, 2 if spin else 1
-    for rows in symmetric_row_bands(ny, band):
-        parts = []
-        for run in np.split(rows, np.flatnonzero(np.diff(rows) != 1) + 1):
-            parts.append(np.asarray(read_rows(int(run[0]), int(run[-1]) + 1), dtype=np.float32))
-        data = np.concatenate(parts, axis=1)[..., ::step] * weights[rows][:, None].astype(np.float32)
-        ncomp = data.shape[0]
-        if not data.any():  # an empty band (a patch run's maps outside its rows) adds nothing
-            continue
-        n = len(rows)
-        part = ducc0.sht.adjoint_synthesis(
-            map=data.reshape(data.shape[0], -1), theta=np.pi / 2 - dec[rows], lmax=lmax, mmax=lmax,
-            nphi=np.full(n, nx, dtype=np.uint64), phi0=np.full(n, phi0),
-            ringstart=(np.arange(n) * nx).astype(np.uint64), spin=spin, nthreads=sht_threads())
-        if alm is None:
-            alm = part
-        else:
-            alm += part
-    if alm is None:  # every band empty: the shape the transforms would have given
-        alm = np.zeros((ncomp, (lmax + 1) * (lmax + 2) // 2), np.complex64)
-    return alm
+    weights = (ducc0.sht.experimental.get_gridweights("F1", ny) / nx).astype(np.float32)
+    leg, empty = None, True
+    for y0 in range(0, ny, band):
+        y1 = min(y0 + band, ny)
+        rings, step = car_rings(shape, wcs, np.arange(y0, y1))
+        data = np.asarray(read_rows(y0, y1), dtype=np.float32)[..., ::step] * weights[y0:y1, None]
+        if leg is None:
+            leg = np.zeros((data.shape[0], ny, lmax + 1), np.complex64)
+        if data.any():  # an empty band (a patch run's maps outside its rows) stays zero
+            empty = False
+            ducc0.sht.experimental.map2leg(map=data.reshape(data.shape[0], -1), mmax=lmax, leg=leg[:, y0:y1],
+                                           nthreads=sht_threads(), **_phi_rings(rings))
+    if empty:  # every band empty: the shape the transform would have given
+        return np.zeros((leg.shape[0], (lmax + 1) * (lmax + 2) // 2), np.complex64)
+    theta = np.pi / 2 - row_dec(shape, wcs)
+    return ducc0.sht.experimental.leg2alm(leg=leg, lmax=lmax, theta=theta, spin=spin, nthreads=sht_threads(),
+                                          theta_interpol=True)
+
+
+def car_legendre(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0) -> np.ndarray:
+    """Legendre coefficients (ncomp, ny, lmax + 1) of every row of the full-sky CAR map of ``alm``
+    (ncomp, nalm), through an equidistant intermediate grid of about lmax rings (``ducc0``
+    ``alm2leg`` with ``theta_interpol``): :func:`legendre_rows` makes any band of rows from them."""
+    theta = np.pi / 2 - row_dec(shape, wcs)
+    return ducc0.sht.experimental.alm2leg(alm=np.ascontiguousarray(alm), lmax=lmax, theta=theta, spin=spin,
+                                          nthreads=sht_threads(), theta_interpol=True)
+
+
+def legendre_rows(leg: np.ndarray, shape, wcs, y0: int, y1: int) -> np.ndarray:
+    """Rows [y0, y1) (ncomp, y1 - y0, nx) of the CAR map whose row Legendre coefficients are ``leg``
+    (:func:`car_legendre`), by Fourier transforms along RA (``ducc0`` ``leg2map``)."""
+    rings, step = car_rings(shape, wcs, np.arange(y0, y1))
+    out = ducc0.sht.experimental.leg2map(leg=np.ascontiguousarray(leg[:, y0:y1]), nthreads=sht_threads(),
+                                         **_phi_rings(rings))
+    return out.reshape(leg.shape[0], y1 - y0, shape[-1])[..., ::step]
+
+
+def car_row_synthesis(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0, rows=None):
+    """A function (y0, y1) -> rows [y0, y1) (ncomp, y1 - y0, nx) of the CAR map of ``alm`` (ncomp,
+    nalm), for a caller that asks for the rows ``rows`` (y0, y1; default all) band by band. Many rows
+    (at least ``LEGENDRE_ROWS_PER_L`` x lmax) share one transform of every row's Legendre
+    coefficients (:func:`car_legendre`, about half the cost of transforming each row); a few are
+    synthesised band by band (:func:`synthesize_car_rows`). The two agree to float32 rounding."""
+    lo, hi = rows if rows is not None else (0, shape[-2])
+    if hi - lo < LEGENDRE_ROWS_PER_L * lmax:
+        return lambda y0, y1: synthesize_car_rows(alm, lmax, shape, wcs, y0, y1, spin)
+    leg = car_legendre(alm, lmax, shape, wcs, spin)
+    return lambda y0, y1: legendre_rows(leg, shape, wcs, y0, y1)
 
 
 def car_alm(m, shape, wcs, lmax: int) -> np.ndarray:
@@ -117,16 +134,18 @@ def synthesize_car_rows(alm: np.ndarray, lmax: int, shape, wcs, y0: int, y1: int
 def synthesize_into(alm: np.ndarray, lmax: int, shape, wcs, out=None, base=None, rows=None) -> np.ndarray:
     """The CAR map (ny, nx) of ``alm`` (nalm,), plus ``base`` rows when given, written band by band
     into ``out`` (default: a new float32 array; may be ``base`` itself). ``rows`` (y0, y1): only
-    the bands that meet those rows are synthesised (the same bands, so the same values, as for
-    the whole map); the other rows of ``out`` are left as they are."""
+    the bands that meet those rows are synthesised (equal to the whole map's rows to float32
+    rounding, :func:`car_row_synthesis`); the other rows of ``out`` are left as they are."""
     out = np.empty(shape, np.float32) if out is None else out
     lo, hi = rows if rows is not None else (0, shape[0])
-    for y0 in range(0, shape[0], BAND_ROWS):
-        y1 = min(y0 + BAND_ROWS, shape[0])
-        if y1 <= lo or y0 >= hi:
-            continue
-        rows = synthesize_car_rows(alm[None], lmax, shape, wcs, y0, y1)[0]
-        out[y0:y1] = rows if base is None else np.asarray(base[y0:y1]) + rows
+    bands = [(y0, min(y0 + BAND_ROWS, shape[0])) for y0 in range(0, shape[0], BAND_ROWS)]
+    bands = [(y0, y1) for y0, y1 in bands if y1 > lo and y0 < hi]
+    if not bands:
+        return out
+    synthesize = car_row_synthesis(alm[None], lmax, shape, wcs, rows=(bands[0][0], bands[-1][1]))
+    for y0, y1 in bands:
+        values = synthesize(y0, y1)[0]
+        out[y0:y1] = values if base is None else np.asarray(base[y0:y1]) + values
     return out
 
 
@@ -147,32 +166,39 @@ def healpix_rings(nside: int):
     return info["theta"], info["nphi"], info["phi0"], info["ringstart"]
 
 
-def synthesize_healpix_ranges(alm: np.ndarray, lmax: int, nside: int, ranges,
-                              spin: int = 0) -> list[np.ndarray]:
-    """RING HEALPix pixels of several ranges [(p0, p1), ...] of the map of ``alm`` in one ducc0
-    call over the union of their rings: [(ncomp, p1 - p0) float64, ...]. Passing a range with its
-    mirror (npix - p1, npix - p0) lets ducc0 pair the rings."""
-    theta, nphi, phi0, start = healpix_rings(nside)
-    rings = set()
-    for p0, p1 in ranges:
-        r0 = int(np.searchsorted(start, p0, side="right") - 1)
-        r1 = int(np.searchsorted(start, p1 - 1, side="right"))
-        rings.update(range(r0, r1))
-    rings = np.array(sorted(rings))
-    rs = np.concatenate([[0], np.cumsum(nphi[rings])[:-1]]).astype(np.uint64)
-    out = ducc0.sht.synthesis(alm=np.ascontiguousarray(alm), theta=theta[rings], lmax=lmax, mmax=lmax,
-                              nphi=nphi[rings], phi0=phi0[rings], ringstart=rs, spin=spin,
-                              nthreads=sht_threads())
-    pos = {int(r): int(o) for r, o in zip(rings, rs)}
-    result = []
-    for p0, p1 in ranges:
-        r0 = int(np.searchsorted(start, p0, side="right") - 1)
-        off = pos[r0] + (p0 - int(start[r0]))
-        result.append(out[:, off:off + (p1 - p0)])
-    return result
-
-
 def synthesize_healpix_block(alm: np.ndarray, lmax: int, nside: int, p0: int, p1: int,
                              spin: int = 0) -> np.ndarray:
-    """Pixels [p0, p1) of the RING-ordered HEALPix map of ``alm``: (ncomp, p1 - p0) float64."""
-    return synthesize_healpix_ranges(alm, lmax, nside, [(p0, p1)], spin)[0]
+    """Pixels [p0, p1) of the RING-ordered HEALPix map of ``alm`` (ncomp, nalm) in one ducc0 call over
+    their rings: (ncomp, p1 - p0)."""
+    theta, nphi, phi0, start = healpix_rings(nside)
+    r0 = int(np.searchsorted(start, p0, side="right") - 1)
+    r1 = int(np.searchsorted(start, p1 - 1, side="right"))
+    rs = (start[r0:r1] - start[r0]).astype(np.uint64)
+    out = ducc0.sht.synthesis(alm=np.ascontiguousarray(alm), theta=theta[r0:r1], lmax=lmax, mmax=lmax,
+                              nphi=nphi[r0:r1], phi0=phi0[r0:r1], ringstart=rs, spin=spin,
+                              nthreads=sht_threads())
+    off = p0 - int(start[r0])
+    return out[:, off:off + (p1 - p0)]
+
+
+def healpix_legendre(alm: np.ndarray, lmax: int, nside: int, spin: int = 0) -> np.ndarray:
+    """Legendre coefficients (ncomp, 4 nside - 1, lmax + 1) of every ring of the RING HEALPix map of
+    ``alm`` (ncomp, nalm), through an equidistant intermediate grid of about lmax rings (``ducc0``
+    ``alm2leg`` with ``theta_interpol``; 2.6 GB per component at nside 8192, lmax 10000)."""
+    theta = healpix_rings(nside)[0]
+    return ducc0.sht.experimental.alm2leg(alm=np.ascontiguousarray(alm), lmax=lmax, theta=theta, spin=spin,
+                                          nthreads=sht_threads(), theta_interpol=True)
+
+
+def legendre_pixels(leg: np.ndarray, nside: int, p0: int, p1: int) -> np.ndarray:
+    """RING HEALPix pixels [p0, p1) (ncomp, p1 - p0) of the map whose ring Legendre coefficients are
+    ``leg`` (:func:`healpix_legendre`), by Fourier transforms along the rings (``ducc0`` ``leg2map``)."""
+    _, nphi, phi0, start = healpix_rings(nside)
+    r0 = int(np.searchsorted(start, p0, side="right") - 1)
+    r1 = int(np.searchsorted(start, p1 - 1, side="right"))
+    rs = (start[r0:r1] - start[r0]).astype(np.uint64)
+    out = ducc0.sht.experimental.leg2map(leg=np.ascontiguousarray(leg[:, r0:r1]), nphi=nphi[r0:r1],
+                                         phi0=phi0[r0:r1], ringstart=rs, nthreads=sht_threads())
+    off = p0 - int(start[r0])
+    return out[:, off:off + (p1 - p0)]
+

@@ -30,9 +30,9 @@ from pixell import curvedsky, enmap, lensing
 from mmdl.geometry.harmonics import (
     car_map2alm_bands,
     car_rings,
+    car_row_synthesis,
     mirror_order,
     sht_threads,
-    synthesize_car_rows,
 )
 from mmdl.pipeline.corrections import corrected_kappa_alm
 from mmdl.pipeline.seeds import rng_for
@@ -104,10 +104,10 @@ def write_lensed_cmb(real, opts=None) -> None:
         for name in modes:
             alm = eb[("cmb_e", "cmb_b").index(name)][None]
             target = real.workdir.array(name, (ny, shape[1]))
+            synthesize = car_row_synthesis(alm, lmax, shape, real.stored_wcs, rows=rows)
             for a in range(rows[0], rows[1], EB_BAND_ROWS):
                 b = min(a + EB_BAND_ROWS, rows[1])
-                band = synthesize_car_rows(alm, lmax, shape, real.stored_wcs, a, b)[0]
-                target[a - rows[0]:b - rows[0]] = band
+                target[a - rows[0]:b - rows[0]] = synthesize(a, b)[0]
 
 
 EB_BAND_ROWS = 540  # rows per synthesis of the E and B maps

@@ -39,7 +39,7 @@ from mmdl.geometry.harmonics import (
     BAND_ROWS,
     car_alm,
     car_map2alm_bands,
-    synthesize_car_rows,
+    car_row_synthesis,
     synthesize_into,
 )
 from mmdl.pipeline.calibration import Calibration, SourceModulation
@@ -276,26 +276,23 @@ def modulation_alm(delta_alm: np.ndarray, kappa_alm: np.ndarray, alpha: np.ndarr
     return curvedsky.almxfl(delta_alm, b - 1.0) + curvedsky.almxfl(kappa_alm, a)
 
 
-def modulated_rows(m, h_alm: np.ndarray, lmax: int, shape, wcs, y0: int, y1: int) -> np.ndarray:
-    """Rows [y0, y1) of ``m`` times exp(h), h the CAR map of ``h_alm``, the factor held within
-    [1 / MODULATION_BOUND, MODULATION_BOUND] -> float64 (y1 - y0, nx)."""
-    h = synthesize_car_rows(h_alm[None], lmax, shape, wcs, y0, y1)[0]
-    bound = np.log(MODULATION_BOUND)
-    return np.asarray(m[y0:y1], np.float64) * np.exp(np.clip(h, -bound, bound))
-
-
 def modulate(m, h_alm: np.ndarray, lmax: int, shape, wcs, out=None, rows=None, finish=None) -> np.ndarray:
-    """``m`` (ny, nx) times exp(h) (:func:`modulated_rows`) in synthesis bands, into ``out`` (default a
-    new zeroed float32; may be ``m``: a band reads and writes only its own rows); ``finish(values, y0, y1)``
-    maps each band's values before they are written; with ``rows`` (y0, y1) only the bands meeting
-    them."""
+    """``m`` (ny, nx) times exp(h), h the CAR map of ``h_alm``, the factor held within
+    [1 / MODULATION_BOUND, MODULATION_BOUND], in synthesis bands, into ``out`` (default a new zeroed
+    float32; may be ``m``: a band reads and writes only its own rows); ``finish(values, y0, y1)``
+    maps each band's values (float64) before they are written; with ``rows`` (y0, y1) only the
+    bands meeting them."""
     out = np.zeros(shape, np.float32) if out is None else out
     lo, hi = rows if rows is not None else (0, shape[0])
-    for y0 in range(0, shape[0], BAND_ROWS):
-        y1 = min(y0 + BAND_ROWS, shape[0])
-        if y1 > lo and y0 < hi:
-            values = modulated_rows(m, h_alm, lmax, shape, wcs, y0, y1)
-            out[y0:y1] = values if finish is None else finish(values, y0, y1)
+    bands = [(y0, min(y0 + BAND_ROWS, shape[0])) for y0 in range(0, shape[0], BAND_ROWS)]
+    bands = [(y0, y1) for y0, y1 in bands if y1 > lo and y0 < hi]
+    if not bands:
+        return out
+    h_rows = car_row_synthesis(h_alm[None], lmax, shape, wcs, rows=(bands[0][0], bands[-1][1]))
+    bound = np.log(MODULATION_BOUND)
+    for y0, y1 in bands:
+        values = np.asarray(m[y0:y1], np.float64) * np.exp(np.clip(h_rows(y0, y1)[0], -bound, bound))
+        out[y0:y1] = values if finish is None else finish(values, y0, y1)
     return out
 
 

@@ -11,6 +11,7 @@ from astropy.io import fits
 from pixell import curvedsky, enmap, wcsutils
 
 from mmdl.geometry import check_map
+from mmdl.geometry.harmonics import car_row_synthesis
 from mmdl.pipeline.seeds import rng_for
 from mmdl.sky.spectra import cmb_spectra, kappa_spectrum, white_alm
 
@@ -34,9 +35,9 @@ def write_kappa(real, opts=None) -> None:
 
 
 KAPPA_BAND_ROWS = 2160
-"""Map rows per synthesis call of the Gaussian kappa: pixell's whole-map call held 10.2-10.6 GB at
-0.5' (copies of the 3.7 GB map); per band of rows it holds one band's (the sum is the same to
-float32 rounding)."""
+"""Map rows written at a time of the Gaussian kappa: pixell's whole-map call held 10.2-10.6 GB at
+0.5' (copies of the 3.7 GB map); band by band from the rows' Legendre coefficients
+(:func:`mmdl.geometry.harmonics.car_row_synthesis`) it holds those (1.7 GB) and one band."""
 
 
 def gaussian_kappa(seed: int, shape, wcs, lmax: int, out=None, cl=None) -> np.ndarray:
@@ -45,9 +46,11 @@ def gaussian_kappa(seed: int, shape, wcs, lmax: int, out=None, cl=None) -> np.nd
     when given, ``KAPPA_BAND_ROWS`` rows at a time."""
     cl = kappa_spectrum("mmdl", lmax) if cl is None else np.asarray(cl)[: lmax + 1]
     alm = curvedsky.almxfl(white_alm(rng_for(seed, "kappa"), lmax), np.sqrt(cl)).astype(np.complex64)
-    target = enmap.zeros(shape, wcs, dtype=np.float32) if out is None else enmap.ndmap(out, wcs)
+    target = np.zeros(shape, np.float32) if out is None else out
+    synthesize = car_row_synthesis(alm[None], lmax, shape, wcs)
     for y0 in range(0, shape[0], KAPPA_BAND_ROWS):
-        curvedsky.alm2map(alm, target[y0:y0 + KAPPA_BAND_ROWS])
+        y1 = min(y0 + KAPPA_BAND_ROWS, shape[0])
+        target[y0:y1] = synthesize(y0, y1)[0]
     return np.asarray(target)
 
 

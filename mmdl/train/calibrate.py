@@ -55,6 +55,7 @@ from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
 from mmdl.s10_layout import S10Inputs
 from mmdl.sky import mjy_to_uk, uk_to_mjy
 from mmdl.sky.sources import cell_half_widths, collapse_peaks, gather_cells, map_fluxes
+from mmdl.stats.anisotropy import DEFAULT_PATCH, grid_axis_power
 from mmdl.store import MapGeometry
 from mmdl.train.s10 import rotated_sky
 
@@ -201,6 +202,15 @@ def band_k_max(lmax: int, wcs) -> float:
     return float(lmax * np.radians(abs(wcs.wcs.cdelt[0])) / (2 * np.pi))
 
 
+def patch_axis_ratio(maps, wcs) -> float:
+    """Mean grid-axis power ratio R (:func:`mmdl.stats.grid_axis_power`, the validation's statistic)
+    of full-sky CAR maps (ny, nx) on the pixel grid ``wcs``, over square patches within 30 deg of
+    the equator: 256 px at 4' (17 deg), the same size in degrees at other resolutions."""
+    patch = max(32, round(DEFAULT_PATCH * 4.0 / abs(wcs.wcs.cdelt[0] * 60)))
+    return float(np.mean([grid_axis_power(enmap.ndmap(np.asarray(m, np.float32), wcs), patch=patch)["ratio"]
+                          for m in maps]))
+
+
 def isotropic_part(ratio: np.ndarray, weight: np.ndarray, shape) -> np.ndarray:
     """The weighted mean of ``ratio`` (rfft2 grid) in |k| annuli, spread back onto the grid."""
     k = radial_k(shape)
@@ -309,12 +319,14 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
     ``passes`` times, each on the maps the previous passes made, table and cut included.
     The modulation acts up to ``ell_max`` (default lmax), tapered (:func:`modulation_taper`).
     With ``guard`` (a smooth field: tsz) a modulation that would leave more power on the Fourier grid
-    axes than both the network maps and the reference have (:func:`fullsky_axis_ratio` up to lmax,
-    ``AXIS_TOLERANCE``) is shrunk towards the identity (alpha and beta - 1 of every pass times the
-    first of ``MODULATION_SHRINK`` that passes, the tables refitted), and dropped (None) when none
-    does. The ratio is reported for
-    source maps too, unguarded: on them it follows the networks' RA-stretched polar blobs, which the
-    modulation brightens where the networks thinned them out (``docs/validation.md``)."""
+    axes than both the network maps and the reference have (the patch statistic R of
+    :func:`patch_axis_ratio`, ``AXIS_TOLERANCE``) is shrunk towards the identity (alpha and beta - 1
+    of every pass times the first of ``MODULATION_SHRINK`` that passes, the tables refitted), and
+    dropped (None) when none does. The full-sky ratio (:func:`fullsky_axis_ratio`), which the CAR
+    projection's RA-stretched polar rows dominate, is reported beside it. Both are reported for
+    source maps too, unguarded: on them the full-sky ratio follows the networks' RA-stretched polar
+    blobs, which the modulation brightens where the networks thinned them out
+    (``docs/validation.md``)."""
     d_ref = [source_contrast_alm(m, shape, wcs, lmax, area_of_rows, flux_cut_mjy) for m in ref_uk]
     cl_ref = pair_spectra(k_ref, d_ref)
     ell_max = lmax if ell_max is None else ell_max
@@ -353,21 +365,20 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
         return rows, current
 
     k_max = band_k_max(lmax, wcs)
-
-    def axis_ratio(maps) -> float:
-        return fullsky_axis_ratio(two_d_power(maps), shape, k_max)
-
-    axis = {"reference": axis_ratio(ref_uk), "network": axis_ratio(net_uk)}
+    full_sky = {"reference": fullsky_axis_ratio(two_d_power(ref_uk), shape, k_max),
+                "network": fullsky_axis_ratio(two_d_power(net_uk), shape, k_max)}
+    axis = {"reference": patch_axis_ratio(ref_uk, wcs), "network": patch_axis_ratio(net_uk, wcs)}
     limit = AXIS_TOLERANCE * max(axis["reference"], axis["network"])
     rows, current = run_passes()
-    axis["modulated"] = axis_ratio(current)
+    full_sky["modulated"] = fullsky_axis_ratio(two_d_power(current), shape, k_max)
+    axis["modulated"] = patch_axis_ratio(current, wcs)
     tried = {1.0: axis["modulated"]}
     scale = 1.0
     if guard and axis["modulated"] > limit:  # shrink it towards the identity until it passes
         scale = 0.0
         for s in MODULATION_SHRINK:
             rows_s, current = run_passes(rows, s)
-            tried[s] = axis_ratio(current)
+            tried[s] = patch_axis_ratio(current, wcs)
             if tried[s] <= limit:
                 rows, scale = rows_s, s
                 break
@@ -375,8 +386,9 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
     if report is not None:
         report["modulation"] = {"ell_max": int(ell_max), "passes": fits, "beta_bound": [0.0, beta_bound],
                                 "factor_bound_per_pass": [1 / MODULATION_BOUND, MODULATION_BOUND],
-                                "axis_power_ratio_to_lmax": axis, "axis_limit": limit, "guarded": guard,
-                                "scale": scale, "axis_ratio_by_scale": {str(k): v for k, v in tried.items()},
+                                "patch_axis_ratio": axis, "axis_limit": limit,
+                                "axis_power_ratio_to_lmax": full_sky, "guarded": guard, "scale": scale,
+                                "patch_axis_ratio_by_scale": {str(k): v for k, v in tried.items()},
                                 "kept": bool(kept)}
     return SourceModulation(*(np.array(rows[k]) for k in ("alpha", "beta", "in", "out"))) if kept else None
 
