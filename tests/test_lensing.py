@@ -55,8 +55,9 @@ def test_ducc0_lensing_equals_pixells_lens_map_curved(sky):
     ref_l, ref_u, ref_p = sky["pixell"]
     assert rel_rms(ref_u, ref_l).min() > 0.05  # the lensing moves the maps by far more than the tolerance
     lensed, unlensed, phi = lens(sky, "ducc0")
-    # float32 output against pixell's float64: agreement to float32 rounding (measured 4e-8 to 9e-8)
-    assert rel_rms(lensed, ref_l).max() < 3e-7
+    # ducc0's single precision against pixell's float64: 1.9e-7 to 2.3e-7 measured (the unlensed
+    # maps and phi, plain float32 syntheses, 4e-8)
+    assert rel_rms(lensed, ref_l).max() < 5e-7
     assert rel_rms(unlensed, ref_u).max() < 3e-7
     assert rel_rms(phi, ref_p).max() < 3e-7
 

@@ -40,14 +40,19 @@ from mmdl.sky.spectra import cmb_spectra, white_alm
 
 # Memory of one lensing call (measured at 0.5', lmax 10000: docs/performance.md, "Lensing (issue 18
 # item 2)"): a fixed part per full-sky pixel (the T, E, B and phi alm and synthesis_general's grid:
-# 9.4 GB measured at 0.5'; 11 B per full-sky pixel, 10.3 GB, leaves a margin) plus bytes per output
-# pixel of the band.
-LENS_FIXED_BYTES = 11.0  # [bytes per full-sky pixel]
-LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 50}  # [bytes per band pixel]
+# pixell 9.4 GB measured at 0.5', 11 B per full-sky pixel leaves a margin; ducc0 in single precision
+# 7.6 GB, 9 B) plus bytes per output pixel of the band (ducc0: positions 16, rotation 4, T 4, Q + iU
+# 8; the optional unlensed maps and phi add 16).
+LENS_FIXED_BYTES = {"pixell": 11.0, "ducc0": 9.0}  # [bytes per full-sky pixel]
+LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 32}  # [bytes per band pixel]
+LENS_OPTIONAL_BYTES = 16  # [bytes per band pixel] of the unlensed T, Q, U and phi, when asked
 # [bytes] for the band part of one call; pixell's gives the bands the maps released before issue 18
-# were made in (1234 rows at 0.5')
-LENS_BUDGET = {"pixell": 4e9, "ducc0": 8e9}
-LENS_EPSILON = {"pixell": 1e-10, "ducc0": 1e-10}  # synthesis_general accuracy (pixell's for float64)
+# were made in (1234 rows at 0.5'); ducc0's 3 calls at 0.5'
+LENS_BUDGET = {"pixell": 4e9, "ducc0": 10e9}
+# synthesis_general accuracy: pixell's for float64; ducc0 runs in single precision (complex64 alm,
+# float32 maps; ducc0 takes epsilon > 1e-6 there), 2.3e-7 rms from double precision in T at 0.5'
+LENS_EPSILON = {"pixell": 1e-10, "ducc0": 2e-6}
+LENS_PRECISION = {"pixell": "double", "ducc0": "single"}
 DEFLECT_ROWS = 256  # rows per deflection sub-band inside a ducc0 lensing band
 
 
@@ -55,24 +60,26 @@ def lens_band_rows(nx: int, backend: str = "ducc0") -> int:
     """Rows lensed per call by ``backend``: ``LENS_BUDGET`` over its bytes per band pixel. Each call
     costs about one full-sky transform at lmax (~100 CPU-s at lmax 10000) beside the rows' own
     work, so fewer, larger bands are faster. At 0.5': pixell 1234 rows (18 calls, its route as the
-    maps released before issue 18 were made), ducc0 3703 rows (6 calls)."""
+    maps released before issue 18 were made), ducc0 7233 rows (3 calls)."""
     return max(1, int(LENS_BUDGET[backend] // (LENS_BYTES_PER_PIXEL[backend] * nx)))
 
 
-def lensing_memory(shape, backend: str = "ducc0") -> float:
+def lensing_memory(shape, backend: str = "ducc0", optional: bool = False) -> float:
     """Peak memory [bytes] of lensing a full sky of ``shape`` (ny, nx) by ``backend`` in its bands
-    (interpreter not included). At 0.5': pixell 14.3 GB (13.4 measured), ducc0 18.3 GB (16.6)."""
+    (interpreter not included), with the unlensed maps and phi when ``optional``. At 0.5': pixell
+    14.3 GB (13.4 measured), ducc0 18.4 GB."""
     ny, nx = shape[-2:]
     band = min(lens_band_rows(nx, backend), ny) * nx
-    return LENS_FIXED_BYTES * ny * nx + band * LENS_BYTES_PER_PIXEL[backend]
+    per_pixel = LENS_BYTES_PER_PIXEL[backend] + (LENS_OPTIONAL_BYTES if optional else 0)
+    return LENS_FIXED_BYTES[backend] * ny * nx + band * per_pixel
 
 
 def lensing_settings(preset, nx: int) -> dict:
     """How ``preset`` lenses the CMB: backend, synthesis accuracy (epsilon), lmax and rows per call
     (the provenance of the lensed maps)."""
     backend = preset.lensing_backend
-    return {"backend": backend, "epsilon": LENS_EPSILON[backend], "lmax": preset.lmax_cmb,
-            "band_rows": lens_band_rows(nx, backend)}
+    return {"backend": backend, "epsilon": LENS_EPSILON[backend], "precision": LENS_PRECISION[backend],
+            "lmax": preset.lmax_cmb, "band_rows": lens_band_rows(nx, backend)}
 
 
 def write_lensed_cmb(real, opts=None) -> None:
@@ -207,16 +214,19 @@ def lens_rows_pixell(phi_alm, teb, lmax: int, shape, wcs, y0: int, y1: int, unle
 def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, rows, unlensed: bool = False, phi: bool = False,
                     epsilon: float = LENS_EPSILON["ducc0"]) -> dict:
     """Rows ``rows`` (sorted indices) lensed with ducc0 directly, as ``pixell.lensing.lens_map_curved``
-    does: the deflection grad phi on the rows (a spin-1 "DERIV1" synthesis), the deflected
-    positions and the polarization rotation (``ducc0.misc.get_deflected_angles``, geodesic), the T
-    (spin 0) and E, B (spin 2) alm evaluated there (``ducc0.sht.synthesis_general``, accuracy
-    ``epsilon``) and Q + iU rotated (``ducc0.misc.lensing_rotate``). The deflection is computed in
-    sub-bands of ``DEFLECT_ROWS`` rows, mirrored rows together (half the cost); the band holds ~50
-    bytes per pixel. Returns what ``lens_rows_pixell`` does, on the rows in the order given."""
+    does, in single precision (the alm as complex64): the deflection grad phi on the rows (a spin-1
+    "DERIV1" synthesis), the deflected positions and the polarization rotation
+    (``ducc0.misc.get_deflected_angles``, geodesic, in float64), the T (spin 0) and E, B (spin 2)
+    alm evaluated there (``ducc0.sht.synthesis_general``, accuracy ``epsilon`` > 1e-6) and Q + iU
+    rotated (``ducc0.misc.lensing_rotate``). The deflection is computed in sub-bands of
+    ``DEFLECT_ROWS`` rows, mirrored rows together (half the cost); the band holds
+    ``LENS_BYTES_PER_PIXEL`` bytes per pixel. Returns what ``lens_rows_pixell`` does, on the rows in
+    the order given."""
     rows = np.asarray(rows)
+    phi_alm, teb = np.asarray(phi_alm, np.complex64), np.asarray(teb, np.complex64)
     nx, n, threads = shape[-1], len(rows), sht_threads()
     npix = n * nx
-    loc, gamma = np.empty((n, nx, 2)), np.empty((n, nx))
+    loc, gamma = np.empty((n, nx, 2)), np.empty((n, nx), np.float32)
     res = {}
     if unlensed:
         res["u"] = np.empty((3, n, nx), np.float32)
@@ -229,7 +239,8 @@ def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, rows, unlensed: bool = 
         rings, step = car_rings(shape, wcs, sub)
         kw = {"lmax": lmax, "nthreads": threads, **rings}
         grad = ducc0.sht.synthesis(alm=phi_alm[None], spin=1, mode="DERIV1", **kw)
-        ptg = ducc0.misc.get_deflected_angles(deflect=grad.T, calc_rotation=True, **rings, nthreads=threads)
+        ptg = ducc0.misc.get_deflected_angles(deflect=grad.T.astype(np.float64), calc_rotation=True, **rings,
+                                              nthreads=threads)
         ptg = ptg.reshape(len(sub), nx, 3)
         loc[at], gamma[at] = ptg[..., :2], ptg[..., 2]
         del grad, ptg
@@ -243,15 +254,16 @@ def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, rows, unlensed: bool = 
     loc, gamma = loc.reshape(npix, 2), gamma.reshape(npix)
     loc[:, 1] %= 2 * np.pi  # ducc0 wants longitudes in [0, 2 pi)
     general = {"lmax": lmax, "loc": loc, "epsilon": epsilon, "nthreads": threads}
-    lensed = np.empty((3, n, nx), np.float32)
     t = ducc0.sht.experimental.synthesis_general(alm=teb[:1], spin=0, **general)
-    lensed[0] = t.reshape(n, nx)[:, ::step]
-    del t
-    qu = np.empty(npix, np.complex128)  # Q + iU, written by ducc0 through a (2, npix) real view
-    ducc0.sht.experimental.synthesis_general(alm=teb[1:], spin=2, map=qu.view(np.float64).reshape(npix, 2).T,
+    qu = np.empty(npix, np.complex64)  # Q + iU, written by ducc0 through a (2, npix) real view
+    ducc0.sht.experimental.synthesis_general(alm=teb[1:], spin=2, map=qu.view(np.float32).reshape(npix, 2).T,
                                              **general)
     del loc
     ducc0.misc.lensing_rotate(qu, gamma, 2, threads)
+    del gamma
+    lensed = np.empty((3, n, nx), np.float32)
+    lensed[0] = t.reshape(n, nx)[:, ::step]
+    del t
     qu = qu.reshape(n, nx)[:, ::step]
     lensed[1], lensed[2] = qu.real, qu.imag
     res["l"] = lensed

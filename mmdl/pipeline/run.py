@@ -115,10 +115,12 @@ def _kappa_identity(source, data) -> str:
 def memory_estimate(preset) -> float:
     """Peak memory of one seed's heaviest task [bytes] for a preset (name, file or ``Preset``), from
     the measured figures (docs/performance.md): ~0.4 GB of interpreter, torch and model, plus the
-    lensing stage of its backend (``cmb.lensing_memory``: the full-sky alm and grid and one band).
-    Paper: 18.7 GB (ducc0), 14.7 GB (pixell; 14.2 measured)."""
+    lensing stage of its backend (``cmb.lensing_memory``: the full-sky alm and grid and one band,
+    and the unlensed maps and phi when the preset asks for them). Paper: 18.8 GB (ducc0), 14.7 GB
+    (pixell; 14.2 measured)."""
     p = preset if isinstance(preset, Preset) else load_preset(preset)
-    return 0.4e9 + lensing_memory(fullsky_geometry(p.res_arcmin)[0], p.lensing_backend)
+    optional = bool({"cmb_unlensed", "phi"} & set(p.optional_products))
+    return 0.4e9 + lensing_memory(fullsky_geometry(p.res_arcmin)[0], p.lensing_backend, optional)
 
 
 class Realization:
