@@ -36,6 +36,8 @@ to_phi = np.zeros(lmax + 1)
 to_phi[1:] = 2 / (ell[1:] * (ell[1:] + 1))
 phi = curvedsky.almxfl(curvedsky.rand_alm(kappa_spectrum("mmdl", lmax), seed=1).astype(np.complex128), to_phi)
 teb = cmb.unlensed_teb(1, lmax)
+if cmb.LENS_PRECISION[cfg["backend"]] == "single":  # the alm as lensed_cmb holds them for this backend
+    phi, teb = phi.astype(np.complex64), teb.astype(np.complex64)
 y0 = shape[0] // 2 - cfg["rows"] // 2  # about the equator: rows and their mirrors, as the pipeline's bands
 del to_phi
 open("/proc/self/clear_refs", "w").write("5")  # resets the peak RSS (VmHWM) to the current RSS

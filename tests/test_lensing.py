@@ -102,6 +102,7 @@ def test_provenance_records_the_backend_and_its_settings(tmp_path):
         assert rec["lensing_backend"] == backend
         lens_rec = rec["lensing"]
         assert lens_rec["backend"] == backend and lens_rec["epsilon"] == LENS_EPSILON[backend]
+        assert lens_rec["precision"] == {"ducc0": "single", "pixell": "double"}[backend]
         assert lens_rec["lmax"] == real.preset.lmax_cmb == 312
         assert lens_rec["band_rows"] >= real.shape[0]  # a 16' sky is lensed in one call
         assert set(lens_rec["versions"]) == {"ducc0", "pixell"}

@@ -162,6 +162,8 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
     to_phi[1:] = 2.0 / (ell[1:] * (ell[1:] + 1))
     phi_alm = curvedsky.almxfl(np.asarray(kappa_alm, np.complex128), to_phi)
     teb = unlensed_teb(seed, lmax, spectra)
+    if LENS_PRECISION[backend] == "single":  # one copy of the alm, not a double one beside it
+        phi_alm, teb = phi_alm.astype(np.complex64), teb.astype(np.complex64)
     y0, y1 = rows if rows is not None else (0, shape[-2])
     if out is None:
         out = np.zeros((3, y1 - y0, shape[-1]), np.float32)
