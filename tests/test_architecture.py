@@ -20,7 +20,8 @@ LAYERS = {
     "mmdl.store": 3, "mmdl.catalog": 3, "mmdl.readers": 3, "mmdl.convert": 3, "mmdl.cutouts": 3,
     "mmdl.interchange": 3, "mmdl.s10_layout": 3, "mmdl.beams": 3, "mmdl.pysm": 3,
     "mmdl.mock": 4, "mmdl.pipeline": 4, "mmdl.bulk": 4, "mmdl.train": 4, "mmdl.simulation": 4,
-    "mmdl.stats": 5, "mmdl.report": 5,
+    "mmdl.stats": 4,
+    "mmdl.report": 5,
     "mmdl.cli": 6,
 }
 NO_TORCH = ("mmdl.products", "mmdl.sky", "mmdl.geometry", "mmdl.store", "mmdl.catalog", "mmdl.readers",
@@ -126,6 +127,14 @@ def test_pipeline_never_imports_training_mock_statistics_report_or_bulk_jobs():
         bad = [d for d in closure(m)
                if in_(d, "mmdl.train", "mmdl.mock", "mmdl.stats", "mmdl.report", "mmdl.bulk")]
         assert not bad, f"{m} reaches {bad}"
+
+
+def test_statistics_use_only_the_data_layers():
+    """``stats`` sits in layer 4 beside training (whose calibration uses its grid-axis statistic) but
+    reads products only: it imports layers 1 and 3, never the pipeline, training or the mock."""
+    for m in (m for m in MODULES if in_(m, "mmdl.stats")):
+        bad = [d for d in GRAPH[m] if d in MODULES and layer(d) in (2, 4) and not in_(d, "mmdl.stats")]
+        assert not bad, f"{m} imports {bad}"
 
 
 def test_nothing_imports_the_cli():

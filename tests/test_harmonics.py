@@ -53,7 +53,7 @@ def test_banded_analysis_of_empty_bands():
 
 
 @pytest.mark.parametrize("spin", [0, 2])
-@pytest.mark.parametrize("rows", [(0, 720), (100, 130)])  # the Legendre path and the banded one
+@pytest.mark.parametrize("rows", [(0, 720), (100, 460), (100, 130)])  # Legendre (all, some rows), banded
 def test_car_row_synthesis_equals_pixells_whole_map(spin, rows):
     shape, wcs = fullsky_geometry(15.0)
     alm = _alm(2 if spin else 1).astype(np.complex64)
@@ -61,7 +61,18 @@ def test_car_row_synthesis_equals_pixells_whole_map(spin, rows):
     synth = H.car_row_synthesis(alm, LMAX, shape, wcs, spin=spin, rows=rows)
     for y0 in range(rows[0], rows[1], 97):
         y1 = min(y0 + 97, rows[1])
-        assert _rel(synth(y0, y1), want[:, y0:y1]) < 1e-5
+        got = synth(y0, y1)
+        assert got.dtype == np.float32 and _rel(got, want[:, y0:y1]) < 1e-5
+
+
+def test_a_map_narrower_than_the_sky_is_synthesised_by_pixell_and_refused_by_the_analysis():
+    shape, wcs = enmap.geometry(np.radians([[-20, 40], [20, 0]]), res=np.radians(0.25))  # 40 deg of RA
+    alm = _alm(1, 200).astype(np.complex64)
+    want = np.asarray(curvedsky.alm2map(alm[0], enmap.zeros(shape, wcs)))
+    got = H.car_row_synthesis(alm, 200, shape, wcs)(0, shape[0])[0]
+    assert _rel(got, want) < 1e-5
+    with pytest.raises(ValueError, match="span 360 deg"):
+        H.car_map2alm_bands(lambda a, b: np.zeros((1, b - a, shape[1])), shape, wcs, 200)
 
 
 @pytest.mark.parametrize("spin", [0, 2])

@@ -159,7 +159,7 @@ def test_gaussian_kappa_of_a_reference_preset_has_the_clkk_sim_spectrum(ref_run)
         assert abs(ratio - 1) < 4 * np.sqrt(2 / w.sum()), (lo, hi, ratio)
 
 
-def test_gaussian_kappa_by_bands_of_rows_equals_one_whole_map_synthesis(monkeypatch):
+def test_gaussian_kappa_written_in_bands_of_rows_equals_one_whole_map_synthesis(monkeypatch):
     shape, wcs = fullsky_geometry(16.0)  # 675 rows: bands of 100 and a last one of 75
     monkeypatch.setattr(kappa_stage, "KAPPA_BAND_ROWS", 100)
     banded = kappa_stage.gaussian_kappa(7, shape, wcs, 300)

@@ -17,7 +17,7 @@ import healpy as hp
 import numpy as np
 from pixell import curvedsky, enmap
 
-from mmdl.geometry.car import col_ra, row_dec
+from mmdl.geometry.car import col_ra, is_fullsky, row_dec
 
 BAND_ROWS = 540  # rows per analysis/synthesis band
 LEGENDRE_ROWS_PER_L = 0.5  # syntheses of at least this many rows per multipole share one Legendre transform
@@ -57,7 +57,8 @@ def _phi_rings(rings: dict) -> dict:
 
 def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int = BAND_ROWS) -> np.ndarray:
     """alm (ncomp, nalm) complex64 of a full-sky Fejer1 CAR map read band by band (single precision,
-    as the float32 products; like pixell's ``map2alm`` of a float32 map).
+    as the float32 products; like pixell's ``map2alm`` of a float32 map). Refuses a geometry whose
+    rows do not span 360 deg.
 
     read_rows(y0, y1) -> (ncomp, y1 - y0, nx). The alm is the adjoint synthesis weighted by the
     Fejer1 quadrature weights (pixell's ``map2alm``). Each band's rows are Fourier transformed along
@@ -67,6 +68,9 @@ def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int
     as fast as pixell's whole-map transform, holding one band of the map.
     """
     ny, nx = shape[-2:]
+    if not is_fullsky(shape, wcs):
+        raise ValueError(f"the banded analysis needs rows that span 360 deg; {nx} pixels of "
+                         f"{abs(wcs.wcs.cdelt[0])} deg do not")
     weights = (ducc0.sht.experimental.get_gridweights("F1", ny) / nx).astype(np.float32)
     leg, empty = None, True
     for y0 in range(0, ny, band):
@@ -86,35 +90,41 @@ def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int
                                           theta_interpol=True)
 
 
-def car_legendre(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0) -> np.ndarray:
-    """Legendre coefficients (ncomp, ny, lmax + 1) of every row of the full-sky CAR map of ``alm``
-    (ncomp, nalm), through an equidistant intermediate grid of about lmax rings (``ducc0``
-    ``alm2leg`` with ``theta_interpol``): :func:`legendre_rows` makes any band of rows from them."""
-    theta = np.pi / 2 - row_dec(shape, wcs)
-    return ducc0.sht.experimental.alm2leg(alm=np.ascontiguousarray(alm), lmax=lmax, theta=theta, spin=spin,
-                                          nthreads=sht_threads(), theta_interpol=True)
+def car_legendre(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0, rows=None) -> np.ndarray:
+    """Legendre coefficients (ncomp, y1 - y0, lmax + 1) complex64 of rows ``rows`` (y0, y1; default
+    all) of the CAR map of ``alm`` (ncomp, nalm; single precision, as the float32 products) on
+    rings that span 360 deg, through an equidistant intermediate grid of about lmax rings (``ducc0``
+    ``alm2leg`` with ``theta_interpol``; 1.7 GB per component for a full 0.5' sky at lmax 10000):
+    :func:`legendre_rows` makes any band of those rows from them."""
+    y0, y1 = rows if rows is not None else (0, shape[-2])
+    theta = np.pi / 2 - row_dec(shape, wcs, np.arange(y0, y1))
+    return ducc0.sht.experimental.alm2leg(alm=np.ascontiguousarray(alm, np.complex64), lmax=lmax, theta=theta,
+                                          spin=spin, nthreads=sht_threads(), theta_interpol=True)
 
 
-def legendre_rows(leg: np.ndarray, shape, wcs, y0: int, y1: int) -> np.ndarray:
-    """Rows [y0, y1) (ncomp, y1 - y0, nx) of the CAR map whose row Legendre coefficients are ``leg``
-    (:func:`car_legendre`), by Fourier transforms along RA (``ducc0`` ``leg2map``)."""
+def legendre_rows(leg: np.ndarray, shape, wcs, y0: int, y1: int, first: int = 0) -> np.ndarray:
+    """Rows [y0, y1) (ncomp, y1 - y0, nx) float32 of the CAR map whose Legendre coefficients of the
+    rows from ``first`` on are ``leg`` (:func:`car_legendre`), by Fourier transforms along RA
+    (``ducc0`` ``leg2map``)."""
     rings, step = car_rings(shape, wcs, np.arange(y0, y1))
-    out = ducc0.sht.experimental.leg2map(leg=np.ascontiguousarray(leg[:, y0:y1]), nthreads=sht_threads(),
-                                         **_phi_rings(rings))
+    out = ducc0.sht.experimental.leg2map(leg=np.ascontiguousarray(leg[:, y0 - first:y1 - first]),
+                                         nthreads=sht_threads(), **_phi_rings(rings))
     return out.reshape(leg.shape[0], y1 - y0, shape[-1])[..., ::step]
 
 
 def car_row_synthesis(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0, rows=None):
-    """A function (y0, y1) -> rows [y0, y1) (ncomp, y1 - y0, nx) of the CAR map of ``alm`` (ncomp,
-    nalm), for a caller that asks for the rows ``rows`` (y0, y1; default all) band by band. Many rows
-    (at least ``LEGENDRE_ROWS_PER_L`` x lmax) share one transform of every row's Legendre
-    coefficients (:func:`car_legendre`, about half the cost of transforming each row); a few are
-    synthesised band by band (:func:`synthesize_car_rows`). The two agree to float32 rounding."""
+    """A function (y0, y1) -> rows [y0, y1) (ncomp, y1 - y0, nx) float32 of the CAR map of ``alm``
+    (ncomp, nalm), for a caller that asks for rows within ``rows`` (y0, y1; default all) band by
+    band. On a geometry whose rows span 360 deg, many rows (at least ``LEGENDRE_ROWS_PER_L`` x lmax)
+    share one transform of their Legendre coefficients (:func:`car_legendre`; a full 0.5' sky in
+    about a quarter of the time of row bands); a few rows, or a map narrower than the sky, are
+    synthesised band by band by pixell (:func:`synthesize_car_rows`). The two agree to float32
+    rounding."""
     lo, hi = rows if rows is not None else (0, shape[-2])
-    if hi - lo < LEGENDRE_ROWS_PER_L * lmax:
-        return lambda y0, y1: synthesize_car_rows(alm, lmax, shape, wcs, y0, y1, spin)
-    leg = car_legendre(alm, lmax, shape, wcs, spin)
-    return lambda y0, y1: legendre_rows(leg, shape, wcs, y0, y1)
+    if hi - lo < LEGENDRE_ROWS_PER_L * lmax or not is_fullsky(shape, wcs):
+        return lambda y0, y1: synthesize_car_rows(alm, lmax, shape, wcs, y0, y1, spin).astype(np.float32)
+    leg = car_legendre(alm, lmax, shape, wcs, spin, rows=(lo, hi))
+    return lambda y0, y1: legendre_rows(leg, shape, wcs, y0, y1, first=lo)
 
 
 def car_alm(m, shape, wcs, lmax: int) -> np.ndarray:
@@ -182,12 +192,13 @@ def synthesize_healpix_block(alm: np.ndarray, lmax: int, nside: int, p0: int, p1
 
 
 def healpix_legendre(alm: np.ndarray, lmax: int, nside: int, spin: int = 0) -> np.ndarray:
-    """Legendre coefficients (ncomp, 4 nside - 1, lmax + 1) of every ring of the RING HEALPix map of
-    ``alm`` (ncomp, nalm), through an equidistant intermediate grid of about lmax rings (``ducc0``
-    ``alm2leg`` with ``theta_interpol``; 2.6 GB per component at nside 8192, lmax 10000)."""
+    """Legendre coefficients (ncomp, 4 nside - 1, lmax + 1) complex64 of every ring of the RING HEALPix
+    map of ``alm`` (ncomp, nalm; single precision), through an equidistant intermediate grid of about
+    lmax rings (``ducc0`` ``alm2leg`` with ``theta_interpol``; 2.6 GB per component at nside 8192,
+    lmax 10000)."""
     theta = healpix_rings(nside)[0]
-    return ducc0.sht.experimental.alm2leg(alm=np.ascontiguousarray(alm), lmax=lmax, theta=theta, spin=spin,
-                                          nthreads=sht_threads(), theta_interpol=True)
+    return ducc0.sht.experimental.alm2leg(alm=np.ascontiguousarray(alm, np.complex64), lmax=lmax, theta=theta,
+                                          spin=spin, nthreads=sht_threads(), theta_interpol=True)
 
 
 def legendre_pixels(leg: np.ndarray, nside: int, p0: int, p1: int) -> np.ndarray:

@@ -38,48 +38,53 @@ from mmdl.pipeline.corrections import corrected_kappa_alm
 from mmdl.pipeline.seeds import rng_for
 from mmdl.sky.spectra import cmb_spectra, white_alm
 
-# Memory of one lensing call (measured at 0.5', lmax 10000: docs/performance.md, "Lensing (issue 18
-# item 2)"): a fixed part per full-sky pixel (the T, E, B and phi alm and synthesis_general's grid:
-# pixell 9.4 GB measured at 0.5', 11 B per full-sky pixel leaves a margin; ducc0 in single precision
-# 7.6 GB, 9 B) plus bytes per output pixel of the band (ducc0: positions 16, rotation 4, T 4, Q + iU
-# 8; the optional unlensed maps and phi add 16).
-LENS_FIXED_BYTES = {"pixell": 11.0, "ducc0": 9.0}  # [bytes per full-sky pixel]
-LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 32}  # [bytes per band pixel]
+# Memory of one lensing call (measured at 0.5', lmax 10000: docs/performance.md, "Lensing"): a fixed
+# part per full-sky pixel (the T, E, B and phi alm and synthesis_general's grid: pixell 9.4 GB
+# measured at 0.5', 11 B per full-sky pixel leaves a margin; ducc0 in single precision 1.6 GB of
+# alm and 5.8 GB of grid, 8.5 B) plus bytes per output pixel of the band (ducc0: positions 16,
+# rotation 4, T 4, Q + iU 8 and ducc0's own point sort, 39.5 measured; the optional unlensed maps
+# and phi add 16).
+LENS_FIXED_BYTES = {"pixell": 11.0, "ducc0": 8.5}  # [bytes per full-sky pixel]
+LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 40}  # [bytes per band pixel]
 LENS_OPTIONAL_BYTES = 16  # [bytes per band pixel] of the unlensed T, Q, U and phi, when asked
 # [bytes] for the band part of one call; pixell's gives the bands the maps released before issue 18
-# were made in (1234 rows at 0.5'); ducc0's 3 calls at 0.5'
-LENS_BUDGET = {"pixell": 4e9, "ducc0": 10e9}
+# were made in (1234 rows at 0.5'); ducc0's 3 calls at 0.5' (5 with the optional maps)
+LENS_BUDGET = {"pixell": 4e9, "ducc0": 12.5e9}
 # synthesis_general accuracy: pixell's for float64; ducc0 runs in single precision (complex64 alm,
 # float32 maps; ducc0 takes epsilon > 1e-6 there), 2.3e-7 rms from double precision in T at 0.5'
 LENS_EPSILON = {"pixell": 1e-10, "ducc0": 2e-6}
 LENS_PRECISION = {"pixell": "double", "ducc0": "single"}
+LENS_OPTIONAL = ("cmb_unlensed", "phi")  # optional products made inside the lensing calls
 DEFLECT_ROWS = 256  # rows per deflection sub-band inside a ducc0 lensing band
 
 
-def lens_band_rows(nx: int, backend: str = "ducc0") -> int:
-    """Rows lensed per call by ``backend``: ``LENS_BUDGET`` over its bytes per band pixel. Each call
-    costs about one full-sky transform at lmax (~100 CPU-s at lmax 10000) beside the rows' own
-    work, so fewer, larger bands are faster. At 0.5': pixell 1234 rows (18 calls, its route as the
-    maps released before issue 18 were made), ducc0 7233 rows (3 calls)."""
-    return max(1, int(LENS_BUDGET[backend] // (LENS_BYTES_PER_PIXEL[backend] * nx)))
+def lens_band_rows(nx: int, backend: str = "ducc0", optional: bool = False) -> int:
+    """Rows lensed per call by ``backend``: ``LENS_BUDGET`` over its bytes per band pixel (with the
+    unlensed maps and phi when ``optional``). Each call costs about one full-sky transform at lmax
+    (~100 CPU-s at lmax 10000) beside the rows' own work, so fewer, larger bands are faster. At
+    0.5': pixell 1234 rows (18 calls, its route as the maps released before issue 18 were made),
+    ducc0 7233 rows (3 calls; 5166 rows, 5 calls, with the optional maps)."""
+    per_pixel = LENS_BYTES_PER_PIXEL[backend] + (LENS_OPTIONAL_BYTES if optional else 0)
+    return max(1, int(LENS_BUDGET[backend] // (per_pixel * nx)))
 
 
 def lensing_memory(shape, backend: str = "ducc0", optional: bool = False) -> float:
     """Peak memory [bytes] of lensing a full sky of ``shape`` (ny, nx) by ``backend`` in its bands
     (interpreter not included), with the unlensed maps and phi when ``optional``. At 0.5': pixell
-    14.3 GB (13.4 measured), ducc0 18.4 GB."""
+    14.3 GB (13.4 measured), ducc0 20.4 GB (19.9 measured, with the interpreter)."""
     ny, nx = shape[-2:]
-    band = min(lens_band_rows(nx, backend), ny) * nx
+    band = min(lens_band_rows(nx, backend, optional), ny) * nx
     per_pixel = LENS_BYTES_PER_PIXEL[backend] + (LENS_OPTIONAL_BYTES if optional else 0)
     return LENS_FIXED_BYTES[backend] * ny * nx + band * per_pixel
 
 
 def lensing_settings(preset, nx: int) -> dict:
-    """How ``preset`` lenses the CMB: backend, synthesis accuracy (epsilon), lmax and rows per call
-    (the provenance of the lensed maps)."""
+    """How ``preset`` lenses the CMB: backend, synthesis accuracy (epsilon) and precision, lmax and
+    rows per call (the provenance of the lensed maps)."""
     backend = preset.lensing_backend
+    optional = bool(set(LENS_OPTIONAL) & set(preset.optional_products))
     return {"backend": backend, "epsilon": LENS_EPSILON[backend], "precision": LENS_PRECISION[backend],
-            "lmax": preset.lmax_cmb, "band_rows": lens_band_rows(nx, backend)}
+            "lmax": preset.lmax_cmb, "band_rows": lens_band_rows(nx, backend, optional)}
 
 
 def write_lensed_cmb(real, opts=None) -> None:

@@ -12,8 +12,8 @@
 Digests are computed once per process for each file (keyed by path, size and modification time).
 
 ``portable_preset_record(real)`` (the products' ``preset`` attribute) carries, under ``lensing``,
-how the lensed CMB was made (``lensing_record``): the backend, its accuracy (epsilon), lmax, rows
-per lensing call, and the versions of the libraries that did it.
+how the lensed CMB was made (``lensing_record``): the backend, its accuracy (epsilon) and
+precision, lmax, rows per lensing call, and the versions of the libraries that did it.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def inputs_record(real) -> dict:
 
 
 def lensing_record(real) -> dict:
-    """{"backend", "epsilon", "lmax", "band_rows", "versions"} of the lensing of realization ``real``
+    """{"backend", "epsilon", "precision", "lmax", "band_rows", "versions"} of the lensing of ``real``
     (``mmdl.pipeline.cmb.lensing_settings``; versions of ducc0, which both backends run on, and pixell)."""
     return lensing_settings(real.preset, real.shape[1]) | {
         "versions": {"ducc0": ducc0.__version__, "pixell": pixell.__version__}}

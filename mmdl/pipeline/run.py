@@ -43,7 +43,7 @@ from mmdl.catalog import commit, record_path
 from mmdl.geometry import fullsky_geometry, patch_selection, tiling_for
 from mmdl.geometry.tiles import column_layout
 from mmdl.pipeline.bands import assemble_raw, check_tile_extraction, infer_bands, run_band, todo_bands
-from mmdl.pipeline.cmb import lensing_memory, write_lensed_cmb
+from mmdl.pipeline.cmb import LENS_OPTIONAL, lensing_memory, write_lensed_cmb
 from mmdl.pipeline.corrections import correct_maps
 from mmdl.pipeline.kappa import read_kappa, write_kappa
 from mmdl.pipeline.lease import DEFAULT_TIMEOUT, fs_now, held
@@ -116,10 +116,10 @@ def memory_estimate(preset) -> float:
     """Peak memory of one seed's heaviest task [bytes] for a preset (name, file or ``Preset``), from
     the measured figures (docs/performance.md): ~0.4 GB of interpreter, torch and model, plus the
     lensing stage of its backend (``cmb.lensing_memory``: the full-sky alm and grid and one band,
-    and the unlensed maps and phi when the preset asks for them). Paper: 18.8 GB (ducc0), 14.7 GB
-    (pixell; 14.2 measured)."""
+    and the unlensed maps and phi when the preset asks for them). Paper: 20.8 GB (ducc0; 19.9
+    measured), 14.7 GB (pixell; 14.2 measured)."""
     p = preset if isinstance(preset, Preset) else load_preset(preset)
-    optional = bool({"cmb_unlensed", "phi"} & set(p.optional_products))
+    optional = bool(set(LENS_OPTIONAL) & set(p.optional_products))
     return 0.4e9 + lensing_memory(fullsky_geometry(p.res_arcmin)[0], p.lensing_backend, optional)
 
 

@@ -376,11 +376,14 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
     scale = 1.0
     if guard and axis["modulated"] > limit:  # shrink it towards the identity until it passes
         scale = 0.0
+        axis["unshrunk"], full_sky["unshrunk"] = axis["modulated"], full_sky["modulated"]
         for s in MODULATION_SHRINK:
-            rows_s, current = run_passes(rows, s)
-            tried[s] = patch_axis_ratio(current, wcs)
+            rows_s, shrunk = run_passes(rows, s)
+            tried[s] = patch_axis_ratio(shrunk, wcs)
             if tried[s] <= limit:
                 rows, scale = rows_s, s
+                axis["modulated"] = tried[s]
+                full_sky["modulated"] = fullsky_axis_ratio(two_d_power(shrunk), shape, k_max)
                 break
     kept = scale > 0
     if report is not None:
