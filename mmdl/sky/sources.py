@@ -45,7 +45,8 @@ def map_fluxes(flux: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) ->
     flux = np.asarray(flux, np.float64)
     out = np.interp(flux, table_in, table_out)
     low, high = flux < table_in[0], flux > table_in[-1]
-    out[low] = flux[low] * (table_out[0] / table_in[0])
+    if table_in[0] > 0:  # a table starting at 0 has no fluxes below it but zeros and negatives
+        out[low] = flux[low] * (table_out[0] / table_in[0])
     out[high] = flux[high] * (table_out[-1] / table_in[-1])
     out[flux <= 0] = 0.0
     return out
