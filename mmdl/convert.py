@@ -372,16 +372,18 @@ class Conversion:
         return cached_alm(self.root, self.release, self.seed, self.component, self.source, self.stokes,
                           self.frequency, self.lmax, self.geometry.coordsys)
 
-    def rows(self, a: int, b: int) -> np.ndarray:
+    def rows(self, a: int, b: int, alm_info=None) -> np.ndarray:
         """Target rows [a, b) (CAR, (b - a, nx)) or pixels [a, b) in the target ordering (HEALPix),
-        float32. A NEST block is computed on the RING range its pixels span."""
+        float32; ``alm_info`` is ``alm()`` (one dask task shared by a lazy map's blocks,
+        ``mmdl.readers.converted``), computed here if not given. A NEST block is computed on the
+        RING range its pixels span."""
         if self.target == "healpix" and self.geometry.ordering == "NEST":
             ring = hp.nest2ring(self.geometry.nside, np.arange(a, b))
             p0, p1 = int(ring.min()), int(ring.max()) + 1
-            return self.ring_rows(p0, p1)[ring - p0]
-        return self.ring_rows(a, b)
+            return self.ring_rows(p0, p1, alm_info)[ring - p0]
+        return self.ring_rows(a, b, alm_info)
 
-    def ring_rows(self, a: int, b: int) -> np.ndarray:
+    def ring_rows(self, a: int, b: int, alm_info=None) -> np.ndarray:
         """Like ``rows``, but HEALPix pixels [a, b) in RING order whatever the target's ordering."""
         tgeom = self.geometry
         if self.method == "sum":
@@ -390,7 +392,7 @@ class Conversion:
                 total = total + part.ring_rows(a, b)
             return total
         if self.method == "harmonic":
-            alm, lmax, spin = self.alm()
+            alm, lmax, spin = alm_info if alm_info is not None else self.alm()
             index = {"Q": 0, "U": 1}.get(self.stokes, 0) if spin else 0
             if self.target == "healpix":
                 maps = synthesize_healpix_block(alm, lmax, tgeom.nside, a, b, spin)
