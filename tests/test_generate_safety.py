@@ -46,12 +46,6 @@ def _args(tiny, root, seed, *extra):
             "--seed", str(seed), *extra]
 
 
-def _start(tiny, root, seed):
-    """``mmdl generate --seed N`` in a subprocess."""
-    return subprocess.Popen([sys.executable, "-m", "mmdl.cli", *_args(tiny, root, seed)], cwd=REPO,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
 # ``mmdl generate`` whose store writer, after its first product is written into the staging group,
 # touches argv[1] and sleeps: a kill then lands inside the products stage, not at a polled moment
 _HELD_WRITER = """
@@ -73,10 +67,12 @@ sys.exit(main(sys.argv[2:]))
 """
 
 
-def _start_held(tiny, root, seed, marker):
-    """``mmdl generate --seed N`` in a subprocess that stops inside its first product write."""
-    return subprocess.Popen([sys.executable, "-c", _HELD_WRITER, str(marker), *_args(tiny, root, seed)],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def _start(tiny, root, seed, held=None):
+    """``mmdl generate --seed N`` in a subprocess; with ``held`` (a marker path), one that stops
+    inside its first product write (``_HELD_WRITER``)."""
+    run = ["-m", "mmdl.cli"] if held is None else ["-c", _HELD_WRITER, str(held)]
+    return subprocess.Popen([sys.executable, *run, *_args(tiny, root, seed)], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def _wait_for(condition, proc, what, timeout=120):
@@ -124,7 +120,7 @@ def test_a_second_run_of_a_held_seed_names_the_holder_or_waits(tiny, tmp_path, c
 
 def test_a_killed_run_leaves_staging_that_the_next_run_removes_then_resumes(tiny, tmp_path, capsys):
     marker = tmp_path / "held"
-    proc = _start_held(tiny, tmp_path, 6, marker)
+    proc = _start(tiny, tmp_path, 6, held=marker)
     staging = tmp_path / "store" / STAGING
     try:  # SIGKILL while the products are being written into the staging group
         _wait_for(marker.is_file, proc, "it wrote its first product")

@@ -11,9 +11,9 @@ from scipy.stats import wasserstein_distance
 from torch import nn
 
 from mmdl import nets
-from mmdl.geometry import fullsky_geometry
+from mmdl.geometry import fullsky_geometry, row_pixel_area
 from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d
-from mmdl.sky import theory_spectra
+from mmdl.sky import mjy_to_uk, theory_spectra
 from mmdl.sky.sources import map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train import calibrate
@@ -457,40 +457,52 @@ def test_kappa_mixing_gains_are_bounded():
     assert np.all(auto[2:] < ref[2][2:])
 
 
+def _source_geometry():
+    """(shape, wcs, lmax, area(a, b)) of the clustered-source skies: full sky at 20', lmax 120; area
+    gives the pixel solid angle [sr] of rows [a, b) as a column."""
+    shape, wcs = fullsky_geometry(20.0)
+    area_map = row_pixel_area(shape, wcs)[:, None]
+    return shape, wcs, 120, lambda a, b: area_map[a:b]
+
+
+_SOURCE_GEOMETRY = _source_geometry()
+
+
+def _clustered_sources(seed, kappa_bias, excess, stripe=0.0):
+    """A kappa map k (unit rms) and a source map [uK_CMB at 148 GHz] on ``_SOURCE_GEOMETRY``: sources
+    lit per pixel with probability 0.3 x (pixel area / largest) x exp(kappa_bias k + excess g +
+    stripe cos(2 pi column / 6)), g an independent unit-rms field (an isotropic sky on CAR but for the
+    stripes, constant in dec); fluxes 0.2 (1 + Pareto(4)) mJy."""
+    shape, wcs, lmax, area = _SOURCE_GEOMETRY
+    ell = np.arange(lmax + 1.0)
+    cl = np.r_[0.0, 0.0, 1.0 / (ell[2:] + 10.0) ** 2]
+
+    def field(s):
+        m = np.asarray(curvedsky.alm2map(curvedsky.rand_alm(cl, lmax=lmax, seed=s), enmap.zeros(shape, wcs)))
+        return m / m.std()
+
+    rng = np.random.default_rng(seed)
+    k = field(seed)
+    area_map = area(0, shape[0])
+    stripes = np.cos(2 * np.pi * np.arange(shape[1]) / 6)[None, :]
+    density = 0.3 * area_map / area_map.max() * np.exp(kappa_bias * k + excess * field(seed + 5000)
+                                                       + stripe * stripes)
+    lit = rng.uniform(size=shape) < np.minimum(density, 1.0)
+    mjy = np.where(lit, 0.2 * (1 + rng.pareto(4.0, shape)), 0.0)
+    return k.astype(np.float32), mjy_to_uk(mjy, 148, area_map).astype(np.float32)
+
+
 def test_source_modulation_restores_the_contrast_spectrum_and_r_of_clustered_sources():
     """Reference: sources whose density follows exp(b kappa); network: the same kind of sources with
     an excess large-scale density field and no kappa correlation. The fitted modulation, applied
     to the network skies, gives their contrast the reference's auto spectrum and correlation
     with kappa (on average over the skies it was fitted to: a fit cannot know one sky's own large-scale
     fluctuation), and leaves the zero pixels and signs alone."""
-    from mmdl.geometry import row_pixel_area
     from mmdl.geometry.harmonics import car_alm
     from mmdl.pipeline.corrections import apply_source_modulation, source_contrast_alm
-    from mmdl.sky import mjy_to_uk
 
-    shape, wcs = fullsky_geometry(20.0)
-    lmax = 120
-    area_map = row_pixel_area(shape, wcs)[:, None]
-
-    def area(a, b):
-        return area_map[a:b]
-
-    ell = np.arange(lmax + 1.0)
-    cl = np.r_[0.0, 0.0, 1.0 / (ell[2:] + 10.0) ** 2]
-
-    def field(seed, rms):
-        alm = curvedsky.rand_alm(cl, lmax=lmax, seed=seed)
-        m = np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs)))
-        return rms * m / m.std()
-
-    def sky(seed, kappa_bias, excess):
-        rng = np.random.default_rng(seed)
-        k = field(seed, 1.0)
-        # sources per pixel in proportion to its area (an isotropic sky on CAR); below 1 nearly everywhere
-        density = 0.3 * area_map / area_map.max() * np.exp(kappa_bias * k + field(seed + 5000, excess))
-        lit = rng.uniform(size=shape) < np.minimum(density, 1.0)
-        mjy = np.where(lit, 0.2 * (1 + rng.pareto(4.0, shape)), 0.0)
-        return k.astype(np.float32), mjy_to_uk(mjy, 148, area_map).astype(np.float32)
+    shape, wcs, lmax, area = _SOURCE_GEOMETRY
+    sky = _clustered_sources
 
     def stats(k, s):
         kalm, dalm = car_alm(k, shape, wcs, lmax), source_contrast_alm(s, shape, wcs, lmax, area, 1e9)
@@ -534,35 +546,14 @@ def test_a_guarded_modulation_that_adds_grid_axis_power_is_shrunk_until_it_passe
     guard's grid-axis limit (the patch statistic R). The guard keeps a shrunk modulation, which
     applied by the pipeline leaves at most the limit and still moves the contrast toward the
     reference's."""
-    from mmdl.geometry import row_pixel_area
     from mmdl.geometry.harmonics import car_alm
     from mmdl.pipeline.corrections import apply_source_modulation, source_contrast_alm
-    from mmdl.sky import mjy_to_uk
 
-    shape, wcs = fullsky_geometry(20.0)
-    lmax = 120
-    area_map = row_pixel_area(shape, wcs)[:, None]
-
-    def area(a, b):
-        return area_map[a:b]
-
-    ell = np.arange(lmax + 1.0)
-    cl = np.r_[0.0, 0.0, 1.0 / (ell[2:] + 10.0) ** 2]
-    stripes = np.cos(2 * np.pi * np.arange(shape[1]) / 6)[None, :]
-
-    def field(seed):
-        alm = curvedsky.rand_alm(cl, lmax=lmax, seed=seed)
-        m = np.asarray(curvedsky.alm2map(alm, enmap.zeros(shape, wcs)))
-        return m / m.std()
+    shape, wcs, lmax, area = _SOURCE_GEOMETRY
 
     def sky(seed, kappa_bias, excess, stripe):
-        rng = np.random.default_rng(seed)
-        k = field(seed)
-        density = 0.3 * area_map / area_map.max() * np.exp(kappa_bias * k + excess * field(seed + 5000)
-                                                           + stripe * stripes)
-        lit = rng.uniform(size=shape) < np.minimum(density, 1.0)
-        mjy = np.where(lit, 0.2 * (1 + rng.pareto(4.0, shape)), 0.0)
-        return car_alm(k, shape, wcs, lmax), mjy_to_uk(mjy, 148, area_map).astype(np.float32)
+        k, sources = _clustered_sources(seed, kappa_bias, excess, stripe)
+        return car_alm(k, shape, wcs, lmax), sources
 
     nets_ = [sky(s, 0.0, 0.1, 0.6) for s in range(3)]
     refs = [sky(100 + s, 0.4, 0.4, 0.0) for s in range(3)]

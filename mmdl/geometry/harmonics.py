@@ -141,15 +141,20 @@ def synthesize_car_rows(alm: np.ndarray, lmax: int, shape, wcs, y0: int, y1: int
     return np.asarray(band)
 
 
+def row_bands(ny: int, rows=None, band: int = BAND_ROWS) -> list[tuple[int, int]]:
+    """The (y0, y1) bands of ``band`` rows of a ``ny``-row map that meet rows ``rows`` (y0, y1;
+    default all)."""
+    lo, hi = rows if rows is not None else (0, ny)
+    return [(y0, min(y0 + band, ny)) for y0 in range(0, ny, band) if min(y0 + band, ny) > lo and y0 < hi]
+
+
 def synthesize_into(alm: np.ndarray, lmax: int, shape, wcs, out=None, base=None, rows=None) -> np.ndarray:
     """The CAR map (ny, nx) of ``alm`` (nalm,), plus ``base`` rows when given, written band by band
     into ``out`` (default: a new float32 array; may be ``base`` itself). ``rows`` (y0, y1): only
     the bands that meet those rows are synthesised (equal to the whole map's rows to float32
     rounding, :func:`car_row_synthesis`); the other rows of ``out`` are left as they are."""
     out = np.empty(shape, np.float32) if out is None else out
-    lo, hi = rows if rows is not None else (0, shape[0])
-    bands = [(y0, min(y0 + BAND_ROWS, shape[0])) for y0 in range(0, shape[0], BAND_ROWS)]
-    bands = [(y0, y1) for y0, y1 in bands if y1 > lo and y0 < hi]
+    bands = row_bands(shape[0], rows)
     if not bands:
         return out
     synthesize = car_row_synthesis(alm[None], lmax, shape, wcs, rows=(bands[0][0], bands[-1][1]))
@@ -181,14 +186,19 @@ def synthesize_healpix_block(alm: np.ndarray, lmax: int, nside: int, p0: int, p1
     """Pixels [p0, p1) of the RING-ordered HEALPix map of ``alm`` (ncomp, nalm) in one ducc0 call over
     their rings: (ncomp, p1 - p0)."""
     theta, nphi, phi0, start = healpix_rings(nside)
-    r0 = int(np.searchsorted(start, p0, side="right") - 1)
-    r1 = int(np.searchsorted(start, p1 - 1, side="right"))
-    rs = (start[r0:r1] - start[r0]).astype(np.uint64)
+    r0, r1, rs, off = _ring_range(start, p0, p1)
     out = ducc0.sht.synthesis(alm=np.ascontiguousarray(alm), theta=theta[r0:r1], lmax=lmax, mmax=lmax,
                               nphi=nphi[r0:r1], phi0=phi0[r0:r1], ringstart=rs, spin=spin,
                               nthreads=sht_threads())
-    off = p0 - int(start[r0])
     return out[:, off:off + (p1 - p0)]
+
+
+def _ring_range(start: np.ndarray, p0: int, p1: int) -> tuple[int, int, np.ndarray, int]:
+    """The RING HEALPix rings [r0, r1) that pixels [p0, p1) lie on (``start``: each ring's first
+    pixel), their ring starts counted from ring r0's first pixel, and p0's offset from it."""
+    r0 = int(np.searchsorted(start, p0, side="right") - 1)
+    r1 = int(np.searchsorted(start, p1 - 1, side="right"))
+    return r0, r1, (start[r0:r1] - start[r0]).astype(np.uint64), p0 - int(start[r0])
 
 
 def healpix_legendre(alm: np.ndarray, lmax: int, nside: int, spin: int = 0) -> np.ndarray:
@@ -205,11 +215,8 @@ def legendre_pixels(leg: np.ndarray, nside: int, p0: int, p1: int) -> np.ndarray
     """RING HEALPix pixels [p0, p1) (ncomp, p1 - p0) of the map whose ring Legendre coefficients are
     ``leg`` (:func:`healpix_legendre`), by Fourier transforms along the rings (``ducc0`` ``leg2map``)."""
     _, nphi, phi0, start = healpix_rings(nside)
-    r0 = int(np.searchsorted(start, p0, side="right") - 1)
-    r1 = int(np.searchsorted(start, p1 - 1, side="right"))
-    rs = (start[r0:r1] - start[r0]).astype(np.uint64)
+    r0, r1, rs, off = _ring_range(start, p0, p1)
     out = ducc0.sht.experimental.leg2map(leg=np.ascontiguousarray(leg[:, r0:r1]), nphi=nphi[r0:r1],
                                          phi0=phi0[r0:r1], ringstart=rs, nthreads=sht_threads())
-    off = p0 - int(start[r0])
     return out[:, off:off + (p1 - p0)]
 

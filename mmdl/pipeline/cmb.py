@@ -64,8 +64,12 @@ def lens_band_rows(nx: int, backend: str = "ducc0", optional: bool = False) -> i
     (~100 CPU-s at lmax 10000) beside the rows' own work, so fewer, larger bands are faster. At
     0.5': pixell 1234 rows (18 calls, its route as the maps released before issue 18 were made),
     ducc0 7233 rows (3 calls; 5166 rows, 5 calls, with the optional maps)."""
-    per_pixel = LENS_BYTES_PER_PIXEL[backend] + (LENS_OPTIONAL_BYTES if optional else 0)
-    return max(1, int(LENS_BUDGET[backend] // (per_pixel * nx)))
+    return max(1, int(LENS_BUDGET[backend] // (_band_bytes(backend, optional) * nx)))
+
+
+def _band_bytes(backend: str, optional: bool) -> int:
+    """Bytes per band pixel of a lensing call by ``backend`` (with the optional maps)."""
+    return LENS_BYTES_PER_PIXEL[backend] + (LENS_OPTIONAL_BYTES if optional else 0)
 
 
 def lensing_memory(shape, backend: str = "ducc0", optional: bool = False) -> float:
@@ -74,8 +78,7 @@ def lensing_memory(shape, backend: str = "ducc0", optional: bool = False) -> flo
     14.3 GB (13.4 measured), ducc0 20.4 GB (19.9 measured, with the interpreter)."""
     ny, nx = shape[-2:]
     band = min(lens_band_rows(nx, backend, optional), ny) * nx
-    per_pixel = LENS_BYTES_PER_PIXEL[backend] + (LENS_OPTIONAL_BYTES if optional else 0)
-    return LENS_FIXED_BYTES[backend] * ny * nx + band * per_pixel
+    return LENS_FIXED_BYTES[backend] * ny * nx + band * _band_bytes(backend, optional)
 
 
 def lensing_settings(preset, nx: int) -> dict:

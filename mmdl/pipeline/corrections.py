@@ -40,6 +40,7 @@ from mmdl.geometry.harmonics import (
     car_alm,
     car_map2alm_bands,
     car_row_synthesis,
+    row_bands,
     synthesize_into,
 )
 from mmdl.pipeline.calibration import Calibration, SourceModulation
@@ -283,9 +284,7 @@ def modulate(m, h_alm: np.ndarray, lmax: int, shape, wcs, out=None, rows=None, f
     maps each band's values (float64) before they are written; with ``rows`` (y0, y1) only the
     bands meeting them."""
     out = np.zeros(shape, np.float32) if out is None else out
-    lo, hi = rows if rows is not None else (0, shape[0])
-    bands = [(y0, min(y0 + BAND_ROWS, shape[0])) for y0 in range(0, shape[0], BAND_ROWS)]
-    bands = [(y0, y1) for y0, y1 in bands if y1 > lo and y0 < hi]
+    bands = row_bands(shape[0], rows)
     if not bands:
         return out
     h_rows = car_row_synthesis(h_alm[None], lmax, shape, wcs, rows=(bands[0][0], bands[-1][1]))
