@@ -14,7 +14,7 @@ from scipy.interpolate import CubicSpline, interp1d
 from skies import tiny_model_and_preset
 
 from mmdl import geometry
-from mmdl.geometry.tiles import SMOOTH_METHODS, Tiling
+from mmdl.geometry.tiles import SMOOTH_METHODS, Tiling, reference_positions
 from mmdl.pipeline.calibration import Calibration
 from mmdl.pipeline.model import load_model
 from mmdl.pipeline.presets import load_preset
@@ -107,6 +107,32 @@ def test_reference_mode_equals_the_reference_algorithm(sky4, band):
         rnum, rden = reference_stitch(want, shape, wcs, band, taper, kind)
         np.testing.assert_allclose(den[c], rden, rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(num[c], rnum, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("band", [0, 1, 23, 24])  # the polar bands: rows of stretch 7 to 2900
+def test_polar_stitching_equals_interp1d_on_the_sample_positions(sky4, band):
+    """Rows of stretch >= 2 are stitched by cumulative sums of pieces (``stitch_row_pieces``): the
+    same sums as scipy's interp1d of every tapered tile row on the pixels it spans, wrapped."""
+    _shape, _wcs, tiling = sky4
+    rng = np.random.default_rng(band)
+    cols, nx = tiling.columns(band), tiling.shape[1]
+    smooth = np.cumsum(rng.normal(size=(cols, 128, 128)), axis=-1)
+    sources = np.where(rng.uniform(size=(cols, 128, 128)) < 0.02, rng.pareto(1.5, (cols, 128, 128)), 0.0)
+    num, den = geometry.stitch_band(np.stack([smooth, sources], axis=1), tiling, band, ["linear", "nearest"],
+                                    extraction="reference")
+    taper = tiling.taper()
+    for j in (0, 1, 64, 126, 127):
+        x = reference_positions(tiling, band, j)[0]
+        for c, (tiles, kind) in enumerate(((smooth, "linear"), (sources, "nearest"))):
+            want, weight = np.zeros(nx), np.zeros(nx)
+            for col, xs in enumerate(x):
+                pix = np.arange(int(np.ceil(xs[0])), int(np.floor(xs[-1])) + 1)
+                w = taper[j] * taper
+                np.add.at(want, pix % nx, interp1d(xs, tiles[col, j] * w, kind=kind, assume_sorted=True)(pix))
+                np.add.at(weight, pix % nx, interp1d(xs, w, kind=kind, assume_sorted=True)(pix))
+            np.testing.assert_allclose(den[c, j], weight, rtol=1e-6)
+            np.testing.assert_allclose(num[c, j], want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+        np.testing.assert_array_equal(num[1, j] != 0, want != 0)  # the sources' empty pixels stay exactly 0
 
 
 # The RA power transfer of an identity round trip (extract, stitch, no network) on the paper geometry:

@@ -18,6 +18,8 @@ from mmdl.geometry.kernels import bspline_weights
 from mmdl.geometry.tiles import Tiling, check_extraction, reference_positions, row_targets
 
 STITCH_METHODS = ("linear", "nearest", "cubic", "quintic")
+PIECEWISE_METHODS = {"linear", "nearest"}  # stitched by cumulative sums of pieces where stretched
+PIECEWISE_STRETCH = 2.0  # from this stretch on (|dec| > 60 deg), where taps cost more than the pieces
 
 
 def row_taps(u: np.ndarray, method: str, tile: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -71,10 +73,127 @@ def _row_pixels(tiling: Tiling, band: int, j: int, extraction: str):
     k = np.clip(k, 1, t - 1)  # interp1d's bracket (k - 1, k)
     xl, xh = _gather(x, k - 1), _gather(x, k)
     u = (k - 1) + (pix - xl) / (xh - xl)
-    mid = ((x[:, 1:].astype(np.float32) + x[:, :-1].astype(np.float32)) / np.float32(2)).astype(np.float64)
+    mid = _reference_midpoints(x)
     near = np.searchsorted((mid + off).ravel(), (pix + off).ravel()).reshape(pix.shape)
     near = near - (t - 1) * np.arange(cols)[:, None]
     return pix, u, keep, near
+
+
+def _row_samples(tiling: Tiling, band: int, j: int, extraction: str):
+    """Tile row ``j``'s sample positions x (cols, tile) [CAR pixels, unwrapped, increasing] and the
+    first and last pixel (cols,) it covers, as :func:`_row_pixels` spans them."""
+    t = tiling.tile
+    if extraction != "reference":
+        s = float(tiling.band_stretch(band)[j])
+        targets, _ = row_targets(s, t)
+        off = tiling.col_offsets(band)[:, None]
+        p0 = (t - 1) / 2 * (1 - s)
+        return p0 + s * np.arange(t)[None, :] + off, targets[0] + off[:, 0], targets[-1] + off[:, 0]
+    x = reference_positions(tiling, band, j)[0]
+    return x, np.ceil(x[:, 0]).astype(np.int64), np.floor(x[:, -1]).astype(np.int64)
+
+
+def _nearest_switches(tiling: Tiling, band: int, j: int, extraction: str, x: np.ndarray, lo: np.ndarray):
+    """(cols, tile - 1): the first pixel whose nearest sample is k (k = 1..tile - 1), by the rule
+    :func:`row_taps` ('nearest') or, for 'reference' positions, :func:`_row_pixels`' applies."""
+    t = tiling.tile
+    if extraction == "reference":  # the nearest sample is the number of midpoints below p
+        return np.maximum(np.floor(_reference_midpoints(x)).astype(np.int64) + 1, lo[:, None])
+    s = float(tiling.band_stretch(band)[j])
+    p0 = (t - 1) / 2 * (1 - s)
+    k = np.arange(1, t)
+    guess = np.ceil(p0 + (k - 0.5) * s).astype(np.int64)  # within a pixel of the switch
+
+    def nearest(p):
+        return np.clip(np.rint(np.clip((p - p0) / s, 0, t - 1)), 0, t - 1)
+
+    first = np.where(nearest(guess - 1) >= k, guess - 1, np.where(nearest(guess) >= k, guess, guess + 1))
+    return np.maximum(first[None, :] + tiling.col_offsets(band)[:, None], lo[:, None])
+
+
+def _piecewise_sum(starts: np.ndarray, a: np.ndarray, b, hi: np.ndarray, origin: int, end: int, nx: int,
+                   periodic: bool) -> np.ndarray:
+    """Sum over columns of piecewise-linear functions on CAR pixels, folded onto a row (nx,).
+
+    Column c is a + b p on pieces k = 0..n-1, from pixel ``starts[c, k]`` (non-decreasing) to the
+    next piece's start (the last to ``hi[c]``); a, b (cols, n), b None for constants; p counted
+    from ``origin`` (at most the smallest start) to ``end`` (at least the largest ``hi``). One
+    cumulative sum of the pieces' differences: O(pixels + pieces), not O(pixels x columns). The
+    coefficients are rounded to integer multiples of 2^-40 of their largest, so the sums are exact
+    in float64: a pixel no piece reaches, or reached by zero pieces only, is exactly 0, and columns
+    of zeros change no bit. Unwrapped pixels fold modulo nx (``periodic``) or are dropped outside
+    the row."""
+    length = end + 2 - origin
+    where = np.concatenate([(starts - origin).ravel(), hi + 1 - origin])
+
+    def cumulative(c):
+        scale = float(np.abs(c).max(initial=0.0))
+        if scale == 0.0:
+            return np.zeros(length - 1)
+        quantum = scale * 2.0 ** -40
+        units = np.rint(c / quantum)
+        steps = np.concatenate([np.diff(units, axis=1, prepend=0).ravel(), -units[:, -1]])
+        return np.cumsum(np.bincount(where, steps, length))[:-1] * quantum
+
+    f = cumulative(a)
+    if b is not None:
+        f += cumulative(b) * np.arange(length - 1)
+    if not periodic:
+        lo_cut, hi_cut = max(0, -origin), min(length - 1, nx - origin)
+        out = np.zeros(nx)
+        if hi_cut > lo_cut:
+            out[origin + lo_cut:origin + hi_cut] = f[lo_cut:hi_cut]
+        return out
+    lead = origin % nx
+    full = -(-(lead + f.size) // nx) * nx
+    return np.pad(f, (lead, full - lead - f.size)).reshape(-1, nx).sum(0)
+
+
+def _linear_pieces(x: np.ndarray, values: np.ndarray, lo: np.ndarray, origin: int):
+    """Starts (cols, tile - 1) and a, b of the linear interpolant of ``values`` (cols, tile) at
+    positions x (cols, tile) on pixels from ``lo``: piece k joins samples k and k + 1, with p
+    counted from ``origin``."""
+    slope = np.diff(values, axis=1) / np.diff(x, axis=1)
+    a = values[:, :-1] - slope * (x[:, :-1] - origin)
+    starts = np.concatenate([lo[:, None], np.floor(x[:, 1:-1]).astype(np.int64) + 1], axis=1)
+    return np.maximum.accumulate(starts, axis=1), a, slope
+
+
+def stitch_row_pieces(tiles_j, tiling: Tiling, band: int, j: int, methods, extraction: str, taper,
+                      active, num_j, den_j) -> None:
+    """Tile row j of the channels whose method is 'linear' or 'nearest' (others are left alone)
+    into ``num_j``, ``den_j`` (C, nx), by :func:`_piecewise_sum`: the sums of :func:`stitch_band`'s
+    pixel-by-pixel taps to float rounding, at a cost that does not grow with the stretch (90 s
+    against 2 s for a polar band at 0.5'). ``tiles_j`` (cols, C, tile): the tiles' row j."""
+    nx = tiling.shape[1]
+    x, lo, hi = _row_samples(tiling, band, j, extraction)
+    origin, end = int(lo.min()), int(hi.max())
+    weights = taper[None, :] * taper[j]
+    a_cols = slice(None) if active is None else np.asarray(active)
+    for mt in set(methods) & PIECEWISE_METHODS:
+        chans = [c for c in range(len(methods)) if methods[c] == mt]
+        if mt == "linear":
+            starts, a, b = _linear_pieces(x, np.broadcast_to(weights, x.shape), lo, origin)
+            wrow = _piecewise_sum(starts, a, b, hi, origin, end, nx, tiling.periodic)
+            for c in chans:
+                _, a, b = _linear_pieces(x[a_cols], tiles_j[a_cols, c] * weights, lo[a_cols], origin)
+                num_j[c] = _piecewise_sum(starts[a_cols], a, b, hi[a_cols], origin, end, nx, tiling.periodic)
+                den_j[c] = wrow
+        else:
+            sw = np.minimum(_nearest_switches(tiling, band, j, extraction, x, lo), hi[:, None] + 1)
+            starts = np.concatenate([lo[:, None], sw], axis=1)
+            wrow = _piecewise_sum(starts, np.broadcast_to(weights, x.shape), None, hi, origin, end, nx,
+                                  tiling.periodic)
+            for c in chans:
+                num_j[c] = _piecewise_sum(starts[a_cols], tiles_j[a_cols, c] * weights, None, hi[a_cols],
+                                          origin, end, nx, tiling.periodic)
+                den_j[c] = wrow
+
+
+def _reference_midpoints(x: np.ndarray) -> np.ndarray:
+    """The midpoints (cols, tile - 1) between the reference's samples x, in float32 as its nearest
+    rule takes them."""
+    return ((x[:, 1:].astype(np.float32) + x[:, :-1].astype(np.float32)) / np.float32(2)).astype(np.float64)
 
 
 def _gather(v: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -114,7 +233,14 @@ def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "ex
     coef_taper = ndimage.spline_filter1d(taper, order=5, mode="mirror")  # for 'quintic'
     num = np.zeros((nch, t, nx), np.float32)
     den = np.zeros((nch, t, nx), np.float32)
+    stretch = tiling.band_stretch(band)
     for j in range(t):
+        pieces = set(methods) & PIECEWISE_METHODS if stretch[j] >= PIECEWISE_STRETCH else set()
+        if pieces:
+            stitch_row_pieces(tiles[:, :, j, :], tiling, band, j, methods, extraction, taper, active,
+                              num[:, j], den[:, j])
+            if pieces == set(methods):
+                continue
         pix, u, keep, near = _row_pixels(tiling, band, j, extraction)
         idx = np.mod(pix, nx) if tiling.periodic else pix
         if not tiling.periodic:
@@ -122,7 +248,7 @@ def stitch_band(tiles, tiling: Tiling, band: int, methods, extraction: str = "ex
             keep = inside if keep is None else keep & inside
         sel = np.ones(pix.shape, bool) if keep is None else keep
         idx = idx[sel]
-        for mt in set(methods):
+        for mt in set(methods) - pieces:
             ref_nearest = mt == "nearest" and near is not None
             taps = [(near, np.ones(pix.shape))] if ref_nearest else row_taps(u, mt, t)
             spline = mt == "quintic"  # its taps act on spline coefficients of the tapered samples

@@ -22,6 +22,13 @@ key                         meaning                                          com
                             pass: alpha, beta (passes, lmax + 1), in, out
                             (passes, table points); for tsz S = -tSZ,
                             after its pixel table, with no cut
+``split_<comp>_flux``/      how the reference shares a cell's flux among     source maps
+``_share``                  its pixels (``mmdl.sky.sources.split_cells``):
+                            cell totals [mJy] (k_max - 1, points), F
+                            increasing per row (row k - 2: cells of k
+                            pixels; NaN: none), and their pixels' shares
+                            (k_max - 1, points, k_max); needs source_cells;
+                            the flux cut then applies per pixel, after it
 ``version``                 the grammar's version (absent: 1)
 ``tile_extraction``         the preset ``tile_extraction`` the corrections
                             were fitted with, 'exact', 'sky' or 'reference'
@@ -58,11 +65,12 @@ from mmdl.products import SMOOTH_FIELDS, SOURCE_MAPS
 
 SMOOTH_FOREGROUNDS = tuple(c for c in SMOOTH_FIELDS if c != "kappa")  # kappa is the networks' input
 VERSION = 2
-_KEY = re.compile(r"^(tf2d|tf1d|pix|src|mix|mod)_([a-z]+)(?:_(py|px|in|out|peaks|alpha|beta))?$")
+_KEY = re.compile(r"^(tf2d|tf1d|pix|src|mix|mod|split)_([a-z]+)"
+                  r"(?:_(py|px|in|out|peaks|alpha|beta|flux|share))?$")
 _PARTS = {"tf2d": ("py", "px"), "tf1d": (None,), "pix": ("in", "out"), "src": ("in", "out", "peaks"),
-          "mix": ("alpha", "beta"), "mod": ("alpha", "beta", "in", "out")}
+          "mix": ("alpha", "beta"), "mod": ("alpha", "beta", "in", "out"), "split": ("flux", "share")}
 _ALLOWED = {"tf2d": SMOOTH_FIELDS, "tf1d": SMOOTH_FIELDS, "pix": SMOOTH_FOREGROUNDS, "src": SOURCE_MAPS,
-            "mix": SMOOTH_FOREGROUNDS, "mod": (*SOURCE_MAPS, "tsz")}
+            "mix": SMOOTH_FOREGROUNDS, "mod": (*SOURCE_MAPS, "tsz"), "split": SOURCE_MAPS}
 _RECALIBRATE = "fitted by mmdl 0.1 (calibration version 1); recalibrate with `mmdl calibrate --model DIR`"
 DEFAULT_TILE_EXTRACTION = "exact"  # of a file without the key
 TSZ_TABLE_AREAS = ("pixel", "steradian")
@@ -92,6 +100,16 @@ class SourceModulation:
 
 
 @dataclass(frozen=True)
+class CellSplit:
+    """How the reference sky shares a tile pixel's flux among the CAR pixels of its cell
+    (``mmdl.sky.sources.fit_cell_splits``): ``flux`` (k_max - 1, points) [mJy at 148 GHz],
+    ``share`` (k_max - 1, points, k_max)."""
+
+    flux: np.ndarray
+    share: np.ndarray
+
+
+@dataclass(frozen=True)
 class Calibration:
     """Per component: ``transfer_2d`` (py, px), ``transfer_1d`` fl, ``pixel_tables`` (in, out),
     ``source_tables`` :class:`SourceTable`, ``mixing`` (alpha, beta), ``modulation``
@@ -101,7 +119,9 @@ class Calibration:
     (:func:`mmdl.sky.sources.gather_cells`), so that they see the same fluxes at every
     declination; without it a table of CAR-pixel fluxes thins the sources toward the poles.
     ``tsz_table_area``: the unit area of the tSZ modulation's tables (``TSZ_TABLE_AREAS``); per
-    CAR pixel (its solid angle falls as cos(dec)) they thinned the decrement toward the poles."""
+    CAR pixel (its solid angle falls as cos(dec)) they thinned the decrement toward the poles.
+    ``cell_splits``: per source map, a :class:`CellSplit` that shares each gathered cell's flux
+    among its pixels last, as the reference does (the counts per CAR pixel)."""
 
     transfer_2d: dict = field(default_factory=dict)
     transfer_1d: dict = field(default_factory=dict)
@@ -109,6 +129,7 @@ class Calibration:
     source_tables: dict = field(default_factory=dict)
     mixing: dict = field(default_factory=dict)
     modulation: dict = field(default_factory=dict)
+    cell_splits: dict = field(default_factory=dict)
     version: int = VERSION
     tile_extraction: str | None = None
     source_cells: bool = False
@@ -120,6 +141,8 @@ class Calibration:
                              f"valid: {', '.join(TSZ_TABLE_AREAS)}")
         if self.source_cells and not self.source_tables:
             raise ValueError("calibration source_cells applies to source tables, and there are none")
+        if self.cell_splits and not self.source_cells:
+            raise ValueError("calibration cell_splits share gathered cells: they need source_cells")
         if self.tsz_table_area != "pixel" and "tsz" not in self.modulation:
             raise ValueError("calibration tsz_table_area applies to the tSZ modulation, and there is none")
         if self.tile_extraction is not None and self.tile_extraction not in TILE_EXTRACTIONS:
@@ -130,7 +153,7 @@ class Calibration:
 
     def __bool__(self) -> bool:
         return any((self.transfer_2d, self.transfer_1d, self.pixel_tables, self.source_tables, self.mixing,
-                    self.modulation))
+                    self.modulation, self.cell_splits))
 
     def check_tile_extraction(self, preset_mode: str, model: str = "the model") -> None:
         """Refuse (``ValueError``, naming both modes) a run whose preset's ``tile_extraction`` is not
@@ -163,6 +186,9 @@ class Calibration:
         for comp, mod in self.modulation.items():
             out[f"mod_{comp}_alpha"], out[f"mod_{comp}_beta"] = mod.alpha, mod.beta
             out[f"mod_{comp}_in"], out[f"mod_{comp}_out"] = mod.flux_in, mod.flux_out
+        for comp, split in self.cell_splits.items():
+            out[f"split_{comp}_flux"] = np.asarray(split.flux, np.float32)
+            out[f"split_{comp}_share"] = np.asarray(split.share, np.float16)  # renormalised on use
         if out:
             out["version"] = np.int64(self.version)
             out["tile_extraction"] = np.str_(self.tile_extraction)
@@ -210,6 +236,11 @@ class Calibration:
                 if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 2 or not np.isfinite(arr).all():
                     raise ValueError(f"{source}: {key!r} must be a finite (passes, lmax + 1) or "
                                      f"(passes, points) array; got shape {arr.shape}")
+            elif kind == "split":
+                dims = 2 if part == "flux" else 3
+                if arr.ndim != dims or arr.shape[0] < 1 or arr.shape[1] < 2:
+                    shape = "(k_max - 1, points)" if dims == 2 else "(k_max - 1, points, k_max)"
+                    raise ValueError(f"{source}: {key!r} must be a {shape} array; got shape {arr.shape}")
             elif part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
                 raise ValueError(f"{source}: {key!r} must be a finite 1-D array; got shape {arr.shape}")
             groups.setdefault((kind, comp), {})[part] = arr
@@ -231,6 +262,8 @@ class Calibration:
                 fields["source_tables"][comp] = SourceTable(parts["in"], parts["out"], peaks)
             elif kind == "mix":
                 fields["mixing"][comp] = (parts["alpha"], parts["beta"])
+            elif kind == "split":
+                fields["cell_splits"][comp] = CellSplit(parts["flux"], parts["share"])
             else:
                 fields["modulation"][comp] = SourceModulation(parts["alpha"], parts["beta"], parts["in"],
                                                               parts["out"])
@@ -250,6 +283,17 @@ class Calibration:
                 raise ValueError(f"{source}: mod_{comp} needs the quantile table src_{comp}")
             if comp == "tsz" and comp not in fields["pixel_tables"]:
                 raise ValueError(f"{source}: mod_tsz needs the pixel table pix_tsz")
+        for comp, split in fields["cell_splits"].items():
+            k_max = split.flux.shape[0] + 1
+            finite = np.isfinite(split.flux)
+            if split.share.shape != (*split.flux.shape, k_max) or not (finite.all(1) | ~finite.any(1)).all() \
+                    or np.any(np.diff(np.where(finite, split.flux, 0), axis=1) < 0) \
+                    or not np.isfinite(split.share).all() or np.any(split.share < 0):
+                raise ValueError(f"{source}: split_{comp}: flux (k_max - 1, points) increasing along "
+                                 f"each row (or all NaN) and share (k_max - 1, points, k_max) >= 0; got "
+                                 f"shapes {split.flux.shape}, {split.share.shape}")
+            if not cells:
+                raise ValueError(f"{source}: split_{comp} shares gathered cells: it needs source_cells")
         if cells and not fields["source_tables"]:
             raise ValueError(f"{source}: source_cells applies to source tables, and there are none")
         if tsz_area != "pixel" and "tsz" not in fields["modulation"]:
@@ -272,7 +316,7 @@ class Calibration:
             return cls.from_arrays({k: np.asarray(f[k]) for k in f.files}, source=str(path))
 
     def write(self, path) -> Path:
-        np.savez(path, **self.to_arrays())
+        np.savez_compressed(path, **self.to_arrays())
         return Path(path)
 
 

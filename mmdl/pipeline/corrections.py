@@ -21,7 +21,11 @@ correction is the identity when absent. In order, streaming through the work arr
    quantiles (a reference tSZ <= 0 gives a tSZ decrement everywhere);
 6. the modulation of tsz where the model has one, last: the source modulation of the positive
    field -tSZ (its tables in mJy per pixel of the decrement at 148 GHz, no cut), so the decrement
-   stays a decrement and a zero stays zero.
+   stays a decrement and a zero stays zero;
+7. the cell splits of cib and radio where the model has them: each gathered cell's flux (one
+   pixel per tile pixel) shared among the cell's CAR pixels as the reference sky shares it
+   (``mmdl.sky.sources.split_cells``), drawn per row from the seed, then the flux cut per pixel
+   (the reference's cut; steps 2 and 4 leave such a map uncut).
 
 The 2-D Fourier filter holds one half-spectrum of a map (3.7 GB at 0.5'); the rest streams.
 """
@@ -44,9 +48,10 @@ from mmdl.geometry.harmonics import (
     synthesize_into,
 )
 from mmdl.pipeline.calibration import Calibration, SourceModulation
+from mmdl.pipeline.seeds import row_rngs
 from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SMOOTH_FIELDS, SOURCE_MAPS
 from mmdl.sky import apply_flux_cut, cib_flux_correction, mjy_to_uk, radio_flux_correction, uk_to_mjy
-from mmdl.sky.sources import cell_half_widths, collapse_peaks, gather_cells, map_fluxes
+from mmdl.sky.sources import cell_half_widths, collapse_peaks, gather_cells, map_fluxes, split_cells
 
 BLOCK_ROWS = 1080  # rows per streamed block
 PAPER_SOURCE_CORRECTIONS = {"cib": cib_flux_correction, "radio": radio_flux_correction}
@@ -132,10 +137,11 @@ def correct_maps(real, opts=None) -> None:
         apply_kappa_mixing(out[c], kalm, shape, wcs, alpha, beta, lmax, out=out[c], rows=rows)
     covered = patch_coverage(real)
     for name in SOURCE_MAPS:
-        if name in cal.modulation:
+        if name in cal.modulation:  # a map split into pixels later is cut there, per pixel
             c = NETWORK_CHANNELS.index(name)
-            apply_source_modulation(out[c], kalm, shape, wcs, cal.modulation[name], lmax, area, cut,
-                                    out=out[c], rows=rows, covered=covered)
+            apply_source_modulation(out[c], kalm, shape, wcs, cal.modulation[name], lmax, area,
+                                    np.inf if name in cal.cell_splits else cut, out=out[c], rows=rows,
+                                    covered=covered)
     for name, (table_in, table_out) in cal.pixel_tables.items():
         c = NETWORK_CHANNELS.index(name)
         for _, y0, y1 in row_blocks(shape[0], rows):
@@ -145,6 +151,11 @@ def correct_maps(real, opts=None) -> None:
         apply_source_modulation(out[c], kalm, shape, wcs, cal.modulation["tsz"], lmax,
                                 table_area("tsz", shape, real.wcs, cal.tsz_table_area), np.inf,
                                 out=out[c], rows=rows, covered=covered, sign=-1)
+    for name, split in cal.cell_splits.items():
+        c = NETWORK_CHANNELS.index(name)
+        for _, y0, y1 in row_blocks(shape[0], rows):
+            out[c][y0:y1] = split_source_rows(out[c][y0:y1], y0, area, split, real.tiling.stretch,
+                                              row_rngs(real.seed, "cell_split", c), cut)
 
 
 def correct_smooth_field(raw, out, shape, wcs, lmax: int, cal: Calibration, name: str, rows=None) -> None:
@@ -351,7 +362,8 @@ def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.
                     calibration: Calibration | None = None, stretch=None):
     """148 GHz source maps [uK_CMB] -> corrected and cut [uK_CMB], >= 0; ``pixel_area_sr``
     broadcasts (rows, 1). Negative network fluxes count as zero. A map the calibration modulates
-    is not cut here: :func:`apply_source_modulation` cuts it after the modulation.
+    is not cut here: :func:`apply_source_modulation` cuts it after the modulation, or, for a map
+    the calibration splits into pixels, :func:`split_source_rows` after the split.
 
     A model calibrated by ``mmdl.train.calibrate`` carries quantile tables [mJy], used instead of
     the paper's fixed corrections (which were fitted to the paper's networks), and, where the table
@@ -378,10 +390,25 @@ def correct_sources(cib_uk: np.ndarray, radio_uk: np.ndarray, pixel_area_sr: np.
             mjy = map_fluxes(mjy, table.flux_in, table.flux_out)
         else:
             mjy = PAPER_SOURCE_CORRECTIONS[comp](mjy)
-        out.append(mjy if comp in calibration.modulation else apply_flux_cut(mjy, flux_cut_mjy))
+        later = comp in calibration.modulation or comp in calibration.cell_splits  # cut there
+        out.append(mjy if later else apply_flux_cut(mjy, flux_cut_mjy))
     cib, radio = out
     return (mjy_to_uk(cib, REFERENCE_FREQUENCY_GHZ, pixel_area_sr).astype(np.float32),
             mjy_to_uk(radio, REFERENCE_FREQUENCY_GHZ, pixel_area_sr).astype(np.float32))
+
+
+def split_source_rows(m, y0: int, area_of_rows, split, stretch, rng_of_row, flux_cut_mjy: float
+                      ) -> np.ndarray:
+    """Rows y0.. of a gathered, uncut 148 GHz source map ``m`` (rows, nx) [uK_CMB] with each cell's
+    flux shared among its pixels (:func:`mmdl.sky.sources.split_cells`, the calibration's
+    :class:`~mmdl.pipeline.calibration.CellSplit` in mJy; ``stretch`` (ny,) the tiling's, the
+    rows drawn from ``rng_of_row(row)``), then the flux cut per pixel, as the reference sky was
+    cut -> uK_CMB float32."""
+    y1 = y0 + len(m)
+    area = area_of_rows(y0, y1)
+    mjy = split_cells(uk_to_mjy(np.asarray(m), REFERENCE_FREQUENCY_GHZ, area), np.asarray(stretch)[y0:y1],
+                      split.flux, split.share, rng_of_row, rows=range(y0, y1))
+    return mjy_to_uk(apply_flux_cut(mjy, flux_cut_mjy), REFERENCE_FREQUENCY_GHZ, area).astype(np.float32)
 
 
 def correct_source_rows(cib, radio, y0: int, y1: int, area_of_rows, flux_cut_mjy: float, calibration=None,

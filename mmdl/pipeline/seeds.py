@@ -1,6 +1,8 @@
 """The seed layout: every random draw of a realization comes from SeedSequence([seed, code]), or,
 for the spectral indices, drawn per index block of the map, SeedSequence([seed, code, *block])
-(``mmdl.sky.spectral_index.block_rng``, which a reader computing one block alone uses too)."""
+(``mmdl.sky.spectral_index.block_rng``, which a reader computing one block alone uses too), or,
+for the cell splits of the source maps, per map row, SeedSequence([seed, code, component, row])
+(:func:`row_rngs`)."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import numpy as np
 from mmdl.sky.spectral_index import INDEX_SEED_CODES
 
 SEED_LAYOUT = {"kappa": 1, "cmb": 2, **{f"{c}_index": code for c, code in INDEX_SEED_CODES.items()},
-               "network": 5}
+               "network": 5, "cell_split": 6}
 """purpose -> second entry of the SeedSequence entropy (seed, code)."""
 
 
@@ -22,6 +24,19 @@ def rng_for(seed: int, purpose: str) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), SEED_LAYOUT[purpose]]))
 
 
+PER_ROW = ("cell_split",)
+
+
+def row_rngs(seed: int, purpose: str, component: int):
+    """``row -> Generator`` of a per-row ``purpose`` (``PER_ROW``) of realization ``seed`` for the
+    network channel index ``component``: any block of rows draws what the whole map would."""
+    if purpose not in PER_ROW:
+        raise ValueError(f"{purpose!r} is not drawn per row; per-row purposes: {', '.join(PER_ROW)}")
+    base = [int(seed), SEED_LAYOUT[purpose], int(component)]
+    rng_for(seed, purpose)  # checks the seed
+    return lambda row: np.random.default_rng(np.random.SeedSequence([*base, int(row)]))
+
+
 PER_CHUNK = tuple(f"{c}_index" for c in INDEX_SEED_CODES)
 
 
@@ -32,4 +47,7 @@ def layout_record() -> dict:
                           "chunk": "the store chunk's indices in the chunk grid: (row block, column "
                                    "block) for CAR, (pixel block,) for HEALPix; its sources in C order",
                           "codes": list(PER_CHUNK)},
+            "per_row": {"scheme": "numpy.random.SeedSequence([seed, code, component, row])",
+                        "component": "the network channel's index (mmdl.products.NETWORK_CHANNELS)",
+                        "codes": list(PER_ROW)},
             "codes": dict(SEED_LAYOUT)}

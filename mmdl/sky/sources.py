@@ -16,6 +16,8 @@ CIB_KNEE_MJY = 1.0
 CIB_POWER = 0.63
 RADIO_BOXCOX_LAMBDA = 1.25
 FLUX_CUT_MJY = 7.0
+SPLIT_K_MAX = 16  # cells of up to 16 pixels are split (at 4': |dec| < 86.4 deg)
+SPLIT_POINTS = 1024  # reference cells kept per cell size
 
 
 def cib_flux_correction(flux_mjy, gain=CIB_GAIN, knee_mjy=CIB_KNEE_MJY, power=CIB_POWER):
@@ -52,30 +54,117 @@ def map_fluxes(flux: np.ndarray, table_in: np.ndarray, table_out: np.ndarray) ->
     return out
 
 
+def row_cells(nx: int, stretch: float) -> np.ndarray | None:
+    """Start pixels (n,) of the n = max(1, round(nx / stretch)) equal cells of a ring of ``nx``
+    pixels, the footprints of the network's tile pixels on that row (a tile pixel stands for
+    ``stretch`` CAR pixels, 1 / cos(dec)); each pixel belongs to the cell holding its centre, so
+    cells are floor or ceil(nx / n) pixels. None where n >= nx (cells are pixels)."""
+    n = max(1, round(nx / float(stretch)))
+    if n >= nx:
+        return None
+    cell = np.minimum(((np.arange(nx) + 0.5) * n / nx).astype(np.int64), n - 1)  # non-decreasing
+    return np.flatnonzero(np.diff(cell, prepend=-1))
+
+
 def gather_cells(flux: np.ndarray, stretch: np.ndarray) -> np.ndarray:
     """Network source map (ny, nx) [flux per pixel, >= 0, any unit] -> the same flux gathered into
-    one pixel per tile pixel: row y is cut into n = max(1, round(nx / stretch[y])) equal cells, the
-    footprints of the network's tile pixels on that row (a tile pixel stands for ``stretch`` CAR
-    pixels, 1 / cos(dec)); each pixel belongs to the cell holding its centre (as nearest stitching
-    gives it the tile pixel nearest its centre), and each cell's flux goes to its brightest pixel.
-    Every row keeps its total, a source becomes a point at any declination, and a row with n = nx
-    (cells are pixels: within 0.8 deg of the equator at 4') is unchanged. Returns float64 (ny, nx)."""
+    one pixel per tile pixel: each row's cells (:func:`row_cells`; nearest stitching gives a pixel
+    the tile pixel nearest its centre), each cell's flux in its brightest pixel. Every row keeps
+    its total, a source becomes a point at any declination, and a row whose cells are pixels
+    (within 0.8 deg of the equator at 4') is unchanged. Returns float64 (ny, nx)."""
     flux = np.asarray(flux, np.float64)
     ny, nx = flux.shape
     out = flux.copy()
-    centres = np.arange(nx) + 0.5
     for y in range(ny):
-        n = max(1, round(nx / float(stretch[y])))
-        if n >= nx:
+        starts = row_cells(nx, stretch[y])
+        if starts is None:
             continue
-        cell = np.minimum((centres * n / nx).astype(np.int64), n - 1)  # non-decreasing, each cell >= 1 pixel
-        starts = np.flatnonzero(np.diff(cell, prepend=-1))
+        cell = np.repeat(np.arange(len(starts)), np.diff(starts, append=nx))
         total = np.add.reduceat(flux[y], starts)
         # the brightest pixel of each cell (the last of equals): O(nx), no sort
         peak = np.maximum.reduceat(flux[y], starts)
         brightest = np.maximum.reduceat(np.where(flux[y] == peak[cell], np.arange(nx), -1), starts)
         out[y] = 0.0
         out[y, brightest] = total
+    return out
+
+
+def _cells_of_size(starts: np.ndarray, nx: int, k: int) -> np.ndarray:
+    """(m, k) pixel indices of the cells of ``k`` pixels of a row (cell starts ``starts``)."""
+    sizes = np.diff(starts, append=nx)
+    return starts[sizes == k][:, None] + np.arange(k)
+
+
+def fit_cell_splits(maps, stretch: np.ndarray, k_max: int = SPLIT_K_MAX, points: int = SPLIT_POINTS
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """How a reference sky shares a cell's flux among its pixels, for :func:`split_cells`.
+
+    ``maps``: reference source maps, each (ny, nx) [flux per pixel, >= 0, e.g. mJy], cut into
+    each row's cells (:func:`row_cells` with ``stretch`` (ny,)). For cells of k = 2..``k_max``
+    pixels with positive flux F: ``points`` cells at evenly spaced ranks of F. Returns ``flux``
+    (k_max - 1, points) [the maps' unit], F increasing along each row (row k - 2; NaN: no cells of
+    k pixels), and ``share`` (k_max - 1, points, k_max): each cell's pixels over F, in pixel order,
+    zero beyond k."""
+    found: dict[int, list] = {k: [] for k in range(2, k_max + 1)}
+    for m in maps:
+        m = np.asarray(m, np.float64)
+        nx = m.shape[1]
+        for y in range(m.shape[0]):
+            starts = row_cells(nx, stretch[y])
+            if starts is None:
+                continue
+            for k in np.unique(np.diff(starts, append=nx)):
+                if 2 <= k <= k_max:
+                    block = m[y, _cells_of_size(starts, nx, int(k))]
+                    found[int(k)].append(block[block.sum(1) > 0])
+    flux = np.full((k_max - 1, points), np.nan)
+    share = np.zeros((k_max - 1, points, k_max))
+    for k, blocks in found.items():
+        if not blocks or not sum(len(b) for b in blocks):
+            continue
+        cells = np.concatenate(blocks)
+        total = cells.sum(1)
+        ranks = np.rint(np.linspace(0, len(total) - 1, points)).astype(np.int64)
+        pick = np.argsort(total, kind="stable")[ranks]
+        flux[k - 2] = total[pick]
+        share[k - 2, :, :k] = cells[pick] / total[pick, None]
+    return flux, share
+
+
+def split_cells(flux: np.ndarray, stretch: np.ndarray, split_flux: np.ndarray, split_share: np.ndarray,
+                rng_of_row, rows=None) -> np.ndarray:
+    """Share each cell's flux among its pixels as the reference sky does (:func:`fit_cell_splits`):
+    the inverse of :func:`gather_cells` in distribution. ``flux`` (rows, nx) [flux per pixel,
+    >= 0]; ``stretch`` (rows,); ``rows``: the map rows they are (default 0..rows - 1), each drawn
+    from ``rng_of_row(row)``, so that any block of rows gives the same pixels. A cell of k pixels
+    (2 <= k <= k_max) with total F > 0 takes the shares of one of the reference cells of k pixels
+    nearest F in rank (one of the 2 x ``points`` // 128 + 1 nearest, at random), cyclically shifted
+    by a random offset. Totals per cell are kept exactly, zero stays zero, no pixel turns
+    negative; cells of one pixel or of more than k_max stay as they are. Returns float64."""
+    flux = np.asarray(flux, np.float64)
+    out = flux.copy()
+    nrow, nx = flux.shape
+    k_max, points = split_share.shape[2], split_share.shape[1]
+    reach = points // 128
+    for i, y in enumerate(range(nrow) if rows is None else rows):
+        starts = row_cells(nx, stretch[i])
+        if starts is None:
+            continue
+        rng = rng_of_row(int(y))
+        for k in np.unique(np.diff(starts, append=nx)):
+            k = int(k)
+            if not 2 <= k <= k_max or not np.isfinite(split_flux[k - 2, 0]):
+                continue
+            pix = _cells_of_size(starts, nx, k)
+            total = flux[i, pix].sum(1)
+            lit = total > 0
+            pix, total = pix[lit], total[lit]
+            nearest = np.searchsorted(split_flux[k - 2], total)
+            pick = np.clip(nearest + rng.integers(-reach, reach + 1, len(total)), 0, points - 1)
+            share = split_share[k - 2, pick, :k].astype(np.float64)
+            share = share / share.sum(1, keepdims=True)
+            shift = (np.arange(k) + rng.integers(0, k, len(total))[:, None]) % k
+            out[i, np.take_along_axis(pix, shift, 1)] = total[:, None] * share
     return out
 
 

@@ -35,7 +35,13 @@ from scipy.ndimage import gaussian_filter1d
 from mmdl.geometry import fullsky_geometry, row_pixel_area
 from mmdl.geometry.harmonics import car_alm
 from mmdl.mock import mock_sky
-from mmdl.pipeline.calibration import SMOOTH_FOREGROUNDS, Calibration, SourceModulation, SourceTable
+from mmdl.pipeline.calibration import (
+    SMOOTH_FOREGROUNDS,
+    Calibration,
+    CellSplit,
+    SourceModulation,
+    SourceTable,
+)
 from mmdl.pipeline.corrections import (
     MODULATION_BOUND,
     apply_kappa_mixing,
@@ -54,7 +60,7 @@ from mmdl.pipeline.run import Realization
 from mmdl.products import NETWORK_CHANNELS, REFERENCE_FREQUENCY_GHZ, SOURCE_MAPS
 from mmdl.s10_layout import S10Inputs
 from mmdl.sky import mjy_to_uk, uk_to_mjy
-from mmdl.sky.sources import cell_half_widths, collapse_peaks, gather_cells, map_fluxes
+from mmdl.sky.sources import cell_half_widths, collapse_peaks, fit_cell_splits, gather_cells, map_fluxes
 from mmdl.stats.anisotropy import DEFAULT_PATCH, grid_axis_power
 from mmdl.store import MapGeometry
 from mmdl.train.s10 import rotated_sky
@@ -427,8 +433,10 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     ``source_cells``: the source tables (and the modulation's) are fitted to, and applied to, fluxes
     gathered into one pixel per tile pixel (:func:`mmdl.sky.sources.gather_cells`), in the network's
     maps and the reference's alike, so that one table serves every declination, and the tSZ
-    modulation's tables are of a surface brightness (per steradian); False: both per CAR pixel, as
-    before session 9, which thins the sources and the decrement toward the poles.
+    modulation's tables are of a surface brightness (per steradian); the cells are shared back
+    among their pixels last, as the reference's are (:func:`mmdl.sky.sources.fit_cell_splits`), so
+    that the counts per CAR pixel follow the reference's at every declination. False: both per
+    CAR pixel, as before session 9, which thins the sources and the decrement toward the poles.
 
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then the bounded
     kappa mixing in place of the 1-D one for the components ``mixing`` names (True: both, False:
@@ -466,7 +474,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     for seed in seeds:
         real = Realization(seed, preset=preset, root=work, model=model)
         nets.append(real.raw_maps(progress=progress))
-    tf2d, tf1d, pix, src, mixes, mods, report = {}, {}, {}, {}, {}, {}, {}
+    tf2d, tf1d, pix, src, mixes, mods, splits, report = {}, {}, {}, {}, {}, {}, {}, {}
     ik = NETWORK_CHANNELS.index("kappa")
     report["kappa"] = {}
     fit = fit_smooth_transfer([n[ik] for n in nets], [r[ik] for r in refs], wcs, lmax, sigma_l,
@@ -534,6 +542,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         ref = [uk_to_mjy(r[i], REFERENCE_FREQUENCY_GHZ, area) for r in refs]
         widths = None
         if source_cells:  # both skies as one flux per tile pixel (the reference's total is kept)
+            splits[c] = CellSplit(*fit_cell_splits(ref, stretch))  # shared back last, as the reference does
             net = [gather_cells(m, stretch) for m in net]
             ref = [gather_cells(m, stretch) for m in ref]
             widths = cell_half_widths(stretch)
@@ -549,19 +558,25 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                      "collapse_peaks": bool(collapse),
                      "net_p99_mjy": float(np.quantile(net[0], 0.99)),
                      "ref_p99_mjy": float(np.quantile(ref[0], 0.99))}
+        if c in splits:
+            sizes = np.flatnonzero(np.isfinite(splits[c].flux[:, 0])) + 2
+            span = [int(sizes.min()), int(sizes.max())] if sizes.size else []
+            report[c]["cell_split"] = {"points": int(splits[c].flux.shape[1]), "cell_sizes": span}
         if c in modulated:
             table = src[c]
             tabled = [mjy_to_uk(map_fluxes(p if collapse else n, table.flux_in, table.flux_out),
                                 REFERENCE_FREQUENCY_GHZ, area) for p, n in zip(peaks, net, strict=True)]
+            # cells split into pixels afterwards are cut per pixel there, as the reference's pixels were
             fitted = fit_source_modulation(tabled, [r[i] for r in refs], k_net, k_ref, shape, wcs, lmax,
-                                           lambda a, b: area[a:b], cut, sigma_l, mix_beta_bound,
+                                           lambda a, b: area[a:b], np.inf if c in splits else cut, sigma_l,
+                                           mix_beta_bound,
                                            ell_max=modulation_ell_max, passes=modulation_passes,
                                            report=report[c])
             if fitted is not None:
                 mods[c] = fitted
     # the tiling's losses they undo are this mode's
     cal = Calibration(transfer_2d=tf2d, transfer_1d=tf1d, pixel_tables=pix, source_tables=src, mixing=mixes,
-                      modulation=mods, tile_extraction=spec.tile_extraction,
+                      modulation=mods, cell_splits=splits, tile_extraction=spec.tile_extraction,
                       source_cells=bool(source_cells and src),
                       tsz_table_area="steradian" if source_cells and "tsz" in mods else "pixel")
     return cal, report
