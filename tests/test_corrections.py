@@ -331,8 +331,13 @@ def test_split_cells_gives_an_independent_poisson_sky_its_counts_per_pixel():
                            lambda y: np.random.default_rng([9, y]), rows=range(rows.start, rows.stop))
 
     out = split(slice(0, shape[0]))
-    # any block of rows draws what the whole map does
+    # any block of rows draws what the whole map does, and a patch (the rest of its rows empty)
+    # what the whole sky does in the cells it holds whole (cells are at most 16 pixels wide)
     np.testing.assert_array_equal(split(slice(300, 420)), out[300:420])
+    half = shape[1] // 2
+    gathered[:, :half] = 0
+    np.testing.assert_array_equal(split(slice(0, shape[0]))[:, half + 16:], out[:, half + 16:])
+    gathered = gather_cells(truth, stretch)
     assert out.min() >= 0
     np.testing.assert_allclose(out.sum(1), truth.sum(1), rtol=1e-10)
     for y in (200, 600, 900):  # every cell keeps its total, an empty cell stays empty

@@ -136,7 +136,8 @@ def split_cells(flux: np.ndarray, stretch: np.ndarray, split_flux: np.ndarray, s
     """Share each cell's flux among its pixels as the reference sky does (:func:`fit_cell_splits`):
     the inverse of :func:`gather_cells` in distribution. ``flux`` (rows, nx) [flux per pixel,
     >= 0]; ``stretch`` (rows,); ``rows``: the map rows they are (default 0..rows - 1), each drawn
-    from ``rng_of_row(row)``, so that any block of rows gives the same pixels. A cell of k pixels
+    from ``rng_of_row(row)`` (one draw per cell of the row, lit or not), so that any block of rows,
+    or a patch whose cells hold the same fluxes, gives the same pixels. A cell of k pixels
     (2 <= k <= k_max) with total F > 0 takes the shares of one of the reference cells of k pixels
     nearest F in rank (one of the 2 x ``points`` // 128 + 1 nearest, at random), cyclically shifted
     by a random offset. Totals per cell are kept exactly, zero stays zero, no pixel turns
@@ -156,14 +157,15 @@ def split_cells(flux: np.ndarray, stretch: np.ndarray, split_flux: np.ndarray, s
             if not 2 <= k <= k_max or not np.isfinite(split_flux[k - 2, 0]):
                 continue
             pix = _cells_of_size(starts, nx, k)
+            # draws for every cell, lit or not, so that a cell's draws do not depend on the others
+            jitter, offset = rng.integers(-reach, reach + 1, len(pix)), rng.integers(0, k, len(pix))
             total = flux[i, pix].sum(1)
             lit = total > 0
             pix, total = pix[lit], total[lit]
-            nearest = np.searchsorted(split_flux[k - 2], total)
-            pick = np.clip(nearest + rng.integers(-reach, reach + 1, len(total)), 0, points - 1)
+            pick = np.clip(np.searchsorted(split_flux[k - 2], total) + jitter[lit], 0, points - 1)
             share = split_share[k - 2, pick, :k].astype(np.float64)
             share = share / share.sum(1, keepdims=True)
-            shift = (np.arange(k) + rng.integers(0, k, len(total))[:, None]) % k
+            shift = (np.arange(k) + offset[lit][:, None]) % k
             out[i, np.take_along_axis(pix, shift, 1)] = total[:, None] * share
     return out
 
