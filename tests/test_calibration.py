@@ -147,19 +147,18 @@ def test_a_calibration_that_could_not_be_read_back_is_refused_when_made():
 
 def test_cell_splits_round_trip_and_need_source_cells(tmp_path):
     tables = {"src_cib_in": np.array([0.0, 1.0]), "src_cib_out": np.array([0.0, 2.0])}
+    levels = np.linspace(0, 1, 4)
     flux = np.full((3, 4), np.nan)
-    flux[0] = [0.1, 0.2, 0.4, 0.8]  # cells of 2 pixels only
-    share = np.zeros((3, 4, 4))
-    share[0, :, :2] = [[0.5, 0.5], [1.0, 0.0], [0.25, 0.75], [0.0, 1.0]]
-    split = {"split_cib_flux": flux, "split_cib_share": share}
+    flux[0] = [0.0, 0.0, 0.4, 2.5]  # cells of 2 pixels only
+    split = {"split_cib_levels": levels, "split_cib_flux": flux}
     cal = Calibration.from_arrays(tables | split | {"source_cells": np.array(1)})
     back = Calibration.read(cal.write(tmp_path / "c.npz"))
-    np.testing.assert_array_equal(back.cell_splits["cib"].flux, flux.astype(np.float32))
-    np.testing.assert_array_equal(back.cell_splits["cib"].share, share)  # exact in float16
+    np.testing.assert_array_equal(back.cell_splits["cib"].flux, flux)
+    np.testing.assert_array_equal(back.cell_splits["cib"].levels, levels)
     with pytest.raises(ValueError, match="split_cib shares gathered cells: it needs source_cells"):
         Calibration.from_arrays(tables | split)
-    with pytest.raises(ValueError, match="split_cib: flux .* increasing"):
+    with pytest.raises(ValueError, match="split_cib: levels .* non-decreasing"):
         Calibration.from_arrays(tables | split | {"source_cells": np.array(1),
                                                   "split_cib_flux": flux[:, ::-1]})
-    with pytest.raises(ValueError, match="split_cib lacks _share"):
+    with pytest.raises(ValueError, match="split_cib lacks _levels"):
         Calibration.from_arrays(tables | {"source_cells": np.array(1), "split_cib_flux": flux})

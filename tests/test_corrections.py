@@ -305,7 +305,7 @@ def test_a_surface_brightness_table_treats_every_declination_alike():
     assert abs(means["pixel"][1]) < 0.8 * abs(means["pixel"][0])  # a shallower decrement at 60-75 deg
 
 
-def _poisson_sources(shape, wcs, seed, per_deg2=75.0, s_min=0.05, slope=2.5):
+def _poisson_sources(shape, wcs, seed, per_deg2=300.0, s_min=0.05, slope=2.5):
     """A full-sky map of Poisson point sources [mJy per pixel]: dN/dS ~ S^-slope above s_min."""
     rng = np.random.default_rng(seed)
     dec = enmap.posmap(shape, wcs)[0][:, 0]
@@ -319,41 +319,41 @@ def _poisson_sources(shape, wcs, seed, per_deg2=75.0, s_min=0.05, slope=2.5):
 def test_split_cells_gives_an_independent_poisson_sky_its_counts_per_pixel():
     from mmdl.sky.sources import fit_cell_splits, gather_cells, row_cells, split_cells
 
-    shape, wcs = fullsky_geometry(8.0)
+    shape, wcs = fullsky_geometry(4.0)
     reference, dec = _poisson_sources(shape, wcs, seed=1)
     truth, _ = _poisson_sources(shape, wcs, seed=2)  # another sky of the same population
     stretch = 1 / np.maximum(np.cos(dec), 1e-3)
-    flux, share = fit_cell_splits([reference], stretch)
+    levels, quantiles = fit_cell_splits([reference], stretch)
     gathered = gather_cells(truth, stretch)  # what the networks give: one flux per tile pixel
 
     def split(rows):
-        return split_cells(gathered[rows], stretch[rows], flux, share.astype(np.float16),
+        return split_cells(gathered[rows], stretch[rows], levels, quantiles,
                            lambda y: np.random.default_rng([9, y]), rows=range(rows.start, rows.stop))
 
     out = split(slice(0, shape[0]))
     # any block of rows draws what the whole map does, and a patch (the rest of its rows empty)
     # what the whole sky does in the cells it holds whole (cells are at most 16 pixels wide)
-    np.testing.assert_array_equal(split(slice(300, 420)), out[300:420])
+    np.testing.assert_array_equal(split(slice(1800, 1900)), out[1800:1900])
     half = shape[1] // 2
     gathered[:, :half] = 0
-    np.testing.assert_array_equal(split(slice(0, shape[0]))[:, half + 16:], out[:, half + 16:])
+    np.testing.assert_array_equal(split(slice(1800, 2700))[:, half + 16:], out[1800:, half + 16:])
     gathered = gather_cells(truth, stretch)
     assert out.min() >= 0
     np.testing.assert_allclose(out.sum(1), truth.sum(1), rtol=1e-10)
-    for y in (200, 600, 900):  # every cell keeps its total, an empty cell stays empty
+    for y in (400, 1200, 2500):  # every cell keeps its total, an empty cell stays empty
         starts = row_cells(shape[1], stretch[y])
         np.testing.assert_allclose(np.add.reduceat(out[y], starts), np.add.reduceat(gathered[y], starts),
                                    rtol=1e-10, atol=1e-12)
     high = np.abs(np.degrees(dec)) > 40
-    edges = np.geomspace(0.1, 3.0, 8)
+    edges = np.geomspace(0.1, 7.0, 15)
 
     def counts(m):
         return np.histogram(m[high][m[high] > 0], edges)[0].astype(float)
 
     ratio_split, ratio_gathered = counts(out) / counts(truth), counts(gathered) / counts(truth)
-    assert np.abs(ratio_split - 1).max() < 0.06, ratio_split
+    assert np.abs(ratio_split - 1).max() < 0.05, ratio_split
     assert np.abs(ratio_gathered - 1).max() > 0.25, ratio_gathered  # one pixel per cell: fewer, brighter
-    assert np.mean(out[high] > 0) == pytest.approx(np.mean(truth[high] > 0), rel=0.02)
+    assert np.mean(out[high] > 0) == pytest.approx(np.mean(truth[high] > 0), rel=0.03)
 
 
 def test_split_rows_are_cut_per_pixel_after_the_split():
@@ -363,10 +363,7 @@ def test_split_rows_are_cut_per_pixel_after_the_split():
     from mmdl.pipeline.corrections import split_source_rows
 
     nx, stretch = 12, np.full(1, 2.0)  # one row of six 2-pixel cells
-    flux = np.full((1, 4), np.nan)
-    flux[0] = [1.0, 5.0, 10.0, 20.0]
-    share = np.zeros((1, 4, 2))
-    share[0] = 0.5  # the reference shares every 2-pixel cell equally
+    split = CellSplit(np.array([0.0, 1.0]), np.full((1, 2), 5.0))  # the reference's pixels: all 5 mJy
     mjy = np.zeros((1, nx))
     mjy[0, [0, 4, 8]] = [10.0, 20.0, 3.0]  # gathered cells: one pixel each
     area = np.full((1, 1), 1e-6)
@@ -374,7 +371,7 @@ def test_split_rows_are_cut_per_pixel_after_the_split():
     def area_of_rows(a, b):
         return area[a:b]
 
-    out = split_source_rows(mjy_to_uk(mjy, 148, area), 0, area_of_rows, CellSplit(flux, share), stretch,
+    out = split_source_rows(mjy_to_uk(mjy, 148, area), 0, area_of_rows, split, stretch,
                             lambda y: np.random.default_rng(y), 7.0)
     got = uk_to_mjy(out.astype(np.float64), 148, area)[0]
     np.testing.assert_allclose(got, [5, 5, 0, 0, 0, 0, 0, 0, 1.5, 1.5, 0, 0], rtol=1e-6, atol=1e-9)

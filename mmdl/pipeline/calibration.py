@@ -22,13 +22,14 @@ key                         meaning                                          com
                             pass: alpha, beta (passes, lmax + 1), in, out
                             (passes, table points); for tsz S = -tSZ,
                             after its pixel table, with no cut
-``split_<comp>_flux``/      how the reference shares a cell's flux among     source maps
-``_share``                  its pixels (``mmdl.sky.sources.split_cells``):
-                            cell totals [mJy] (k_max - 1, points), F
-                            increasing per row (row k - 2: cells of k
-                            pixels; NaN: none), and their pixels' shares
-                            (k_max - 1, points, k_max); needs source_cells;
-                            the flux cut then applies per pixel, after it
+``split_<comp>_levels``/    the reference's pixel fluxes [mJy] in cells of   source maps
+``_flux``                   k pixels, to share a gathered cell's flux
+                            among its pixels last
+                            (``mmdl.sky.sources.split_cells``): quantile
+                            levels (points,) in [0, 1] and the quantiles
+                            (k_max - 1, points), row k - 2 (NaN: no cells
+                            of k pixels); needs source_cells; the flux
+                            cut then applies per pixel, after it
 ``version``                 the grammar's version (absent: 1)
 ``tile_extraction``         the preset ``tile_extraction`` the corrections
                             were fitted with, 'exact', 'sky' or 'reference'
@@ -66,9 +67,9 @@ from mmdl.products import SMOOTH_FIELDS, SOURCE_MAPS
 SMOOTH_FOREGROUNDS = tuple(c for c in SMOOTH_FIELDS if c != "kappa")  # kappa is the networks' input
 VERSION = 2
 _KEY = re.compile(r"^(tf2d|tf1d|pix|src|mix|mod|split)_([a-z]+)"
-                  r"(?:_(py|px|in|out|peaks|alpha|beta|flux|share))?$")
+                  r"(?:_(py|px|in|out|peaks|alpha|beta|levels|flux))?$")
 _PARTS = {"tf2d": ("py", "px"), "tf1d": (None,), "pix": ("in", "out"), "src": ("in", "out", "peaks"),
-          "mix": ("alpha", "beta"), "mod": ("alpha", "beta", "in", "out"), "split": ("flux", "share")}
+          "mix": ("alpha", "beta"), "mod": ("alpha", "beta", "in", "out"), "split": ("levels", "flux")}
 _ALLOWED = {"tf2d": SMOOTH_FIELDS, "tf1d": SMOOTH_FIELDS, "pix": SMOOTH_FOREGROUNDS, "src": SOURCE_MAPS,
             "mix": SMOOTH_FOREGROUNDS, "mod": (*SOURCE_MAPS, "tsz"), "split": SOURCE_MAPS}
 _RECALIBRATE = "fitted by mmdl 0.1 (calibration version 1); recalibrate with `mmdl calibrate --model DIR`"
@@ -101,12 +102,12 @@ class SourceModulation:
 
 @dataclass(frozen=True)
 class CellSplit:
-    """How the reference sky shares a tile pixel's flux among the CAR pixels of its cell
-    (``mmdl.sky.sources.fit_cell_splits``): ``flux`` (k_max - 1, points) [mJy at 148 GHz],
-    ``share`` (k_max - 1, points, k_max)."""
+    """The reference sky's pixel fluxes in cells of k pixels (``mmdl.sky.sources.fit_cell_splits``),
+    to share a tile pixel's flux among the CAR pixels of its cell: quantile ``levels`` (points,)
+    and ``flux`` (k_max - 1, points) [mJy at 148 GHz]."""
 
+    levels: np.ndarray
     flux: np.ndarray
-    share: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -187,8 +188,7 @@ class Calibration:
             out[f"mod_{comp}_alpha"], out[f"mod_{comp}_beta"] = mod.alpha, mod.beta
             out[f"mod_{comp}_in"], out[f"mod_{comp}_out"] = mod.flux_in, mod.flux_out
         for comp, split in self.cell_splits.items():
-            out[f"split_{comp}_flux"] = np.asarray(split.flux, np.float32)
-            out[f"split_{comp}_share"] = np.asarray(split.share, np.float16)  # renormalised on use
+            out[f"split_{comp}_levels"], out[f"split_{comp}_flux"] = split.levels, split.flux
         if out:
             out["version"] = np.int64(self.version)
             out["tile_extraction"] = np.str_(self.tile_extraction)
@@ -237,9 +237,9 @@ class Calibration:
                     raise ValueError(f"{source}: {key!r} must be a finite (passes, lmax + 1) or "
                                      f"(passes, points) array; got shape {arr.shape}")
             elif kind == "split":
-                dims = 2 if part == "flux" else 3
-                if arr.ndim != dims or arr.shape[0] < 1 or arr.shape[1] < 2:
-                    shape = "(k_max - 1, points)" if dims == 2 else "(k_max - 1, points, k_max)"
+                dims = 1 if part == "levels" else 2
+                if arr.ndim != dims or arr.shape[-1] < 2:
+                    shape = "(points,)" if dims == 1 else "(k_max - 1, points)"
                     raise ValueError(f"{source}: {key!r} must be a {shape} array; got shape {arr.shape}")
             elif part != "peaks" and (arr.ndim != 1 or arr.size < 2 or not np.isfinite(arr).all()):
                 raise ValueError(f"{source}: {key!r} must be a finite 1-D array; got shape {arr.shape}")
@@ -263,7 +263,7 @@ class Calibration:
             elif kind == "mix":
                 fields["mixing"][comp] = (parts["alpha"], parts["beta"])
             elif kind == "split":
-                fields["cell_splits"][comp] = CellSplit(parts["flux"], parts["share"])
+                fields["cell_splits"][comp] = CellSplit(parts["levels"], parts["flux"])
             else:
                 fields["modulation"][comp] = SourceModulation(parts["alpha"], parts["beta"], parts["in"],
                                                               parts["out"])
@@ -284,14 +284,14 @@ class Calibration:
             if comp == "tsz" and comp not in fields["pixel_tables"]:
                 raise ValueError(f"{source}: mod_tsz needs the pixel table pix_tsz")
         for comp, split in fields["cell_splits"].items():
-            k_max = split.flux.shape[0] + 1
             finite = np.isfinite(split.flux)
-            if split.share.shape != (*split.flux.shape, k_max) or not (finite.all(1) | ~finite.any(1)).all() \
-                    or np.any(np.diff(np.where(finite, split.flux, 0), axis=1) < 0) \
-                    or not np.isfinite(split.share).all() or np.any(split.share < 0):
-                raise ValueError(f"{source}: split_{comp}: flux (k_max - 1, points) increasing along "
-                                 f"each row (or all NaN) and share (k_max - 1, points, k_max) >= 0; got "
-                                 f"shapes {split.flux.shape}, {split.share.shape}")
+            levels = np.asarray(split.levels)
+            if levels.ndim != 1 or split.flux.shape[1:] != levels.shape or levels[0] != 0 or levels[-1] != 1 \
+                    or np.any(np.diff(levels) <= 0) or not (finite.all(1) | ~finite.any(1)).all() \
+                    or np.any(np.diff(np.where(finite, split.flux, 0), axis=1) < 0) or np.any(split.flux < 0):
+                raise ValueError(f"{source}: split_{comp}: levels (points,) increasing from 0 to 1 and flux "
+                                 f"(k_max - 1, points) >= 0, non-decreasing along each row (or all NaN); "
+                                 f"got shapes {levels.shape}, {split.flux.shape}")
             if not cells:
                 raise ValueError(f"{source}: split_{comp} shares gathered cells: it needs source_cells")
         if cells and not fields["source_tables"]:

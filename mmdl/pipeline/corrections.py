@@ -23,7 +23,7 @@ correction is the identity when absent. In order, streaming through the work arr
    field -tSZ (its tables in mJy per pixel of the decrement at 148 GHz, no cut), so the decrement
    stays a decrement and a zero stays zero;
 7. the cell splits of cib and radio where the model has them: each gathered cell's flux (one
-   pixel per tile pixel) shared among the cell's CAR pixels as the reference sky shares it
+   pixel per tile pixel) shared among the cell's CAR pixels as the reference sky's pixels hold it
    (``mmdl.sky.sources.split_cells``), drawn per row from the seed, then the flux cut per pixel
    (the reference's cut; steps 2 and 4 leave such a map uncut).
 
@@ -407,7 +407,7 @@ def split_source_rows(m, y0: int, area_of_rows, split, stretch, rng_of_row, flux
     y1 = y0 + len(m)
     area = area_of_rows(y0, y1)
     mjy = split_cells(uk_to_mjy(np.asarray(m), REFERENCE_FREQUENCY_GHZ, area), np.asarray(stretch)[y0:y1],
-                      split.flux, split.share, rng_of_row, rows=range(y0, y1))
+                      split.levels, split.flux, rng_of_row, rows=range(y0, y1))
     return mjy_to_uk(apply_flux_cut(mjy, flux_cut_mjy), REFERENCE_FREQUENCY_GHZ, area).astype(np.float32)
 
 

@@ -17,7 +17,9 @@ CIB_POWER = 0.63
 RADIO_BOXCOX_LAMBDA = 1.25
 FLUX_CUT_MJY = 7.0
 SPLIT_K_MAX = 16  # cells of up to 16 pixels are split (at 4': |dec| < 86.4 deg)
-SPLIT_POINTS = 1024  # reference cells kept per cell size
+SPLIT_POINTS = 512  # quantile levels of the reference's pixel fluxes per cell size
+SPLIT_BANK = 8  # candidate pixel tuples drawn per cell
+SPLIT_GRID = 8192  # even quantile levels the draws index
 
 
 def cib_flux_correction(flux_mjy, gain=CIB_GAIN, knee_mjy=CIB_KNEE_MJY, power=CIB_POWER):
@@ -95,16 +97,24 @@ def _cells_of_size(starts: np.ndarray, nx: int, k: int) -> np.ndarray:
     return starts[sizes == k][:, None] + np.arange(k)
 
 
+def split_levels(points: int = SPLIT_POINTS) -> np.ndarray:
+    """Quantile levels for :func:`fit_cell_splits`: evenly spaced to 0.99, then geometrically
+    closer to 1 (the bright tail); increasing, from 0 to 1."""
+    tail = points // 4
+    return np.unique(np.concatenate([np.linspace(0.0, 0.99, points - tail, endpoint=False),
+                                     1 - np.geomspace(0.01, 1e-7, tail - 1), [1.0]]))
+
+
 def fit_cell_splits(maps, stretch: np.ndarray, k_max: int = SPLIT_K_MAX, points: int = SPLIT_POINTS
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """How a reference sky shares a cell's flux among its pixels, for :func:`split_cells`.
+    """The flux distribution of a reference sky's pixels in cells of k pixels, for
+    :func:`split_cells`.
 
     ``maps``: reference source maps, each (ny, nx) [flux per pixel, >= 0, e.g. mJy], cut into
-    each row's cells (:func:`row_cells` with ``stretch`` (ny,)). For cells of k = 2..``k_max``
-    pixels with positive flux F: ``points`` cells at evenly spaced ranks of F. Returns ``flux``
-    (k_max - 1, points) [the maps' unit], F increasing along each row (row k - 2; NaN: no cells of
-    k pixels), and ``share`` (k_max - 1, points, k_max): each cell's pixels over F, in pixel order,
-    zero beyond k."""
+    each row's cells (:func:`row_cells` with ``stretch`` (ny,)). Returns ``levels``
+    (:func:`split_levels`) and ``flux`` (k_max - 1, levels): row k - 2 the quantiles at those
+    levels of the pixels (zeros included) of all cells of k pixels, k = 2..``k_max`` (NaN: no
+    such cells)."""
     found: dict[int, list] = {k: [] for k in range(2, k_max + 1)}
     for m in maps:
         m = np.asarray(m, np.float64)
@@ -115,38 +125,36 @@ def fit_cell_splits(maps, stretch: np.ndarray, k_max: int = SPLIT_K_MAX, points:
                 continue
             for k in np.unique(np.diff(starts, append=nx)):
                 if 2 <= k <= k_max:
-                    block = m[y, _cells_of_size(starts, nx, int(k))]
-                    found[int(k)].append(block[block.sum(1) > 0])
-    flux = np.full((k_max - 1, points), np.nan)
-    share = np.zeros((k_max - 1, points, k_max))
-    for k, blocks in found.items():
-        if not blocks or not sum(len(b) for b in blocks):
-            continue
-        cells = np.concatenate(blocks)
-        total = cells.sum(1)
-        ranks = np.rint(np.linspace(0, len(total) - 1, points)).astype(np.int64)
-        pick = np.argsort(total, kind="stable")[ranks]
-        flux[k - 2] = total[pick]
-        share[k - 2, :, :k] = cells[pick] / total[pick, None]
-    return flux, share
+                    found[int(k)].append(m[y, _cells_of_size(starts, nx, int(k))].ravel())
+    levels = split_levels(points)
+    flux = np.full((k_max - 1, len(levels)), np.nan)
+    for k, pixels in found.items():
+        if pixels and sum(len(p) for p in pixels):
+            flux[k - 2] = np.quantile(np.concatenate(pixels), levels)
+    return levels, flux
 
 
-def split_cells(flux: np.ndarray, stretch: np.ndarray, split_flux: np.ndarray, split_share: np.ndarray,
-                rng_of_row, rows=None) -> np.ndarray:
-    """Share each cell's flux among its pixels as the reference sky does (:func:`fit_cell_splits`):
-    the inverse of :func:`gather_cells` in distribution. ``flux`` (rows, nx) [flux per pixel,
-    >= 0]; ``stretch`` (rows,); ``rows``: the map rows they are (default 0..rows - 1), each drawn
-    from ``rng_of_row(row)`` (one draw per cell of the row, lit or not), so that any block of rows,
-    or a patch whose cells hold the same fluxes, gives the same pixels. A cell of k pixels
-    (2 <= k <= k_max) with total F > 0 takes the shares of one of the reference cells of k pixels
-    nearest F in rank (one of the 2 x ``points`` // 128 + 1 nearest, at random), cyclically shifted
-    by a random offset. Totals per cell are kept exactly, zero stays zero, no pixel turns
-    negative; cells of one pixel or of more than k_max stay as they are. Returns float64."""
+def split_cells(flux: np.ndarray, stretch: np.ndarray, levels: np.ndarray, quantiles: np.ndarray,
+                rng_of_row, rows=None, bank: int = SPLIT_BANK) -> np.ndarray:
+    """Share each cell's flux among its pixels as the reference sky's pixels would hold it (the
+    inverse of :func:`gather_cells` in distribution).
+
+    ``flux`` (rows, nx) [flux per pixel, >= 0]; ``stretch`` (rows,); ``levels``, ``quantiles``
+    (k_max - 1, levels) from :func:`fit_cell_splits`; ``rows``: the map rows they are (default
+    0..rows - 1), each drawn from ``rng_of_row(row)``. For the cells of k pixels of a row
+    (2 <= k <= k_max), ``bank`` times as many k-tuples of independent pixels are drawn from the
+    reference's pixel distribution (at ``SPLIT_GRID`` even quantile levels); a cell with total
+    F > 0 takes a tuple of positive sum nearest F (one of the three nearest, at random), scaled
+    to F. The draws are made for every cell, lit or not, so that any block of rows, or a patch
+    whose cells hold the same fluxes, gives the same pixels. Totals per cell are kept exactly,
+    zero stays zero, no pixel turns negative; cells of one pixel or of more than k_max stay as
+    they are. Returns float64."""
     flux = np.asarray(flux, np.float64)
     out = flux.copy()
     nrow, nx = flux.shape
-    k_max, points = split_share.shape[2], split_share.shape[1]
-    reach = points // 128
+    k_max = quantiles.shape[0] + 1
+    # each row of quantiles on SPLIT_GRID even levels: a draw is an index (a lookup, not an interp)
+    grid = np.array([np.interp(np.linspace(0, 1, SPLIT_GRID), levels, q) for q in quantiles])
     for i, y in enumerate(range(nrow) if rows is None else rows):
         starts = row_cells(nx, stretch[i])
         if starts is None:
@@ -154,19 +162,24 @@ def split_cells(flux: np.ndarray, stretch: np.ndarray, split_flux: np.ndarray, s
         rng = rng_of_row(int(y))
         for k in np.unique(np.diff(starts, append=nx)):
             k = int(k)
-            if not 2 <= k <= k_max or not np.isfinite(split_flux[k - 2, 0]):
+            if not 2 <= k <= k_max or not np.isfinite(quantiles[k - 2, 0]):
                 continue
             pix = _cells_of_size(starts, nx, k)
-            # draws for every cell, lit or not, so that a cell's draws do not depend on the others
-            jitter, offset = rng.integers(-reach, reach + 1, len(pix)), rng.integers(0, k, len(pix))
+            tuples = grid[k - 2][rng.integers(0, SPLIT_GRID, size=(bank * len(pix), k))]
+            jitter = rng.integers(-1, 2, len(pix))
+            sums = tuples.sum(1)
+            order = np.argsort(sums, kind="stable")
+            order = order[sums[order] > 0]
             total = flux[i, pix].sum(1)
             lit = total > 0
-            pix, total = pix[lit], total[lit]
-            pick = np.clip(np.searchsorted(split_flux[k - 2], total) + jitter[lit], 0, points - 1)
-            share = split_share[k - 2, pick, :k].astype(np.float64)
-            share = share / share.sum(1, keepdims=True)
-            shift = (np.arange(k) + offset[lit][:, None]) % k
-            out[i, np.take_along_axis(pix, shift, 1)] = total[:, None] * share
+            if not order.size or not lit.any():
+                continue
+            ranked, want = sums[order], total[lit]
+            at = np.clip(np.searchsorted(ranked, want), 1, max(order.size - 1, 1))
+            above = np.minimum(at, order.size - 1)
+            near = np.where(np.abs(ranked[at - 1] - want) <= np.abs(ranked[above] - want), at - 1, above)
+            pick = order[np.clip(near + jitter[lit], 0, order.size - 1)]
+            out[i, pix[lit]] = want[:, None] * (tuples[pick] / sums[pick, None])
     return out
 
 

@@ -434,8 +434,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     gathered into one pixel per tile pixel (:func:`mmdl.sky.sources.gather_cells`), in the network's
     maps and the reference's alike, so that one table serves every declination, and the tSZ
     modulation's tables are of a surface brightness (per steradian); the cells are shared back
-    among their pixels last, as the reference's are (:func:`mmdl.sky.sources.fit_cell_splits`), so
-    that the counts per CAR pixel follow the reference's at every declination. False: both per
+    among their pixels last, as the reference's pixels hold flux (:func:`mmdl.sky.sources.fit_cell_splits`),
+    so that the counts per CAR pixel follow the reference's at every declination. False: both per
     CAR pixel, as before session 9, which thins the sources and the decrement toward the poles.
 
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then the bounded
@@ -561,7 +561,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         if c in splits:
             sizes = np.flatnonzero(np.isfinite(splits[c].flux[:, 0])) + 2
             span = [int(sizes.min()), int(sizes.max())] if sizes.size else []
-            report[c]["cell_split"] = {"points": int(splits[c].flux.shape[1]), "cell_sizes": span}
+            report[c]["cell_split"] = {"quantile_levels": int(splits[c].levels.size), "cell_sizes": span}
         if c in modulated:
             table = src[c]
             tabled = [mjy_to_uk(map_fluxes(p if collapse else n, table.flux_in, table.flux_out),
