@@ -48,8 +48,10 @@ LENS_FIXED_BYTES = {"pixell": 11.0, "ducc0": 8.5}  # [bytes per full-sky pixel]
 LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 40}  # [bytes per band pixel]
 LENS_OPTIONAL_BYTES = 16  # [bytes per band pixel] of the unlensed T, Q, U and phi, when asked
 # [bytes] for the band part of one call; pixell's gives the bands the maps released before issue 18
-# were made in (1234 rows at 0.5'); ducc0's 3 calls at 0.5' (5 with the optional maps)
-LENS_BUDGET = {"pixell": 4e9, "ducc0": 12.5e9}
+# were made in (1234 rows at 0.5'); ducc0's 5 calls at 0.5' (7 with the optional maps): in 3 calls
+# (12.5e9) one call alone peaked at 19.9 GB, but the pipeline's stage, which then held each call's
+# output through the next, passed 24 GB and was killed
+LENS_BUDGET = {"pixell": 4e9, "ducc0": 7.6e9}
 # synthesis_general accuracy: pixell's for float64; ducc0 runs in single precision (complex64 alm,
 # float32 maps; ducc0 takes epsilon > 1e-6 there), 2.3e-7 rms from double precision in T at 0.5'
 LENS_EPSILON = {"pixell": 1e-10, "ducc0": 2e-6}
@@ -63,7 +65,7 @@ def lens_band_rows(nx: int, backend: str = "ducc0", optional: bool = False) -> i
     unlensed maps and phi when ``optional``). Each call costs about one full-sky transform at lmax
     (~100 CPU-s at lmax 10000) beside the rows' own work, so fewer, larger bands are faster. At
     0.5': pixell 1234 rows (18 calls, its route as the maps released before issue 18 were made),
-    ducc0 7233 rows (3 calls; 5166 rows, 5 calls, with the optional maps)."""
+    ducc0 4398 rows (5 calls; 3141 rows, 7 calls, with the optional maps)."""
     return max(1, int(LENS_BUDGET[backend] // (_band_bytes(backend, optional) * nx)))
 
 
@@ -191,6 +193,7 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
             if phi is not None:
                 phi[a:b] = maps["p"][0, part]
             done += len(run)
+        del maps  # not held through the next call (a band's output: 2.3 GB at 0.5')
     return out
 
 

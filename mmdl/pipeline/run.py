@@ -116,8 +116,8 @@ def memory_estimate(preset) -> float:
     """Peak memory of one seed's heaviest task [bytes] for a preset (name, file or ``Preset``), from
     the measured figures (docs/performance.md): ~0.4 GB of interpreter, torch and model, plus the
     lensing stage of its backend (``cmb.lensing_memory``: the full-sky alm and grid and one band,
-    and the unlensed maps and phi when the preset asks for them). Paper: 20.8 GB (ducc0; 19.9
-    measured), 14.7 GB (pixell; 14.2 measured)."""
+    and the unlensed maps and phi when the preset asks for them). Paper: 15.9 GB (ducc0, 5 calls;
+    the stage measured inside a full run: docs/performance.md), 14.7 GB (pixell; 14.2 measured)."""
     p = preset if isinstance(preset, Preset) else load_preset(preset)
     optional = bool(set(LENS_OPTIONAL) & set(p.optional_products))
     return 0.4e9 + lensing_memory(fullsky_geometry(p.res_arcmin)[0], p.lensing_backend, optional)
