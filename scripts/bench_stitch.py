@@ -20,6 +20,7 @@ import numpy as np
 from mmdl.geometry import fullsky_geometry, stitch, tiling_for
 
 METHODS = ["linear", "linear", "linear", "nearest", "nearest"]
+DEFAULT = stitch.PIECEWISE_STRETCH  # the pieces' threshold; np.inf: taps only
 
 
 def timed(fn, repeat: int):
@@ -38,8 +39,6 @@ def stitch_with(threshold: float, tiles, tiling, band):
     finally:
         stitch.PIECEWISE_STRETCH = DEFAULT
 
-
-DEFAULT = stitch.PIECEWISE_STRETCH
 
 
 def main() -> None:

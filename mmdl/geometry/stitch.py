@@ -149,14 +149,18 @@ def _piecewise_sum(starts: np.ndarray, a: np.ndarray, b, hi: np.ndarray, origin:
     return np.pad(f, (lead, full - lead - f.size)).reshape(-1, nx).sum(0)
 
 
-def _linear_pieces(x: np.ndarray, values: np.ndarray, lo: np.ndarray, origin: int):
-    """Starts (cols, tile - 1) and a, b of the linear interpolant of ``values`` (cols, tile) at
-    positions x (cols, tile) on pixels from ``lo``: piece k joins samples k and k + 1, with p
-    counted from ``origin``."""
-    slope = np.diff(values, axis=1) / np.diff(x, axis=1)
-    a = values[:, :-1] - slope * (x[:, :-1] - origin)
+def _linear_starts(x: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    """First pixels (cols, tile - 1) of the linear pieces at sample positions x (cols, tile) from
+    pixel ``lo``: piece k joins samples k and k + 1."""
     starts = np.concatenate([lo[:, None], np.floor(x[:, 1:-1]).astype(np.int64) + 1], axis=1)
-    return np.maximum.accumulate(starts, axis=1), a, slope
+    return np.maximum.accumulate(starts, axis=1)
+
+
+def _linear_coefficients(x: np.ndarray, values: np.ndarray, origin: int):
+    """a, b (cols, tile - 1) of the linear interpolant a + b p of ``values`` (cols, tile) at
+    positions x on each piece (:func:`_linear_starts`), p counted from ``origin``."""
+    slope = np.diff(values, axis=1) / np.diff(x, axis=1)
+    return values[:, :-1] - slope * (x[:, :-1] - origin), slope
 
 
 def stitch_row_pieces(tiles_j, tiling: Tiling, band: int, j: int, methods, extraction: str, taper,
@@ -173,10 +177,11 @@ def stitch_row_pieces(tiles_j, tiling: Tiling, band: int, j: int, methods, extra
     for mt in set(methods) & PIECEWISE_METHODS:
         chans = [c for c in range(len(methods)) if methods[c] == mt]
         if mt == "linear":
-            starts, a, b = _linear_pieces(x, np.broadcast_to(weights, x.shape), lo, origin)
+            starts = _linear_starts(x, lo)
+            a, b = _linear_coefficients(x, np.broadcast_to(weights, x.shape), origin)
             wrow = _piecewise_sum(starts, a, b, hi, origin, end, nx, tiling.periodic)
             for c in chans:
-                _, a, b = _linear_pieces(x[a_cols], tiles_j[a_cols, c] * weights, lo[a_cols], origin)
+                a, b = _linear_coefficients(x[a_cols], tiles_j[a_cols, c] * weights, origin)
                 num_j[c] = _piecewise_sum(starts[a_cols], a, b, hi[a_cols], origin, end, nx, tiling.periodic)
                 den_j[c] = wrow
         else:

@@ -15,13 +15,18 @@ SEED_LAYOUT = {"kappa": 1, "cmb": 2, **{f"{c}_index": code for c, code in INDEX_
 """purpose -> second entry of the SeedSequence entropy (seed, code)."""
 
 
-def rng_for(seed: int, purpose: str) -> np.random.Generator:
-    """The generator of ``purpose`` (``SEED_LAYOUT``) for realization ``seed``."""
+def _entropy(seed: int, purpose: str) -> list[int]:
+    """[seed, code] of ``purpose`` (``SEED_LAYOUT``), both checked."""
     if purpose not in SEED_LAYOUT:
         raise ValueError(f"unknown random purpose {purpose!r}; valid: {', '.join(SEED_LAYOUT)}")
     if int(seed) < 0:
         raise ValueError(f"seeds are non-negative integers; got {seed}")
-    return np.random.default_rng(np.random.SeedSequence([int(seed), SEED_LAYOUT[purpose]]))
+    return [int(seed), SEED_LAYOUT[purpose]]
+
+
+def rng_for(seed: int, purpose: str) -> np.random.Generator:
+    """The generator of ``purpose`` (``SEED_LAYOUT``) for realization ``seed``."""
+    return np.random.default_rng(np.random.SeedSequence(_entropy(seed, purpose)))
 
 
 PER_ROW = ("cell_split",)
@@ -32,8 +37,7 @@ def row_rngs(seed: int, purpose: str, component: int):
     network channel index ``component``: any block of rows draws what the whole map would."""
     if purpose not in PER_ROW:
         raise ValueError(f"{purpose!r} is not drawn per row; per-row purposes: {', '.join(PER_ROW)}")
-    base = [int(seed), SEED_LAYOUT[purpose], int(component)]
-    rng_for(seed, purpose)  # checks the seed
+    base = [*_entropy(seed, purpose), int(component)]
     return lambda row: np.random.default_rng(np.random.SeedSequence([*base, int(row)]))
 
 
