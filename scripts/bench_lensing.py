@@ -9,8 +9,13 @@ spectra, phi from the mmdl kappa spectrum) are drawn in the child before the clo
 baseline RSS (interpreter and alm) is reported beside the call's own peak (VmHWM, reset before
 the call through /proc/self/clear_refs).
 
+``stage:ROWS`` runs the pipeline's whole lensing instead (``mmdl.pipeline.cmb.lensed_cmb``, ducc0):
+the full sky in calls of ROWS rows into an uncompressed zarr work array on disk (``--tmp``), as the
+cmb stage does it, each call's output released before the next; its peak RSS is the stage's, less
+the corrected kappa's alm (which the child draws from the mmdl kappa spectrum instead).
+
 Usage: ``python scripts/bench_lensing.py [--res 0.5] [--lmax 10000] [--runs pixell:150,pixell:300,
-ducc0:300,ducc0:1200,ducc0:1200:1e-7]`` (backend:rows[:epsilon]).
+ducc0:300,ducc0:1200,ducc0:1200:1e-7,stage:7200] [--tmp DIR]`` (backend:rows[:epsilon]).
 """
 
 from __future__ import annotations
@@ -23,28 +28,37 @@ import sys
 import numpy as np
 
 CHILD = """
-import json, sys, time
+import json, sys, tempfile, time
+from pathlib import Path
 import numpy as np
 from pixell import curvedsky, enmap
 from mmdl.pipeline import cmb
+from mmdl.pipeline.workdir import WorkDir
 from mmdl.sky.spectra import kappa_spectrum
 cfg = json.loads(sys.argv[1])
 lmax = cfg["lmax"]
 shape, wcs = enmap.fullsky_geometry(res=np.deg2rad(cfg["res"] / 60), variant="fejer1")
-ell = np.arange(lmax + 1.0)
-to_phi = np.zeros(lmax + 1)
-to_phi[1:] = 2 / (ell[1:] * (ell[1:] + 1))
-phi = curvedsky.almxfl(curvedsky.rand_alm(kappa_spectrum("mmdl", lmax), seed=1).astype(np.complex128), to_phi)
-teb = cmb.unlensed_teb(1, lmax)
-if cmb.LENS_PRECISION[cfg["backend"]] == "single":  # the alm as lensed_cmb holds them for this backend
-    phi, teb = phi.astype(np.complex64), teb.astype(np.complex64)
+kalm = curvedsky.rand_alm(kappa_spectrum("mmdl", lmax), seed=1).astype(np.complex128)
+if cfg["backend"] == "stage":  # the whole lensing into a work array on disk
+    tmp = tempfile.TemporaryDirectory(dir=cfg["tmp"])
+    out = WorkDir(Path(tmp.name), {}, ("cmb",)).array("cmb", (3,) + tuple(shape))
+else:
+    ell = np.arange(lmax + 1.0)
+    to_phi = np.zeros(lmax + 1)
+    to_phi[1:] = 2 / (ell[1:] * (ell[1:] + 1))
+    phi = curvedsky.almxfl(kalm, to_phi)
+    teb = cmb.unlensed_teb(1, lmax)
+    if cmb.LENS_PRECISION[cfg["backend"]] == "single":  # the alm as lensed_cmb holds them
+        phi, teb = phi.astype(np.complex64), teb.astype(np.complex64)
+    del kalm, to_phi
 y0 = shape[0] // 2 - cfg["rows"] // 2  # about the equator: rows and their mirrors, as the pipeline's bands
-del to_phi
 open("/proc/self/clear_refs", "w").write("5")  # resets the peak RSS (VmHWM) to the current RSS
 status = lambda key: int(next(l for l in open("/proc/self/status") if l.startswith(key)).split()[1]) * 1024
 base = status("VmRSS")
 w, c = time.perf_counter(), time.process_time()
-if cfg["backend"] == "pixell":
+if cfg["backend"] == "stage":
+    cmb.lensed_cmb(1, kalm, shape, wcs, lmax, out=out, band_rows=cfg["rows"], backend="ducc0")
+elif cfg["backend"] == "pixell":
     cmb.lens_rows_pixell(phi, teb, lmax, shape, wcs, y0, y0 + cfg["rows"])
 else:
     cmb.lens_rows_ducc0(phi, teb, lmax, shape, wcs, np.arange(y0, y0 + cfg["rows"]), epsilon=cfg["epsilon"])
@@ -76,6 +90,7 @@ def main() -> None:
     ap.add_argument("--res", type=float, default=0.5)
     ap.add_argument("--lmax", type=int, default=10000)
     ap.add_argument("--runs", default="pixell:150,pixell:300,ducc0:300,ducc0:1200,ducc0:1200:1e-7")
+    ap.add_argument("--tmp", default=None, help="directory for the stage runs' work array (default: $TMPDIR)")
     args = ap.parse_args()
     results = []
     print("| backend | rows | epsilon | wall [s] | CPU [s] | base RSS [GB] | peak RSS [GB] "
@@ -83,16 +98,16 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for spec in args.runs.split(","):
         backend, rows, *eps = spec.split(":")
-        epsilon = float(eps[0]) if eps else LENS_EPSILON[backend]
+        epsilon = float(eps[0]) if eps else LENS_EPSILON["ducc0" if backend == "stage" else backend]
         r = run({"backend": backend, "rows": int(rows), "epsilon": epsilon, "res": args.res,
-                 "lmax": args.lmax})
+                 "lmax": args.lmax, "tmp": args.tmp})
         results.append(r)
         per_pixel = (r["peak"] - r["base"]) / (r["rows"] * r["nx"])
         print(f"| {backend} | {r['rows']} | {epsilon:g} | {r['wall']:.1f} | {r['cpu']:.1f} "
               f"| {r['base'] / 1e9:.2f} | {r['peak'] / 1e9:.2f} | {per_pixel:.0f} |", flush=True)
     ny, nx = results[0]["ny"], results[0]["nx"]
     print(f"\nfit per backend (default epsilon), projected full sky ({ny} rows):")
-    for backend in dict.fromkeys(r["backend"] for r in results):
+    for backend in dict.fromkeys(r["backend"] for r in results if r["backend"] != "stage"):
         rs = [r for r in results if r["backend"] == backend and r["epsilon"] == LENS_EPSILON[backend]]
         rows = [r["rows"] for r in rs]
         cpu0, cpu1 = fit(rows, [r["cpu"] for r in rs])

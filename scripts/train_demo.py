@@ -50,6 +50,7 @@ variance_penalty = {{"1" = 0.0, "2" = 100.0, "3" = 100.0}}
 checkpoint_every = 3200
 metrics_every = 6400
 spectrum_penalty = {spectrum}
+physical_spectrum_penalty = {physical}
 pdf_penalty = {pdf}
 pdf_within_tile = {within}
 
@@ -105,6 +106,10 @@ def main(argv=None) -> int:
     p.add_argument("--spectrum-penalty", type=float, default=10.0,
                    help="weight of the generator's spectrum loss (mmdl.train.wgan.spectrum_loss; "
                         "not in the paper; 0 = the paper's loss; default 10, as the shipped model)")
+    p.add_argument("--physical-spectrum-penalty", type=float, default=10.0,
+                   help="weight of the same spectrum loss on the batches in physical units "
+                        "(mmdl.train.wgan.PhysicalUnits: fluxes and uK, where the bright pixels carry the "
+                        "power); not in the paper; default 10, as the shipped model")
     p.add_argument("--pdf-penalty", type=float, default=0.0,
                    help="weight of the generator's one-point term (mmdl.train.wgan.pdf_loss, the pixel "
                         "values' 1-D Wasserstein distance; not in the paper; default 0)")
@@ -138,7 +143,8 @@ def main(argv=None) -> int:
 
     cfg_path = args.work / "recipe.toml"
     cfg_path.write_text(RECIPE.format(primary=primary, fresh=fresh, s2=args.samples[0], s3=args.samples[1],
-                                        spectrum=args.spectrum_penalty, pdf=args.pdf_penalty,
+                                        spectrum=args.spectrum_penalty,
+                                        physical=args.physical_spectrum_penalty, pdf=args.pdf_penalty,
                                         within=str(args.pdf_within_tile).lower(),
                                         split=args.curriculum_split, upsample=args.upsample))
     recipe = Recipe(args.work / "recipe", RecipeConfig.from_toml(cfg_path))
@@ -160,6 +166,7 @@ def main(argv=None) -> int:
                           description="demo model: small PIXGAN + VAEGAN for 64-px tiles at 4 arcmin "
                                       f"(preset 'demo'); {args.samples[0]:,} + {args.samples[1]:,} "
                                       f"samples (steps 2, 3), spectrum_penalty {args.spectrum_penalty:g}, "
+                                      f"physical_spectrum_penalty {args.physical_spectrum_penalty:g}, "
                                       f"pdf_penalty {args.pdf_penalty:g}"
                                       f"{' (within tiles)' if args.pdf_within_tile else ''}, "
                                       f"{args.upsample} upsampling",

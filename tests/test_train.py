@@ -13,12 +13,15 @@ from torch import nn
 from mmdl import nets
 from mmdl.geometry import fullsky_geometry, row_pixel_area
 from mmdl.pipeline.corrections import apply_transfer_1d, apply_transfer_2d
+from mmdl.products import NETWORK_CHANNELS
 from mmdl.sky import mjy_to_uk, theory_spectra
+from mmdl.sky.normalization import NormParams, normalize
 from mmdl.sky.sources import map_fluxes
 from mmdl.store import MapGeometry
 from mmdl.train import calibrate
-from mmdl.train.recipe import RecipeConfig, network_builders, tsz_curriculum
+from mmdl.train.recipe import PHYSICAL_SIGNS, RecipeConfig, network_builders, tsz_curriculum
 from mmdl.train.wgan import (
+    PhysicalUnits,
     Trainer,
     WGANConfig,
     gradient_penalty,
@@ -31,13 +34,13 @@ from mmdl.train.wgan import (
 T = 16
 
 
-def _pixgan_trainer(data, workdir=None, seed=0, **kw):
+def _pixgan_trainer(data, workdir=None, seed=0, units=None, **kw):
     torch.manual_seed(seed)
     G = nets.UNetGenerator(base=4, depth=4, max_width=16, tile=T)
     D = nets.Critic(5, base=4, depth=3, tile=T)
     cfg = WGANConfig(batch_size=8, variance_penalty=100.0, seed=3, checkpoint_every=16, metrics_every=16,
                      **kw)
-    return Trainer("pixgan", G, D, data, cfg, workdir=workdir)
+    return Trainer("pixgan", G, D, data, cfg, workdir=workdir, units=units)
 
 
 def _data(n=32, seed=0):
@@ -174,6 +177,39 @@ def test_trainer_adds_the_pdf_term_only_when_asked():
     assert out["generator"] == pytest.approx(paper["generator"] + 5.0 * out["pdf_w1"], rel=1e-5)
 
 
+TABLE = {"kappa": NormParams(None, 0.0, 0.05), "ksz": NormParams(None, 0.0, 2.0),
+         "tsz": NormParams(2.9, -0.03, 0.19), "cib": NormParams(0.62, 0.35, 0.37),
+         "radio": NormParams(0.46, 0.07, 0.28)}
+
+
+def test_physical_units_invert_the_normalisation_and_keep_the_signs():
+    rng = np.random.default_rng(0)
+    phys = np.stack([rng.normal(0, 0.05, (4, 8, 8)), rng.normal(0, 2, (4, 8, 8)),
+                     -rng.exponential(3, (4, 8, 8)), rng.exponential(1, (4, 8, 8)),
+                     rng.exponential(0.5, (4, 8, 8)) * (rng.random((4, 8, 8)) < 0.1)], axis=1)
+    z = np.stack([normalize(phys[:, c], n, TABLE) for c, n in enumerate(NETWORK_CHANNELS)], axis=1)
+    units = PhysicalUnits.from_table(TABLE, NETWORK_CHANNELS, PHYSICAL_SIGNS)
+    back = units(torch.from_numpy(z.astype(np.float64))).numpy()
+    np.testing.assert_allclose(back, phys, rtol=1e-10, atol=1e-14)
+    # values past zero flux (sources < 0, tSZ > 0 at 148 GHz) come back as zero, as the pipeline clips
+    wrong = torch.from_numpy(np.stack([normalize(np.full((1, 2, 2), v), n, TABLE)
+                                       for n, v in zip(NETWORK_CHANNELS, (0.1, -3, 5, -1, -1), strict=True)],
+                                      axis=1))
+    assert units(wrong)[0, :, 0, 0].tolist() == pytest.approx([0.1, -3, 0, 0, 0])
+
+
+def test_trainer_adds_the_physical_spectrum_term_only_when_asked():
+    data = _data()
+    units = PhysicalUnits.from_table(TABLE, NETWORK_CHANNELS, PHYSICAL_SIGNS)
+    paper = _pixgan_trainer(data, spectrum_penalty=2.0).step()
+    assert "spectrum_physical" not in paper
+    out = _pixgan_trainer(data, units=units, spectrum_penalty=2.0, physical_spectrum_penalty=3.0).step()
+    assert out["spectrum_physical"] > 0 and out["spectrum"] == pytest.approx(paper["spectrum"])
+    assert out["generator"] == pytest.approx(paper["generator"] + 3.0 * out["spectrum_physical"], rel=1e-5)
+    with pytest.raises(ValueError, match="needs the normalisation"):
+        _pixgan_trainer(data, physical_spectrum_penalty=3.0)
+
+
 def test_one_critic_step_decreases_the_critic_loss_on_a_fixed_batch():
     data = _data(8)
     tr = _pixgan_trainer(data, flips=False)
@@ -227,11 +263,13 @@ def test_demo_recipe_template_carries_the_extra_terms(tmp_path):
     spec.loader.exec_module(train_demo)
     path = tmp_path / "recipe.toml"
     path.write_text(train_demo.RECIPE.format(primary="p.zarr", fresh="f.zarr", s2=1000, s3=2000,
-                                             spectrum=10.0, pdf=150.0, within="true", split=0.16,
+                                             spectrum=10.0, physical=4.0, pdf=150.0, within="true",
+                                             split=0.16,
                                              upsample="resize"))
     cfg = RecipeConfig.from_toml(path)
     wc = WGANConfig(**cfg.wgan)
-    assert (wc.spectrum_penalty, wc.pdf_penalty, wc.pdf_within_tile) == (10.0, 150.0, True)
+    assert (wc.spectrum_penalty, wc.physical_spectrum_penalty, wc.pdf_penalty, wc.pdf_within_tile) == (
+        10.0, 4.0, 150.0, True)
     assert cfg.curriculum_split == 0.16 and cfg.samples == {"1": 0, "2": 1000, "3": 2000}
     assert cfg.nets.upsample == "resize"
     pixgan = network_builders(cfg.nets)["pixgan"]()
@@ -297,6 +335,29 @@ def test_source_table_maps_network_counts_onto_the_reference():
     for q in (0.93, 0.97, 0.99, 0.995):
         assert np.quantile(mapped, q) == pytest.approx(np.quantile(ref, q), rel=0.05)
     assert map_fluxes(np.zeros(3), tin, tout).tolist() == [0, 0, 0]
+
+
+@pytest.mark.parametrize("lit", [0.3, 0.05])  # the network lights more pixels than the reference, or fewer
+def test_source_table_keeps_the_reference_gap_below_its_faintest_source(lit):
+    """A reference whose sources start at s_min = 0.1 has no pixel in (0, s_min); mapped network
+    fluxes must not fill that gap, so the counts just above s_min are the reference's."""
+    rng = np.random.default_rng(1)
+    n = 400_000
+    ref = np.where(rng.uniform(size=n) < 0.1, 0.1 * (1 + rng.pareto(1.0, n)), 0.0)
+
+    def network():
+        return np.where(rng.uniform(size=n) < lit, rng.lognormal(-1.0, 1.0, n), 0.0)
+
+    tables = calibrate.source_table([network()], [ref])
+    resampled = calibrate.resample_table(*tables)
+    assert len(resampled[0]) == calibrate.TABLE_POINTS and np.all(np.diff(resampled[0]) > 0)
+    fresh = network()
+    for tin, tout in (tables, resampled):
+        mapped = map_fluxes(fresh, tin, tout)
+        assert np.mean((mapped > 0) & (mapped < 0.1)) < 5 / n
+        if lit > 0.1:  # with pixels enough to fill them, the reference's faintest counts
+            first = [np.sum((m >= 0.1) & (m < 0.11)) for m in (mapped, ref)]
+            assert first[0] == pytest.approx(first[1], rel=0.1)
 
 
 def test_recipe_step1_trains_a_dcgan_and_writes_intermediate_product_1(tmp_path):
@@ -516,8 +577,11 @@ def test_source_modulation_restores_the_contrast_spectrum_and_r_of_clustered_sou
     k_net = [car_alm(k, shape, wcs, lmax) for k, _ in nets_]
     k_ref = [car_alm(k, shape, wcs, lmax) for k, _ in refs]
     report = {}
+    # 8 passes: the network lights 10 % more pixels than the reference, and the tables turn the
+    # faintest off (the reference has no flux below its faintest source), which the first-order fit
+    # of each pass does not foresee (r 0.61 after 4 passes, 0.65 after 8; 0.73 wanted)
     mod = calibrate.fit_source_modulation([s for _, s in nets_], [s for _, s in refs], k_net, k_ref, shape,
-                                          wcs, lmax, area, 1e9, sigma_l=2.0, ell_max=2 * lmax, passes=4,
+                                          wcs, lmax, area, 1e9, sigma_l=2.0, ell_max=2 * lmax, passes=8,
                                           guard=True, report=report)
     fixed = [apply_source_modulation(s, car_alm(k, shape, wcs, lmax), shape, wcs, mod, lmax, area, 1e9)
              for k, s in nets_]
@@ -535,7 +599,7 @@ def test_source_modulation_restores_the_contrast_spectrum_and_r_of_clustered_sou
     fixed = apply_source_modulation(s, car_alm(k, shape, wcs, lmax), shape, wcs, mod, lmax, area, 1e9)
     assert fixed.min() >= 0 and np.all(s[fixed > 0] > 0)  # no new sources (a table may drop faint ones)
     assert mod is not None and report["modulation"]["kept"]  # on an isotropic sky the guard keeps it
-    assert mod.alpha.shape == mod.beta.shape == (4, lmax + 1)
+    assert mod.alpha.shape == mod.beta.shape == (8, lmax + 1)
     assert report["modulation"]["beta_bound"] == [0.0, calibrate.MIX_BETA_BOUND]
     assert 0 <= np.min(mod.beta) and np.max(mod.beta) <= calibrate.MIX_BETA_BOUND
 

@@ -163,11 +163,20 @@ def pixel_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 200) -> tuple[np
 
 def quantile_table(net: np.ndarray, ref: np.ndarray, n_tail: int = 160) -> tuple[np.ndarray, np.ndarray]:
     """(flux_in, flux_out) at common quantile levels of two positive pixel-flux samples (zeros
-    included), strictly increasing in flux_in; levels dense in the bright tail."""
+    included), strictly increasing in flux_in; levels dense in the bright tail.
+
+    The levels include each sample's zero fraction and the rank one pixel above it. A reference
+    whose sources start at a flux s_min (the mock's radio: 0.1 mJy) has no pixel in (0, s_min), and
+    its quantile function jumps there; with those levels the table jumps within one pixel's rank
+    (out 0, then ~s_min), so the linear interpolation of :func:`mmdl.sky.sources.map_fluxes` does
+    not put network pixels into the gap, and the first entry is the network's faintest non-zero
+    flux, so no fluxes fall below it to be scaled down into the gap."""
     n = min(net.size, ref.size)
-    levels = np.unique(np.concatenate([np.linspace(0.0, 0.9, 46), 1 - np.geomspace(0.1, 3.0 / n, n_tail)]))
-    qin = np.quantile(net, levels)
-    qout = np.quantile(ref, levels)
+    edges = [f + d for f in (np.mean(net <= 0), np.mean(ref <= 0)) for d in (0.0, 1.0 / n)]
+    levels = np.unique(np.clip(np.concatenate([np.linspace(0.0, 0.9, 46),
+                                               1 - np.geomspace(0.1, 3.0 / n, n_tail), edges]), 0, 1))
+    qin = np.quantile(net, levels, method="inverted_cdf")  # sample values, none between two of them
+    qout = np.quantile(ref, levels, method="inverted_cdf")
     keep = np.r_[True, np.diff(qin) > 0] & (qin > 0)
     return qin[keep], np.maximum.accumulate(qout[keep])
 
@@ -403,10 +412,16 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
 
 
 def resample_table(table_in: np.ndarray, table_out: np.ndarray, points: int = TABLE_POINTS):
-    """A quantile table (increasing ``table_in``) resampled to ``points`` entries, linearly along its
-    index: still increasing, so a pass's table has the common length a record row needs."""
-    at = np.linspace(0, len(table_in) - 1, points)
-    index = np.arange(len(table_in))
+    """A quantile table (increasing ``table_in``, at most ``points`` entries) brought to ``points``
+    entries, the common length a record row needs: its own entries kept and points added along its
+    segments, so the piecewise-linear map is unchanged (a jump of :func:`quantile_table` too)."""
+    n = len(table_in)
+    if n > points:
+        raise ValueError(f"a quantile table of {n} entries does not fit {points} points")
+    extra = np.linspace(0, n - 1, points - n + 2)[1:-1]
+    extra[extra == np.round(extra)] += 0.25  # on a segment, not on an entry
+    at = np.sort(np.concatenate([np.arange(n), extra]))
+    index = np.arange(n)
     return np.interp(at, index, table_in), np.interp(at, index, table_out)
 
 

@@ -31,11 +31,15 @@ from mmdl.nets.checkpoint import load, save
 from mmdl.nets.kinds import build
 from mmdl.pipeline.kappa import gaussian_kappa
 from mmdl.pipeline.model import save_model_dir
-from mmdl.products import NETWORK_CHANNELS
+from mmdl.products import NETWORK_CHANNELS, SOURCE_MAPS
 from mmdl.sky import normalize, unnormalize
 from mmdl.train.metrics import compare
 from mmdl.train.patches import band_geometry, dataset_normalization, write_normalization
-from mmdl.train.wgan import Trainer, WGANConfig
+from mmdl.train.wgan import PhysicalUnits, Trainer, WGANConfig
+
+# the sign each channel keeps in physical units at the networks' 148 GHz (for PhysicalUnits):
+# point sources are fluxes (>= 0), the tSZ a decrement (Compton-y >= 0)
+PHYSICAL_SIGNS = {"tsz": -1, **dict.fromkeys(SOURCE_MAPS, 1)}
 
 
 @dataclass
@@ -205,8 +209,9 @@ class Recipe:
     def _trainer(self, step: str, kind: str, generator, data, metrics):
         wc = WGANConfig(variance_penalty=float(self.cfg.variance_penalty[step]),
                         seed=self.cfg.seed + int(step), **self.cfg.wgan)
+        units = PhysicalUnits.from_table(self.norm, NETWORK_CHANNELS, PHYSICAL_SIGNS)
         return Trainer(kind, generator, self.make["critic"](), data, wc, workdir=self.dir / f"step{step}",
-                       metrics=metrics)
+                       metrics=metrics, units=units)
 
     def _done(self, step: str) -> Path:
         return self.dir / f"step{step}" / "generator.pt"

@@ -6,6 +6,9 @@
   paper's variance penalty; gamma = 100 for PIXGAN and VAEGAN, 0 for the DCWGAN-GP);
 - optionally (not in the paper; ``spectrum_penalty``, default 0) + w ``spectrum_loss``: the batch's
   binned power spectra and cross-correlations with kappa, fake against real;
+- optionally (not in the paper; ``physical_spectrum_penalty``, default 0) + w ``spectrum_loss`` of
+  the batches in physical units (``PhysicalUnits``): the log transform of the source and tSZ channels
+  hides their power in bright pixels, which the network-unit loss barely weighs;
 - optionally (not in the paper; ``pdf_penalty``, default 0) + w ``pdf_loss``: the per-channel 1-D
   Wasserstein distance of the batch's pixel values, fake against real (sparsity and tails);
 - one critic step per batch, a generator step every ``n_critic`` = 5 batches (reusing that batch);
@@ -44,6 +47,7 @@ class WGANConfig:
     gp_lambda: float = 10.0
     variance_penalty: float = 0.0  # gamma
     spectrum_penalty: float = 0.0  # w of spectrum_loss; 0 = the paper's generator loss
+    physical_spectrum_penalty: float = 0.0  # w of spectrum_loss in physical units (needs ``units``)
     pdf_penalty: float = 0.0  # w of pdf_loss; 0 = the paper's generator loss
     pdf_within_tile: bool = False  # pdf_loss(within_tile=...): tile means removed before comparing
     flips: bool = True
@@ -109,6 +113,38 @@ def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor) ->
     return dlnp + (rf - rr).abs().mean()
 
 
+@dataclass(frozen=True)
+class PhysicalUnits:
+    """Network units -> physical map units of (N, C, T, T) batches, differentiable: the inverse of
+    :func:`mmdl.sky.normalization.normalize` per channel, v = z sigma + mu, then sign(v) s expm1(|v|)
+    where the channel has a log scale s. ``sign`` +1 (-1) keeps a channel >= 0 (<= 0), as the
+    pipeline does (sources >= 0, the 148 GHz tSZ <= 0); 0 leaves it free. Tuples, one entry per channel.
+    """
+
+    mean: tuple
+    std: tuple
+    log_scale: tuple  # 0 = no log transform
+    sign: tuple
+
+    @classmethod
+    def from_table(cls, table, channels, signs) -> PhysicalUnits:
+        """From a normalisation table {name: NormParams} and {name: +1 / -1} (others free)."""
+        p = [table[c] for c in channels]
+        return cls(tuple(q.mean for q in p), tuple(q.std for q in p), tuple(q.log_scale or 0.0 for q in p),
+                   tuple(signs.get(c, 0) for c in channels))
+
+    def __call__(self, z: torch.Tensor) -> torch.Tensor:
+        def col(values):
+            return torch.tensor(values, dtype=z.dtype, device=z.device)[None, :, None, None]
+
+        v = z * col(self.std) + col(self.mean)
+        s = col(self.log_scale)
+        logged = torch.sign(v) * s * torch.expm1(v.abs().clamp(max=30.0))
+        v = torch.where(s > 0, logged, v)
+        sign = col(self.sign)
+        return torch.where(sign > 0, v.clamp(min=0), torch.where(sign < 0, v.clamp(max=0), v))
+
+
 def pdf_loss(real: torch.Tensor, fake: torch.Tensor, floor: bool = True, within_tile: bool = False
              ) -> torch.Tensor:
     """Mean over channels of the 1-D Wasserstein distance W1 of the pixel values of (N, C, T, T)
@@ -169,10 +205,14 @@ class Trainer:
     units, read by index: numpy, zarr, or anything with ``__getitem__`` on sorted index arrays)."""
 
     def __init__(self, kind: str, generator: nn.Module, critic: nn.Module, data,
-                 config: WGANConfig | None = None, workdir=None, metrics=None):
+                 config: WGANConfig | None = None, workdir=None, metrics=None,
+                 units: PhysicalUnits | None = None):
         if kind not in KINDS:
             raise ValueError(f"unknown network kind {kind!r}; valid: {', '.join(KINDS)}")
         self.kind, self.cfg = kind, config or WGANConfig()
+        if self.cfg.physical_spectrum_penalty and units is None:
+            raise ValueError("physical_spectrum_penalty needs the normalisation: pass units=PhysicalUnits")
+        self.units = units
         self.device = torch.device(self.cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.G, self.D = generator.to(self.device), critic.to(self.device)
         self.data = data
@@ -239,6 +279,12 @@ class Trainer:
                 spec = spectrum_loss(real, fake, self.bins)
                 loss_g = loss_g + self.cfg.spectrum_penalty * spec
                 out["spectrum"] = spec.item()
+            if self.cfg.physical_spectrum_penalty:
+                if self.bins is None:
+                    self.bins = spectrum_bins(real.shape[-1]).to(self.device)
+                phys = spectrum_loss(self.units(real), self.units(fake), self.bins)
+                loss_g = loss_g + self.cfg.physical_spectrum_penalty * phys
+                out["spectrum_physical"] = phys.item()
             if self.cfg.pdf_penalty:
                 pdf = pdf_loss(real, fake, within_tile=self.cfg.pdf_within_tile)
                 loss_g = loss_g + self.cfg.pdf_penalty * pdf
