@@ -106,10 +106,11 @@ def main(argv=None) -> int:
     p.add_argument("--spectrum-penalty", type=float, default=10.0,
                    help="weight of the generator's spectrum loss (mmdl.train.wgan.spectrum_loss; "
                         "not in the paper; 0 = the paper's loss; default 10, as the shipped model)")
-    p.add_argument("--physical-spectrum-penalty", type=float, default=10.0,
+    p.add_argument("--physical-spectrum-penalty", type=float, default=0.0,
                    help="weight of the same spectrum loss on the batches in physical units "
                         "(mmdl.train.wgan.PhysicalUnits: fluxes and uK, where the bright pixels carry the "
-                        "power); not in the paper; default 10, as the shipped model")
+                        "power); not in the paper; default 0, as the shipped model (session 12 tried 10: "
+                        "docs/validation.md)")
     p.add_argument("--pdf-penalty", type=float, default=0.0,
                    help="weight of the generator's one-point term (mmdl.train.wgan.pdf_loss, the pixel "
                         "values' 1-D Wasserstein distance; not in the paper; default 0)")
