@@ -40,7 +40,6 @@ def stitch_with(threshold: float, tiles, tiling, band):
         stitch.PIECEWISE_STRETCH = DEFAULT
 
 
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--res", type=float, default=0.5)

@@ -273,15 +273,13 @@ class Trainer:
             else:
                 var = torch.zeros((), device=self.device)
             loss_g = adv + self.cfg.variance_penalty * var
+            if (self.cfg.spectrum_penalty or self.cfg.physical_spectrum_penalty) and self.bins is None:
+                self.bins = spectrum_bins(real.shape[-1]).to(self.device)
             if self.cfg.spectrum_penalty:
-                if self.bins is None:
-                    self.bins = spectrum_bins(real.shape[-1]).to(self.device)
                 spec = spectrum_loss(real, fake, self.bins)
                 loss_g = loss_g + self.cfg.spectrum_penalty * spec
                 out["spectrum"] = spec.item()
             if self.cfg.physical_spectrum_penalty:
-                if self.bins is None:
-                    self.bins = spectrum_bins(real.shape[-1]).to(self.device)
                 phys = spectrum_loss(self.units(real), self.units(fake), self.bins)
                 loss_g = loss_g + self.cfg.physical_spectrum_penalty * phys
                 out["spectrum_physical"] = phys.item()
