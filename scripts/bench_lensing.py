@@ -15,7 +15,8 @@ cmb stage does it, each call's output released before the next; its peak RSS is 
 the corrected kappa's alm (which the child draws from the mmdl kappa spectrum instead).
 
 Usage: ``python scripts/bench_lensing.py [--res 0.5] [--lmax 10000] [--runs pixell:150,pixell:300,
-ducc0:300,ducc0:1200,ducc0:1200:1e-7,stage:7200] [--tmp DIR]`` (backend:rows[:epsilon]).
+ducc0:300,ducc0:1200,ducc0:1200:1e-7,stage:7200] [--tmp DIR] [--profile]`` (backend:rows[:epsilon];
+``--profile`` prints each call's cProfile by own time, to separate ducc0's calls from the rest).
 """
 
 from __future__ import annotations
@@ -55,6 +56,10 @@ y0 = shape[0] // 2 - cfg["rows"] // 2  # about the equator: rows and their mirro
 open("/proc/self/clear_refs", "w").write("5")  # resets the peak RSS (VmHWM) to the current RSS
 status = lambda key: int(next(l for l in open("/proc/self/status") if l.startswith(key)).split()[1]) * 1024
 base = status("VmRSS")
+if cfg["profile"]:  # where the call's time goes, to stderr (cProfile sees ducc0's calls as built-ins)
+    import cProfile, pstats
+    profile = cProfile.Profile()
+    profile.enable()
 w, c = time.perf_counter(), time.process_time()
 if cfg["backend"] == "stage":
     cmb.lensed_cmb(1, kalm, shape, wcs, lmax, out=out, band_rows=cfg["rows"], backend="ducc0")
@@ -64,6 +69,9 @@ else:
     cmb.lens_rows_ducc0(phi, teb, lmax, shape, wcs, np.arange(y0, y0 + cfg["rows"]), epsilon=cfg["epsilon"])
 wall, cpu = time.perf_counter() - w, time.process_time() - c
 peak = status("VmHWM")
+if cfg["profile"]:
+    profile.disable()
+    pstats.Stats(profile, stream=sys.stderr).sort_stats("tottime").print_stats(12)
 print(json.dumps({"wall": wall, "cpu": cpu, "base": base, "peak": peak, "ny": int(shape[0]),
                   "nx": int(shape[1])}))
 """
@@ -74,6 +82,8 @@ def run(cfg: dict) -> dict:
                          check=False)
     if out.returncode:
         raise RuntimeError(f"{cfg}: exit {out.returncode}\n{out.stderr[-3000:]}")
+    if cfg["profile"]:
+        print(out.stderr, file=sys.stderr)
     return cfg | json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -91,6 +101,7 @@ def main() -> None:
     ap.add_argument("--lmax", type=int, default=10000)
     ap.add_argument("--runs", default="pixell:150,pixell:300,ducc0:300,ducc0:1200,ducc0:1200:1e-7")
     ap.add_argument("--tmp", default=None, help="directory for the stage runs' work array (default: $TMPDIR)")
+    ap.add_argument("--profile", action="store_true", help="print each call's cProfile (own time) to stderr")
     args = ap.parse_args()
     results = []
     print("| backend | rows | epsilon | wall [s] | CPU [s] | base RSS [GB] | peak RSS [GB] "
@@ -100,7 +111,7 @@ def main() -> None:
         backend, rows, *eps = spec.split(":")
         epsilon = float(eps[0]) if eps else LENS_EPSILON["ducc0" if backend == "stage" else backend]
         r = run({"backend": backend, "rows": int(rows), "epsilon": epsilon, "res": args.res,
-                 "lmax": args.lmax, "tmp": args.tmp})
+                 "lmax": args.lmax, "tmp": args.tmp, "profile": args.profile})
         results.append(r)
         per_pixel = (r["peak"] - r["base"]) / (r["rows"] * r["nx"])
         print(f"| {backend} | {r['rows']} | {epsilon:g} | {r['wall']:.1f} | {r['cpu']:.1f} "

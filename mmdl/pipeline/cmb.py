@@ -267,13 +267,15 @@ def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, rows, unlensed: bool = 
     loc, gamma = loc.reshape(npix, 2), gamma.reshape(npix)
     loc[:, 1] %= 2 * np.pi  # ducc0 wants longitudes in [0, 2 pi)
     general = {"lmax": lmax, "loc": loc, "epsilon": epsilon, "nthreads": threads}
-    t = ducc0.sht.experimental.synthesis_general(alm=teb[:1], spin=0, **general)
+    # E, B first, rotated before T is evaluated: the band never holds T beside the rotation (the
+    # peak is the spin-2 call's: positions, rotation, Q + iU and ducc0's 16 B per point)
     qu = np.empty(npix, np.complex64)  # Q + iU, written by ducc0 through a (2, npix) real view
     ducc0.sht.experimental.synthesis_general(alm=teb[1:], spin=2, map=qu.view(np.float32).reshape(npix, 2).T,
                                              **general)
-    del loc
     ducc0.misc.lensing_rotate(qu, gamma, 2, threads)
     del gamma
+    t = ducc0.sht.experimental.synthesis_general(alm=teb[:1], spin=0, **general)
+    del loc
     lensed = np.empty((3, n, nx), np.float32)
     lensed[0] = t.reshape(n, nx)[:, ::step]
     del t
