@@ -42,22 +42,21 @@ from mmdl.sky.spectra import cmb_spectra, white_alm
 # part per full-sky pixel (the T, E, B and phi alm and synthesis_general's grid: pixell 9.4 GB
 # measured at 0.5', 11 B per full-sky pixel leaves a margin; ducc0 in single precision 1.6 GB of
 # alm and 5.8 GB of grid, 8.5 B) plus bytes per output pixel of the band (ducc0: positions 16,
-# rotation 4, T 4, Q + iU 8 and ducc0's own point sort, 39.5 measured; the optional unlensed maps
-# and phi add 16).
+# rotation 4, Q + iU 8 and ducc0's own copy of the points during its spin-2 call; 37 measured in
+# session 13's 3-call stage, 19.4 GB; the optional unlensed maps and phi add 16).
 LENS_FIXED_BYTES = {"pixell": 11.0, "ducc0": 8.5}  # [bytes per full-sky pixel]
-LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 40}  # [bytes per band pixel]
+LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 37}  # [bytes per band pixel]
 LENS_OPTIONAL_BYTES = 16  # [bytes per band pixel] of the unlensed T, Q, U and phi, when asked
 # [bytes] for the band part of one call; pixell's gives the bands the maps released before issue 18
-# were made in (1234 rows at 0.5'); ducc0's 5 calls at 0.5' (7 with the optional maps): in 3 calls
-# (12.5e9) one call alone peaked at 19.9 GB, but the pipeline's stage, which then held each call's
-# output through the next, passed 24 GB and was killed
-LENS_BUDGET = {"pixell": 4e9, "ducc0": 7.6e9}
+# were made in (1234 rows at 0.5'); ducc0's 3 calls at 0.5' (7200 rows; 5 with the optional maps),
+# the stage's peak 19.4 GB (session 13; 5 calls, 7.6e9, until then: 2.0-2.5x slower than 3)
+LENS_BUDGET = {"pixell": 4e9, "ducc0": 11.6e9}
 # synthesis_general accuracy: pixell's for float64; ducc0 runs in single precision (complex64 alm,
 # float32 maps; ducc0 takes epsilon > 1e-6 there), 2.3e-7 rms from double precision in T at 0.5'
 LENS_EPSILON = {"pixell": 1e-10, "ducc0": 2e-6}
 LENS_PRECISION = {"pixell": "double", "ducc0": "single"}
 LENS_OPTIONAL = ("cmb_unlensed", "phi")  # optional products made inside the lensing calls
-DEFLECT_ROWS = 256  # rows per deflection sub-band inside a ducc0 lensing band
+DEFLECT_ROWS = 2048  # rows per deflection sub-band inside a ducc0 lensing band (256: 1.25x the time at 0.5')
 
 
 def lens_band_rows(nx: int, backend: str = "ducc0", optional: bool = False) -> int:
@@ -65,7 +64,7 @@ def lens_band_rows(nx: int, backend: str = "ducc0", optional: bool = False) -> i
     unlensed maps and phi when ``optional``). Each call costs about one full-sky transform at lmax
     (~100 CPU-s at lmax 10000) beside the rows' own work, so fewer, larger bands are faster. At
     0.5': pixell 1234 rows (18 calls, its route as the maps released before issue 18 were made),
-    ducc0 4398 rows (5 calls; 3141 rows, 7 calls, with the optional maps)."""
+    ducc0 7257 rows (3 calls; 5066 rows, 5 calls, with the optional maps)."""
     return max(1, int(LENS_BUDGET[backend] // (_band_bytes(backend, optional) * nx)))
 
 
@@ -77,7 +76,7 @@ def _band_bytes(backend: str, optional: bool) -> int:
 def lensing_memory(shape, backend: str = "ducc0", optional: bool = False) -> float:
     """Peak memory [bytes] of lensing a full sky of ``shape`` (ny, nx) by ``backend`` in its bands
     (interpreter not included), with the unlensed maps and phi when ``optional``. At 0.5': pixell
-    14.3 GB (13.4 measured), ducc0 20.4 GB (19.9 measured, with the interpreter)."""
+    14.3 GB (13.4 measured), ducc0 19.5 GB (the stage measured 19.4 in session 13)."""
     ny, nx = shape[-2:]
     band = min(lens_band_rows(nx, backend, optional), ny) * nx
     return LENS_FIXED_BYTES[backend] * ny * nx + band * _band_bytes(backend, optional)

@@ -114,13 +114,14 @@ def _kappa_identity(source, data) -> str:
 
 def memory_estimate(preset) -> float:
     """Peak memory of one seed's heaviest task [bytes] for a preset (name, file or ``Preset``), from
-    the measured figures (docs/performance.md): ~0.4 GB of interpreter, torch and model, plus the
-    lensing stage of its backend (``cmb.lensing_memory``: the full-sky alm and grid and one band,
-    and the unlensed maps and phi when the preset asks for them). Paper: 15.9 GB (ducc0, 5 calls;
-    the stage measured inside a full run: docs/performance.md), 14.7 GB (pixell; 14.2 measured)."""
+    the measured figures (docs/performance.md): ~1.1 GB of interpreter, torch, model and the
+    corrected kappa's preparation (session 11's full run: the cmb stage 16.93 GB against the lone
+    stage's 15.85), plus the lensing stage of its backend (``cmb.lensing_memory``: the full-sky alm
+    and grid and one band, and the unlensed maps and phi when the preset asks for them). Paper:
+    20.6 GB (ducc0, 3 calls; the lone stage measured 19.4), 15.4 GB (pixell; 14.2 measured)."""
     p = preset if isinstance(preset, Preset) else load_preset(preset)
     optional = bool(set(LENS_OPTIONAL) & set(p.optional_products))
-    return 0.4e9 + lensing_memory(fullsky_geometry(p.res_arcmin)[0], p.lensing_backend, optional)
+    return 1.1e9 + lensing_memory(fullsky_geometry(p.res_arcmin)[0], p.lensing_backend, optional)
 
 
 class Realization:
