@@ -533,7 +533,7 @@ def _cmd_calibrate(args) -> int:
                                   mixing=not args.no_mixing, pixel_tables=() if args.no_mixing else ("tsz",),
                                   modulation=not (args.no_mixing or args.no_modulation),
                                   modulation_passes=args.modulation_passes,
-                                  source_cells=not args.per_pixel_sources, free_level=not args.clip_mixing,
+                                  source_cells=not args.per_pixel_sources,
                                   references=refs, progress=True, mix_beta_bound=args.mix_beta_bound)
     Calibration.coerce(cal).write(model.path / "calibration.npz")
     meta = json.loads((model.path / "model.json").read_text())
@@ -809,10 +809,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "pixel, as before session 9 (default: source fluxes gathered per tile pixel, "
                         "mmdl.sky.sources.gather_cells, and tSZ tables per steradian: one table for "
                         "every declination)")
-    p.add_argument("--clip-mixing", action="store_true",
-                   help="clip the tSZ mixing's gain at the bound per l, as before session 13 (default: "
-                        "the mixing of a map a pixel table follows is divided by one level so that no l "
-                        "is clipped; the table restores the values)")
     p.add_argument("--mix-beta-bound", type=float, default=2.0,
                    help="bound on the kappa mixing's and the source modulation's gain on the network's "
                         "map or contrast, 0 <= beta <= BOUND (default 2)")

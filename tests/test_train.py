@@ -415,31 +415,6 @@ def test_kappa_mixing_gives_the_reference_auto_and_cross_spectra():
     np.testing.assert_allclose(kx[2:], ref[1][2:], rtol=1e-6)
 
 
-def test_kappa_mixing_with_a_free_level_keeps_the_reference_shape_within_the_bound():
-    lmax = 60
-    ell = np.arange(lmax + 1.0)
-    ckk = 1.0 / (ell + 10) ** 2
-    # the reference's foreground rises against the network's: the free gain runs 2.2-5.1 over l
-    net = (ckk, 0.1 * ckk, ckk)
-    ref = (ckk, 0.5 * ckk * 2 * np.sqrt(1 + ell / 10), 4 * ckk * (1 + ell / 10))
-    free = calibrate.kappa_mixing(net, ref, sigma_l=1e-3)
-    alpha, beta = calibrate.kappa_mixing(net, ref, sigma_l=1e-3, beta_bound=2.0, free_level=True)
-    assert free[1][2:].max() > 4 and beta.max() <= 2.0 + 1e-12
-    level = free[1][2:].max() / 2.0
-    np.testing.assert_allclose(beta[2:] * level, free[1][2:], rtol=1e-9)  # one level: no l clipped
-
-    def mixed(a, b):
-        return a**2 * net[0] + 2 * a * b * net[1] + b**2 * net[2], a * net[0] + b * net[1]
-
-    xx, kx = mixed(alpha, beta)
-    np.testing.assert_allclose(xx[2:] * level**2, ref[2][2:], rtol=1e-6)  # the reference's shape
-    np.testing.assert_allclose((kx / np.sqrt(net[0] * xx))[2:], (ref[1] / np.sqrt(ref[0] * ref[2]))[2:],
-                               rtol=1e-6)  # and its r_l
-    clipped = mixed(*calibrate.kappa_mixing(net, ref, sigma_l=1e-3, beta_bound=2.0))[0]
-    shape = clipped[2:] / ref[2][2:]  # clipped per l, the auto spectrum falls short most at high l
-    assert shape[-1] < 0.5 * shape[0]
-
-
 def test_kappa_mixing_fitted_on_maps_restores_r_on_a_new_realization():
     from mmdl.geometry.harmonics import car_alm
     from mmdl.pipeline.corrections import apply_kappa_mixing

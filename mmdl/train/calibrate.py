@@ -108,8 +108,7 @@ def transfer_1d(cl_ref: np.ndarray, cl_net: np.ndarray, sigma_l: float = SIGMA_L
     return tf
 
 
-def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, beta_bound: float | None = None,
-                 free_level: bool = False):
+def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, beta_bound: float | None = None):
     """Harmonic mixing X' = alpha_l kappa + beta_l X that gives the network pair (kappa, X) the
     reference's auto and cross spectra: the 2-point generalisation of :func:`transfer_1d`.
 
@@ -123,10 +122,7 @@ def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, beta_bound: float | N
     (the gain on the network's own map, which would amplify its anisotropies) is clipped to
     [0, beta_bound] and alpha follows from the clipped beta, alpha = (b_ref - beta b_net) / a_net:
     the cross spectrum is still the reference's, the auto spectrum falls short where beta is
-    clipped. With ``free_level`` (a map whose values a pixel table sets afterwards, so that only
-    the mixing's shape in ell matters), alpha and beta are first divided by one level,
-    max(1, max_{l >= 2} beta / beta_bound): the mixed map has the reference's auto spectrum and r_l up
-    to a constant factor, and no l is clipped.
+    clipped.
     Returns (alpha, beta), each (lmax + 1,)."""
     def factors(cl):
         kk, kx, xx = (np.asarray(v, np.float64).copy() for v in cl)
@@ -147,9 +143,6 @@ def kappa_mixing(cl_net, cl_ref, sigma_l: float = SIGMA_L, beta_bound: float | N
     for ell in (0, 1):
         alpha[ell] = 0.0
         beta[ell] = np.sqrt(xr[ell] / xn[ell]) if xn[ell] > 0 and xr[ell] >= 0 else 1.0
-    if beta_bound is not None and free_level:  # one level for every l: nothing is clipped
-        level = max(1.0, float(beta[2:].max()) / beta_bound)
-        return alpha / level, np.clip(beta / level, 0.0, beta_bound)
     if beta_bound is not None:
         beta = np.clip(beta, 0.0, beta_bound)
         alpha[ok] = (br[ok] - beta[ok] * bn[ok]) / an[ok]
@@ -437,7 +430,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                     sigma_l: float = SIGMA_L, pixel_tables=("tsz",), progress: bool = False,
                     mix_beta_bound: float = MIX_BETA_BOUND, modulation: bool | tuple = True,
                     modulation_ell_max: int | None = None, modulation_passes: int = MODULATION_PASSES,
-                    source_cells: bool = True, free_level: bool = True) -> tuple[Calibration, dict]:
+                    source_cells: bool = True) -> tuple[Calibration, dict]:
     """Corrections for the model in ``model_dir`` from full-sky pipeline runs of ``seeds`` at the
     preset's resolution against reference skies; returns (the calibration, a report).
 
@@ -459,11 +452,6 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     among their pixels last, as the reference's pixels hold flux (:func:`mmdl.sky.sources.fit_cell_splits`),
     so that the counts per CAR pixel follow the reference's at every declination. False: both per
     CAR pixel, as before session 9, which thins the sources and the decrement toward the poles.
-
-    ``free_level``: the mixing of a component given a pixel table is bounded in its shape only
-    (:func:`kappa_mixing` ``free_level``: one level divides it, the table restores the values);
-    False: its gain is clipped per l, as before session 13, which leaves the network's spectral
-    shape wherever the bound binds.
 
     kappa: 2-D and 1-D transfer functions. ksz, tsz: the 2-D transfer function, then the bounded
     kappa mixing in place of the 1-D one for the components ``mixing`` names (True: both, False:
@@ -520,16 +508,13 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom.shape, geom.wcs, lmax) for r in refs]
         cl_net, cl_ref = pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref)
         free = kappa_mixing(cl_net, cl_ref, sigma_l)
-        level_free = free_level and c in pixel_tables  # the table sets the values: only the shape counts
-        alpha, beta = kappa_mixing(cl_net, cl_ref, sigma_l, beta_bound=mix_beta_bound, free_level=level_free)
+        alpha, beta = kappa_mixing(cl_net, cl_ref, sigma_l, beta_bound=mix_beta_bound)
         mixes[c] = (alpha, beta)
-        level = max(1.0, float(free[1][2:].max()) / mix_beta_bound) if level_free else 1.0
         report[c]["mix"] = {"fitted_beta_range": [float(free[1].min()), float(free[1].max())],
                             "fitted_abs_alpha_max": float(np.abs(free[0]).max()),
-                            "beta_bound": [0.0, mix_beta_bound], "level": level,
+                            "beta_bound": [0.0, mix_beta_bound],
                             "abs_alpha_max": float(np.abs(alpha).max()),
-                            "clipped_fraction": float(np.mean((free[1][2:] / level > mix_beta_bound)
-                                                              | (free[1][2:] < 0))),
+                            "clipped_fraction": float(np.mean((free[1] > mix_beta_bound) | (free[1] < 0))),
                             "median_beta_l50+": float(np.median(beta[50:])),
                             "median_alpha_l50+": float(np.median(alpha[50:]))}
         return [apply_kappa_mixing(m, k, geom.shape, geom.wcs, alpha, beta, lmax)
