@@ -48,15 +48,15 @@ LENS_FIXED_BYTES = {"pixell": 11.0, "ducc0": 8.5}  # [bytes per full-sky pixel]
 LENS_BYTES_PER_PIXEL = {"pixell": 75, "ducc0": 37}  # [bytes per band pixel]
 LENS_OPTIONAL_BYTES = 16  # [bytes per band pixel] of the unlensed T, Q, U and phi, when asked
 # [bytes] for the band part of one call; pixell's gives the bands the maps released before issue 18
-# were made in (1234 rows at 0.5'); ducc0's 3 calls at 0.5' (7200 rows; 5 with the optional maps),
-# the stage's peak 19.4 GB (session 13; 5 calls, 7.6e9, until then: 2.0-2.5x slower than 3)
+# were made in (1234 rows at 0.5'); ducc0's 3 calls at 0.5' (7257 rows; 5 with the optional maps),
+# the stage's peak 19.5 GB (session 13; until then 5 calls, 7.6e9, 1.3x the time of 3)
 LENS_BUDGET = {"pixell": 4e9, "ducc0": 11.6e9}
 # synthesis_general accuracy: pixell's for float64; ducc0 runs in single precision (complex64 alm,
 # float32 maps; ducc0 takes epsilon > 1e-6 there), 2.3e-7 rms from double precision in T at 0.5'
 LENS_EPSILON = {"pixell": 1e-10, "ducc0": 2e-6}
 LENS_PRECISION = {"pixell": "double", "ducc0": "single"}
 LENS_OPTIONAL = ("cmb_unlensed", "phi")  # optional products made inside the lensing calls
-DEFLECT_ROWS = 2048  # rows per deflection sub-band inside a ducc0 lensing band (256: 1.25x the time at 0.5')
+DEFLECT_ROWS = 2048  # rows per deflection sub-band in a ducc0 band (0.5' stage: 223 s; 256 rows: 238 s)
 
 
 def lens_band_rows(nx: int, backend: str = "ducc0", optional: bool = False) -> int:
