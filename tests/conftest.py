@@ -1,7 +1,12 @@
+import os
 import pathlib
 
+import ducc0
 import pytest
+import torch
 from skies import write_realization
+
+from mmdl.pipeline.process import LIBRARY_THREAD_VARS
 
 DATA = pathlib.Path(__file__).resolve().parent / "data"
 SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "cosmikyu-resources"
@@ -9,6 +14,25 @@ PACKAGE_REFERENCE = pathlib.Path(__file__).resolve().parents[1] / "mmdl" / "data
 # the reference code's transfer functions and normalisation: the shared copy beside the checkout
 # when there is one, else the byte-identical test copies (tests/data/cosmikyu/README.md)
 RESOURCES = SHARED if SHARED.is_dir() else DATA / "cosmikyu"
+
+
+@pytest.fixture(autouse=True)
+def library_threads():
+    """Each test starts with the session's library threads: a stage run in this process with a
+    dask worker's share (``mmdl.pipeline.process.set_threads``) changes torch's and ducc0's
+    threads, and with them the rounding of the next test's networks and transforms."""
+    env = {k: os.environ.get(k) for k in LIBRARY_THREAD_VARS}
+    torch_threads, pool = torch.get_num_threads(), ducc0.misc.thread_pool_size()
+    yield
+    for key, value in env.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+    if torch.get_num_threads() != torch_threads:
+        torch.set_num_threads(torch_threads)
+    if ducc0.misc.thread_pool_size() != pool:
+        ducc0.misc.resize_thread_pool(pool)
 
 
 @pytest.fixture(scope="session")

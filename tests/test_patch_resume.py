@@ -13,6 +13,7 @@ from skies import tiny_model_and_preset
 import mmdl
 from mmdl.bulk.jobs import run_job
 from mmdl.catalog import records
+from mmdl.pipeline.process import host_cores, set_threads
 from mmdl.pipeline.run import Realization, canonical_patch, generate
 
 BOX = (10, 20, -5, 5)  # RA0, RA1, DEC0, DEC1 [deg], as `mmdl generate --patch 10 20 -5 5`
@@ -82,6 +83,7 @@ def test_a_bulk_patch_job_commits_its_seed(tiny, tmp_path):
     from dask.distributed import Client, LocalCluster
 
     single = tmp_path / "single"
+    set_threads(host_cores())  # the 1-thread worker's library threads (worker_share): the same rounding
     generate(0, preset=tiny["preset"], root=single, model=tiny["model"], patch=BOX, progress=False)
     bulk = tmp_path / "bulk"
     with LocalCluster(n_workers=1, processes=True, threads_per_worker=1, dashboard_address=None) as lc, \
