@@ -22,14 +22,10 @@ import numpy as np
 from validate_demo import COMPONENTS, binned, frequency, spectra
 
 import mmdl
+from mmdl.cli import _seeds as seed_range  # the CLI's parser: '1000-1002', '1,5,7'
 from mmdl.geometry import fullsky_geometry
 from mmdl.mock import mock_sky
 from mmdl.pipeline.presets import load_preset
-
-
-def seed_range(text: str) -> list[int]:
-    a, _, b = text.partition("-")
-    return list(range(int(a), int(b or a) + 1))
 
 
 def summary(record: dict) -> dict:
