@@ -548,6 +548,7 @@ def _cmd_model_import_cosmikyu(args) -> int:
     from pathlib import Path
 
     from mmdl.pipeline.reference_model import REFERENCE_FILES, find_reference_files, import_cosmikyu
+    from mmdl.pipeline.run import memory_estimate
 
     roles = [role for role in REFERENCE_FILES if not (args.no_transfer_2d and role == "transfer_2d")]
     if args.no_transfer_2d and args.transfer_2d:
@@ -569,7 +570,9 @@ def _cmd_model_import_cosmikyu(args) -> int:
     print("  normalization.json the reference's network normalisation")
     print("  model.json         the sha256 of each reference file it came from")
     out = Path(model.path)
-    print("next (a 2 x 2 deg patch; at the paper's 0.5' it needs about 11 GB of memory, a full sky 16 GB):")
+    full_sky = memory_estimate("paper") / 1e9
+    print(f"next (a 2 x 2 deg patch; at the paper's 0.5' it needs about 11 GB of memory, a full sky "
+          f"{full_sky:.1f} GB):")
     if out.name == "paper":
         print(f"  export MMDL_MODELS={out.parent}   # then --preset paper finds this model")
         print("  mmdl generate --preset paper --seed 0 --patch 10 12 -1 1")

@@ -65,6 +65,7 @@ def test_import_builds_a_model_directory_that_load_model_reads(ref, tmp_path, ca
     assert rc == 0, stderr
     assert "41,833,484 parameters used (41,849,916 in the file)" in stdout
     assert "22,301,199 parameters used (22,309,439 in the file)" in stdout
+    assert "a full sky 20.6 GB" in stdout  # run.memory_estimate("paper"), as docs/hpc.md states it
     assert f"export MMDL_MODELS={out.parent}" in stdout and "mmdl generate --preset paper" in stdout
     model = load_model(out)
     assert (model.format, model.name, model.pixgan.name, model.vaegan.name) == \
