@@ -11,11 +11,14 @@ the call through /proc/self/clear_refs).
 
 ``stage:ROWS`` runs the pipeline's whole lensing instead (``mmdl.pipeline.cmb.lensed_cmb``, ducc0):
 the full sky in calls of ROWS rows into an uncompressed zarr work array on disk (``--tmp``), as the
-cmb stage does it, each call's output released before the next; its peak RSS is the stage's, less
-the corrected kappa's alm (which the child draws from the mmdl kappa spectrum instead).
+cmb stage does it, each call's output released before the next, the deflection's Legendre
+coefficients in a work array beside it; its peak RSS is the stage's, less the corrected kappa's alm
+(which the child draws from the mmdl kappa spectrum instead). ``stage-rings:ROWS`` is the same with
+the deflection synthesised on each call's rows (the route before session 14).
 
 Usage: ``python scripts/bench_lensing.py [--res 0.5] [--lmax 10000] [--runs pixell:150,pixell:300,
-ducc0:300,ducc0:1200,ducc0:1200:1e-7,stage:7200] [--tmp DIR] [--profile]`` (backend:rows[:epsilon];
+ducc0:300,ducc0:1200,ducc0:1200:1e-7,stage:7257,stage-rings:7257] [--tmp DIR] [--profile]``
+(backend:rows[:epsilon];
 ``--profile`` prints each call's cProfile by own time, to separate ducc0's calls from the rest).
 """
 
@@ -40,9 +43,14 @@ cfg = json.loads(sys.argv[1])
 lmax = cfg["lmax"]
 shape, wcs = enmap.fullsky_geometry(res=np.deg2rad(cfg["res"] / 60), variant="fejer1")
 kalm = curvedsky.rand_alm(kappa_spectrum("mmdl", lmax), seed=1).astype(np.complex128)
-if cfg["backend"] == "stage":  # the whole lensing into a work array on disk
+if cfg["backend"].startswith("stage"):  # the whole lensing into a work array on disk
     tmp = tempfile.TemporaryDirectory(dir=cfg["tmp"])
-    out = WorkDir(Path(tmp.name), {}, ("cmb",)).array("cmb", (3,) + tuple(shape))
+    work = WorkDir(Path(tmp.name), {}, ("cmb",))
+    out = work.array("cmb", (3,) + tuple(shape))
+    route = "rings" if cfg["backend"] == "stage-rings" else "legendre"
+    leg = None
+    if route == "legendre":
+        leg = work.array("deflection_leg", (2, shape[0], lmax + 1), dtype="complex64")
 else:
     ell = np.arange(lmax + 1.0)
     to_phi = np.zeros(lmax + 1)
@@ -61,8 +69,9 @@ if cfg["profile"]:  # where the call's time goes, to stderr (cProfile sees ducc0
     profile = cProfile.Profile()
     profile.enable()
 w, c = time.perf_counter(), time.process_time()
-if cfg["backend"] == "stage":
-    cmb.lensed_cmb(1, kalm, shape, wcs, lmax, out=out, band_rows=cfg["rows"], backend="ducc0")
+if cfg["backend"].startswith("stage"):
+    cmb.lensed_cmb(1, kalm, shape, wcs, lmax, out=out, band_rows=cfg["rows"], backend="ducc0", deflection=leg,
+                   route=route)
 elif cfg["backend"] == "pixell":
     cmb.lens_rows_pixell(phi, teb, lmax, shape, wcs, y0, y0 + cfg["rows"])
 else:
@@ -109,7 +118,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for spec in args.runs.split(","):
         backend, rows, *eps = spec.split(":")
-        epsilon = float(eps[0]) if eps else LENS_EPSILON["ducc0" if backend == "stage" else backend]
+        epsilon = float(eps[0]) if eps else LENS_EPSILON["ducc0" if backend.startswith("stage") else backend]
         r = run({"backend": backend, "rows": int(rows), "epsilon": epsilon, "res": args.res,
                  "lmax": args.lmax, "tmp": args.tmp, "profile": args.profile})
         results.append(r)
@@ -118,7 +127,7 @@ def main() -> None:
               f"| {r['base'] / 1e9:.2f} | {r['peak'] / 1e9:.2f} | {per_pixel:.0f} |", flush=True)
     ny, nx = results[0]["ny"], results[0]["nx"]
     print(f"\nfit per backend (default epsilon), projected full sky ({ny} rows):")
-    for backend in dict.fromkeys(r["backend"] for r in results if r["backend"] != "stage"):
+    for backend in dict.fromkeys(r["backend"] for r in results if not r["backend"].startswith("stage")):
         rs = [r for r in results if r["backend"] == backend and r["epsilon"] == LENS_EPSILON[backend]]
         rows = [r["rows"] for r in rs]
         cpu0, cpu1 = fit(rows, [r["cpu"] for r in rs])

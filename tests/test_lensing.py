@@ -4,13 +4,16 @@ and the provenance that records the backend."""
 
 import warnings
 
+import ducc0
 import numpy as np
 import pytest
+import zarr
 from pixell import curvedsky, enmap, lensing
 from skies import tiny_model_and_preset
 
+from mmdl.geometry.harmonics import car_rings, mirror_order
 from mmdl.pipeline import Preset, load_preset
-from mmdl.pipeline.cmb import LENS_EPSILON, lensed_cmb, unlensed_teb
+from mmdl.pipeline.cmb import LENS_EPSILON, deflection_legendre, lensed_cmb, unlensed_teb
 from mmdl.pipeline.provenance import portable_preset_record
 from mmdl.pipeline.run import Realization
 
@@ -77,9 +80,30 @@ def test_bands_equal_one_call(sky):
     assert rel_rms(patch, whole[0][:, 290:410]).max() < 1e-7
 
 
+def test_the_deflection_from_one_legendre_transform_equals_syntheses_on_the_rings(sky):
+    shape, wcs = sky["shape"], sky["wcs"]
+    phi = sky["phi_alm"].astype(np.complex64)
+    leg = deflection_legendre(phi, LMAX, shape, wcs, (0, shape[0]))
+    rows = mirror_order(np.arange(shape[0]), shape[0])[-200:]  # 100 rows about the equator and mirrors
+    rings, _ = car_rings(shape, wcs, rows)
+    direct = ducc0.sht.synthesis(alm=phi[None], spin=1, mode="DERIV1", lmax=LMAX, **rings)
+    from_leg = ducc0.sht.experimental.leg2map(leg=np.ascontiguousarray(leg[:, rows]), nphi=rings["nphi"],
+                                              phi0=rings["phi0"], ringstart=rings["ringstart"])
+    assert rel_rms(from_leg[None], direct[None]).max() < 1e-6
+    # held in a zarr work array (as the pipeline's cmb stage does), the lensed maps are the same
+    store = zarr.create_array(zarr.storage.MemoryStore(), shape=leg.shape, dtype="complex64", fill_value=0)
+    on_disk = lensed_cmb(4, sky["kappa_alm"], shape, wcs, LMAX, band_rows=100, deflection=store)
+    assert np.array_equal(np.asarray(store), leg)
+    assert rel_rms(on_disk, sky["pixell"][0]).max() < 5e-7
+    rings = lensed_cmb(4, sky["kappa_alm"], shape, wcs, LMAX, band_rows=100, route="rings")
+    assert rel_rms(on_disk, rings).max() < 1e-7  # the two routes: float32 rounding apart
+
+
 def test_an_unknown_backend_is_refused(sky):
     with pytest.raises(ValueError, match="unknown lensing backend 'lenspix'; valid: pixell, ducc0"):
         lensed_cmb(0, sky["kappa_alm"], sky["shape"], sky["wcs"], LMAX, backend="lenspix")
+    with pytest.raises(ValueError, match="deflection route 'legendre' is not one of ducc0's"):
+        lensed_cmb(0, sky["kappa_alm"], sky["shape"], sky["wcs"], LMAX, backend="pixell", route="legendre")
 
 
 def test_presets_choose_the_backend(tmp_path):
@@ -105,4 +129,6 @@ def test_provenance_records_the_backend_and_its_settings(tmp_path):
         assert lens_rec["precision"] == {"ducc0": "single", "pixell": "double"}[backend]
         assert lens_rec["lmax"] == real.preset.lmax_cmb == 312
         assert lens_rec["band_rows"] >= real.shape[0]  # a 16' sky is lensed in one call
+        # 675 rows >= 0.5 lmax: ducc0 takes the deflection of them all from one Legendre transform
+        assert lens_rec["deflection"] == {"ducc0": "legendre", "pixell": "pixell"}[backend]
         assert set(lens_rec["versions"]) == {"ducc0", "pixell"}

@@ -90,16 +90,33 @@ def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int
                                           theta_interpol=True)
 
 
-def car_legendre(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0, rows=None) -> np.ndarray:
+def uses_legendre(nrows: int, lmax: int, shape, wcs) -> bool:
+    """Whether ``nrows`` rows of the CAR geometry are synthesised faster through one transform of
+    their Legendre coefficients (:func:`car_legendre`) than ring by ring: at least
+    ``LEGENDRE_ROWS_PER_L`` x lmax rows, on rings that span 360 deg."""
+    return nrows >= LEGENDRE_ROWS_PER_L * lmax and is_fullsky(shape, wcs)
+
+
+def car_legendre(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0, rows=None,
+                 mode: str = "STANDARD") -> np.ndarray:
     """Legendre coefficients (ncomp, y1 - y0, lmax + 1) complex64 of rows ``rows`` (y0, y1; default
     all) of the CAR map of ``alm`` (ncomp, nalm; single precision, as the float32 products) on
     rings that span 360 deg, through an equidistant intermediate grid of about lmax rings (``ducc0``
     ``alm2leg`` with ``theta_interpol``; 1.7 GB per component for a full 0.5' sky at lmax 10000):
-    :func:`legendre_rows` makes any band of those rows from them."""
+    :func:`legendre_rows` makes any band of those rows from them. ``mode`` is ducc0's: "DERIV1"
+    with spin 1 gives the gradient of the spin-0 ``alm`` (1, nalm), two components."""
     y0, y1 = rows if rows is not None else (0, shape[-2])
     theta = np.pi / 2 - row_dec(shape, wcs, np.arange(y0, y1))
     return ducc0.sht.experimental.alm2leg(alm=np.ascontiguousarray(alm, np.complex64), lmax=lmax, theta=theta,
-                                          spin=spin, nthreads=sht_threads(), theta_interpol=True)
+                                          spin=spin, mode=mode, nthreads=sht_threads(), theta_interpol=True)
+
+
+def legendre_rings(leg: np.ndarray, rings: dict) -> np.ndarray:
+    """Values (ncomp, npix) float32 on the rings of :func:`car_rings` (in ducc0's pixel order) from
+    their Legendre coefficients ``leg`` (ncomp, nrings, mmax + 1), ring by ring in the same order
+    (``ducc0`` ``leg2map``: Fourier transforms along the rings)."""
+    return ducc0.sht.experimental.leg2map(leg=np.ascontiguousarray(leg), nthreads=sht_threads(),
+                                          **_phi_rings(rings))
 
 
 def legendre_rows(leg: np.ndarray, shape, wcs, y0: int, y1: int, first: int = 0) -> np.ndarray:
@@ -107,8 +124,7 @@ def legendre_rows(leg: np.ndarray, shape, wcs, y0: int, y1: int, first: int = 0)
     rows from ``first`` on are ``leg`` (:func:`car_legendre`), by Fourier transforms along RA
     (``ducc0`` ``leg2map``)."""
     rings, step = car_rings(shape, wcs, np.arange(y0, y1))
-    out = ducc0.sht.experimental.leg2map(leg=np.ascontiguousarray(leg[:, y0 - first:y1 - first]),
-                                         nthreads=sht_threads(), **_phi_rings(rings))
+    out = legendre_rings(leg[:, y0 - first:y1 - first], rings)
     return out.reshape(leg.shape[0], y1 - y0, shape[-1])[..., ::step]
 
 
@@ -121,7 +137,7 @@ def car_row_synthesis(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0, row
     synthesised band by band by pixell (:func:`synthesize_car_rows`). The two agree to float32
     rounding."""
     lo, hi = rows if rows is not None else (0, shape[-2])
-    if hi - lo < LEGENDRE_ROWS_PER_L * lmax or not is_fullsky(shape, wcs):
+    if not uses_legendre(hi - lo, lmax, shape, wcs):
         return lambda y0, y1: synthesize_car_rows(alm, lmax, shape, wcs, y0, y1, spin).astype(np.float32)
     leg = car_legendre(alm, lmax, shape, wcs, spin, rows=(lo, hi))
     return lambda y0, y1: legendre_rows(leg, shape, wcs, y0, y1, first=lo)

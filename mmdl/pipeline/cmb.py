@@ -28,9 +28,12 @@ import numpy as np
 from pixell import curvedsky, enmap, lensing
 
 from mmdl.geometry.harmonics import (
+    LEGENDRE_ROWS_PER_L,
+    car_legendre,
     car_map2alm_bands,
     car_rings,
     car_row_synthesis,
+    legendre_rings,
     mirror_order,
     sht_threads,
 )
@@ -82,13 +85,24 @@ def lensing_memory(shape, backend: str = "ducc0", optional: bool = False) -> flo
     return LENS_FIXED_BYTES[backend] * ny * nx + band * _band_bytes(backend, optional)
 
 
-def lensing_settings(preset, nx: int) -> dict:
-    """How ``preset`` lenses the CMB: backend, synthesis accuracy (epsilon) and precision, lmax and
-    rows per call (the provenance of the lensed maps)."""
+def lensing_settings(preset, nx: int, nrows: int | None = None) -> dict:
+    """How ``preset`` lenses ``nrows`` rows (default: all, a full sky of ``nx`` columns) of the CMB:
+    backend, synthesis accuracy (epsilon) and precision, lmax, rows per call and the route of the
+    deflection (the provenance of the lensed maps)."""
     backend = preset.lensing_backend
     optional = bool(set(LENS_OPTIONAL) & set(preset.optional_products))
     return {"backend": backend, "epsilon": LENS_EPSILON[backend], "precision": LENS_PRECISION[backend],
-            "lmax": preset.lmax_cmb, "band_rows": lens_band_rows(nx, backend, optional)}
+            "lmax": preset.lmax_cmb, "band_rows": lens_band_rows(nx, backend, optional),
+            "deflection": deflection_route(backend, nx // 2 if nrows is None else nrows, preset.lmax_cmb)}
+
+
+def deflection_route(backend: str, nrows: int, lmax: int) -> str:
+    """How ``backend`` computes the deflection on ``nrows`` full-sky CAR rows: "legendre" (ducc0: one
+    transform of its Legendre coefficients for all the calls, ``deflection_legendre``), "rings"
+    (ducc0: a synthesis on each call's rows) or "pixell" (inside ``lens_map_curved``)."""
+    if backend == "pixell":
+        return "pixell"
+    return "legendre" if nrows >= LEGENDRE_ROWS_PER_L * lmax else "rings"  # harmonics.uses_legendre's rule
 
 
 def write_lensed_cmb(real, opts=None) -> None:
@@ -107,15 +121,20 @@ def write_lensed_cmb(real, opts=None) -> None:
         extra["unlensed"] = real.workdir.array("cmb_unlensed", (3, ny, shape[1]))
     if "phi" in asked:
         extra["phi"] = real.workdir.array("phi", (ny, shape[1]))
-    how = lensing_settings(real.preset, shape[1])
+    how = lensing_settings(real.preset, shape[1], ny)
     band = {"band_rows": how["band_rows"], "backend": how["backend"], "spectra": spectra}
+    if how["deflection"] == "legendre":  # its Legendre coefficients on disk, not beside the calls
+        extra["deflection"] = real.workdir.array("deflection_leg", (2, ny, lmax + 1), dtype="complex64")
     lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=out, rows=rows, **band, **extra)
+    real.workdir.drop("deflection_leg")
     modes = [name for name in ("cmb_e", "cmb_b") if name in asked]
     if modes:
         full = out
         if real.patch:
             full = real.workdir.array("cmb_fullsky", (3,) + tuple(shape))
-            lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=full, **band)
+            leg = real.workdir.array("deflection_leg", (2, shape[0], lmax + 1), dtype="complex64")
+            lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=full, deflection=leg, **band)
+            real.workdir.drop("deflection_leg")
         eb = lensed_eb_alm(full, shape, real.stored_wcs, lmax)
         for name in modes:
             alm = eb[("cmb_e", "cmb_b").index(name)][None]
@@ -153,7 +172,7 @@ def unlensed_teb(seed: int, lmax: int, spectra: dict | None = None) -> np.ndarra
 
 def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None, rows=None,
                band_rows: int | None = None, spectra: dict | None = None, unlensed=None,
-               phi=None, backend: str = "ducc0") -> np.ndarray:
+               phi=None, backend: str = "ducc0", deflection=None, route: str | None = None) -> np.ndarray:
     """Lensed T, Q, U [uK_CMB] float32 on a CAR geometry from kappa_alm (up to lmax), the unlensed
     CMB drawn from ``spectra`` (``unlensed_teb``).
 
@@ -163,9 +182,18 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
     holds one band. ``out`` (3, y1 - y0, nx) receives the maps; ``unlensed`` (3, y1 - y0, nx) the
     unlensed T, Q, U [uK_CMB] and ``phi`` (y1 - y0, nx) the lensing potential (dimensionless),
     when given.
+
+    ``route`` is the deflection's (default :func:`deflection_route`'s for the rows): with
+    "legendre" (ducc0, many rows) the deflection of all the rows comes from one transform
+    (:func:`deflection_legendre`), held in ``deflection`` (2, y1 - y0, lmax + 1) complex64 when
+    given (a work array on disk: 3.46 GB at 0.5'), else in memory; with "rings" each call
+    synthesises it on its rows (the route of the maps made before session 14; the two agree to
+    2e-7).
     """
     if backend not in LENS_EPSILON:
         raise ValueError(f"unknown lensing backend {backend!r}; valid: {', '.join(LENS_EPSILON)}")
+    if route not in (None, "legendre", "rings") or (route and backend != "ducc0"):
+        raise ValueError(f"deflection route {route!r} is not one of ducc0's: legendre, rings")
     ell = np.arange(lmax + 1.0)
     to_phi = np.zeros(lmax + 1)
     to_phi[1:] = 2.0 / (ell[1:] * (ell[1:] + 1))
@@ -176,13 +204,16 @@ def lensed_cmb(seed: int, kappa_alm: np.ndarray, shape, wcs, lmax: int, out=None
     y0, y1 = rows if rows is not None else (0, shape[-2])
     if out is None:
         out = np.zeros((3, y1 - y0, shape[-1]), np.float32)
+    leg = None
+    if (route or deflection_route(backend, y1 - y0, lmax)) == "legendre":
+        leg = deflection_legendre(phi_alm, lmax, shape, wcs, (y0, y1), out=deflection)
     for band in lens_bands(y0, y1, shape[-2], band_rows or (y1 - y0), backend):
         if backend == "pixell":
             maps = lens_rows_pixell(phi_alm, teb, lmax, shape, wcs, int(band[0]), int(band[-1]) + 1,
                                     unlensed=unlensed is not None, phi=phi is not None)
         else:
             maps = lens_rows_ducc0(phi_alm, teb, lmax, shape, wcs, band, unlensed=unlensed is not None,
-                                   phi=phi is not None)
+                                   phi=phi is not None, deflection=None if leg is None else (leg, y0))
         done = 0
         for run in np.split(band, np.flatnonzero(np.diff(band) != 1) + 1):
             a, b, part = int(run[0]) - y0, int(run[-1]) + 1 - y0, slice(done, done + len(run))
@@ -223,11 +254,38 @@ def lens_rows_pixell(phi_alm, teb, lmax: int, shape, wcs, y0: int, y1: int, unle
     return res
 
 
+def deflection_legendre(phi_alm, lmax: int, shape, wcs, rows, out=None):
+    """Legendre coefficients (2, y1 - y0, lmax + 1) complex64 of the deflection grad phi on rows
+    ``rows`` (y0, y1) of a full-sky CAR geometry: one ducc0 ``alm2leg`` (mode "DERIV1", through an
+    equidistant theta grid: ``harmonics.car_legendre``) for all the lensing calls, which then need
+    only Fourier transforms along their rows. At 0.5' (lmax 10000) 3.46 GB and ~2.4x faster than
+    spin-1 syntheses on the calls' rows; equal to them to 2e-7. Written into ``out`` (an array of
+    that shape, e.g. a zarr work array) when given, which is returned."""
+    leg = car_legendre(np.asarray(phi_alm, np.complex64)[None], lmax, shape, wcs, spin=1, rows=rows,
+                       mode="DERIV1")
+    if out is None:
+        return leg
+    out[...] = leg
+    return out
+
+
+def _leg_rows(leg, rows, first: int) -> np.ndarray:
+    """``leg[:, rows - first]`` (rows in any order) of a numpy or zarr array, read in contiguous runs."""
+    order = np.argsort(rows, kind="stable")
+    srt = np.asarray(rows)[order] - first
+    runs = np.split(srt, np.flatnonzero(np.diff(srt) != 1) + 1)
+    parts = np.concatenate([np.asarray(leg[:, int(r[0]):int(r[-1]) + 1]) for r in runs], axis=1)
+    out = np.empty_like(parts)
+    out[:, order] = parts
+    return out
+
+
 def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, rows, unlensed: bool = False, phi: bool = False,
-                    epsilon: float = LENS_EPSILON["ducc0"]) -> dict:
+                    epsilon: float = LENS_EPSILON["ducc0"], deflection=None) -> dict:
     """Rows ``rows`` (sorted indices) lensed with ducc0 directly, as ``pixell.lensing.lens_map_curved``
     does, in single precision (the alm as complex64): the deflection grad phi on the rows (a spin-1
-    "DERIV1" synthesis), the deflected positions and the polarization rotation
+    "DERIV1" synthesis, or from its Legendre coefficients ``deflection`` = (leg, first row of leg)
+    of :func:`deflection_legendre`), the deflected positions and the polarization rotation
     (``ducc0.misc.get_deflected_angles``, geodesic, in float64), the T (spin 0) and E, B (spin 2)
     alm evaluated there (``ducc0.sht.synthesis_general``, accuracy ``epsilon`` > 1e-6) and Q + iU
     rotated (``ducc0.misc.lensing_rotate``). The deflection is computed in sub-bands of
@@ -250,7 +308,10 @@ def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, rows, unlensed: bool = 
         at = np.searchsorted(rows, sub)  # their places in the band
         rings, step = car_rings(shape, wcs, sub)
         kw = {"lmax": lmax, "nthreads": threads, **rings}
-        grad = ducc0.sht.synthesis(alm=phi_alm[None], spin=1, mode="DERIV1", **kw)
+        if deflection is None:
+            grad = ducc0.sht.synthesis(alm=phi_alm[None], spin=1, mode="DERIV1", **kw)
+        else:
+            grad = legendre_rings(_leg_rows(deflection[0], sub, deflection[1]), rings)
         ptg = ducc0.misc.get_deflected_angles(deflect=grad.T.astype(np.float64), calc_rotation=True, **rings,
                                               nthreads=threads)
         ptg = ptg.reshape(len(sub), nx, 3)

@@ -81,9 +81,11 @@ def inputs_record(real) -> dict:
 
 
 def lensing_record(real) -> dict:
-    """{"backend", "epsilon", "precision", "lmax", "band_rows", "versions"} of the lensing of ``real``
-    (``mmdl.pipeline.cmb.lensing_settings``; versions of ducc0, which both backends run on, and pixell)."""
-    return lensing_settings(real.preset, real.shape[1]) | {
+    """{"backend", "epsilon", "precision", "lmax", "band_rows", "deflection", "versions"} of the
+    lensing of ``real`` (``mmdl.pipeline.cmb.lensing_settings``; versions of ducc0, which both
+    backends run on, and pixell)."""
+    rows = real.cut[1] - real.cut[0] if real.patch else real.shape[0]
+    return lensing_settings(real.preset, real.shape[1], rows) | {
         "versions": {"ducc0": ducc0.__version__, "pixell": pixell.__version__}}
 
 

@@ -2,7 +2,7 @@
 the record of which stages are done for which configuration, its *identity*) or in memory
 (:class:`MemoryWork`, for ``mmdl.simulate``). The stages see only the interface the two share
 (``kappa``, ``new_kappa``, ``has_band`` / ``save_band`` / ``load_band``, ``array``, ``channels``,
-``channel``, ``cached``, ``drop_bands``, ``drop_channels``), so both run the same code on the same
+``channel``, ``cached``, ``drop``, ``drop_bands``, ``drop_channels``), so both run the same code on the same
 values. Once a stage is done, the work no later stage reads is deleted (``run.free_after``: the
 band files after the stitch, the raw network maps after the corrections): at 0.5' that is 29 GB and
 19 GB of the ~110 GB a realization's work and products would otherwise hold at once.
@@ -85,14 +85,19 @@ class WorkDir:
         shutil.rmtree(self.path, ignore_errors=True)
 
     # -- arrays
-    def array(self, name: str, shape=None, chunk_rows: int = CHUNK_ROWS):
-        """The work array ``name`` (float32 zarr): read-only, or with ``shape`` created anew as zeros."""
+    def array(self, name: str, shape=None, chunk_rows: int = CHUNK_ROWS, dtype: str = "float32"):
+        """The work array ``name`` (zarr, float32 unless ``dtype``): read-only, or with ``shape``
+        created anew as zeros."""
         path = str(self.path / f"{name}.zarr")
         if shape is None:
             return zarr.open_array(path, mode="r")
         chunks = tuple(1 for _ in shape[:-2]) + (min(chunk_rows, shape[-2]), shape[-1])
-        return zarr.create_array(path, shape=shape, chunks=chunks, dtype="float32", compressors=None,
-                                 fill_value=0.0, overwrite=True)
+        return zarr.create_array(path, shape=shape, chunks=chunks, dtype=dtype, compressors=None,
+                                 fill_value=0, overwrite=True)
+
+    def drop(self, name: str) -> None:
+        """Delete the work array ``name`` (once no later step reads it)."""
+        shutil.rmtree(self.path / f"{name}.zarr", ignore_errors=True)
 
     def channels(self, prefix: str, shape=None, chunk_rows: int = CHUNK_ROWS) -> list:
         """One work array per network channel (``NETWORK_CHANNELS`` order): ``<prefix>_<channel>``."""
@@ -144,7 +149,7 @@ class WorkDir:
     def drop_channels(self, prefix: str) -> None:
         """Delete the work arrays ``<prefix>_<channel>`` (once no later stage reads them)."""
         for name in NETWORK_CHANNELS:
-            shutil.rmtree(self.path / f"{prefix}_{name}.zarr", ignore_errors=True)
+            self.drop(f"{prefix}_{name}")
 
     def cached(self, key, compute):
         """``compute()``: a work directory keeps no values between stages (they may run in other
@@ -185,12 +190,16 @@ class MemoryWork:
 
     def drop_channels(self, prefix: str) -> None:
         for name in NETWORK_CHANNELS:
-            self.arrays.pop(f"{prefix}_{name}", None)
+            self.drop(f"{prefix}_{name}")
 
-    def array(self, name: str, shape=None, chunk_rows: int = CHUNK_ROWS) -> np.ndarray:
+    def array(self, name: str, shape=None, chunk_rows: int = CHUNK_ROWS,
+              dtype: str = "float32") -> np.ndarray:
         if shape is not None:
-            self.arrays[name] = np.zeros(shape, np.float32)
+            self.arrays[name] = np.zeros(shape, dtype)
         return self.arrays[name]
+
+    def drop(self, name: str) -> None:
+        self.arrays.pop(name, None)
 
     def channels(self, prefix: str, shape=None, chunk_rows: int = CHUNK_ROWS) -> list:
         return [self.array(f"{prefix}_{name}", shape) for name in NETWORK_CHANNELS]
