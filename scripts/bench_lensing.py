@@ -18,7 +18,9 @@ the deflection synthesised on each call's rows (the route before session 14).
 
 Usage: ``python scripts/bench_lensing.py [--res 0.5] [--lmax 10000] [--runs pixell:150,pixell:300,
 ducc0:300,ducc0:1200,ducc0:1200:1e-7,stage:7257,stage-rings:7257] [--tmp DIR] [--profile]``
-(backend:rows[:epsilon];
+``deflection:ROWS`` and ``deflection-rings:ROWS`` time only the deflection grad phi on ROWS rows
+about the equator (21600: the 0.5' sky), by the two routes of ``lensed_cmb``, in sub-bands of
+``DEFLECT_ROWS`` mirrored rows (backend:rows[:epsilon];
 ``--profile`` prints each call's cProfile by own time, to separate ducc0's calls from the rest).
 """
 
@@ -57,7 +59,7 @@ else:
     to_phi[1:] = 2 / (ell[1:] * (ell[1:] + 1))
     phi = curvedsky.almxfl(kalm, to_phi)
     teb = cmb.unlensed_teb(1, lmax)
-    if cmb.LENS_PRECISION[cfg["backend"]] == "single":  # the alm as lensed_cmb holds them
+    if cmb.LENS_PRECISION.get(cfg["backend"], "single") == "single":  # the alm as lensed_cmb holds them
         phi, teb = phi.astype(np.complex64), teb.astype(np.complex64)
     del kalm, to_phi
 y0 = shape[0] // 2 - cfg["rows"] // 2  # about the equator: rows and their mirrors, as the pipeline's bands
@@ -68,8 +70,23 @@ if cfg["profile"]:  # where the call's time goes, to stderr (cProfile sees ducc0
     import cProfile, pstats
     profile = cProfile.Profile()
     profile.enable()
+def deflection(rows, legendre):  # grad phi on the rows, sub-band by sub-band, as lens_rows_ducc0 does
+    from mmdl.geometry.harmonics import car_rings, legendre_rings, mirror_order
+    import ducc0
+    order = mirror_order(rows, shape[0])
+    span = (int(rows[0]), int(rows[-1]) + 1)
+    leg = cmb.deflection_legendre(phi, lmax, shape, wcs, span) if legendre else None
+    for i in range(0, len(order), cmb.DEFLECT_ROWS):
+        sub = order[i:i + cmb.DEFLECT_ROWS]
+        rings, _ = car_rings(shape, wcs, sub)
+        if legendre:
+            legendre_rings(cmb._leg_rows(leg, sub, int(rows[0])), rings)
+        else:
+            ducc0.sht.synthesis(alm=phi[None], spin=1, mode="DERIV1", lmax=lmax, nthreads=2, **rings)
 w, c = time.perf_counter(), time.process_time()
-if cfg["backend"].startswith("stage"):
+if cfg["backend"].startswith("deflection"):
+    deflection(np.arange(y0, y0 + cfg["rows"]), cfg["backend"] == "deflection")
+elif cfg["backend"].startswith("stage"):
     cmb.lensed_cmb(1, kalm, shape, wcs, lmax, out=out, band_rows=cfg["rows"], backend="ducc0", deflection=leg,
                    route=route)
 elif cfg["backend"] == "pixell":
@@ -118,7 +135,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for spec in args.runs.split(","):
         backend, rows, *eps = spec.split(":")
-        epsilon = float(eps[0]) if eps else LENS_EPSILON["ducc0" if backend.startswith("stage") else backend]
+        ducc0_run = backend.startswith(("stage", "deflection"))
+        epsilon = float(eps[0]) if eps else LENS_EPSILON["ducc0" if ducc0_run else backend]
         r = run({"backend": backend, "rows": int(rows), "epsilon": epsilon, "res": args.res,
                  "lmax": args.lmax, "tmp": args.tmp, "profile": args.profile})
         results.append(r)
@@ -127,7 +145,7 @@ def main() -> None:
               f"| {r['base'] / 1e9:.2f} | {r['peak'] / 1e9:.2f} | {per_pixel:.0f} |", flush=True)
     ny, nx = results[0]["ny"], results[0]["nx"]
     print(f"\nfit per backend (default epsilon), projected full sky ({ny} rows):")
-    for backend in dict.fromkeys(r["backend"] for r in results if not r["backend"].startswith("stage")):
+    for backend in dict.fromkeys(r["backend"] for r in results if r["backend"] in LENS_EPSILON):
         rs = [r for r in results if r["backend"] == backend and r["epsilon"] == LENS_EPSILON[backend]]
         rows = [r["rows"] for r in rs]
         cpu0, cpu1 = fit(rows, [r["cpu"] for r in rs])

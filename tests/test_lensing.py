@@ -92,7 +92,8 @@ def test_the_deflection_from_one_legendre_transform_equals_syntheses_on_the_ring
     assert rel_rms(from_leg[None], direct[None]).max() < 1e-6
     # held in a zarr work array (as the pipeline's cmb stage does), the lensed maps are the same
     store = zarr.create_array(zarr.storage.MemoryStore(), shape=leg.shape, dtype="complex64", fill_value=0)
-    on_disk = lensed_cmb(4, sky["kappa_alm"], shape, wcs, LMAX, band_rows=100, deflection=store)
+    on_disk = lensed_cmb(4, sky["kappa_alm"], shape, wcs, LMAX, band_rows=100, deflection=store,
+                         route="legendre")  # 675 rows < lmax 1000: "rings" by default
     assert np.array_equal(np.asarray(store), leg)
     assert rel_rms(on_disk, sky["pixell"][0]).max() < 5e-7
     rings = lensed_cmb(4, sky["kappa_alm"], shape, wcs, LMAX, band_rows=100, route="rings")
@@ -129,6 +130,6 @@ def test_provenance_records_the_backend_and_its_settings(tmp_path):
         assert lens_rec["precision"] == {"ducc0": "single", "pixell": "double"}[backend]
         assert lens_rec["lmax"] == real.preset.lmax_cmb == 312
         assert lens_rec["band_rows"] >= real.shape[0]  # a 16' sky is lensed in one call
-        # 675 rows >= 0.5 lmax: ducc0 takes the deflection of them all from one Legendre transform
+        # 675 rows >= lmax 312: ducc0 takes the deflection of them all from one Legendre transform
         assert lens_rec["deflection"] == {"ducc0": "legendre", "pixell": "pixell"}[backend]
         assert set(lens_rec["versions"]) == {"ducc0", "pixell"}

@@ -28,7 +28,6 @@ import numpy as np
 from pixell import curvedsky, enmap, lensing
 
 from mmdl.geometry.harmonics import (
-    LEGENDRE_ROWS_PER_L,
     car_legendre,
     car_map2alm_bands,
     car_rings,
@@ -60,6 +59,11 @@ LENS_EPSILON = {"pixell": 1e-10, "ducc0": 2e-6}
 LENS_PRECISION = {"pixell": "double", "ducc0": "single"}
 LENS_OPTIONAL = ("cmb_unlensed", "phi")  # optional products made inside the lensing calls
 DEFLECT_ROWS = 2048  # rows per deflection sub-band in a ducc0 band (0.5' stage: 223 s; 256 rows: 238 s)
+# rows per multipole from which the deflection of all the rows comes faster from one Legendre
+# transform than from syntheses on the rows (the route "legendre"): a spin-1 synthesis costs 3-4x a
+# spin-0 one per ring; the two routes take the same time at 4', lmax 2700 (2700 rows), and the
+# transform ~2.4x less at 0.5' (21600 rows, lmax 10000; docs/performance.md)
+DEFLECT_LEGENDRE_ROWS_PER_L = 1.0
 
 
 def lens_band_rows(nx: int, backend: str = "ducc0", optional: bool = False) -> int:
@@ -97,12 +101,13 @@ def lensing_settings(preset, nx: int, nrows: int | None = None) -> dict:
 
 
 def deflection_route(backend: str, nrows: int, lmax: int) -> str:
-    """How ``backend`` computes the deflection on ``nrows`` full-sky CAR rows: "legendre" (ducc0: one
-    transform of its Legendre coefficients for all the calls, ``deflection_legendre``), "rings"
-    (ducc0: a synthesis on each call's rows) or "pixell" (inside ``lens_map_curved``)."""
+    """How ``backend`` computes the deflection on ``nrows`` full-sky CAR rows: "legendre" (ducc0, at
+    least ``DEFLECT_LEGENDRE_ROWS_PER_L`` x lmax rows: one transform of its Legendre coefficients
+    for all the calls, ``deflection_legendre``), "rings" (ducc0: a synthesis on each call's rows)
+    or "pixell" (inside ``lens_map_curved``)."""
     if backend == "pixell":
         return "pixell"
-    return "legendre" if nrows >= LEGENDRE_ROWS_PER_L * lmax else "rings"  # harmonics.uses_legendre's rule
+    return "legendre" if nrows >= DEFLECT_LEGENDRE_ROWS_PER_L * lmax else "rings"
 
 
 def write_lensed_cmb(real, opts=None) -> None:
