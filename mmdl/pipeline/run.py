@@ -118,7 +118,8 @@ def memory_estimate(preset) -> float:
     corrected kappa's preparation (session 11's full run: the cmb stage 16.93 GB against the lone
     stage's 15.85), plus the lensing stage of its backend (``cmb.lensing_memory``: the full-sky alm
     and grid and one band, and the unlensed maps and phi when the preset asks for them). Paper:
-    20.6 GB (ducc0, 3 calls; the lone stage measured 19.4), 15.4 GB (pixell; 14.2 measured)."""
+    20.6 GB (ducc0, 3 calls; the lone stage measured 19.4, and 19.42 in session 14's full run),
+    15.4 GB (pixell; 14.2 measured)."""
     p = preset if isinstance(preset, Preset) else load_preset(preset)
     optional = bool(set(LENS_OPTIONAL) & set(p.optional_products))
     return 1.1e9 + lensing_memory(fullsky_geometry(p.res_arcmin)[0], p.lensing_backend, optional)
