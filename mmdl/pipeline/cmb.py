@@ -62,7 +62,7 @@ DEFLECT_ROWS = 2048  # rows per deflection sub-band in a ducc0 band (0.5' stage:
 # rows per multipole from which the deflection of all the rows comes faster from one Legendre
 # transform than from syntheses on the rows (the route "legendre"): a spin-1 synthesis costs 3-4x a
 # spin-0 one per ring; the two routes take the same time at 4', lmax 2700 (2700 rows), and the
-# transform ~2.4x less at 0.5' (21600 rows, lmax 10000; docs/performance.md)
+# transform 1.79x less at 0.5' (21600 rows, lmax 10000: 118 s against 211 s; docs/performance.md)
 DEFLECT_LEGENDRE_ROWS_PER_L = 1.0
 
 
@@ -137,7 +137,9 @@ def write_lensed_cmb(real, opts=None) -> None:
         full = out
         if real.patch:
             full = real.workdir.array("cmb_fullsky", (3,) + tuple(shape))
-            leg = real.workdir.array("deflection_leg", (2, shape[0], lmax + 1), dtype="complex64")
+            leg = None
+            if lensing_settings(real.preset, shape[1])["deflection"] == "legendre":
+                leg = real.workdir.array("deflection_leg", (2, shape[0], lmax + 1), dtype="complex64")
             lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=full, deflection=leg, **band)
             real.workdir.drop("deflection_leg")
         eb = lensed_eb_alm(full, shape, real.stored_wcs, lmax)
@@ -263,7 +265,7 @@ def deflection_legendre(phi_alm, lmax: int, shape, wcs, rows, out=None):
     """Legendre coefficients (2, y1 - y0, lmax + 1) complex64 of the deflection grad phi on rows
     ``rows`` (y0, y1) of a full-sky CAR geometry: one ducc0 ``alm2leg`` (mode "DERIV1", through an
     equidistant theta grid: ``harmonics.car_legendre``) for all the lensing calls, which then need
-    only Fourier transforms along their rows. At 0.5' (lmax 10000) 3.46 GB and ~2.4x faster than
+    only Fourier transforms along their rows. At 0.5' (lmax 10000) 3.46 GB and 1.79x faster than
     spin-1 syntheses on the calls' rows; equal to them to 2e-7. Written into ``out`` (an array of
     that shape, e.g. a zarr work array) when given, which is returned."""
     leg = car_legendre(np.asarray(phi_alm, np.complex64)[None], lmax, shape, wcs, spin=1, rows=rows,
