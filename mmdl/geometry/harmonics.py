@@ -90,13 +90,6 @@ def car_map2alm_bands(read_rows, shape, wcs, lmax: int, spin: int = 0, band: int
                                           theta_interpol=True)
 
 
-def uses_legendre(nrows: int, lmax: int, shape, wcs) -> bool:
-    """Whether ``nrows`` rows of the CAR geometry are synthesised faster through one transform of
-    their Legendre coefficients (:func:`car_legendre`) than ring by ring: at least
-    ``LEGENDRE_ROWS_PER_L`` x lmax rows, on rings that span 360 deg."""
-    return nrows >= LEGENDRE_ROWS_PER_L * lmax and is_fullsky(shape, wcs)
-
-
 def car_legendre(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0, rows=None,
                  mode: str = "STANDARD") -> np.ndarray:
     """Legendre coefficients (ncomp, y1 - y0, lmax + 1) complex64 of rows ``rows`` (y0, y1; default
@@ -137,7 +130,7 @@ def car_row_synthesis(alm: np.ndarray, lmax: int, shape, wcs, spin: int = 0, row
     synthesised band by band by pixell (:func:`synthesize_car_rows`). The two agree to float32
     rounding."""
     lo, hi = rows if rows is not None else (0, shape[-2])
-    if not uses_legendre(hi - lo, lmax, shape, wcs):
+    if hi - lo < LEGENDRE_ROWS_PER_L * lmax or not is_fullsky(shape, wcs):
         return lambda y0, y1: synthesize_car_rows(alm, lmax, shape, wcs, y0, y1, spin).astype(np.float32)
     leg = car_legendre(alm, lmax, shape, wcs, spin, rows=(lo, hi))
     return lambda y0, y1: legendre_rows(leg, shape, wcs, y0, y1, first=lo)
