@@ -16,12 +16,14 @@ coefficients in a work array beside it; its peak RSS is the stage's, less the co
 (which the child draws from the mmdl kappa spectrum instead). ``stage-rings:ROWS`` is the same with
 the deflection synthesised on each call's rows (the route before session 14).
 
-Usage: ``python scripts/bench_lensing.py [--res 0.5] [--lmax 10000] [--runs pixell:150,pixell:300,
-ducc0:300,ducc0:1200,ducc0:1200:1e-7,stage:7257,stage-rings:7257] [--tmp DIR] [--profile]``
 ``deflection:ROWS`` and ``deflection-rings:ROWS`` time only the deflection grad phi on ROWS rows
 about the equator (21600: the 0.5' sky), by the two routes of ``lensed_cmb``, in sub-bands of
-``DEFLECT_ROWS`` mirrored rows (backend:rows[:epsilon];
-``--profile`` prints each call's cProfile by own time, to separate ducc0's calls from the rest).
+``DEFLECT_ROWS`` mirrored rows.
+
+Usage: ``python scripts/bench_lensing.py [--res 0.5] [--lmax 10000] [--runs pixell:150,pixell:300,
+ducc0:300,ducc0:1200,ducc0:1200:1e-7,stage:7257,stage-rings:7257] [--tmp DIR] [--profile]``
+(backend:rows[:epsilon]; ``--profile`` prints each call's cProfile by own time, to separate ducc0's
+calls from the rest).
 """
 
 from __future__ import annotations
@@ -71,18 +73,13 @@ if cfg["profile"]:  # where the call's time goes, to stderr (cProfile sees ducc0
     profile = cProfile.Profile()
     profile.enable()
 def deflection(rows, legendre):  # grad phi on the rows, sub-band by sub-band, as lens_rows_ducc0 does
-    from mmdl.geometry.harmonics import car_rings, legendre_rings, mirror_order
-    import ducc0
+    from mmdl.geometry.harmonics import car_rings, mirror_order
     order = mirror_order(rows, shape[0])
     span = (int(rows[0]), int(rows[-1]) + 1)
-    leg = cmb.deflection_legendre(phi, lmax, shape, wcs, span) if legendre else None
+    leg = (cmb.deflection_legendre(phi, lmax, shape, wcs, span), span[0]) if legendre else None
     for i in range(0, len(order), cmb.DEFLECT_ROWS):
         sub = order[i:i + cmb.DEFLECT_ROWS]
-        rings, _ = car_rings(shape, wcs, sub)
-        if legendre:
-            legendre_rings(cmb._leg_rows(leg, sub, int(rows[0])), rings)
-        else:
-            ducc0.sht.synthesis(alm=phi[None], spin=1, mode="DERIV1", lmax=lmax, nthreads=2, **rings)
+        cmb.ring_deflection(phi, lmax, car_rings(shape, wcs, sub)[0], sub, leg)
 w, c = time.perf_counter(), time.process_time()
 if cfg["backend"].startswith("deflection"):
     deflection(np.arange(y0, y0 + cfg["rows"]), cfg["backend"] == "deflection")

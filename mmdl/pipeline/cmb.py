@@ -128,18 +128,15 @@ def write_lensed_cmb(real, opts=None) -> None:
         extra["phi"] = real.workdir.array("phi", (ny, shape[1]))
     how = lensing_settings(real.preset, shape[1], ny)
     band = {"band_rows": how["band_rows"], "backend": how["backend"], "spectra": spectra}
-    if how["deflection"] == "legendre":  # its Legendre coefficients on disk, not beside the calls
-        extra["deflection"] = real.workdir.array("deflection_leg", (2, ny, lmax + 1), dtype="complex64")
-    lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=out, rows=rows, **band, **extra)
+    lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=out, rows=rows, **band, **extra,
+               deflection=_deflection_work(real, ny, lmax))
     real.workdir.drop("deflection_leg")
     modes = [name for name in ("cmb_e", "cmb_b") if name in asked]
     if modes:
         full = out
         if real.patch:
             full = real.workdir.array("cmb_fullsky", (3,) + tuple(shape))
-            leg = None
-            if lensing_settings(real.preset, shape[1])["deflection"] == "legendre":
-                leg = real.workdir.array("deflection_leg", (2, shape[0], lmax + 1), dtype="complex64")
+            leg = _deflection_work(real, shape[0], lmax)
             lensed_cmb(real.seed, kalm, shape, wcs, lmax, out=full, deflection=leg, **band)
             real.workdir.drop("deflection_leg")
         eb = lensed_eb_alm(full, shape, real.stored_wcs, lmax)
@@ -153,6 +150,15 @@ def write_lensed_cmb(real, opts=None) -> None:
 
 
 EB_BAND_ROWS = 540  # rows per synthesis of the E and B maps
+
+
+def _deflection_work(real, nrows: int, lmax: int):
+    """The work array ``deflection_leg`` (2, nrows, lmax + 1) complex64 for the deflection's Legendre
+    coefficients, on disk rather than beside the lensing calls, when its route is "legendre"; else
+    None."""
+    if deflection_route(real.preset.lensing_backend, nrows, lmax) != "legendre":
+        return None
+    return real.workdir.array("deflection_leg", (2, nrows, lmax + 1), dtype="complex64")
 
 
 def lensed_eb_alm(cmb, shape, wcs, lmax: int) -> np.ndarray:
@@ -287,6 +293,16 @@ def _leg_rows(leg, rows, first: int) -> np.ndarray:
     return out
 
 
+def ring_deflection(phi_alm, lmax: int, rings: dict, rows, deflection=None) -> np.ndarray:
+    """The deflection grad phi (2, npix) float32 on ``rings`` (``car_rings`` of map rows ``rows``):
+    a spin-1 "DERIV1" synthesis of ``phi_alm`` (complex64), or Fourier transforms of its Legendre
+    coefficients ``deflection`` = (leg, first row of leg) of :func:`deflection_legendre`."""
+    if deflection is None:
+        return ducc0.sht.synthesis(alm=phi_alm[None], spin=1, mode="DERIV1", lmax=lmax,
+                                   nthreads=sht_threads(), **rings)
+    return legendre_rings(_leg_rows(deflection[0], rows, deflection[1]), rings)
+
+
 def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, rows, unlensed: bool = False, phi: bool = False,
                     epsilon: float = LENS_EPSILON["ducc0"], deflection=None) -> dict:
     """Rows ``rows`` (sorted indices) lensed with ducc0 directly, as ``pixell.lensing.lens_map_curved``
@@ -315,10 +331,7 @@ def lens_rows_ducc0(phi_alm, teb, lmax: int, shape, wcs, rows, unlensed: bool = 
         at = np.searchsorted(rows, sub)  # their places in the band
         rings, step = car_rings(shape, wcs, sub)
         kw = {"lmax": lmax, "nthreads": threads, **rings}
-        if deflection is None:
-            grad = ducc0.sht.synthesis(alm=phi_alm[None], spin=1, mode="DERIV1", **kw)
-        else:
-            grad = legendre_rings(_leg_rows(deflection[0], sub, deflection[1]), rings)
+        grad = ring_deflection(phi_alm, lmax, rings, sub, deflection)
         ptg = ducc0.misc.get_deflected_angles(deflect=grad.T.astype(np.float64), calc_rotation=True, **rings,
                                               nthreads=threads)
         ptg = ptg.reshape(len(sub), nx, 3)
