@@ -51,6 +51,7 @@ checkpoint_every = 3200
 metrics_every = 6400
 spectrum_penalty = {spectrum}
 physical_spectrum_penalty = {physical}
+physical_r_weight = {physical_r}
 pdf_penalty = {pdf}
 pdf_within_tile = {within}
 
@@ -111,6 +112,9 @@ def main(argv=None) -> int:
                         "(mmdl.train.wgan.PhysicalUnits: fluxes and uK, where the bright pixels carry the "
                         "power); not in the paper; default 0, as the shipped model (session 12 tried 10: "
                         "docs/validation.md)")
+    p.add_argument("--physical-r-weight", type=float, default=1.0,
+                   help="weight of the physical-unit term's cross-correlation part against its power "
+                        "part (spectrum_loss(r_weight=...); default 1)")
     p.add_argument("--pdf-penalty", type=float, default=0.0,
                    help="weight of the generator's one-point term (mmdl.train.wgan.pdf_loss, the pixel "
                         "values' 1-D Wasserstein distance; not in the paper; default 0)")
@@ -145,7 +149,8 @@ def main(argv=None) -> int:
     cfg_path = args.work / "recipe.toml"
     cfg_path.write_text(RECIPE.format(primary=primary, fresh=fresh, s2=args.samples[0], s3=args.samples[1],
                                         spectrum=args.spectrum_penalty,
-                                        physical=args.physical_spectrum_penalty, pdf=args.pdf_penalty,
+                                        physical=args.physical_spectrum_penalty,
+                                        physical_r=args.physical_r_weight, pdf=args.pdf_penalty,
                                         within=str(args.pdf_within_tile).lower(),
                                         split=args.curriculum_split, upsample=args.upsample))
     recipe = Recipe(args.work / "recipe", RecipeConfig.from_toml(cfg_path))
@@ -167,7 +172,8 @@ def main(argv=None) -> int:
                           description="demo model: small PIXGAN + VAEGAN for 64-px tiles at 4 arcmin "
                                       f"(preset 'demo'); {args.samples[0]:,} + {args.samples[1]:,} "
                                       f"samples (steps 2, 3), spectrum_penalty {args.spectrum_penalty:g}, "
-                                      f"physical_spectrum_penalty {args.physical_spectrum_penalty:g}, "
+                                      f"physical_spectrum_penalty {args.physical_spectrum_penalty:g} "
+                                      f"(r weight {args.physical_r_weight:g}), "
                                       f"pdf_penalty {args.pdf_penalty:g}"
                                       f"{' (within tiles)' if args.pdf_within_tile else ''}, "
                                       f"{args.upsample} upsampling",

@@ -108,6 +108,11 @@ def test_spectrum_loss_measures_power_ratios_and_lost_correlation():
     p0, p1, c = f[:, 0].abs() ** 2, f[:, 1].abs() ** 2, (f[:, 1] * f[:, 0].conj()).real
     r = [(c * b).sum() / torch.sqrt((p1 * b).sum() * (p0 * b).sum()) for b in bins]
     torch.testing.assert_close(spectrum_loss(real, flipped, bins), 2 * torch.stack(r).abs().mean())
+    # the r part scales with r_weight and vanishes at 0; the power part does not move
+    torch.testing.assert_close(spectrum_loss(real, flipped, bins, r_weight=0.25),
+                               0.5 * torch.stack(r).abs().mean())
+    assert spectrum_loss(real, flipped, bins, r_weight=0.0).item() < 1e-6
+    torch.testing.assert_close(spectrum_loss(real, 3 * flipped, bins, r_weight=0.0), ln9)
     # power moved onto the grid axes with every annulus's total kept: radial bins cannot see it
     radial = spectrum_bins(32, axis_width=None)
     on = (k[:, None] == 0) | (k[None, :] == 0)

@@ -48,6 +48,7 @@ class WGANConfig:
     variance_penalty: float = 0.0  # gamma
     spectrum_penalty: float = 0.0  # w of spectrum_loss; 0 = the paper's generator loss
     physical_spectrum_penalty: float = 0.0  # w of spectrum_loss in physical units (needs ``units``)
+    physical_r_weight: float = 1.0  # spectrum_loss(r_weight=...) of the physical-unit term
     pdf_penalty: float = 0.0  # w of pdf_loss; 0 = the paper's generator loss
     pdf_within_tile: bool = False  # pdf_loss(within_tile=...): tile means removed before comparing
     flips: bool = True
@@ -89,12 +90,13 @@ def spectrum_bins(tile: int, nbins: int = 8, axis_width: int | None = 1) -> torc
     return torch.stack([m.float() for m in rings if m.any()])
 
 
-def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
+def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor, r_weight: float = 1.0
+                  ) -> torch.Tensor:
     """Distance of the batch-mean spectra of (N, C, T, T) fake and real batches, channel 0 = kappa.
 
-    Mean over channels and ``bins`` (``spectrum_bins``) of |ln P_fake - ln P_real|, plus, over channels
-    1.., the mean |r_fake - r_real| of the cross-correlation coefficient with channel 0 per bin.
-    Dimensionless; 0 for batches with equal spectra.
+    Mean over channels and ``bins`` (``spectrum_bins``) of |ln P_fake - ln P_real|, plus ``r_weight``
+    times, over channels 1.., the mean |r_fake - r_real| of the cross-correlation coefficient with
+    channel 0 per bin. Dimensionless; 0 for batches with equal spectra.
     """
     def binned(x):
         f = torch.fft.fft2(x - x.mean(dim=(-2, -1), keepdim=True))
@@ -106,11 +108,11 @@ def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor) ->
     ar, cr = binned(real)
     af, cf = binned(fake)
     dlnp = (torch.log(af + tiny) - torch.log(ar + tiny)).abs().mean()
-    if real.shape[1] == 1:
+    if real.shape[1] == 1 or not r_weight:
         return dlnp
     rr = cr / torch.sqrt(ar[1:] * ar[:1] + tiny)
     rf = cf / torch.sqrt(af[1:] * af[:1] + tiny)
-    return dlnp + (rf - rr).abs().mean()
+    return dlnp + r_weight * (rf - rr).abs().mean()
 
 
 @dataclass(frozen=True)
@@ -280,7 +282,8 @@ class Trainer:
                 loss_g = loss_g + self.cfg.spectrum_penalty * spec
                 out["spectrum"] = spec.item()
             if self.cfg.physical_spectrum_penalty:
-                phys = spectrum_loss(self.units(real), self.units(fake), self.bins)
+                phys = spectrum_loss(self.units(real), self.units(fake), self.bins,
+                                     r_weight=self.cfg.physical_r_weight)
                 loss_g = loss_g + self.cfg.physical_spectrum_penalty * phys
                 out["spectrum_physical"] = phys.item()
             if self.cfg.pdf_penalty:
