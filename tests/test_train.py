@@ -268,13 +268,14 @@ def test_demo_recipe_template_carries_the_extra_terms(tmp_path):
     spec.loader.exec_module(train_demo)
     path = tmp_path / "recipe.toml"
     path.write_text(train_demo.RECIPE.format(primary="p.zarr", fresh="f.zarr", s2=1000, s3=2000,
-                                             spectrum=10.0, physical=4.0, pdf=150.0, within="true",
+                                             spectrum=10.0, physical=4.0, physical_r=0.25, pdf=150.0,
+                                             within="true",
                                              split=0.16,
                                              upsample="resize"))
     cfg = RecipeConfig.from_toml(path)
     wc = WGANConfig(**cfg.wgan)
-    assert (wc.spectrum_penalty, wc.physical_spectrum_penalty, wc.pdf_penalty, wc.pdf_within_tile) == (
-        10.0, 4.0, 150.0, True)
+    assert (wc.spectrum_penalty, wc.physical_spectrum_penalty, wc.physical_r_weight, wc.pdf_penalty,
+            wc.pdf_within_tile) == (10.0, 4.0, 0.25, 150.0, True)
     assert cfg.curriculum_split == 0.16 and cfg.samples == {"1": 0, "2": 1000, "3": 2000}
     assert cfg.nets.upsample == "resize"
     pixgan = network_builders(cfg.nets)["pixgan"]()
