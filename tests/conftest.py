@@ -1,5 +1,6 @@
 import os
 import pathlib
+import shutil
 
 import ducc0
 import pytest
@@ -49,8 +50,26 @@ def resources_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def two_seeds(tmp_path_factory):
+def module_tmp(request, tmp_path_factory):
+    """``module_tmp(name)``: a new directory for a module's fixtures, removed once the module's
+    tests are done unless one of them failed. pytest keeps what ``tmp_path_factory`` makes until
+    the session ends; a whole run kept ~3.5 GB that way (and ~6 GB more of ``tmp_path`` before
+    ``tmp_path_retention_policy = "failed"`` in pyproject.toml), more than a CI disk had free."""
+    made, failed = [], request.session.testsfailed
+
+    def mktemp(name):
+        made.append(tmp_path_factory.mktemp(name))
+        return made[-1]
+
+    yield mktemp
+    if request.session.testsfailed == failed:
+        for path in made:
+            shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def two_seeds(module_tmp):
     """Two small stored realizations (seeds 0, 1) in one root: (root, {seed: {product key: map}})."""
-    root = tmp_path_factory.mktemp("root")
+    root = module_tmp("root")
     maps = {s: write_realization(root, s)[0] for s in (0, 1)}
     return root, maps

@@ -12,8 +12,8 @@ from mmdl.store import MapGeometry, group_path
 
 
 @pytest.fixture(scope="module")
-def sky(tmp_path_factory):
-    root = tmp_path_factory.mktemp("root")
+def sky(module_tmp):
+    root = module_tmp("root")
     maps, shape, wcs = write_realization(root, 4)
     return root, maps, shape, wcs
 

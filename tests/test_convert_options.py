@@ -38,9 +38,9 @@ def car_variance(m, shape, wcs):
 
 
 @pytest.fixture(scope="module")
-def flat_sky(tmp_path_factory):
+def flat_sky(module_tmp):
     """A 16' realization whose tsz (148 GHz) has a white spectrum to l = 640 (CAR band limit 675)."""
-    root = tmp_path_factory.mktemp("flat")
+    root = module_tmp("flat")
     maps, shape, wcs = realization_maps(6)
     maps["tsz_148"] = flat_car(shape, wcs, 640, 61).astype(np.float32)
     write_maps(root, 6, maps, MapGeometry.car(shape, wcs))

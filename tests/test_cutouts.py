@@ -135,9 +135,9 @@ def test_box_and_patch_share_one_coordinate_order(two_seeds):
 
 
 @pytest.fixture(scope="module")
-def healpix_root(tmp_path_factory):
+def healpix_root(module_tmp):
     """A stored HEALPix group (nside 64) of seed 3: (root, {product key: map})."""
-    root = tmp_path_factory.mktemp("hproot")
+    root = module_tmp("hproot")
     rng = np.random.default_rng(3)
     maps = {p.key: rng.normal(size=12 * NSIDE**2).astype(np.float32) for p in products.PRODUCTS}
     write_maps(root, 3, maps, MapGeometry.healpix(NSIDE), pixelization="healpix")

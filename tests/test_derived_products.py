@@ -50,9 +50,9 @@ def every_map(root, seed=SEED) -> dict:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(module_tmp):
     """Seed 3 of the tiny calibrated model: base-only (``generate``'s default), and a copy materialised."""
-    base = tmp_path_factory.mktemp("derived")
+    base = module_tmp("derived")
     model, preset = tiny_model_and_preset(base, tiny_calibration())
     generate(SEED, preset=preset, root=base / "base", model=model, progress=False)
     shutil.copytree(base / "base", base / "mat")

@@ -20,8 +20,8 @@ BOX = [10.0, 20.0, -5.0, 5.0]
 
 
 @pytest.fixture(scope="module")
-def three_seeds(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ensemble")
+def three_seeds(module_tmp):
+    root = module_tmp("ensemble")
     maps = {s: write_realization(root, s)[0] for s in (0, 1, 2)}
     return root, maps
 

@@ -35,8 +35,8 @@ LMAX = 312
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    base = tmp_path_factory.mktemp("safety")
+def tiny(module_tmp):
+    base = module_tmp("safety")
     model, preset = tiny_model_and_preset(base)
     return {"base": base, "model": str(model), "preset": str(preset)}
 
@@ -152,9 +152,9 @@ def test_a_killed_run_leaves_staging_that_the_next_run_removes_then_resumes(tiny
 
 
 @pytest.fixture(scope="module")
-def kappa_files(tmp_path_factory):
+def kappa_files(module_tmp):
     """The same map written on the preset's grid, on equivalent WCSs and on wrong ones."""
-    d = tmp_path_factory.mktemp("kappa")
+    d = module_tmp("kappa")
     shape, wcs = fullsky_geometry(16.0)
     m = enmap.ndmap((0.01 * np.random.default_rng(3).standard_normal(shape)).astype(np.float32), wcs)
 

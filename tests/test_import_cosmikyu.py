@@ -36,9 +36,9 @@ def _randomised(module):
 
 
 @pytest.fixture(scope="module")
-def ref(tmp_path_factory):
+def ref(module_tmp):
     """A directory in the layout of the reference's resources/ and the networks it holds."""
-    res = tmp_path_factory.mktemp("cosmikyu") / "resources"
+    res = module_tmp("cosmikyu") / "resources"
     torch.manual_seed(0)
     pix, vae = _randomised(nets.UNetGenerator()), _randomised(nets.VAEGANGenerator())  # paper sizes
     for kind, module, name in (("pixgan", pix, "generator_6.pt"), ("vaegan", vae, "generator_13.pt")):

@@ -49,9 +49,9 @@ def _reference_preset_text():
 
 
 @pytest.fixture(scope="module")
-def ref_run(tmp_path_factory):
+def ref_run(module_tmp):
     """A tiny run with the reference inputs: {"base", "model", "preset", "root", "group"}."""
-    base = tmp_path_factory.mktemp("inputs")
+    base = module_tmp("inputs")
     model, _ = tiny_model_and_preset(base)
     preset = base / "tiny_reference.toml"
     preset.write_text(_reference_preset_text())

@@ -15,10 +15,10 @@ from mmdl.store import GroupWriter, MapGeometry, component_axis, group_path
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    root = tmp_path_factory.mktemp("root")
+def exported(module_tmp):
+    root = module_tmp("root")
     maps, _shape, _wcs = write_realization(root, 8)
-    out = tmp_path_factory.mktemp("fits")
+    out = module_tmp("fits")
     files = export_seed(root, 8, out)
     return root, maps, out, files
 

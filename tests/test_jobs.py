@@ -34,10 +34,10 @@ THREADS = max(1, cluster.host_cores() // 2)  # library threads of each of the 2 
 
 
 @pytest.fixture(scope="module")
-def ctx(tmp_path_factory):
+def ctx(module_tmp):
     from dask.distributed import Client, LocalCluster
 
-    base = tmp_path_factory.mktemp("jobs")
+    base = module_tmp("jobs")
     model, preset = tiny_model_and_preset(base)
     ref = base / "reference"
     # one by one, no cluster, with the library threads each worker of the cluster below uses (ducc0's

@@ -37,10 +37,10 @@ def with_optional(preset_path, names) -> None:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(module_tmp):
     """Seed 1 of the tiny preset on the full sky with every optional product, and on a patch with
     the unlensed CMB and the E map only."""
-    base = tmp_path_factory.mktemp("optional")
+    base = module_tmp("optional")
     model, preset = tiny_model_and_preset(base)
     with_optional(preset, ALL)
     generate(SEED, preset=preset, root=base / "full", model=model, progress=False)

@@ -91,8 +91,8 @@ def _preset(path: Path, model: Path, **changes) -> Path:
 
 
 @pytest.fixture(scope="module")
-def paper(tmp_path_factory):
-    base = tmp_path_factory.mktemp("paper-path")
+def paper(module_tmp):
+    base = module_tmp("paper-path")
     t0 = time.perf_counter()
     ckpt = _reference_checkpoints(base)
     model, _ = import_cosmikyu(base / "models" / "paper", ckpt["pixgan"], ckpt["vaegan"], COSMIKYU / T1D,

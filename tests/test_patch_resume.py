@@ -21,8 +21,8 @@ NETWORK_PRODUCTS = [("kappa", None), ("ksz", None), ("tsz", 148), ("cib", 148), 
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    base = tmp_path_factory.mktemp("patch-resume")
+def tiny(module_tmp):
+    base = module_tmp("patch-resume")
     model, preset = tiny_model_and_preset(base)
     return {"model": str(model), "preset": str(preset)}
 

@@ -11,8 +11,8 @@ from mmdl.sky import theory_spectra, uk_to_mjy
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    base = tmp_path_factory.mktemp("pipe")
+def setup(module_tmp):
+    base = module_tmp("pipe")
     model, preset = tiny_model_and_preset(base)
     root = base / "root"
     generate(1, preset=str(preset), root=root, model=str(model), progress=False)

@@ -33,8 +33,8 @@ def du(path) -> int:
 
 
 @pytest.fixture(scope="module")
-def stored(tmp_path_factory):
-    root = tmp_path_factory.mktemp("progress")
+def stored(module_tmp):
+    root = module_tmp("progress")
     write_realization(root, 0)
     return root
 

@@ -26,8 +26,8 @@ FAST = MockConfig(cib=SourceModel(60.0, 0.05, 300.0, 2.5, 1.5))
 
 
 @pytest.fixture(scope="module")
-def mock_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pysm-mock")
+def mock_root(module_tmp):
+    root = module_tmp("pysm-mock")
     shape, wcs = fullsky_geometry(16.0)
     store_mock(mock_sky(4, shape, wcs, 312, FAST), root)
     return root
@@ -150,9 +150,9 @@ def test_bad_input_is_refused(two_seeds):
 
 
 @pytest.fixture(scope="module")
-def persisted_root(tmp_path_factory):
+def persisted_root(module_tmp):
     """One stored realization (CAR, 16') with its HEALPix conversion persisted at nside 32."""
-    root = tmp_path_factory.mktemp("pysm-persisted")
+    root = module_tmp("pysm-persisted")
     write_realization(root, 0)
     persist(root, "mmdl", 0, "healpix", options=ConversionOptions(nside=32))
     return root

@@ -46,11 +46,11 @@ def substituted(code: str, preset: Path, model: Path) -> str:
 
 
 @pytest.fixture(scope="module")
-def tour(tmp_path_factory):
+def tour(module_tmp):
     """The tour's state: its directory, the preset and model standing in for the demo, the Python
     namespace the blocks share, the first block that failed."""
     matplotlib.use("Agg")
-    base = tmp_path_factory.mktemp("quickstart")
+    base = module_tmp("quickstart")
     model, preset = tiny_model_and_preset(base)
     here = base / "tour"
     here.mkdir()

@@ -45,8 +45,8 @@ def _write(root, release, seed, comps=COMPS):
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    root = tmp_path_factory.mktemp("reportroot")
+def store(module_tmp):
+    root = module_tmp("reportroot")
     truth = {s: _write(root, "mmdl", s) for s in (0, 1, 2)}
     _write(root, "mock", 0, comps=("kappa", "ksz", "tsz", "cib"))  # no radio
     return root, truth

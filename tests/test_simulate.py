@@ -18,9 +18,9 @@ EQUATOR = [10.0, 20.0, -5.0, 5.0]
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+def tiny(module_tmp):
     """The regression test's calibrated tiny model (every kind of correction) and its preset."""
-    base = tmp_path_factory.mktemp("simulate")
+    base = module_tmp("simulate")
     model, preset = tiny_model_and_preset(base, tiny_calibration())
     return {"base": base, "model": str(model), "preset": str(preset)}
 

@@ -19,8 +19,8 @@ HERE = os.path.dirname(__file__)
 
 
 @pytest.fixture(scope="module")
-def sky(tmp_path_factory):
-    root = tmp_path_factory.mktemp("root")
+def sky(module_tmp):
+    root = module_tmp("root")
     maps, shape, wcs = write_realization(root, 7)
     return root, maps, shape, wcs
 

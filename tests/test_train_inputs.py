@@ -17,10 +17,10 @@ FAST = MockConfig(cib=SourceModel(60.0, 0.05, 300.0, 2.5, 1.5))
 
 
 @pytest.fixture(scope="module")
-def mock(tmp_path_factory):
+def mock(module_tmp):
     shape, wcs = fullsky_geometry(RES)
     sky = mock_sky(5, shape, wcs, LMAX, MockConfig(cib=SourceModel(15.0, 0.05, 300.0, 2.5, 1.5)))
-    d = write_s10(sky, tmp_path_factory.mktemp("s10"), nside=256)
+    d = write_s10(sky, module_tmp("s10"), nside=256)
     return sky, d
 
 
@@ -157,8 +157,8 @@ def _skies(seed=0):
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    base = tmp_path_factory.mktemp("patches")
+def dataset(module_tmp):
+    base = module_tmp("patches")
     rots = s10.rotations()[:4]
     counts = {"train": 40, "validation": 12, "test": 9}
     sky = _skies()

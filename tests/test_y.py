@@ -21,8 +21,8 @@ FAST = MockConfig(cib=SourceModel(60.0, 0.05, 300.0, 2.5, 1.5))
 
 
 @pytest.fixture(scope="module")
-def mock_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("y-mock")
+def mock_root(module_tmp):
+    root = module_tmp("y-mock")
     shape, wcs = fullsky_geometry(16.0)
     sky = mock_sky(2, shape, wcs, 312, FAST)
     store_mock(sky, root)
