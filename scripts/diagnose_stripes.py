@@ -1,8 +1,8 @@
 """Where do the stripes come from? The grid-axis power of each smooth field, step by step.
 
     python scripts/diagnose_stripes.py --root WORK [--model DIR] [--seed 0] [--mock-seed 2000]
-                                       [--calibration-v1 NPZ] [--out docs/figures/stripes.png]
-                                       [--json stripes.json]
+                                       [--pairs 1] [--calibration-v1 NPZ]
+                                       [--out docs/figures/stripes.png] [--json stripes.json]
 
 Steps, each measured with ``mmdl.stats.grid_axis_power`` (R ~ 1 for statistically isotropic maps):
 
@@ -15,20 +15,27 @@ Steps, each measured with ``mmdl.stats.grid_axis_power`` (R ~ 1 for statisticall
    pipeline's order.
 
 The figure shows, per field, the same 10 x 10 deg cutout (dec 0) after each step, with R in the
-title. Writes a JSON record of the ratios. ``--calibration-v1 NPZ`` applies a version-1
-calibration (mmdl 0.1, which the pipeline now refuses) in its own order (pixel tables first, the
-source-map mixing ignored here), to show what the first demo calibration did.
+title. Writes a JSON record of the ratios, and per step the power over the mock's and the
+correlation with kappa less the mock's, in ``validate_demo.py``'s bins, and the share of the
+map's pixel variance that multipoles up to lmax hold, averaged over ``--pairs``
+realizations ``--seed`` + i against mocks ``--mock-seed`` + i (R and the figure: the first pair).
+With the calibration's own seeds and mocks (``--seed 300 --mock-seed 10300 --pairs 3`` for the
+demo model) it shows what each correction leaves of the spectra it was fitted to.
+``--calibration-v1 NPZ`` applies a version-1 calibration (mmdl 0.1, which the pipeline now
+refuses) in its own order (pixel tables first, the source-map mixing ignored here), to show what
+the first demo calibration did.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
-from pixell import enmap
+from pixell import curvedsky, enmap
 
 from mmdl import geometry, stats
 from mmdl.geometry.harmonics import car_alm
@@ -110,6 +117,45 @@ def steps(real, mock, seed_maps, cal) -> dict:
     return out
 
 
+def step_spectra(table, mock, lmax: int, wcs) -> dict:
+    """{field: {step: (binned power over the mock's, binned r with kappa less the mock's, the share
+    of the map's pixel variance at multipoles 1..lmax)}}, and {field: {"mock": (that share,)}}: r of
+    each step's map with the last kappa step (the corrected kappa), in ``validate_demo.py``'s bins."""
+    edges = np.unique(np.geomspace(42, lmax + 1, 13).astype(int))
+
+    def alm(m):
+        return curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax)
+
+    def binned(cl):
+        ell = np.arange(len(cl))
+        return np.array([np.sum((2 * ell[a:b] + 1) * cl[a:b]) / np.sum(2 * ell[a:b] + 1)
+                         for a, b in itertools.pairwise(edges)])
+
+    def r(ka, xa):
+        cross, kk, xx = (binned(curvedsky.alm2cl(a, b)) for a, b in ((ka, xa), (ka, ka), (xa, xa)))
+        return cross / np.sqrt(kk * xx)
+
+    def within_lmax(m, cl) -> float:
+        """The share of a map's pixel variance (area-weighted) that its multipoles 1..lmax hold."""
+        m, w = np.asarray(m, np.float64), enmap.pixsizemap(m.shape, wcs)
+        var = np.sum(w * (m - np.sum(w * m) / w.sum()) ** 2) / w.sum()
+        ell = np.arange(1, len(cl))
+        return float(np.sum((2 * ell + 1) * cl[1:]) / (4 * np.pi) / var)
+
+    k_net, k_mock = alm(table["kappa"][-1][1]), alm(mock.maps["kappa"])
+    out = {}
+    for name, seq in table.items():
+        ref = alm(mock.maps[name])
+        ref_power, ref_r = binned(curvedsky.alm2cl(ref)), r(k_mock, ref)
+        out[name] = {"mock": (within_lmax(mock.maps[name], curvedsky.alm2cl(ref)),)}
+        for step, m in seq[1:]:
+            a = alm(m)
+            dr = r(k_net, a) - ref_r if name != "kappa" else np.zeros(len(edges) - 1)
+            cl = curvedsky.alm2cl(a)
+            out[name][step] = (binned(cl) / ref_power, dr, within_lmax(m, cl))
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", type=Path, required=True, help="work root for the pipeline run")
@@ -117,6 +163,8 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="demo")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mock-seed", type=int, default=2000)
+    p.add_argument("--pairs", type=int, default=1,
+                   help="spectra averaged over seeds seed + i against mocks mock-seed + i, i < PAIRS")
     p.add_argument("--calibration-v1", type=Path, default=None,
                    help="apply this version-1 calibration.npz instead of the model's")
     p.add_argument("--out", type=Path, default=None, help="figure (PNG)")
@@ -129,16 +177,36 @@ def main(argv=None) -> int:
     mock = mock_sky(args.mock_seed, real.shape, real.wcs, real.preset.lmax)
     record = {}
     table = steps(real, mock, seed_maps, cal)
+    lmax = real.preset.lmax
+    pair_spectra = [step_spectra(table, mock, lmax, real.wcs)]
+    for i in range(1, args.pairs):  # the other pairs' spectra only
+        other = Realization(args.seed + i, args.preset, args.root, model)
+        other_mock = mock_sky(args.mock_seed + i, real.shape, real.wcs, lmax)
+        pair_spectra.append(step_spectra(steps(other, other_mock, list(other.raw_maps()), cal), other_mock,
+                                         lmax, real.wcs))
+    spectra = {}
     for name, seq in table.items():
-        record[name] = {}
+        record[name], spectra[name] = {}, {}
         for step, m in seq:
             r = stats.grid_axis_power(enmap.ndmap(np.asarray(m, np.float64), real.wcs))
             record[name][step] = {"ratio": r["ratio"], "error": r["error"]}
-            print(f"{name:6s} {step:16s} R = {r['ratio']:.2f} +- {r['error']:.2f}")
+            line = f"{name:6s} {step:16s} R = {r['ratio']:.2f} +- {r['error']:.2f}"
+            share = float(np.mean([p[name][step][-1] for p in pair_spectra]))
+            spectra[name][step] = {"variance_within_lmax": round(share, 3)}
+            line += f"  variance at l <= lmax {share:.2f}"
+            if step != "mock":
+                power, dr = (np.mean([p[name][step][j] for p in pair_spectra], axis=0) for j in (0, 1))
+                spectra[name][step].update(power_over_mock=np.round(power, 3).tolist(),
+                                           r_minus_mock=np.round(dr, 3).tolist())
+                line += f"  power/mock {np.round(power[[0, 5, -1]], 2)} (bins 1, 6, 12)"
+            print(line)
     if args.json:
+        edges = np.unique(np.geomspace(42, lmax + 1, 13).astype(int))
         args.json.write_text(json.dumps({"model": str(real.model.path), "seed": args.seed,
                                          "calibration": str(args.calibration_v1 or "the model's"),
-                                         "mock_seed": args.mock_seed, "grid_axis_power": record}, indent=1))
+                                         "mock_seed": args.mock_seed, "pairs": args.pairs,
+                                         "grid_axis_power": record, "ell_edges": edges.tolist(),
+                                         "spectra": spectra}, indent=1))
     if args.out:
         ncol = max(len(seq) for seq in table.values())
         fig, axes = plt.subplots(len(table), ncol, figsize=(2.6 * ncol, 2.8 * len(table)), squeeze=False)
