@@ -29,7 +29,6 @@ the first demo calibration did.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 from pathlib import Path
 
@@ -127,9 +126,7 @@ def step_spectra(table, mock, lmax: int, wcs) -> dict:
         return curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax)
 
     def binned(cl):
-        ell = np.arange(len(cl))
-        return np.array([np.sum((2 * ell[a:b] + 1) * cl[a:b]) / np.sum(2 * ell[a:b] + 1)
-                         for a, b in itertools.pairwise(edges)])
+        return stats.bin_spectrum(cl, edges)[1]
 
     def r(ka, xa):
         cross, kk, xx = (binned(curvedsky.alm2cl(a, b)) for a, b in ((ka, xa), (ka, ka), (xa, xa)))
