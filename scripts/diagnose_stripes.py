@@ -116,11 +116,16 @@ def steps(real, mock, seed_maps, cal) -> dict:
     return out
 
 
+def ell_edges(lmax: int) -> np.ndarray:
+    """``validate_demo.py``'s multipole bins: 12 logarithmic bins from 42 to lmax."""
+    return np.unique(np.geomspace(42, lmax + 1, 13).astype(int))
+
+
 def step_spectra(table, mock, lmax: int, wcs) -> dict:
     """{field: {step: (binned power over the mock's, binned r with kappa less the mock's, the share
     of the map's pixel variance at multipoles 1..lmax)}}, and {field: {"mock": (that share,)}}: r of
-    each step's map with the last kappa step (the corrected kappa), in ``validate_demo.py``'s bins."""
-    edges = np.unique(np.geomspace(42, lmax + 1, 13).astype(int))
+    each step's map with the last kappa step (the corrected kappa), in :func:`ell_edges`' bins."""
+    edges = ell_edges(lmax)
 
     def alm(m):
         return curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=lmax)
@@ -198,11 +203,10 @@ def main(argv=None) -> int:
                 line += f"  power/mock {np.round(power[[0, 5, -1]], 2)} (bins 1, 6, 12)"
             print(line)
     if args.json:
-        edges = np.unique(np.geomspace(42, lmax + 1, 13).astype(int))
         args.json.write_text(json.dumps({"model": str(real.model.path), "seed": args.seed,
                                          "calibration": str(args.calibration_v1 or "the model's"),
                                          "mock_seed": args.mock_seed, "pairs": args.pairs,
-                                         "grid_axis_power": record, "ell_edges": edges.tolist(),
+                                         "grid_axis_power": record, "ell_edges": ell_edges(lmax).tolist(),
                                          "spectra": spectra}, indent=1))
     if args.out:
         ncol = max(len(seq) for seq in table.values())
