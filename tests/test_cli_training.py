@@ -1,5 +1,6 @@
 """The training-side commands: mmdl mock, prepare, train, calibrate (end to end at toy size)."""
 
+import itertools
 import json
 
 import numpy as np
@@ -85,7 +86,7 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     import shutil
     from dataclasses import replace
 
-    from pixell import enmap
+    from pixell import curvedsky, enmap
     from skies import tiny_model_and_preset
 
     from mmdl.geometry import fullsky_geometry
@@ -122,11 +123,25 @@ def test_calibrate_against_mock_skies_and_an_s10_directory(tmp_path):
     meta = json.loads((calibrated / "model.json").read_text())
     meta["calibration"] = "calibration.npz"
     (calibrated / "model.json").write_text(json.dumps(meta))
-    got = []
+    got, tsz = [], []
     for seed in (0, 1):
         real = Realization(seed, preset=str(preset), root=tmp_path / "run", model=str(calibrated))
         real.run(stop_after="corrections", progress=False)
-        got.append(_r_and_power([a[:] for a in real.workdir.channels("corrected")], 312))
+        corrected = [a[:] for a in real.workdir.channels("corrected")]
+        got.append(_r_and_power(corrected, 312))
+        tsz.append(corrected[2])
+    # the report's in-sample tSZ power, made from the fit's own maps, is what the pipeline's
+    # corrected maps measure against the references (pixell's own transform, the report's bins)
+    fitted = report["tsz"]["power_over_reference"]
+    edges, ell = fitted["ell_edges"], np.arange(313)
+
+    def band_power(maps):
+        alms = [curvedsky.map2alm(enmap.ndmap(np.asarray(m, np.float64), wcs), lmax=312) for m in maps]
+        cl = np.mean([curvedsky.alm2cl(a) for a in alms], axis=0)
+        return np.array([np.sum((2 * ell[a:b] + 1) * cl[a:b]) for a, b in itertools.pairwise(edges)])
+
+    np.testing.assert_allclose(fitted["ratio"], band_power(tsz) / band_power([r[2] for r in refs]), rtol=1e-3)
+    np.testing.assert_allclose(report["kappa"]["power_over_reference"]["ratio"], 1.0, atol=0.01)
     # the physics the corrections keep, pixel by pixel, in the stored products of the last seed:
     # sources >= 0 at every frequency and cut at 148 GHz, tSZ a decrement at 148 GHz (the mock's
     # y >= 0, the pixel table and then a positive factor on -tSZ), totals the sum of their parts

@@ -1,6 +1,7 @@
 """WGAN-GP trainer, the recipe at toy size, and calibration of the corrections."""
 
 import importlib.util
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -634,7 +635,7 @@ def test_a_guarded_modulation_that_adds_grid_axis_power_is_shrunk_until_it_passe
                                               [k for k, _ in nets_], [k for k, _ in refs], shape, wcs, lmax,
                                               area, 1e9, sigma_l=2.0, ell_max=2 * lmax, passes=4, guard=guard,
                                               report=report)
-        return mod, report["modulation"]
+        return mod, report["modulation"], report["power_over_reference"]
 
     def applied(mod):
         return [apply_source_modulation(s, k, shape, wcs, mod, lmax, area, 1e9) for k, s in nets_]
@@ -646,14 +647,24 @@ def test_a_guarded_modulation_that_adds_grid_axis_power_is_shrunk_until_it_passe
         return np.mean([curvedsky.alm2cl(source_contrast_alm(m, shape, wcs, lmax, area, 1e9))[10:100].sum()
                         for m in maps])
 
-    full, _ = fit(guard=False)
-    shrunk, report = fit(guard=True)
+    full, _, _ = fit(guard=False)
+    shrunk, report, power = fit(guard=True)
     limit = report["axis_limit"]
     assert limit == pytest.approx(calibrate.AXIS_TOLERANCE * max(axis([s for _, s in refs]),
                                                                   axis([s for _, s in nets_])))
     assert axis(applied(full)) > limit  # the full modulation fails the guard
     assert shrunk is not None and 0 < report["scale"] < 1
     assert axis(applied(shrunk)) <= limit
+    # the report's power is that of the shrunk modulation's maps, as the pipeline makes them
+    ell = np.arange(lmax + 1)
+
+    def band_power(maps):
+        cl = np.mean([curvedsky.alm2cl(car_alm(m, shape, wcs, lmax)) for m in maps], axis=0)
+        edges = itertools.pairwise(power["ell_edges"])
+        return np.array([np.sum((2 * ell[a:b] + 1) * cl[a:b]) for a, b in edges])
+
+    np.testing.assert_allclose(power["ratio"], band_power(applied(shrunk)) / band_power([s for _, s in refs]),
+                               rtol=1e-3)
     np.testing.assert_allclose(shrunk.alpha, report["scale"] * full.alpha, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(shrunk.beta - 1, report["scale"] * (full.beta - 1), rtol=1e-5, atol=1e-7)
     net, ref = contrast_power([s for _, s in nets_]), contrast_power([s for _, s in refs])

@@ -28,6 +28,8 @@ directory's ``calibration.npz`` holds, with a report of the fitted gains and the
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from pixell import curvedsky, enmap
 from scipy.ndimage import gaussian_filter1d
@@ -297,6 +299,22 @@ def pair_spectra(kappa_alms, x_alms) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return kk, kx, xx
 
 
+def power_over_reference(maps, refs, shape, wcs, lmax: int) -> dict:
+    """The mean power of corrected calibration maps over the reference skies' (lists of (ny, nx)
+    CAR maps), in 12 logarithmic multipole bins from lmax / 30 to lmax: what the corrections leave
+    on the skies they were fitted to (``docs/validation.md``: the tSZ keeps 1.19x at low l)."""
+    edges = np.unique(np.geomspace(max(2, lmax // 30), lmax + 1, 13).astype(int))
+    ell = np.arange(lmax + 1)
+
+    def binned_power(ms):
+        cl = sum(curvedsky.alm2cl(car_alm(np.asarray(m, np.float32), shape, wcs, lmax)) for m in ms) / len(ms)
+        return np.array([np.sum((2 * ell[a:b] + 1) * cl[a:b]) for a, b in itertools.pairwise(edges)])
+
+    ratio = binned_power(maps) / binned_power(refs)
+    return {"ell_edges": edges.tolist(), "ratio": np.round(ratio, 4).tolist(),
+            "max_abs_dev": round(float(np.max(np.abs(ratio - 1))), 4)}
+
+
 def source_table(nets_mjy, refs_mjy) -> tuple[np.ndarray, np.ndarray]:
     """Quantile table from lists of network and reference 148 GHz pixel-flux maps [mJy]."""
     return quantile_table(np.concatenate([np.ravel(m) for m in nets_mjy]),
@@ -389,6 +407,7 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
     axis["modulated"] = patch_axis_ratio(current, wcs)
     tried = {1.0: axis["modulated"]}
     scale = 1.0
+    final = current
     if guard and axis["modulated"] > limit:  # shrink it towards the identity until it passes
         scale = 0.0
         axis["unshrunk"], full_sky["unshrunk"] = axis["modulated"], full_sky["modulated"]
@@ -396,7 +415,7 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
             rows_s, shrunk = run_passes(rows, s)
             tried[s] = patch_axis_ratio(shrunk, wcs)
             if tried[s] <= limit:
-                rows, scale = rows_s, s
+                rows, scale, final = rows_s, s, shrunk
                 axis["modulated"] = tried[s]
                 full_sky["modulated"] = fullsky_axis_ratio(two_d_power(shrunk), shape, k_max)
                 break
@@ -408,6 +427,8 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
                                 "axis_power_ratio_to_lmax": full_sky, "guarded": guard, "scale": scale,
                                 "patch_axis_ratio_by_scale": {str(k): v for k, v in tried.items()},
                                 "kept": bool(kept)}
+        report["power_over_reference"] = power_over_reference(final if kept else net_uk, ref_uk, shape, wcs,
+                                                              lmax)
     return SourceModulation(*(np.array(rows[k]) for k in ("alpha", "beta", "in", "out"))) if kept else None
 
 
@@ -459,8 +480,11 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     quantile tables, fitted to the network's collapsed peaks where the network has at least as
     many peaks as the reference has occupied pixels (else to its pixels); negative network fluxes
     count as zero. Without ``mixing`` ksz and tsz get 1-D transfer functions, as in the paper.
-    The report gives, per component, the fitted gains, their bounds and the grid-axis power. The
-    calibration records the preset's ``tile_extraction``; runs with another one are refused."""
+    The report gives, per component, the fitted gains, their bounds, the grid-axis power and
+    ``power_over_reference``, what the corrections leave of the spectrum on these skies
+    (:func:`power_over_reference`; for cib and radio as the modulation leaves them, before the
+    cell splits). The calibration records the preset's ``tile_extraction``; runs with another
+    one are refused."""
     shape, wcs = fullsky_geometry(res_arcmin)
     geom = MapGeometry.car(shape, wcs)
     area = row_pixel_area(shape, wcs)[:, None]
@@ -501,6 +525,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom.shape, geom.wcs,
                                fit["tf1d"], lmax) for n in nets]
     k_net = [car_alm(k, geom.shape, geom.wcs, lmax) for k in kappa]
+    report["kappa"]["power_over_reference"] = power_over_reference(kappa, [r[ik] for r in refs], shape, wcs,
+                                                                   lmax)
     k_ref = [car_alm(r[ik], geom.shape, geom.wcs, lmax) for r in refs]
 
     def mix(c, corrected):
@@ -541,6 +567,10 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         if c in pixel_tables:  # the values end on the reference's (a tSZ decrement stays one)
             pix[c] = pixel_table(np.concatenate([np.ravel(m) for m in maps]),
                                  np.concatenate([r[i].ravel() for r in refs]))
+        if c not in modulated:  # a modulated field's is the modulation's (its final maps)
+            final = [apply_pixel_table(m, *pix[c]) for m in maps] if c in pix else maps
+            report[c]["power_over_reference"] = power_over_reference(final, [r[i] for r in refs], shape, wcs,
+                                                                     lmax)
         if c in modulated:  # last, on the decrement -tSZ as a positive field; no flux cut
             maps = [-apply_pixel_table(m, *pix[c]) for m in maps]
             unit = table_area(c, shape, wcs, "steradian" if source_cells else "pixel")
