@@ -28,8 +28,6 @@ directory's ``calibration.npz`` holds, with a report of the fitted gains and the
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 from pixell import curvedsky, enmap
 from scipy.ndimage import gaussian_filter1d
@@ -64,6 +62,7 @@ from mmdl.s10_layout import S10Inputs
 from mmdl.sky import mjy_to_uk, uk_to_mjy
 from mmdl.sky.sources import cell_half_widths, collapse_peaks, fit_cell_splits, gather_cells, map_fluxes
 from mmdl.stats.anisotropy import DEFAULT_PATCH, grid_axis_power
+from mmdl.stats.spectra import bin_spectrum
 from mmdl.store import MapGeometry
 from mmdl.train.s10 import rotated_sky
 
@@ -299,18 +298,17 @@ def pair_spectra(kappa_alms, x_alms) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return kk, kx, xx
 
 
-def power_over_reference(maps, refs, shape, wcs, lmax: int) -> dict:
-    """The mean power of corrected calibration maps over the reference skies' (lists of (ny, nx)
-    CAR maps), in 12 logarithmic multipole bins from lmax / 30 to lmax: what the corrections leave
-    on the skies they were fitted to (``docs/validation.md``: the tSZ keeps 1.19x at low l)."""
-    edges = np.unique(np.geomspace(max(2, lmax // 30), lmax + 1, 13).astype(int))
-    ell = np.arange(lmax + 1)
+def power_over_reference(alms, ref_alms) -> dict:
+    """The mean power of corrected calibration maps over the reference skies', from their alm
+    (lists of equal lmax), in 12 logarithmic multipole bins from lmax / 30 to lmax: what the
+    corrections leave on the skies they were fitted to (``docs/validation.md``: the tSZ keeps
+    1.19x at low l)."""
+    def mean_cl(a):
+        return sum(curvedsky.alm2cl(x) for x in a) / len(a)
 
-    def binned_power(ms):
-        cl = sum(curvedsky.alm2cl(car_alm(np.asarray(m, np.float32), shape, wcs, lmax)) for m in ms) / len(ms)
-        return np.array([np.sum((2 * ell[a:b] + 1) * cl[a:b]) for a, b in itertools.pairwise(edges)])
-
-    ratio = binned_power(maps) / binned_power(refs)
+    cl, cl_ref = mean_cl(alms), mean_cl(ref_alms)
+    edges = np.unique(np.geomspace(max(2, (len(cl) - 1) // 30), len(cl), 13).astype(int))
+    ratio = bin_spectrum(cl, edges)[1] / bin_spectrum(cl_ref, edges)[1]
     return {"ell_edges": edges.tolist(), "ratio": np.round(ratio, 4).tolist(),
             "max_abs_dev": round(float(np.max(np.abs(ratio - 1))), 4)}
 
@@ -427,8 +425,9 @@ def fit_source_modulation(net_uk, ref_uk, k_net, k_ref, shape, wcs, lmax: int, a
                                 "axis_power_ratio_to_lmax": full_sky, "guarded": guard, "scale": scale,
                                 "patch_axis_ratio_by_scale": {str(k): v for k, v in tried.items()},
                                 "kept": bool(kept)}
-        report["power_over_reference"] = power_over_reference(final if kept else net_uk, ref_uk, shape, wcs,
-                                                              lmax)
+        report["power_over_reference"] = power_over_reference(
+            [car_alm(m, shape, wcs, lmax) for m in (final if kept else net_uk)],
+            [car_alm(m, shape, wcs, lmax) for m in ref_uk])
     return SourceModulation(*(np.array(rows[k]) for k in ("alpha", "beta", "in", "out"))) if kept else None
 
 
@@ -525,9 +524,8 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     kappa = [apply_transfer_1d(apply_transfer_2d(n[ik], fit["py"], fit["px"]), geom.shape, geom.wcs,
                                fit["tf1d"], lmax) for n in nets]
     k_net = [car_alm(k, geom.shape, geom.wcs, lmax) for k in kappa]
-    report["kappa"]["power_over_reference"] = power_over_reference(kappa, [r[ik] for r in refs], shape, wcs,
-                                                                   lmax)
     k_ref = [car_alm(r[ik], geom.shape, geom.wcs, lmax) for r in refs]
+    report["kappa"]["power_over_reference"] = power_over_reference(k_net, k_ref)
 
     def mix(c, corrected):
         x_net = [car_alm(m, geom.shape, geom.wcs, lmax) for m in corrected]
@@ -569,8 +567,9 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
                                  np.concatenate([r[i].ravel() for r in refs]))
         if c not in modulated:  # a modulated field's is the modulation's (its final maps)
             final = [apply_pixel_table(m, *pix[c]) for m in maps] if c in pix else maps
-            report[c]["power_over_reference"] = power_over_reference(final, [r[i] for r in refs], shape, wcs,
-                                                                     lmax)
+            report[c]["power_over_reference"] = power_over_reference(
+                [car_alm(m, shape, wcs, lmax) for m in final],
+                [car_alm(r[i], shape, wcs, lmax) for r in refs])
         if c in modulated:  # last, on the decrement -tSZ as a positive field; no flux cut
             maps = [-apply_pixel_table(m, *pix[c]) for m in maps]
             unit = table_area(c, shape, wcs, "steradian" if source_cells else "pixel")
