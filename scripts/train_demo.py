@@ -51,7 +51,7 @@ checkpoint_every = 3200
 metrics_every = 6400
 spectrum_penalty = {spectrum}
 physical_spectrum_penalty = {physical}
-physical_r_weight = {physical_r}
+physical_r_weight = {physical_r}{channel_weights}
 pdf_penalty = {pdf}
 pdf_within_tile = {within}
 
@@ -69,6 +69,14 @@ upsample = "{upsample}"
 TRAINED_ON = ("the mmdl mock sky (mmdl.mock at 4 arcmin: seeds 100-102 x 4 rotations for the primary "
               "patches, seeds 200-201 x 3 rotations for step 1's fresh draws), NOT the Sehgal et al. 2010 "
               "simulation")
+
+
+def channel_note(weights) -> str:
+    """The model description's words for --physical-channel-weights."""
+    if weights is None:
+        return ""
+    names = ("kappa", "ksz", "tsz", "cib", "radio")
+    return ", channel weights " + " ".join(f"{c} {w:g}" for c, w in zip(names, weights))
 
 
 def make_data(work: Path) -> tuple[Path, Path]:
@@ -115,6 +123,10 @@ def main(argv=None) -> int:
     p.add_argument("--physical-r-weight", type=float, default=1.0,
                    help="weight of the physical-unit term's cross-correlation part against its power "
                         "part (spectrum_loss(r_weight=...); default 1)")
+    p.add_argument("--physical-channel-weights", type=float, nargs=5,
+                   metavar=("KAPPA", "KSZ", "TSZ", "CIB", "RADIO"),
+                   help="weights of the channels in the physical-unit term (spectrum_loss(channel_weights="
+                        "...); the r part over ksz..radio); default all 1")
     p.add_argument("--pdf-penalty", type=float, default=0.0,
                    help="weight of the generator's one-point term (mmdl.train.wgan.pdf_loss, the pixel "
                         "values' 1-D Wasserstein distance; not in the paper; default 0)")
@@ -151,6 +163,9 @@ def main(argv=None) -> int:
                                         spectrum=args.spectrum_penalty,
                                         physical=args.physical_spectrum_penalty,
                                         physical_r=args.physical_r_weight, pdf=args.pdf_penalty,
+                                        channel_weights=("" if args.physical_channel_weights is None else
+                                                         f"\nphysical_channel_weights = "
+                                                         f"{list(args.physical_channel_weights)}"),
                                         within=str(args.pdf_within_tile).lower(),
                                         split=args.curriculum_split, upsample=args.upsample))
     recipe = Recipe(args.work / "recipe", RecipeConfig.from_toml(cfg_path))
@@ -173,7 +188,8 @@ def main(argv=None) -> int:
                                       f"(preset 'demo'); {args.samples[0]:,} + {args.samples[1]:,} "
                                       f"samples (steps 2, 3), spectrum_penalty {args.spectrum_penalty:g}, "
                                       f"physical_spectrum_penalty {args.physical_spectrum_penalty:g} "
-                                      f"(r weight {args.physical_r_weight:g}), "
+                                      f"(r weight {args.physical_r_weight:g}"
+                                      f"{channel_note(args.physical_channel_weights)}), "
                                       f"pdf_penalty {args.pdf_penalty:g}"
                                       f"{' (within tiles)' if args.pdf_within_tile else ''}, "
                                       f"{args.upsample} upsampling",

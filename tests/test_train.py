@@ -130,6 +130,33 @@ def test_spectrum_loss_measures_power_ratios_and_lost_correlation():
     assert spectrum_loss(real[:, :1], 3 * real[:, :1], bins) == pytest.approx(np.log(9.0))  # kappa alone
 
 
+
+def test_spectrum_loss_channel_weights_leave_out_and_weigh_channels():
+    gen = torch.Generator().manual_seed(1)
+    kappa = torch.randn(8, 1, 32, 32, generator=gen)
+    fgs = [0.5 * kappa + torch.randn(8, 1, 32, 32, generator=gen) for _ in range(2)]
+    real = torch.cat([kappa, *fgs], 1)
+    bins = spectrum_bins(32)
+    ln9 = float(np.log(9.0))
+    # channel 2 three times too bright and anti-correlated; channels 0 and 1 exact
+    wrong = torch.cat([kappa, fgs[0], -3 * fgs[1]], 1)
+    # kappa and channel 2 alone: (0 + ln 9) / 2 for the power, 2 |r| of channel 2 for r
+    alone = spectrum_loss(real[:, [0, 2]], wrong[:, [0, 2]], bins).item()
+    assert alone > ln9 / 2 + 0.3
+    # weight 0 on channel 2: nothing is wrong elsewhere
+    assert spectrum_loss(real, wrong, bins, channel_weights=(1, 1, 0)).item() < 1e-6
+    # weight only on kappa and channel 2: the two-channel loss; unweighted, channel 1 dilutes both parts
+    weighted = spectrum_loss(real, wrong, bins, channel_weights=(1, 0, 1)).item()
+    assert weighted == pytest.approx(alone, rel=1e-5)
+    dr = alone - ln9 / 2
+    assert spectrum_loss(real, wrong, bins).item() == pytest.approx(ln9 / 3 + dr / 2, rel=1e-5)
+    # equal weights are the unweighted loss
+    torch.testing.assert_close(spectrum_loss(real, wrong, bins, channel_weights=(2, 2, 2)),
+                               spectrum_loss(real, wrong, bins))
+    for bad in ((1, 1), (1, -1, 1), (0, 0, 0)):
+        with pytest.raises(ValueError, match="channel_weights"):
+            spectrum_loss(real, wrong, bins, channel_weights=bad)
+
 def test_pdf_loss_is_the_one_point_wasserstein_distance():
     gen = torch.Generator().manual_seed(0)
     real = torch.randn(8, 3, 16, 16, generator=gen)

@@ -49,6 +49,7 @@ class WGANConfig:
     spectrum_penalty: float = 0.0  # w of spectrum_loss; 0 = the paper's generator loss
     physical_spectrum_penalty: float = 0.0  # w of spectrum_loss in physical units (needs ``units``)
     physical_r_weight: float = 1.0  # spectrum_loss(r_weight=...) of the physical-unit term
+    physical_channel_weights: tuple | None = None  # spectrum_loss(channel_weights=...) of that term
     pdf_penalty: float = 0.0  # w of pdf_loss; 0 = the paper's generator loss
     pdf_within_tile: bool = False  # pdf_loss(within_tile=...): tile means removed before comparing
     flips: bool = True
@@ -90,13 +91,15 @@ def spectrum_bins(tile: int, nbins: int = 8, axis_width: int | None = 1) -> torc
     return torch.stack([m.float() for m in rings if m.any()])
 
 
-def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor, r_weight: float = 1.0
-                  ) -> torch.Tensor:
+def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor, r_weight: float = 1.0,
+                  channel_weights=None) -> torch.Tensor:
     """Distance of the batch-mean spectra of (N, C, T, T) fake and real batches, channel 0 = kappa.
 
     Mean over channels and ``bins`` (``spectrum_bins``) of |ln P_fake - ln P_real|, plus ``r_weight``
     times, over channels 1.., the mean |r_fake - r_real| of the cross-correlation coefficient with
-    channel 0 per bin. Dimensionless; 0 for batches with equal spectra.
+    channel 0 per bin. ``channel_weights`` (C numbers >= 0, default all 1) makes both means weighted
+    ones over the channels (the r part over channels 1..); a channel of weight 0 does not count.
+    Dimensionless; 0 for batches with equal spectra.
     """
     def binned(x):
         f = torch.fft.fft2(x - x.mean(dim=(-2, -1), keepdim=True))
@@ -104,15 +107,24 @@ def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor, r_
         cross = torch.einsum("nctk,btk->cb", (f[:, 1:] * f[:, :1].conj()).real, bins)
         return auto, cross
 
+    def mean(d, w):  # (c, b) -> weighted mean over channels of the bins' mean
+        return d.mean() if w is None else (d.mean(dim=1) * w).sum() / w.sum()
+
+    w = None
+    if channel_weights is not None:
+        w = torch.as_tensor(channel_weights, dtype=real.dtype, device=real.device)
+        if w.shape != (real.shape[1],) or bool((w < 0).any()) or not bool((w > 0).any()):
+            raise ValueError(f"channel_weights must be {real.shape[1]} numbers >= 0, not all 0; "
+                             f"got {list(channel_weights)}")
     tiny = 1e-12
     ar, cr = binned(real)
     af, cf = binned(fake)
-    dlnp = (torch.log(af + tiny) - torch.log(ar + tiny)).abs().mean()
-    if real.shape[1] == 1 or not r_weight:
+    dlnp = mean((torch.log(af + tiny) - torch.log(ar + tiny)).abs(), w)
+    if real.shape[1] == 1 or not r_weight or (w is not None and not bool((w[1:] > 0).any())):
         return dlnp
     rr = cr / torch.sqrt(ar[1:] * ar[:1] + tiny)
     rf = cf / torch.sqrt(af[1:] * af[:1] + tiny)
-    return dlnp + r_weight * (rf - rr).abs().mean()
+    return dlnp + r_weight * mean((rf - rr).abs(), None if w is None else w[1:])
 
 
 @dataclass(frozen=True)
@@ -283,7 +295,8 @@ class Trainer:
                 out["spectrum"] = spec.item()
             if self.cfg.physical_spectrum_penalty:
                 phys = spectrum_loss(self.units(real), self.units(fake), self.bins,
-                                     r_weight=self.cfg.physical_r_weight)
+                                     r_weight=self.cfg.physical_r_weight,
+                                     channel_weights=self.cfg.physical_channel_weights)
                 loss_g = loss_g + self.cfg.physical_spectrum_penalty * phys
                 out["spectrum_physical"] = phys.item()
             if self.cfg.pdf_penalty:
