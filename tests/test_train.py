@@ -241,6 +241,12 @@ def test_trainer_adds_the_physical_spectrum_term_only_when_asked():
     assert out["generator"] == pytest.approx(paper["generator"] + 3.0 * out["spectrum_physical"], rel=1e-5)
     with pytest.raises(ValueError, match="needs the normalisation"):
         _pixgan_trainer(data, physical_spectrum_penalty=3.0)
+    # a weight per channel: the kSZ's weight 0 changes the term; bad weights fail before training
+    weighted = _pixgan_trainer(data, units=units, spectrum_penalty=2.0, physical_spectrum_penalty=3.0,
+                               physical_channel_weights=(1, 0, 1, 1, 1)).step()
+    assert weighted["spectrum_physical"] != pytest.approx(out["spectrum_physical"])
+    with pytest.raises(ValueError, match="channel_weights must be 5"):
+        _pixgan_trainer(data, units=units, physical_spectrum_penalty=3.0, physical_channel_weights=(1, 0, 1))
 
 
 def test_one_critic_step_decreases_the_critic_loss_on_a_fixed_batch():

@@ -91,6 +91,14 @@ def spectrum_bins(tile: int, nbins: int = 8, axis_width: int | None = 1) -> torc
     return torch.stack([m.float() for m in rings if m.any()])
 
 
+def channel_weight_tensor(weights, channels: int) -> torch.Tensor:
+    """``weights`` as a (channels,) float tensor, checked: that many numbers >= 0, not all 0."""
+    w = torch.as_tensor(weights, dtype=torch.float32)
+    if w.shape != (channels,) or bool((w < 0).any()) or not bool((w > 0).any()):
+        raise ValueError(f"channel_weights must be {channels} numbers >= 0, not all 0; got {list(weights)}")
+    return w
+
+
 def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor, r_weight: float = 1.0,
                   channel_weights=None) -> torch.Tensor:
     """Distance of the batch-mean spectra of (N, C, T, T) fake and real batches, channel 0 = kappa.
@@ -110,12 +118,7 @@ def spectrum_loss(real: torch.Tensor, fake: torch.Tensor, bins: torch.Tensor, r_
     def mean(d, w):  # (c, b) -> weighted mean over channels of the bins' mean
         return d.mean() if w is None else (d.mean(dim=1) * w).sum() / w.sum()
 
-    w = None
-    if channel_weights is not None:
-        w = torch.as_tensor(channel_weights, dtype=real.dtype, device=real.device)
-        if w.shape != (real.shape[1],) or bool((w < 0).any()) or not bool((w > 0).any()):
-            raise ValueError(f"channel_weights must be {real.shape[1]} numbers >= 0, not all 0; "
-                             f"got {list(channel_weights)}")
+    w = None if channel_weights is None else channel_weight_tensor(channel_weights, real.shape[1]).to(real)
     tiny = 1e-12
     ar, cr = binned(real)
     af, cf = binned(fake)
@@ -226,6 +229,8 @@ class Trainer:
         self.kind, self.cfg = kind, config or WGANConfig()
         if self.cfg.physical_spectrum_penalty and units is None:
             raise ValueError("physical_spectrum_penalty needs the normalisation: pass units=PhysicalUnits")
+        if self.cfg.physical_channel_weights is not None and units is not None:
+            channel_weight_tensor(self.cfg.physical_channel_weights, len(units.mean))  # fail before training
         self.units = units
         self.device = torch.device(self.cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.G, self.D = generator.to(self.device), critic.to(self.device)
