@@ -71,6 +71,11 @@ TRAINED_ON = ("the mmdl mock sky (mmdl.mock at 4 arcmin: seeds 100-102 x 4 rotat
               "simulation")
 
 
+def channel_weights_line(weights) -> str:
+    """The recipe's line for --physical-channel-weights ('' without them: older runs' recipes resume)."""
+    return "" if weights is None else f"\nphysical_channel_weights = {list(weights)}"
+
+
 def channel_note(weights) -> str:
     """The model description's words for --physical-channel-weights."""
     if weights is None:
@@ -163,9 +168,7 @@ def main(argv=None) -> int:
                                         spectrum=args.spectrum_penalty,
                                         physical=args.physical_spectrum_penalty,
                                         physical_r=args.physical_r_weight, pdf=args.pdf_penalty,
-                                        channel_weights=("" if args.physical_channel_weights is None else
-                                                         f"\nphysical_channel_weights = "
-                                                         f"{list(args.physical_channel_weights)}"),
+                                        channel_weights=channel_weights_line(args.physical_channel_weights),
                                         within=str(args.pdf_within_tile).lower(),
                                         split=args.curriculum_split, upsample=args.upsample))
     recipe = Recipe(args.work / "recipe", RecipeConfig.from_toml(cfg_path))

@@ -305,11 +305,18 @@ def test_demo_recipe_template_carries_the_extra_terms(tmp_path):
                                              spectrum=10.0, physical=4.0, physical_r=0.25, pdf=150.0,
                                              within="true",
                                              split=0.16,
-                                             upsample="resize"))
+                                             upsample="resize", channel_weights=""))
     cfg = RecipeConfig.from_toml(path)
     wc = WGANConfig(**cfg.wgan)
     assert (wc.spectrum_penalty, wc.physical_spectrum_penalty, wc.physical_r_weight, wc.pdf_penalty,
-            wc.pdf_within_tile) == (10.0, 4.0, 0.25, 150.0, True)
+            wc.pdf_within_tile, wc.physical_channel_weights) == (10.0, 4.0, 0.25, 150.0, True, None)
+    weighted = tmp_path / "weighted.toml"
+    weighted.write_text(train_demo.RECIPE.format(primary="p.zarr", fresh="f.zarr", s2=1000, s3=2000,
+                                                 spectrum=10.0, physical=4.0, physical_r=0.25, pdf=0.0,
+                                                 within="false", split=0.5, upsample="transpose",
+                                                 channel_weights=train_demo.channel_weights_line(
+                                                     [1.0, 0.0, 1.0, 1.0, 1.0])))
+    assert WGANConfig(**RecipeConfig.from_toml(weighted).wgan).physical_channel_weights == [1, 0, 1, 1, 1]
     assert cfg.curriculum_split == 0.16 and cfg.samples == {"1": 0, "2": 1000, "3": 2000}
     assert cfg.nets.upsample == "resize"
     pixgan = network_builders(cfg.nets)["pixgan"]()
