@@ -148,8 +148,9 @@ def step_spectra(table, mock, lmax: int, wcs) -> dict:
     out = {}
     for name, seq in table.items():
         ref = alm(mock.maps[name])
-        ref_power, ref_r = binned(curvedsky.alm2cl(ref)), r(k_mock, ref)
-        out[name] = {"mock": (within_lmax(mock.maps[name], curvedsky.alm2cl(ref)),)}
+        ref_cl = curvedsky.alm2cl(ref)
+        ref_power, ref_r = binned(ref_cl), r(k_mock, ref)
+        out[name] = {"mock": (within_lmax(mock.maps[name], ref_cl),)}
         for step, m in seq[1:]:
             a = alm(m)
             dr = r(k_net, a) - ref_r if name != "kappa" else np.zeros(len(edges) - 1)

@@ -526,10 +526,16 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
     k_net = [car_alm(k, geom.shape, geom.wcs, lmax) for k in kappa]
     k_ref = [car_alm(r[ik], geom.shape, geom.wcs, lmax) for r in refs]
     report["kappa"]["power_over_reference"] = power_over_reference(k_net, k_ref)
+    ref_alms = {}  # {component: the reference skies' alm}, for the mixing and the report alike
+
+    def ref_alm(c):
+        if c not in ref_alms:
+            ref_alms[c] = [car_alm(r[NETWORK_CHANNELS.index(c)], geom.shape, geom.wcs, lmax) for r in refs]
+        return ref_alms[c]
 
     def mix(c, corrected):
         x_net = [car_alm(m, geom.shape, geom.wcs, lmax) for m in corrected]
-        x_ref = [car_alm(r[NETWORK_CHANNELS.index(c)], geom.shape, geom.wcs, lmax) for r in refs]
+        x_ref = ref_alm(c)
         cl_net, cl_ref = pair_spectra(k_net, x_net), pair_spectra(k_ref, x_ref)
         free = kappa_mixing(cl_net, cl_ref, sigma_l)
         alpha, beta = kappa_mixing(cl_net, cl_ref, sigma_l, beta_bound=mix_beta_bound)
@@ -568,8 +574,7 @@ def calibrate_model(model_dir, work, res_arcmin: float, lmax: int, seeds=(300, 3
         if c not in modulated:  # a modulated field's is the modulation's (its final maps)
             final = [apply_pixel_table(m, *pix[c]) for m in maps] if c in pix else maps
             report[c]["power_over_reference"] = power_over_reference(
-                [car_alm(m, shape, wcs, lmax) for m in final],
-                [car_alm(r[i], shape, wcs, lmax) for r in refs])
+                [car_alm(m, shape, wcs, lmax) for m in final], ref_alm(c))
         if c in modulated:  # last, on the decrement -tSZ as a positive field; no flux cut
             maps = [-apply_pixel_table(m, *pix[c]) for m in maps]
             unit = table_area(c, shape, wcs, "steradian" if source_cells else "pixel")
